@@ -1,0 +1,183 @@
+"""Obstacle models of the local map (paper §Obstacle modeling): circle, oriented box, triangle.
+
+Each model answers what the safe-region builder needs: its centre and bounding radius, the closest
+boundary point to a query point, the signed distance, and the supporting halfspace facing a point.
+
+Halfspaces are ``(a, b)`` meaning the free side ``{x : a . x <= b}`` with ``|a| = 1``. For a point
+``p`` outside the obstacle, the halfspace through the boundary point ``q`` nearest to ``p`` with
+normal ``(q - p)/|q - p|`` contains ``p`` and excludes the whole (convex) obstacle. For a box it is
+the paper's "extended edge" when ``q`` lies on a face, and the perpendicular at a corner; for a
+circle it is the tangent. All lengths in m, angles in rad.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+
+def _unit(v: np.ndarray) -> np.ndarray:
+    n = float(np.hypot(v[0], v[1]))
+    return v / n if n > 1e-12 else np.array([1.0, 0.0])
+
+
+@dataclass(eq=False)
+class Circle:
+    """A disc of ``radius`` m around ``centre``."""
+
+    centre: np.ndarray
+    radius: float
+    kind = "circle"
+
+    def __post_init__(self) -> None:
+        self.centre = np.asarray(self.centre, dtype=float).reshape(2)
+        self.radius = float(self.radius)
+
+    @property
+    def bounding_radius(self) -> float:
+        return self.radius
+
+    @property
+    def area(self) -> float:
+        return float(np.pi * self.radius**2)
+
+    def signed_distance(self, p: np.ndarray) -> float:
+        return float(np.hypot(*(np.asarray(p, float) - self.centre)) - self.radius)
+
+    def signed_distance_many(self, pts: np.ndarray) -> np.ndarray:
+        """Signed distances of many points (n x 2) -> (n,)."""
+        return np.linalg.norm(np.asarray(pts, float) - self.centre, axis=1) - self.radius
+
+    def closest_point(self, p: np.ndarray) -> np.ndarray:
+        """Boundary point nearest to ``p``."""
+        return self.centre + self.radius * _unit(np.asarray(p, float) - self.centre)
+
+    def halfspace_facing(self, p: np.ndarray) -> tuple[np.ndarray, float]:
+        """Tangent halfspace at the boundary point nearest to ``p``, obstacle on the far side."""
+        a = _unit(self.centre - np.asarray(p, float))
+        return a, float(a @ self.centre - self.radius)
+
+    def polygon(self, n: int = 24) -> np.ndarray:
+        """An outline (n x 2) for drawing."""
+        th = np.linspace(0, 2 * np.pi, n, endpoint=False)
+        return self.centre + self.radius * np.c_[np.cos(th), np.sin(th)]
+
+
+@dataclass(eq=False)
+class ConvexPolygon:
+    """A convex polygon given by counter-clockwise ``vertices`` (n x 2)."""
+
+    vertices: np.ndarray
+    kind = "polygon"
+    _normals: np.ndarray = field(init=False, repr=False)
+    _offsets: np.ndarray = field(init=False, repr=False)
+
+    def __post_init__(self) -> None:
+        v = np.asarray(self.vertices, dtype=float).reshape(-1, 2)
+        if _signed_area(v) < 0:
+            v = v[::-1].copy()
+        self.vertices = v
+        edges = np.roll(v, -1, axis=0) - v
+        normals = np.c_[edges[:, 1], -edges[:, 0]]  # outward for CCW order
+        lengths = np.linalg.norm(normals, axis=1, keepdims=True)
+        self._normals = normals / np.maximum(lengths, 1e-12)
+        self._offsets = np.einsum("ij,ij->i", self._normals, v)
+
+    @property
+    def centre(self) -> np.ndarray:
+        return self.vertices.mean(axis=0)
+
+    @property
+    def bounding_radius(self) -> float:
+        return float(np.max(np.linalg.norm(self.vertices - self.centre, axis=1)))
+
+    @property
+    def area(self) -> float:
+        return float(_signed_area(self.vertices))
+
+    def contains(self, p: np.ndarray) -> bool:
+        return bool(np.all(self._normals @ np.asarray(p, float) <= self._offsets))
+
+    def closest_point(self, p: np.ndarray) -> np.ndarray:
+        """Boundary point nearest to ``p`` (inside or outside)."""
+        p = np.asarray(p, float)
+        a = self.vertices
+        b = np.roll(a, -1, axis=0)
+        ab = b - a
+        t = np.clip(np.einsum("ij,ij->i", p - a, ab) / np.maximum((ab * ab).sum(1), 1e-24), 0, 1)
+        q = a + t[:, None] * ab
+        return q[np.argmin(((q - p) ** 2).sum(1))]
+
+    def signed_distance(self, p: np.ndarray) -> float:
+        p = np.asarray(p, float)
+        d = float(np.hypot(*(self.closest_point(p) - p)))
+        return -d if self.contains(p) else d
+
+    def signed_distance_many(self, pts: np.ndarray) -> np.ndarray:
+        """Signed distances of many points (n x 2) -> (n,)."""
+        pts = np.asarray(pts, float)
+        a = self.vertices[None, :, :]
+        ab = np.roll(self.vertices, -1, axis=0)[None] - a
+        ap = pts[:, None, :] - a
+        t = np.clip((ap * ab).sum(-1) / np.maximum((ab * ab).sum(-1), 1e-24), 0, 1)
+        d = np.linalg.norm(ap - t[..., None] * ab, axis=-1).min(axis=1)
+        inside = np.all(pts @ self._normals.T <= self._offsets, axis=1)
+        return np.where(inside, -d, d)
+
+    def halfspace_facing(self, p: np.ndarray) -> tuple[np.ndarray, float]:
+        """Supporting halfspace at the boundary point nearest to ``p``, obstacle on the far side.
+
+        If ``p`` is inside, the face nearest to ``p`` is used and ``p`` violates the halfspace.
+        """
+        p = np.asarray(p, float)
+        q = self.closest_point(p)
+        if self.contains(p):
+            i = int(np.argmax(self._normals @ p - self._offsets))
+            a = -self._normals[i]
+            return a, float(a @ q)
+        a = _unit(q - p)
+        # Obstacle entirely on the far side: b = min over vertices of a . v (equals a . q).
+        return a, float(np.min(self.vertices @ a))
+
+    def polygon(self, n: int = 0) -> np.ndarray:
+        return self.vertices.copy()
+
+
+class Box(ConvexPolygon):
+    """An oriented rectangle: ``centre`` (m), ``half`` extents (m) along its axes, ``yaw`` (rad)."""
+
+    kind = "box"
+
+    def __init__(self, centre: np.ndarray, half: np.ndarray, yaw: float = 0.0) -> None:
+        self.box_centre = np.asarray(centre, dtype=float).reshape(2)
+        self.half = np.abs(np.asarray(half, dtype=float).reshape(2))
+        self.yaw = float(yaw)
+        c, s = np.cos(self.yaw), np.sin(self.yaw)
+        r = np.array([[c, -s], [s, c]])
+        corners = np.array([[1, 1], [-1, 1], [-1, -1], [1, -1]], float) * self.half
+        super().__init__(corners @ r.T + self.box_centre)
+
+    @property
+    def centre(self) -> np.ndarray:
+        return self.box_centre
+
+    def __repr__(self) -> str:
+        return f"Box(centre={self.box_centre.tolist()}, half={self.half.tolist()}, yaw={self.yaw})"
+
+
+class Triangle(ConvexPolygon):
+    """A triangle given by its three vertices (3 x 2, m)."""
+
+    kind = "triangle"
+
+    def __init__(self, vertices: np.ndarray) -> None:
+        super().__init__(np.asarray(vertices, dtype=float).reshape(3, 2))
+
+
+Obstacle = Circle | Box | Triangle | ConvexPolygon
+
+
+def _signed_area(v: np.ndarray) -> float:
+    x, y = v[:, 0], v[:, 1]
+    return 0.5 * float(np.dot(x, np.roll(y, -1)) - np.dot(y, np.roll(x, -1)))

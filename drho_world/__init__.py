@@ -1,0 +1,1 @@
+"""drho world: the simulated robots, environment, recorder and run tools."""

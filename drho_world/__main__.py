@@ -1,0 +1,5 @@
+import sys
+
+from drho_world.cli import main
+
+sys.exit(main())

@@ -1,0 +1,32 @@
+"""drho's wire contract: keys, messages, codec, schemas and the trajectory evaluator.
+
+Imports neither zenoh nor mcap, so both sides (and offline tools) can use it.
+"""
+
+from protocol.codec import decode, decode_named, encode
+from protocol.errors import ProtocolError
+from protocol.keys import Keys
+from protocol.messages import (
+    MESSAGE_TYPES,
+    PROTOCOL_VERSION,
+    Clock,
+    Diag,
+    Event,
+    Goal,
+    Map,
+    Obstacle,
+    Odom,
+    RobotInfo,
+    Scan,
+    State,
+    Trajectory,
+    Truth,
+    Waypoint,
+)
+from protocol.trajectory import collocation, evaluate
+
+__all__ = [
+    "MESSAGE_TYPES", "PROTOCOL_VERSION", "Clock", "Diag", "Event", "Goal", "Keys", "Map",
+    "Obstacle", "Odom", "ProtocolError", "RobotInfo", "Scan", "State", "Trajectory", "Truth",
+    "Waypoint", "collocation", "decode", "decode_named", "encode", "evaluate",
+]

@@ -1,0 +1,123 @@
+"""Zenoh key expressions of the wire contract (DESIGN.md §2), all under ``drho/<ns>/``.
+
+Only strings are built here; nothing imports zenoh.
+"""
+
+from __future__ import annotations
+
+import re
+from dataclasses import dataclass
+
+from protocol.errors import ProtocolError
+
+ROOT = "drho"
+DEFAULT_NAMESPACE = "default"
+
+# A namespace or robot name is one key chunk: no '/', no wildcards or Zenoh's special characters.
+_CHUNK = re.compile(r"^[A-Za-z0-9_\-.]{1,64}$")
+
+
+def check_chunk(value: str, what: str) -> str:
+    """Return ``value`` if it is one valid key chunk, else raise ProtocolError naming ``what``."""
+    if not isinstance(value, str) or not _CHUNK.match(value) or value in (".", ".."):
+        raise ProtocolError(
+            f"{what}: expected 1-64 characters of [A-Za-z0-9_-.], got {value!r}", field=what
+        )
+    return value
+
+
+@dataclass(frozen=True)
+class Keys:
+    """Key builders for one run's namespace."""
+
+    ns: str = DEFAULT_NAMESPACE
+
+    def __post_init__(self) -> None:
+        check_chunk(self.ns, "namespace")
+
+    @property
+    def prefix(self) -> str:
+        return f"{ROOT}/{self.ns}"
+
+    def all(self) -> str:
+        """Every key of the run (what the recorder subscribes to)."""
+        return f"{self.prefix}/**"
+
+    def clock(self) -> str:
+        return f"{self.prefix}/clock"
+
+    def world_map(self) -> str:
+        return f"{self.prefix}/world/map"
+
+    def truth(self) -> str:
+        return f"{self.prefix}/world/truth"
+
+    def events(self) -> str:
+        return f"{self.prefix}/world/events"
+
+    def fleet_state(self) -> str:
+        return f"{self.prefix}/fleet/state"
+
+    def robot(self, name: str, leaf: str) -> str:
+        check_chunk(name, "robot name")
+        return f"{self.prefix}/robot/{name}/{leaf}"
+
+    def odom(self, name: str) -> str:
+        return self.robot(name, "odom")
+
+    def scan(self, name: str) -> str:
+        return self.robot(name, "scan")
+
+    def traj(self, name: str) -> str:
+        return self.robot(name, "traj")
+
+    def goal(self, name: str) -> str:
+        return self.robot(name, "goal")
+
+    def diag(self, name: str) -> str:
+        return self.robot(name, "diag")
+
+    def alive(self, name: str) -> str:
+        """Liveliness token an agent declares while it runs."""
+        check_chunk(name, "robot name")
+        return f"{self.prefix}/alive/{name}"
+
+    def alive_all(self) -> str:
+        return f"{self.prefix}/alive/*"
+
+    def relative(self, key: str) -> str:
+        """``key`` without the ``drho/<ns>/`` prefix, e.g. ``robot/a/odom`` (the MCAP topic)."""
+        p = self.prefix + "/"
+        if not key.startswith(p):
+            raise ProtocolError(f"key {key!r} is not under {p}", field="key")
+        return key[len(p):]
+
+    def message_type_for(self, key: str) -> str | None:
+        """Name of the message type carried on ``key`` (None for a key outside the contract)."""
+        return message_type_for_relative(self.relative(key))
+
+
+_RELATIVE_TYPES = {
+    "clock": "Clock",
+    "world/map": "Map",
+    "world/truth": "Truth",
+    "world/events": "Event",
+    "fleet/state": "State",
+}
+_ROBOT_TYPES = {
+    "odom": "Odom",
+    "scan": "Scan",
+    "traj": "Trajectory",
+    "goal": "Goal",
+    "diag": "Diag",
+}
+
+
+def message_type_for_relative(rel: str) -> str | None:
+    """Message type name for a namespace-relative key such as ``robot/a/traj``."""
+    if rel in _RELATIVE_TYPES:
+        return _RELATIVE_TYPES[rel]
+    parts = rel.split("/")
+    if len(parts) == 3 and parts[0] == "robot":
+        return _ROBOT_TYPES.get(parts[2])
+    return None

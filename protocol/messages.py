@@ -1,0 +1,309 @@
+"""The wire messages (DESIGN.md §2) as dataclasses.
+
+SI units, radians, one world frame (x right, y up, yaw counter-clockwise from +x). Every message
+has ``stamp``: sim time in seconds. Arrays are numpy arrays in memory and packed little-endian
+bytes on the wire. Each class's ``FIELDS`` table is the single source of the codec and schema.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from protocol.fields import (
+    Array,
+    Float,
+    Int,
+    ListOf,
+    Optional,
+    Record,
+    Str,
+)
+
+PROTOCOL_VERSION = 1
+
+STAMP = Float(min=0.0, doc="sim time, s")
+VEC2 = Array("<f8", (2,))
+
+# Bounds keep a hostile or broken sender from making a receiver allocate without limit.
+MAX_CTRL = 512
+MAX_RAYS = 8192
+MAX_ROBOTS = 4096
+
+
+@dataclass(eq=False)
+class Clock:
+    """Sim time published by the world."""
+
+    stamp: float
+    FIELDS = {"stamp": STAMP}
+
+
+@dataclass(eq=False)
+class State:
+    """Anonymous time-stamped state on ``fleet/state``: no name, id or counter.
+
+    ``size``: 1 number = sphere radius; 2 = cylinder radius and height; 3 = box l, w, h (m).
+    """
+
+    stamp: float
+    p: np.ndarray
+    v: np.ndarray
+    a: np.ndarray
+    size: np.ndarray
+    FIELDS = {
+        "stamp": STAMP,
+        "p": Array("<f8", (2,), doc="position, m"),
+        "v": Array("<f8", (2,), doc="velocity, m/s"),
+        "a": Array("<f8", (2,), doc="acceleration, m/s^2"),
+        "size": Array("<f8", (None,), min_rows=1, max_rows=3, doc="size numbers, m"),
+    }
+
+
+@dataclass(eq=False)
+class Odom:
+    """A robot's own state estimate, world -> that robot's agent."""
+
+    stamp: float
+    p: np.ndarray
+    v: np.ndarray
+    a: np.ndarray
+    yaw: float
+    yaw_rate: float
+    FIELDS = {
+        "stamp": STAMP,
+        "p": Array("<f8", (2,), doc="position, m"),
+        "v": Array("<f8", (2,), doc="velocity, m/s"),
+        "a": Array("<f8", (2,), doc="acceleration, m/s^2"),
+        "yaw": Float(doc="heading, rad"),
+        "yaw_rate": Float(doc="heading rate, rad/s"),
+    }
+
+
+@dataclass(eq=False)
+class Scan:
+    """One LiDAR revolution. Ray i is cast at ``stamp + i*dt`` in direction
+    ``yaw(t_i) + angle_min + i*angle_inc`` from the pose at that time; no return = +inf."""
+
+    stamp: float
+    dt: float
+    angle_min: float
+    angle_inc: float
+    range_min: float
+    range_max: float
+    ranges: np.ndarray
+    FIELDS = {
+        "stamp": Float(min=0.0, doc="sim time of ray 0, s"),
+        "dt": Float(min=0.0, doc="time between rays, s"),
+        "angle_min": Float(doc="angle of ray 0 in the sensor frame, rad"),
+        "angle_inc": Float(doc="angle between rays, rad"),
+        "range_min": Float(min=0.0, doc="m"),
+        "range_max": Float(min=0.0, doc="m"),
+        "ranges": Array(
+            "<f4", (None,), min_rows=1, max_rows=MAX_RAYS, allow_inf=True, doc="ranges, m"
+        ),
+    }
+
+
+@dataclass(eq=False)
+class Trajectory:
+    """A uniform B-spline plan, agent -> world.
+
+    Knots are ``t0 + (i - degree)*dt_knot``; the valid span is ``[t0, t0 + (m - degree)*dt_knot]``
+    for ``m`` control points. ``stamp`` is the time of the state the plan started from.
+    """
+
+    stamp: float
+    t0: float
+    dt_knot: float
+    degree: int
+    ctrl: np.ndarray
+    FIELDS = {
+        "stamp": STAMP,
+        "t0": Float(doc="start of the valid span, s"),
+        "dt_knot": Float(min=1e-3, max=100.0, doc="segment duration, s"),
+        "degree": Int(min=1, max=9),
+        "ctrl": Array("<f8", (None, 2), min_rows=2, max_rows=MAX_CTRL, doc="control points, m"),
+    }
+
+    def __post_init__(self) -> None:
+        self.ctrl = np.asarray(self.ctrl, dtype=float).reshape(-1, 2)
+
+    @property
+    def t_end(self) -> float:
+        return self.t0 + (len(self.ctrl) - self.degree) * self.dt_knot
+
+
+@dataclass(eq=False)
+class Waypoint:
+    """A desired position, optionally at a time and with an end velocity."""
+
+    p: np.ndarray
+    t: float | None = None
+    v: np.ndarray | None = None
+    FIELDS = {
+        "p": Array("<f8", (2,), doc="position, m"),
+        "t": Optional(Float(doc="desired arrival sim time, s")),
+        "v": Optional(Array("<f8", (2,), doc="velocity at the waypoint, m/s")),
+    }
+
+
+@dataclass(eq=False)
+class Goal:
+    """A new waypoint list for one robot; replaces the current one."""
+
+    stamp: float
+    waypoints: tuple
+    FIELDS = {
+        "stamp": STAMP,
+        "waypoints": ListOf(Record(Waypoint), min_len=1, max_len=256),
+    }
+
+
+@dataclass(eq=False)
+class Diag:
+    """One plan cycle of one agent: timings, QP outcome, counts, and the cycle's regions.
+
+    Regions: ``region_t`` sample times; ``region_counts[k]`` rows of region k in ``region_ab``
+    (rows ``a_x, a_y, b`` meaning ``a . x <= b`` in world frame, before the robot-radius
+    shrink); ``region_src`` per row: 0 map obstacle, 1 neighbour robot, 2 sensing-range bound.
+    """
+
+    stamp: float
+    feedback_ms: float
+    preparation_ms: float
+    solve_ms: float
+    latency_ms: float
+    qp_status: int
+    iterations: int
+    fallback: str
+    tracks: int
+    obstacles: int
+    dropped: int
+    region_t: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    region_counts: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int32))
+    region_ab: np.ndarray = field(default_factory=lambda: np.zeros((0, 3), dtype=np.float32))
+    region_src: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.uint8))
+    FIELDS = {
+        "stamp": STAMP,
+        "feedback_ms": Float(min=0.0, doc="feedback phase duration, ms wall"),
+        "preparation_ms": Float(min=0.0, doc="last preparation phase duration, ms wall"),
+        "solve_ms": Float(min=0.0, doc="QP solve time, ms wall"),
+        "latency_ms": Float(min=0.0, doc="new odom received -> trajectory published, ms wall"),
+        "qp_status": Int(doc="solver status (PIQP: 1 solved)"),
+        "iterations": Int(min=0),
+        "fallback": Str(choices=("none", "previous", "knots", "brake"), doc="fallback used"),
+        "tracks": Int(min=0, doc="neighbour tracks"),
+        "obstacles": Int(min=0, doc="obstacles in the local map"),
+        "dropped": Int(min=0, doc="malformed messages dropped so far"),
+        "region_t": Array("<f8", (None,), max_rows=1000, doc="region sample times, s"),
+        "region_counts": Array("<i4", (None,), max_rows=1000, doc="halfspaces per region"),
+        "region_ab": Array("<f4", (None, 3), max_rows=100_000, doc="halfspace rows a_x a_y b"),
+        "region_src": Array("<u1", (None,), max_rows=100_000, doc="row source"),
+    }
+
+
+@dataclass(eq=False)
+class Truth:
+    """Ground truth of every robot (world -> recorder only)."""
+
+    stamp: float
+    names: tuple
+    p: np.ndarray
+    v: np.ndarray
+    yaw: np.ndarray
+    goal: np.ndarray
+    reached: np.ndarray
+    FIELDS = {
+        "stamp": STAMP,
+        "names": ListOf(Str(max_len=64), max_len=MAX_ROBOTS),
+        "p": Array("<f8", (None, 2), max_rows=MAX_ROBOTS, doc="positions, m"),
+        "v": Array("<f8", (None, 2), max_rows=MAX_ROBOTS, doc="velocities, m/s"),
+        "yaw": Array("<f8", (None,), max_rows=MAX_ROBOTS, doc="headings, rad"),
+        "goal": Array("<f8", (None, 2), max_rows=MAX_ROBOTS, doc="current final goal, m"),
+        "reached": Array("<u1", (None,), max_rows=MAX_ROBOTS, doc="1 if at its final goal"),
+    }
+
+
+@dataclass(eq=False)
+class Obstacle:
+    """A static obstacle: ``circle`` (c, r), ``box`` (c, half, yaw) or ``polygon`` (pts, convex)."""
+
+    kind: str
+    c: np.ndarray | None = None
+    r: float | None = None
+    half: np.ndarray | None = None
+    yaw: float | None = None
+    pts: np.ndarray | None = None
+    FIELDS = {
+        "kind": Str(choices=("circle", "box", "polygon")),
+        "c": Optional(Array("<f8", (2,), doc="centre, m")),
+        "r": Optional(Float(min=0.0, doc="radius, m")),
+        "half": Optional(Array("<f8", (2,), doc="half extents, m")),
+        "yaw": Optional(Float(doc="rad")),
+        "pts": Optional(Array("<f8", (None, 2), min_rows=3, max_rows=64, doc="vertices, m")),
+    }
+
+
+@dataclass(eq=False)
+class RobotInfo:
+    """Static facts about one robot, for the recorder and metrics."""
+
+    name: str
+    model: str
+    radius: float
+    goal_tol: float
+    v_max: float
+    start: np.ndarray
+    FIELDS = {
+        "name": Str(max_len=64),
+        "model": Str(max_len=64),
+        "radius": Float(min=0.0, doc="collision radius, m"),
+        "goal_tol": Float(min=0.0, doc="goal tolerance, m"),
+        "v_max": Float(min=0.0, doc="speed limit, m/s"),
+        "start": Array("<f8", (2,), doc="start position, m"),
+    }
+
+
+@dataclass(eq=False)
+class Map:
+    """The static world (truth: for the recorder, never for agents)."""
+
+    stamp: float
+    scenario: str
+    obstacles: tuple
+    robots: tuple
+    FIELDS = {
+        "stamp": STAMP,
+        "scenario": Str(max_len=128),
+        "obstacles": ListOf(Record(Obstacle), max_len=100_000),
+        "robots": ListOf(Record(RobotInfo), max_len=MAX_ROBOTS),
+    }
+
+
+EVENT_KINDS = ("collision_begin", "collision_end", "goal_reached", "robot_stopped")
+
+
+@dataclass(eq=False)
+class Event:
+    """A world event. Collisions name both parties (``b`` = robot name or ``obstacle:<i>``)."""
+
+    stamp: float
+    kind: str
+    a: str
+    b: str | None = None
+    depth: float | None = None
+    FIELDS = {
+        "stamp": STAMP,
+        "kind": Str(choices=EVENT_KINDS),
+        "a": Str(max_len=64, doc="robot"),
+        "b": Optional(Str(max_len=80, doc="other party")),
+        "depth": Optional(Float(min=0.0, doc="max penetration depth over the episode so far, m")),
+    }
+
+
+MESSAGE_TYPES: dict[str, type] = {
+    cls.__name__: cls
+    for cls in (Clock, State, Odom, Scan, Trajectory, Goal, Diag, Truth, Map, Event)
+}

@@ -1,0 +1,97 @@
+"""Helpers for tests: free ports, process lifetimes, loopback Zenoh sessions, polling."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def free_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+class Procs:
+    """Starts processes in their own process group and kills them all at teardown."""
+
+    def __init__(self, tmp: Path) -> None:
+        self.tmp = tmp
+        self.items: list[tuple[subprocess.Popen, Path, Path]] = []
+
+    def start(self, *args: str, module: str = "drho_world", name: str | None = None,
+              env: dict | None = None) -> subprocess.Popen:
+        tag = name or f"p{len(self.items)}"
+        out, err = self.tmp / f"{tag}.out", self.tmp / f"{tag}.err"
+        e = dict(os.environ, PYTHONUNBUFFERED="1", **(env or {}))
+        proc = subprocess.Popen(
+            [sys.executable, "-m", module, *args],
+            stdout=out.open("w"), stderr=err.open("w"), stdin=subprocess.DEVNULL,
+            cwd=self.tmp, env=e, start_new_session=True,
+        )
+        self.items.append((proc, out, err))
+        return proc
+
+    def output(self, proc: subprocess.Popen) -> tuple[str, str]:
+        for p, out, err in self.items:
+            if p is proc:
+                return out.read_text(), err.read_text()
+        raise KeyError(proc)
+
+    def stop(self, proc: subprocess.Popen, sig: int = signal.SIGTERM, timeout: float = 15.0) -> int:
+        if proc.poll() is None:
+            try:
+                os.killpg(proc.pid, sig)
+            except ProcessLookupError:
+                pass
+        try:
+            return proc.wait(timeout)
+        except subprocess.TimeoutExpired:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait(5)
+            raise
+
+    def kill_all(self) -> None:
+        for proc, _, _ in self.items:
+            if proc.poll() is None:
+                try:
+                    os.killpg(proc.pid, signal.SIGKILL)
+                except ProcessLookupError:
+                    pass
+                proc.wait(5)
+
+
+def zenoh_test_session(connect_port: int | None = None, listen_port: int | None = None):
+    """A peer session on loopback only (multicast off, gossip on)."""
+    import zenoh
+
+    cfg = zenoh.Config()
+    cfg.insert_json5("mode", '"peer"')
+    cfg.insert_json5("scouting/multicast/enabled", "false")
+    cfg.insert_json5("scouting/gossip/enabled", "true")
+    listen = [f"tcp/127.0.0.1:{listen_port or 0}"]
+    cfg.insert_json5("listen/endpoints", json.dumps(listen))
+    if connect_port:
+        cfg.insert_json5("connect/endpoints", json.dumps([f"tcp/127.0.0.1:{connect_port}"]))
+    return zenoh.open(cfg)
+
+
+def wait_for(pred, timeout: float = 20.0, interval: float = 0.05, what: str = "condition"):
+    """Poll ``pred()`` until truthy; return its value or fail the test naming ``what``."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        v = pred()
+        if v:
+            return v
+        time.sleep(interval)
+    pytest.fail(f"timed out after {timeout} s waiting for {what}")
