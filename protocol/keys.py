@@ -85,6 +85,11 @@ class Keys:
     def alive_all(self) -> str:
         return f"{self.prefix}/alive/*"
 
+    def ready(self, what: str) -> str:
+        """Liveliness token of a helper process once it is ready (e.g. ``recorder``)."""
+        check_chunk(what, "ready name")
+        return f"{self.prefix}/ready/{what}"
+
     def relative(self, key: str) -> str:
         """``key`` without the ``drho/<ns>/`` prefix, e.g. ``robot/a/odom`` (the MCAP topic)."""
         p = self.prefix + "/"
