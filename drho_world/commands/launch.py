@@ -1,6 +1,60 @@
-"""`launch` (placeholder until its module lands)."""
+"""``drho-world launch [SCENARIO]``: the main job — a whole fleet as separate processes."""
+
+from __future__ import annotations
+
+import argparse
 
 
 def register(sub) -> None:
-    p = sub.add_parser("launch", help="(not built yet)")
-    p.set_defaults(func=lambda args: print("launch: not built yet") or 2)
+    p = sub.add_parser(
+        "launch",
+        help="run a scenario as a fleet: world, recorder and one agent process per robot",
+        description=(
+            "Start the world, the MCAP recorder and one drho-agent process per robot, joined over "
+            "Zenoh on loopback; show progress; end when every robot has reached its last waypoint "
+            "or at the duration; stop every process; print the run's summary. Exit status: 0 "
+            "success, 1 finished with a collision or a goal missed, 2 usage or scenario error, "
+            "3 a process crashed."
+        ),
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+    )
+    p.add_argument("scenario", nargs="?", default="default",
+                   help="built-in scenario name (see `drho-world scenarios`) or a TOML file")
+    p.add_argument("--record", default="run.mcap", metavar="FILE",
+                   help="MCAP file to record every message of the run to")
+    p.add_argument("--namespace", default="default",
+                   help="Zenoh key namespace of the run (drho/<ns>/...)")
+    p.add_argument("--lockstep", action="store_true",
+                   help="the world waits for every live agent's plan each period "
+                        "(results independent of machine load)")
+    p.add_argument("--lockstep-timeout", type=float, default=2.0, metavar="S",
+                   help="wall-clock seconds the world waits for a plan in lockstep")
+    p.add_argument("--rtf", type=float, default=1.0, metavar="X",
+                   help="real-time factor: sim time runs at X times wall time (0 = as fast as "
+                        "possible; with --lockstep the agents set the pace)")
+    p.add_argument("--duration", type=float, default=None, metavar="S",
+                   help="sim seconds before the run is ended (default: the scenario's)")
+    p.add_argument("--seed", type=int, default=None, help="seed for noise and random scenarios")
+    p.add_argument("--planner-config", default=None, metavar="FILE",
+                   help="TOML file of planner parameter overrides passed to every agent")
+    p.add_argument("--log-dir", default=None, metavar="DIR",
+                   help="where each process's stdout/stderr go (default: RECORD with .logs)")
+    p.add_argument("--start-timeout", type=float, default=60.0, metavar="S",
+                   help="wall seconds to wait for the recorder and every agent to come up")
+    p.add_argument("--quiet", action="store_true", help="no progress lines")
+    p.set_defaults(func=run)
+
+
+def run(args) -> int:
+    from drho_world.launcher import EXIT_USAGE, Launcher, LaunchOptions
+
+    if args.rtf < 0:
+        print("drho-world launch: --rtf: expected a number >= 0")
+        return EXIT_USAGE
+    opts = LaunchOptions(
+        scenario=args.scenario, record=args.record, namespace=args.namespace,
+        lockstep=args.lockstep, rtf=args.rtf, duration_s=args.duration, seed=args.seed,
+        quiet=args.quiet, planner_config=args.planner_config, log_dir=args.log_dir,
+        start_timeout_s=args.start_timeout, lockstep_timeout_s=args.lockstep_timeout,
+    )
+    return Launcher(opts).run()

@@ -1,0 +1,335 @@
+"""One robot's brain as a process: Zenoh in and out, and the two real-time-iteration threads.
+
+The only module of the agent that touches Zenoh or threads (DESIGN.md §5 step 9):
+
+- Zenoh callbacks decode and hand over through an ``Inbox`` (latest-wins slots for clock, odom,
+  scan and goal; a bounded queue for the anonymous ``fleet/state``); they never block.
+- The **preparation** thread: scan -> points -> shapes -> local map, then safe regions along the
+  last plan at the next cycle's sample times (paper §Method overview, "Moving Volume").
+- The **feedback** thread, at the plan rate on the sim clock (triggered by the odometry that
+  crosses the next cycle boundary): latest state -> associate and predict neighbours -> contract
+  -> QP -> publish trajectory, own state and diag. Only this phase lies between a new odometry
+  message and the trajectory planned from it; that latency is measured and reported in Diag.
+
+Lost clock or odometry for ``lost_timeout_s`` of wall time: a braking trajectory is published
+once and the agent waits. SIGINT/SIGTERM: threads stop, the token is undeclared, exit 0.
+"""
+
+from __future__ import annotations
+
+import math
+import sys
+import threading
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from drho_agent.inbox import Inbox
+from protocol import (
+    Clock,
+    Diag,
+    Goal,
+    Keys,
+    Odom,
+    ProtocolError,
+    Scan,
+    State,
+    Trajectory,
+    decode,
+    encode,
+)
+
+
+class AgentError(RuntimeError):
+    """The agent cannot run (bad configuration or transport)."""
+
+
+@dataclass
+class RuntimeOptions:
+    plan_period_s: float = 0.04
+    lost_timeout_s: float = 1.0
+    perception_method: str | None = None  # None = the perception module's default
+    query_margin_m: float = 1.0
+
+
+class AgentRuntime:
+    """Wires one robot's planner to Zenoh. ``start()``, then ``stop()`` (idempotent)."""
+
+    def __init__(self, session, keys: Keys, robot, planner_cfg, opts: RuntimeOptions | None = None,
+                 log=sys.stderr) -> None:
+        from drho_agent.association import Tracker
+        from drho_agent.local_map import LocalMap
+        from drho_agent.perception import PerceptionParams
+        from drho_agent.planner import Planner, WaypointQueue
+        from drho_agent.pose_history import PoseHistory
+
+        self.session = session
+        self.keys = keys
+        self.robot = robot
+        self.name = robot.name
+        self.opts = opts or RuntimeOptions()
+        self.log = log
+        self.inbox = Inbox(log=log)
+        self.poses = PoseHistory()
+        self.poses_lock = threading.Lock()
+        self.local_map = LocalMap()
+        self.perception_params = PerceptionParams()
+        self.tracker = Tracker()
+        self.planner = Planner(planner_cfg)
+        self.cfg = planner_cfg
+        self.waypoints = WaypointQueue(list(robot.waypoints))
+        self.size = np.asarray(robot.model.size, dtype=float)
+        self._stop = threading.Event()
+        self._prep_wake = threading.Event()
+        # Shared between the threads: replaced whole (atomic reference swaps), never mutated.
+        self._plan: Trajectory | None = None
+        self._next_cycle_s: float | None = None
+        self._static: tuple | None = None  # (times, regions) from the preparation thread
+        self._neighbours: list = []
+        self._prep_ms = 0.0
+        self._threads: list[threading.Thread] = []
+        self._subs: list = []
+        self._pubs: dict = {}
+        self._token = None
+        self.cycles = 0
+        self.errors = 0
+
+    # -- Zenoh ------------------------------------------------------------------------------
+    def _subscribe(self, key: str, cls, on_msg, remote_only: bool = False) -> None:
+        import zenoh
+
+        def cb(sample) -> None:
+            try:
+                msg = decode(cls, sample.payload.to_bytes())
+            except ProtocolError as exc:
+                self.inbox.reject(self.keys.relative(key), str(exc))
+                return
+            except Exception as exc:  # never let a callback raise into Zenoh
+                self.inbox.reject(self.keys.relative(key), f"unexpected: {exc!r}")
+                return
+            on_msg(msg)
+
+        kwargs = {"allowed_origin": zenoh.Locality.REMOTE} if remote_only else {}
+        self._subs.append(self.session.declare_subscriber(key, cb, **kwargs))
+
+    def _on_odom(self, msg: Odom) -> None:
+        with self.poses_lock:
+            self.poses.add(msg.stamp, msg.p, msg.yaw)
+        self.inbox.put("odom", msg)
+
+    def start(self) -> None:
+        k = self.keys
+        self._pubs = {
+            "traj": self.session.declare_publisher(k.traj(self.name), express=True),
+            "state": self.session.declare_publisher(k.fleet_state(), express=True),
+            "diag": self.session.declare_publisher(k.diag(self.name)),
+        }
+        self._subscribe(k.clock(), Clock, lambda m: self.inbox.put("clock", m))
+        self._subscribe(k.odom(self.name), Odom, self._on_odom)
+        self._subscribe(k.scan(self.name), Scan, self._on_scan)
+        self._subscribe(k.goal(self.name), Goal, lambda m: self.inbox.put("goal", m))
+        self._subscribe(k.fleet_state(), State, self.inbox.push_state, remote_only=True)
+        self._token = self.session.liveliness().declare_token(k.alive(self.name))
+        for target, name in ((self._preparation_loop, "preparation"),
+                             (self._feedback_loop, "feedback")):
+            t = threading.Thread(target=self._guard, args=(target,), name=name, daemon=True)
+            t.start()
+            self._threads.append(t)
+
+    def _on_scan(self, msg: Scan) -> None:
+        self.inbox.put("scan", msg)
+        self._prep_wake.set()
+
+    def stop(self) -> None:
+        self._stop.set()
+        self._prep_wake.set()
+        with self.inbox.cond:
+            self.inbox.cond.notify_all()
+        for t in self._threads:
+            t.join(timeout=5.0)
+        for s in self._subs:
+            _quietly(s.undeclare)
+        self._subs.clear()
+        if self._token is not None:
+            _quietly(self._token.undeclare)
+            self._token = None
+        for p in self._pubs.values():
+            _quietly(p.undeclare)
+        self._pubs.clear()
+
+    def _guard(self, loop) -> None:
+        """Run a thread's loop; an unexpected exception is logged and the loop restarted, so one
+        bad cycle never silently kills planning."""
+        while not self._stop.is_set():
+            try:
+                loop()
+                return
+            except Exception as exc:  # pragma: no cover - defensive
+                self.errors += 1
+                print(f"drho-agent {self.name}: {threading.current_thread().name} thread error: "
+                      f"{exc!r}", file=self.log, flush=True)
+                import traceback
+
+                traceback.print_exc(file=self.log)
+                time.sleep(0.05)
+
+    # -- preparation ------------------------------------------------------------------------
+    def _preparation_loop(self) -> None:
+        from drho_agent.perception import update_map
+        from drho_agent.planner import sample_times
+        from drho_agent.regions import build_static_regions
+        from protocol import evaluate
+
+        while not self._stop.is_set():
+            self._prep_wake.wait(0.1)
+            self._prep_wake.clear()
+            if self._stop.is_set():
+                return
+            odom = self.inbox.get("odom")
+            if odom is None:
+                continue
+            t0 = time.perf_counter()
+            robot_xy = odom.msg.p
+            scan = self.inbox.take("scan")
+            if scan is not None:
+                with self.poses_lock:
+                    poses = self.poses.copy()
+                kwargs = {}
+                if self.opts.perception_method:
+                    kwargs["method"] = self.opts.perception_method
+                update_map(self.local_map, scan.msg, poses, self._neighbours, robot_xy,
+                           self.perception_params, **kwargs)
+            # Regions along the last plan, for the sample times of the next feedback cycle.
+            t_next = self._next_cycle_s if self._next_cycle_s is not None else odom.msg.stamp
+            times = sample_times(t_next, self.cfg)
+            plan = self._plan
+            if plan is not None:
+                points = evaluate(plan, times)
+            else:
+                points = np.tile(robot_xy, (len(times), 1))
+            centre = points.mean(axis=0)
+            reach = float(np.max(np.linalg.norm(points - centre, axis=1)))
+            candidates = self.local_map.query(centre, reach + self.cfg.sensing_range_m)
+            regions = build_static_regions(points, [candidates] * len(times),
+                                           self.cfg.sensing_range_m, self.cfg)
+            self._static = (times, regions)
+            self._prep_ms = (time.perf_counter() - t0) * 1e3
+
+    # -- feedback ---------------------------------------------------------------------------
+    def _feedback_loop(self) -> None:
+        period = self.opts.plan_period_s
+        last_odom_seq = -1
+        braking = False
+        while not self._stop.is_set():
+            due = self._next_cycle_s
+
+            def ready() -> bool:
+                o = self.inbox._slots.get("odom")
+                return self._stop.is_set() or (
+                    o is not None and o.seq != last_odom_seq
+                    and (due is None or o.msg.stamp >= due - 1e-9)
+                )
+
+            got = self.inbox.wait(ready, 0.1)
+            if self._stop.is_set():
+                return
+            if not got:
+                if not braking and self._lost():
+                    braking = True
+                    self._publish_brake()
+                continue
+            odom = self.inbox.get("odom")
+            last_odom_seq = odom.seq
+            braking = False
+            t = odom.msg.stamp
+            self._next_cycle_s = (math.floor(t / period + 1e-6) + 1) * period
+            self._cycle(odom)
+
+    def _lost(self) -> bool:
+        """No odometry for ``lost_timeout_s`` wall, and the world is not just pausing (lockstep
+        keeps publishing the clock while it waits for slow agents)."""
+        now = time.perf_counter()
+        odom = self.inbox.get("odom")
+        clock = self.inbox.get("clock")
+        if odom is None:
+            return False  # nothing to brake from yet
+        odom_age = now - odom.wall_s
+        clock_age = now - clock.wall_s if clock else math.inf
+        sim_gap = (clock.msg.stamp - odom.msg.stamp) if clock else 0.0
+        return odom_age > self.opts.lost_timeout_s and (
+            clock_age > self.opts.lost_timeout_s or sim_gap > self.opts.lost_timeout_s
+        )
+
+    def _publish_brake(self) -> None:
+        from drho_agent.planner import brake_trajectory
+
+        odom = self.inbox.get("odom").msg
+        traj = brake_trajectory(odom.stamp, odom.p, odom.v, odom.a, self.cfg)
+        self._pubs["traj"].put(encode(traj))
+        self._plan = traj
+        print(f"drho-agent {self.name}: lost clock/odometry for {self.opts.lost_timeout_s:g} s; "
+              "braking and waiting", file=self.log, flush=True)
+
+    def _cycle(self, odom) -> None:
+        t_start = time.perf_counter()
+        o: Odom = odom.msg
+        states = self.inbox.take_states()
+        self.tracker.update(states, o.stamp)
+        tracks = self.tracker.tracks
+        self._neighbours = list(tracks)
+        goal = self.inbox.take("goal")
+        if goal is not None:
+            self.waypoints.replace(list(goal.msg.waypoints))
+        self.waypoints.advance(o.p)
+        static = self._static
+        result = self.planner.plan(
+            o.stamp, o.p, o.v, o.a, self.waypoints.remaining(),
+            static[1] if static is not None else None, tracks,
+            static_times=static[0] if static is not None else None,
+            previous=self._plan,
+        )
+        self._pubs["traj"].put(encode(result.traj))
+        latency_ms = (time.perf_counter() - odom.wall_s) * 1e3
+        feedback_ms = (time.perf_counter() - t_start) * 1e3
+        self._plan = result.traj
+        self._prep_wake.set()
+        self._pubs["state"].put(encode(State(stamp=o.stamp, p=o.p, v=o.v, a=o.a, size=self.size)))
+        self._pubs["diag"].put(encode(self._diag(o.stamp, result, feedback_ms, latency_ms,
+                                                 len(tracks))))
+        self.cycles += 1
+
+    def _diag(self, stamp, result, feedback_ms, latency_ms, n_tracks) -> Diag:
+        times, counts, rows, src = [], [], [], []
+        for t_k, reg in zip(result.region_times, result.regions, strict=False):
+            times.append(t_k)
+            counts.append(len(reg.b))
+            rows.append(np.c_[reg.A, reg.b])
+            src.append(reg.src)
+        t = result.timings_ms
+        return Diag(
+            stamp=stamp,
+            feedback_ms=feedback_ms,
+            preparation_ms=self._prep_ms,
+            solve_ms=float(t.get("solve", 0.0)),
+            latency_ms=latency_ms,
+            qp_status=int(result.status),
+            iterations=int(result.iterations),
+            fallback=result.fallback,
+            tracks=n_tracks,
+            obstacles=len(self.local_map),
+            dropped=self.inbox.dropped_total,
+            region_t=np.asarray(times, float),
+            region_counts=np.asarray(counts, np.int32),
+            region_ab=(np.vstack(rows).astype(np.float32) if rows
+                       else np.zeros((0, 3), np.float32)),
+            region_src=(np.concatenate(src).astype(np.uint8) if src
+                        else np.zeros(0, np.uint8)),
+        )
+
+
+def _quietly(fn) -> None:
+    try:
+        fn()
+    except Exception:
+        pass

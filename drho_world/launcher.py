@@ -1,0 +1,379 @@
+"""``drho-world launch``: one world, one recorder and one agent process per robot, as a fleet.
+
+Every process is a separate OS process joined through one Zenoh layout: the world listens on a
+free loopback port (the hub); the recorder, the agents and the launcher's own monitoring session
+connect to it in peer mode with gossip on, each listening on its own loopback port, so they find
+each other through the hub and form a full mesh (a hub alone does not route between peers; see
+API-NOTES). ``fleet/state`` therefore flows agent to agent directly.
+
+Order: world (holds sim time at 0 until every agent's liveliness token is up), recorder (waited
+for through its ``ready/recorder`` token so nothing is missed), agents. The run ends when the world
+exits (every robot reached and held its final goal, or the duration). Then agents, then the
+recorder are stopped; stragglers are killed. Children die with the launcher (PR_SET_PDEATHSIG), so
+a killed launcher leaves no orphans.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import os
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from collections import deque
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from drho_world.procstat import ProcTrack
+
+EXIT_OK, EXIT_FAILED, EXIT_USAGE, EXIT_CRASH = 0, 1, 2, 3
+
+
+class LaunchError(RuntimeError):
+    """The fleet could not be started or a process crashed."""
+
+
+@dataclass
+class LaunchOptions:
+    scenario: str = "default"
+    record: str = "run.mcap"
+    namespace: str = "default"
+    lockstep: bool = False
+    rtf: float = 1.0
+    duration_s: float | None = None
+    seed: int | None = None
+    quiet: bool = False
+    planner_config: str | None = None
+    log_dir: str | None = None
+    start_timeout_s: float = 60.0
+    lockstep_timeout_s: float = 2.0
+    extra_agent_args: list[str] = field(default_factory=list)
+
+
+def free_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _die_with_parent() -> None:
+    """Ask the kernel to SIGTERM this child when the launcher dies (Linux only)."""
+    try:
+        libc = ctypes.CDLL("libc.so.6", use_errno=True)
+        libc.prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
+    except OSError:
+        pass
+
+
+@dataclass
+class Child:
+    role: str  # "world", "recorder" or "agent"
+    name: str
+    proc: subprocess.Popen
+    err_path: Path
+    track: ProcTrack = field(default_factory=ProcTrack)
+
+    def last_stderr(self, n: int = 12) -> str:
+        try:
+            lines = self.err_path.read_text(errors="replace").splitlines()
+        except OSError:
+            return ""
+        return "\n".join(lines[-n:])
+
+
+class Monitor:
+    """The launcher's own Zenoh session: readiness tokens, progress from truth and diag."""
+
+    def __init__(self, session, keys) -> None:
+        import zenoh
+
+        from protocol import Diag, ProtocolError, Truth, decode
+
+        self._lock = threading.Lock()
+        self.ready: set[str] = set()
+        self.alive: set[str] = set()
+        self.sim_t = 0.0
+        self.reached = 0
+        self.robots = 0
+        self.cycles: dict[str, deque] = {}
+
+        def on_truth(sample) -> None:
+            try:
+                t = decode(Truth, sample.payload.to_bytes())
+            except ProtocolError:
+                return
+            with self._lock:
+                self.sim_t = t.stamp
+                self.reached = int(t.reached.sum())
+                self.robots = len(t.names)
+
+        def on_diag(sample) -> None:
+            try:
+                d = decode(Diag, sample.payload.to_bytes())
+            except ProtocolError:
+                return
+            name = str(sample.key_expr).split("/")[-2]
+            with self._lock:
+                self.cycles.setdefault(name, deque(maxlen=50)).append(d.stamp)
+
+        def on_token(sample, into: set) -> None:
+            leaf = str(sample.key_expr).rsplit("/", 1)[-1]
+            with self._lock:
+                if sample.kind == zenoh.SampleKind.DELETE:
+                    into.discard(leaf)
+                else:
+                    into.add(leaf)
+
+        lv = session.liveliness()
+        self._subs = [
+            session.declare_subscriber(keys.truth(), on_truth),
+            session.declare_subscriber(keys.robot("*", "diag"), on_diag),
+            lv.declare_subscriber(f"{keys.prefix}/ready/*", lambda s: on_token(s, self.ready),
+                                  history=True),
+            lv.declare_subscriber(keys.alive_all(), lambda s: on_token(s, self.alive),
+                                  history=True),
+        ]
+
+    def plan_rate_hz(self) -> float | None:
+        """Mean plan rate over agents in sim time (cycles per sim second, recent window)."""
+        with self._lock:
+            rates = [
+                (len(q) - 1) / (q[-1] - q[0]) for q in self.cycles.values()
+                if len(q) > 2 and q[-1] > q[0]
+            ]
+        return sum(rates) / len(rates) if rates else None
+
+    def close(self) -> None:
+        for s in self._subs:
+            try:
+                s.undeclare()
+            except Exception:
+                pass
+
+
+class Launcher:
+    def __init__(self, opts: LaunchOptions, out=sys.stderr) -> None:
+        self.opts = opts
+        self.out = out
+        self.children: list[Child] = []
+        self._stop = threading.Event()
+        self.port = free_port()
+        self.hub = f"tcp/127.0.0.1:{self.port}"
+        record = Path(opts.record)
+        self.log_dir = Path(opts.log_dir) if opts.log_dir else record.with_suffix(".logs")
+
+    # -- processes -------------------------------------------------------------------------
+    def _spawn(self, role: str, name: str, argv: list[str]) -> Child:
+        self.log_dir.mkdir(parents=True, exist_ok=True)
+        out = (self.log_dir / f"{name}.out").open("w")
+        err_path = self.log_dir / f"{name}.err"
+        err = err_path.open("w")
+        env = dict(os.environ, PYTHONUNBUFFERED="1")
+        proc = subprocess.Popen(
+            [sys.executable, *argv], stdout=out, stderr=err, stdin=subprocess.DEVNULL, env=env,
+            preexec_fn=_die_with_parent,
+        )
+        out.close()
+        err.close()
+        child = Child(role, name, proc, err_path)
+        self.children.append(child)
+        return child
+
+    def _net(self, hub: bool = False) -> list[str]:
+        if hub:
+            return ["--listen", self.hub]
+        return ["--connect", self.hub, "--listen", "tcp/127.0.0.1:0"]
+
+    def _scenario_arg(self) -> str:
+        s = self.opts.scenario
+        return str(Path(s).resolve()) if Path(s).is_file() else s
+
+    def start_world(self, n_robots: int) -> Child:
+        o = self.opts
+        argv = ["-m", "drho_world", "run", self._scenario_arg(), "--namespace", o.namespace,
+                "--quiet", "--stop-when-reached", "--rtf", str(o.rtf),
+                "--wait-agents", str(o.start_timeout_s), *self._net(hub=True)]
+        if o.lockstep:
+            argv += ["--lockstep", "--lockstep-timeout", str(o.lockstep_timeout_s)]
+        if o.duration_s is not None:
+            argv += ["--duration", str(o.duration_s)]
+        if o.seed is not None:
+            argv += ["--seed", str(o.seed)]
+        return self._spawn("world", "world", argv)
+
+    def start_recorder(self) -> Child:
+        argv = ["-m", "drho_world", "record", "--out", str(Path(self.opts.record).resolve()),
+                "--namespace", self.opts.namespace, *self._net()]
+        return self._spawn("recorder", "recorder", argv)
+
+    def start_agent(self, name: str) -> Child:
+        o = self.opts
+        argv = ["-m", "drho_agent", "run", "--robot", name, "--scenario", self._scenario_arg(),
+                "--namespace", o.namespace, *self._net(), *o.extra_agent_args]
+        if o.planner_config:
+            argv += ["--planner-config", str(Path(o.planner_config).resolve())]
+        return self._spawn("agent", name, argv)
+
+    def _crashed(self) -> Child | None:
+        for c in self.children:
+            rc = c.proc.poll()
+            if rc is not None and (c.role != "world" or rc not in (0,)):
+                return c
+        return None
+
+    def stop_all(self) -> None:
+        """Agents first (so the recorder still hears their last words), then the recorder."""
+        for role, grace in (("world", 10.0), ("agent", 10.0), ("recorder", 30.0)):
+            group = [c for c in self.children if c.role == role and c.proc.poll() is None]
+            for c in group:
+                try:
+                    c.proc.send_signal(signal.SIGTERM)
+                except ProcessLookupError:
+                    pass
+            deadline = time.monotonic() + grace
+            for c in group:
+                try:
+                    c.proc.wait(max(0.1, deadline - time.monotonic()))
+                except subprocess.TimeoutExpired:
+                    self._say(f"launch: {c.name} did not stop on SIGTERM; killing it")
+                    c.proc.kill()
+                    c.proc.wait(5)
+
+    def _say(self, msg: str) -> None:
+        print(msg, file=self.out, flush=True)
+
+    # -- the run ---------------------------------------------------------------------------
+    def run(self) -> int:
+        from drho_agent.transport import TransportOptions, open_session
+        from drho_world.scenario import ScenarioError, load_scenario
+        from protocol import Keys
+
+        o = self.opts
+        try:
+            scenario = load_scenario(o.scenario)
+        except ScenarioError as exc:
+            self._say(f"drho-world launch: {exc}")
+            return EXIT_USAGE
+        keys = Keys(o.namespace)
+        names = [r.name for r in scenario.robots]
+        self._say(f"launch: scenario {scenario.name!r}, {len(names)} robots, hub {self.hub}, "
+                  f"namespace {o.namespace!r}, logs in {self.log_dir}/"
+                  + (", lockstep" if o.lockstep else f", rtf {o.rtf:g}"))
+        session = open_session(TransportOptions("peer", ["tcp/127.0.0.1:0"], [self.hub]))
+        monitor = Monitor(session, keys)
+        wall0 = time.monotonic()
+        status = EXIT_OK
+        crashed: Child | None = None
+        try:
+            world = self.start_world(len(names))
+            self.start_recorder()
+            if not self._wait(lambda: "recorder" in monitor.ready, o.start_timeout_s):
+                crashed = self._crashed()
+                raise LaunchError("the recorder did not become ready")
+            for n in names:
+                self.start_agent(n)
+            if not self._wait(lambda: set(names) <= monitor.alive, o.start_timeout_s):
+                crashed = self._crashed()
+                missing = sorted(set(names) - monitor.alive)
+                raise LaunchError(f"agents never came up: {', '.join(missing)}")
+            self._say(f"launch: all {len(names)} agents up after "
+                      f"{time.monotonic() - wall0:.1f} s; running")
+            last_progress = 0.0
+            while world.proc.poll() is None and not self._stop.is_set():
+                crashed = self._crashed()
+                if crashed is not None:
+                    raise LaunchError(f"{crashed.role} {crashed.name} exited with status "
+                                      f"{crashed.proc.returncode}")
+                for c in self.children:
+                    c.track.update(c.proc.pid)
+                now = time.monotonic()
+                if not o.quiet and now - last_progress >= 1.0:
+                    last_progress = now
+                    self._progress(monitor, now - wall0, len(names))
+                time.sleep(0.1)
+            if world.proc.returncode not in (0, None):
+                crashed = world
+                raise LaunchError(f"the world exited with status {world.proc.returncode}")
+            time.sleep(0.3)  # let the last diag/truth reach the recorder
+        except LaunchError as exc:
+            status = EXIT_CRASH
+            self._say(f"launch: {exc}")
+            if crashed is not None:
+                tail = crashed.last_stderr()
+                if tail:
+                    self._say(f"--- last stderr lines of {crashed.name} ---\n{tail}\n---")
+        except KeyboardInterrupt:
+            self._say("launch: interrupted; stopping the fleet")
+            status = EXIT_FAILED
+        finally:
+            if not o.quiet:
+                print("", file=self.out)
+            for c in self.children:
+                if c.proc.poll() is None:
+                    c.track.update(c.proc.pid)
+            monitor.close()
+            session.close()
+            self.stop_all()
+        wall = time.monotonic() - wall0
+        return self._summarize(status, wall, monitor.sim_t)
+
+    def _wait(self, pred, timeout_s: float) -> bool:
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            if pred():
+                return True
+            if self._crashed() is not None:
+                return False
+            time.sleep(0.05)
+        return False
+
+    def _progress(self, m: Monitor, wall_s: float, n: int) -> None:
+        rate = m.plan_rate_hz()
+        rtf = m.sim_t / wall_s if wall_s > 0 else 0.0
+        line = (f"t={m.sim_t:6.1f}s  rtf={rtf:4.2f}  reached {m.reached}/{n}"
+                + (f"  plan {rate:4.1f} Hz" if rate else ""))
+        end = "\r" if self.out.isatty() else "\n"
+        print(line, end=end, file=self.out, flush=True)
+
+    def _summarize(self, status: int, wall_s: float, sim_s: float) -> int:
+        from drho_world.metrics import format_summary, inspect_file
+
+        path = Path(self.opts.record)
+        try:
+            report = inspect_file(str(path))
+        except Exception as exc:  # a crashed run may leave an unreadable file
+            self._say(f"launch: could not inspect {path}: {exc}")
+            return status if status != EXIT_OK else EXIT_CRASH
+        sim_s = report.get("duration_s") or sim_s
+        report["processes"] = {
+            c.name: {
+                "role": c.role,
+                "cpu_s": round(c.track.cpu_s, 2),
+                "cpu_s_per_sim_s": round(c.track.cpu_s / sim_s, 3) if sim_s else None,
+                "peak_rss_mb": round(c.track.peak_rss_mb, 1),
+                "first_rss_mb": (round(c.track.first_rss_mb, 1)
+                                 if c.track.first_rss_mb is not None else None),
+            }
+            for c in self.children
+        }
+        report["wall_s"] = round(wall_s, 2)
+        print(format_summary(report), flush=True)
+        print(format_processes(report["processes"], sim_s, wall_s), flush=True)
+        self.report = report
+        if status != EXIT_OK:
+            return status
+        return EXIT_OK if report.get("success") else EXIT_FAILED
+
+
+def format_processes(procs: dict, sim_s: float, wall_s: float) -> str:
+    """The resource table: CPU seconds per simulated second and peak memory per process."""
+    lines = [f"processes (sim {sim_s:.1f} s in {wall_s:.1f} s wall):",
+             f"  {'name':<16}{'role':<10}{'cpu s':>8}{'cpu/sim s':>11}{'peak MB':>9}"]
+    for name, p in procs.items():
+        per = "-" if p["cpu_s_per_sim_s"] is None else f"{p['cpu_s_per_sim_s']:.3f}"
+        lines.append(f"  {name:<16}{p['role']:<10}{p['cpu_s']:>8.1f}{per:>11}"
+                     f"{p['peak_rss_mb']:>9.1f}")
+    return "\n".join(lines)
