@@ -1,0 +1,478 @@
+"""Scenarios: TOML files (``tomllib``) or built-in names, validated into frozen dataclasses.
+
+``load_scenario("default")`` finds ``drho_world/scenarios/default.toml``; ``circle-N`` (and
+``circle-N-r<radius>``, ``circle-N-<model>``, ``circle-N-r<radius>-<model>``) are generated; any
+other argument is a path. The format is documented in ``docs/scenario-format.md``.
+
+Bad input raises one ``ScenarioError(path, field, expected, got)`` whose ``str`` is one line:
+``scenarios/x.toml: robots[2].model: expected one of burger, ...; got 'tank'``.
+Pure: imports neither pymunk nor zenoh (an agent process reads its own robot's spec from here).
+"""
+
+from __future__ import annotations
+
+import math
+import re
+import tomllib
+from dataclasses import dataclass, replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from drho_world.models import MODELS, ModelError, ModelSpec, get_model, with_overrides
+from protocol import Obstacle, Waypoint
+from protocol.errors import ProtocolError
+from protocol.keys import check_chunk
+
+SCENARIO_DIR = Path(__file__).resolve().parent / "scenarios"
+_CIRCLE = re.compile(r"^circle-(\d+)(?:-r(\d+(?:\.\d+)?))?(?:-([a-z]+))?$")
+# Built-in starts keep this clearance to each other (the generator's radius grows to keep it).
+START_CLEARANCE_M = 0.5
+
+
+class ScenarioError(ValueError):
+    """A scenario that cannot be used. ``str`` is ``path: field: expected ...; got ...``."""
+
+    def __init__(self, path: str, field: str, expected: str, got: Any = None,
+                 detail: str | None = None) -> None:
+        self.path, self.field, self.expected, self.got = str(path), field, expected, got
+        msg = f"{self.path}: {field}: expected {expected}"
+        if detail is not None:
+            msg += f"; {detail}"
+        elif got is not None:
+            msg += f"; got {got!r}"
+        super().__init__(msg)
+
+
+@dataclass(frozen=True)
+class RobotSpec:
+    """One robot: its model (overrides applied), start pose and waypoints (absolute sim times)."""
+
+    name: str
+    model: ModelSpec
+    start_xy: np.ndarray
+    start_yaw_rad: float
+    waypoints: tuple[Waypoint, ...]
+    goal_tol_m: float
+
+    @property
+    def final_goal(self) -> np.ndarray:
+        """The last waypoint's position (the start if there are no waypoints), m."""
+        return (np.asarray(self.waypoints[-1].p, float) if self.waypoints
+                else np.asarray(self.start_xy, float)).copy()
+
+
+@dataclass(frozen=True)
+class Scenario:
+    """A validated scenario. Lengths m, times s; ``source`` is the file path or ``"builtin"``."""
+
+    name: str
+    description: str
+    duration_s: float
+    seed: int
+    obstacles: tuple[Obstacle, ...]
+    robots: tuple[RobotSpec, ...]
+    lidar_noise_m: float = 0.0
+    odom_noise_m: float = 0.0
+    source: str = "builtin"
+
+    def robot(self, name: str) -> RobotSpec:
+        for r in self.robots:
+            if r.name == name:
+                return r
+        raise KeyError(f"scenario {self.name!r} has no robot {name!r}")
+
+    @property
+    def robot_names(self) -> list[str]:
+        return [r.name for r in self.robots]
+
+
+# ----------------------------------------------------------------------------------------------
+# Loading
+
+
+def list_scenarios() -> list[tuple[str, str]]:
+    """Built-in scenarios as ``(name, description)``, files first, then the generator."""
+    out = []
+    for path in sorted(SCENARIO_DIR.glob("*.toml")):
+        try:
+            desc = load_scenario(str(path)).description
+        except ScenarioError as e:  # a broken built-in is a bug; show it rather than hide it
+            desc = f"(invalid: {e})"
+        out.append((path.stem, desc))
+    out.append(("circle-N", circle_description("N", 4.0, "disc")
+                + " (any N >= 2; circle-N-r<radius_m>, circle-N-<model> vary it)"))
+    return out
+
+
+def load_scenario(name_or_path: str) -> Scenario:
+    """A built-in name (``default``, ``circle-8``...) or a TOML path -> validated ``Scenario``."""
+    arg = str(name_or_path)
+    m = _CIRCLE.match(arg)
+    if m:
+        n = int(m.group(1))
+        radius = float(m.group(2)) if m.group(2) else None
+        model = m.group(3) or "disc"
+        return circle_scenario(n, radius, model, name=arg)
+    path = Path(arg)
+    if not path.suffix and "/" not in arg and (SCENARIO_DIR / f"{arg}.toml").is_file():
+        path = SCENARIO_DIR / f"{arg}.toml"
+        shown, source = f"scenarios/{arg}.toml", "builtin"
+    else:
+        shown = source = arg
+        if not path.is_file():
+            names = ", ".join(n for n, _ in list_scenarios())
+            raise ScenarioError(arg, "scenario", f"a TOML file or a built-in name ({names})",
+                                detail="no such file")
+    try:
+        text = path.read_text(encoding="utf-8")
+    except (OSError, UnicodeDecodeError) as e:
+        raise ScenarioError(shown, "file", "a readable UTF-8 file", detail=str(e)) from None
+    return parse_scenario(text, shown, default_name=path.stem, source=source)
+
+
+def parse_scenario(text: str, path: str = "<string>", default_name: str = "scenario",
+                   source: str | None = None) -> Scenario:
+    """Parse and validate TOML text; ``path`` names it in error messages (and is the
+    ``source`` unless one is given)."""
+    try:
+        doc = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as e:
+        line = re.search(r"line (\d+)", str(e))
+        where = f"line {line.group(1)}" if line else "toml"
+        raise ScenarioError(path, where, "valid TOML", detail=str(e)) from None
+    sc = _Parser(path).scenario(doc, default_name)
+    return sc if source is None else replace(sc, source=source)
+
+
+# ----------------------------------------------------------------------------------------------
+# Generators
+
+
+def circle_description(n, radius_m: float, model: str) -> str:
+    return (f"{n} {model} robots on a circle of radius {radius_m:g} m, each to its antipode "
+            f"(exactly symmetric), no obstacles")
+
+
+def circle_radius_for(n: int, robot_radius_m: float, min_radius_m: float = 4.0) -> float:
+    """Smallest circle radius >= ``min_radius_m`` keeping neighbours START_CLEARANCE_M apart."""
+    chord = 2 * robot_radius_m + START_CLEARANCE_M
+    need = chord / (2 * math.sin(math.pi / n))
+    return max(min_radius_m, math.ceil(need * 10) / 10)
+
+
+def circle_scenario(n: int, radius_m: float | None = None, model: str = "disc",
+                    name: str | None = None, duration_s: float | None = None) -> Scenario:
+    """``n`` robots evenly on a circle, each to its antipode.
+
+    ``radius_m`` None: 4 m, enlarged for large ``n`` so neighbours start >= 0.5 m apart.
+    Starts are ``R (cos 2 pi i/n, sin 2 pi i/n)`` and goals exactly their negation; each robot
+    faces the centre.
+    """
+    name = name or f"circle-{n}"
+    if n < 2:
+        raise ScenarioError(name, "N", "at least 2 robots", n)
+    try:
+        spec = get_model(model)
+    except ModelError as e:
+        raise ScenarioError(name, "model", e.expected, model) from None
+    radius = circle_radius_for(n, spec.radius_m) if radius_m is None else float(radius_m)
+    if not radius > 0:
+        raise ScenarioError(name, "radius", "a radius > 0 m", radius)
+    th = 2 * math.pi * np.arange(n) / n
+    starts = radius * np.c_[np.cos(th), np.sin(th)]
+    robots = tuple(
+        RobotSpec(
+            name=f"r{i}", model=spec, start_xy=starts[i].copy(),
+            start_yaw_rad=float(math.atan2(-starts[i, 1], -starts[i, 0])),
+            waypoints=(Waypoint(p=-starts[i]),), goal_tol_m=spec.goal_tol_m,
+        )
+        for i in range(n)
+    )
+    # Straight across at v_max plus generous slack for the crowd in the middle.
+    dur = duration_s or max(30.0, math.ceil(2 * radius / spec.v_max_mps * 3 + 10))
+    p = _Parser(name)
+    p.check_robot_layout(robots, ())
+    return Scenario(name=name, description=circle_description(n, radius, model),
+                    duration_s=float(dur), seed=0, obstacles=(), robots=robots)
+
+
+# ----------------------------------------------------------------------------------------------
+# Geometry used by validation (pure numpy; the world's physics does the real thing)
+
+
+def polygon_problem(pts: np.ndarray) -> str | None:
+    """Why ``pts`` (k x 2) is not a simple convex polygon, or None if it is."""
+    k = len(pts)
+    if k < 3:
+        return f"{k} points"
+    edges = np.roll(pts, -1, axis=0) - pts
+    if np.any(np.hypot(edges[:, 0], edges[:, 1]) < 1e-9):
+        return "repeated consecutive points"
+    nxt = np.roll(edges, -1, axis=0)
+    cross = edges[:, 0] * nxt[:, 1] - edges[:, 1] * nxt[:, 0]
+    scale = float(np.max(np.abs(pts))) ** 2 + 1e-12
+    tol = 1e-12 * scale
+    if np.any(cross > tol) and np.any(cross < -tol):
+        return "non-convex (turns both ways)"
+    if not np.any(np.abs(cross) > tol):
+        return "degenerate (all points collinear)"
+    # Same-sign turns can still wind more than once (a star): the turning must total 2 pi.
+    turn = np.arctan2(cross, np.einsum("ij,ij->i", edges, nxt))
+    if abs(abs(turn.sum()) - 2 * math.pi) > 1e-6:
+        return "self-intersecting"
+    return None
+
+
+def obstacle_distance(obs: Obstacle, p: np.ndarray) -> float:
+    """Signed distance (m) from point ``p`` to an obstacle (negative inside)."""
+    p = np.asarray(p, float)
+    if obs.kind == "circle":
+        return float(np.hypot(*(p - obs.c)) - obs.r)
+    verts = obstacle_polygon(obs)
+    a, b = verts, np.roll(verts, -1, axis=0)
+    ab = b - a
+    t = np.clip(np.einsum("ij,ij->i", p - a, ab) / np.einsum("ij,ij->i", ab, ab), 0.0, 1.0)
+    d = float(np.min(np.hypot(*(a + t[:, None] * ab - p).T)))
+    x, y = verts[:, 0], verts[:, 1]
+    ccw = np.dot(x, np.roll(y, -1)) - np.dot(y, np.roll(x, -1)) > 0
+    cross = ab[:, 0] * (p[1] - a[:, 1]) - ab[:, 1] * (p[0] - a[:, 0])
+    inside = np.all(cross >= 0) if ccw else np.all(cross <= 0)
+    return -d if inside else d
+
+
+def obstacle_polygon(obs: Obstacle) -> np.ndarray:
+    """Vertices (k x 2, m) of a box or polygon obstacle."""
+    if obs.kind == "box":
+        c, s = math.cos(obs.yaw or 0.0), math.sin(obs.yaw or 0.0)
+        corners = np.array([[1, 1], [-1, 1], [-1, -1], [1, -1]], float) * obs.half
+        return corners @ np.array([[c, s], [-s, c]]) + obs.c
+    return np.asarray(obs.pts, float)
+
+
+# ----------------------------------------------------------------------------------------------
+# The parser/validator
+
+
+_TOP_KEYS = ("name", "description", "duration_s", "seed", "lidar_noise_m", "odom_noise_m",
+             "obstacles", "robots")
+_OBSTACLE_KEYS = {
+    "circle": ("kind", "center", "radius"),
+    "box": ("kind", "center", "size", "yaw_deg"),
+    "polygon": ("kind", "points"),
+    "wall": ("kind", "from", "to", "thickness"),
+}
+_ROBOT_KEYS = ("name", "model", "start", "yaw_deg", "goal", "waypoints", "goal_tol_m",
+               "overrides")
+_WAYPOINT_KEYS = ("p", "t", "v")
+DEFAULT_WALL_THICKNESS_M = 0.1
+
+
+def _one_of(options) -> str:
+    return "one of " + ", ".join(options)
+
+
+class _Parser:
+    def __init__(self, path: str) -> None:
+        self.path = path
+        self.goal_shorthand: set[str] = set()  # robots given as `goal = [x, y]`
+
+    def fail(self, field: str, expected: str, got: Any = None, detail: str | None = None):
+        raise ScenarioError(self.path, field, expected, got, detail)
+
+    # -- typed getters --------------------------------------------------------------------
+
+    def table(self, value, where: str) -> dict:
+        if not isinstance(value, dict):
+            self.fail(where, "a table", type(value).__name__)
+        return value
+
+    def keys(self, tbl: dict, allowed, where: str) -> None:
+        for k in tbl:
+            if k not in allowed:
+                self.fail(f"{where}{k}" if where.endswith(".") or not where else f"{where}.{k}",
+                          f"a known key ({_one_of(allowed)})", detail=f"got unknown key {k!r}")
+
+    def number(self, value, where: str, minimum: float | None = None, strict: bool = False,
+               ) -> float:
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            self.fail(where, "a number", value)
+        x = float(value)
+        if not math.isfinite(x):
+            self.fail(where, "a finite number", value)
+        if minimum is not None and (x < minimum or (strict and x == minimum)):
+            self.fail(where, f"a number {'>' if strict else '>='} {minimum:g}", value)
+        return x
+
+    def vec2(self, value, where: str) -> np.ndarray:
+        if (not isinstance(value, list) or len(value) != 2
+                or any(isinstance(v, bool) or not isinstance(v, (int, float)) for v in value)):
+            self.fail(where, "[x, y] (two numbers, m)", value)
+        out = np.array(value, dtype=float)
+        if not np.all(np.isfinite(out)):
+            self.fail(where, "finite numbers", value)
+        return out
+
+    def string(self, value, where: str) -> str:
+        if not isinstance(value, str):
+            self.fail(where, "a string", value)
+        return value
+
+    # -- sections -------------------------------------------------------------------------
+
+    def scenario(self, doc: dict, default_name: str) -> Scenario:
+        self.keys(doc, _TOP_KEYS, "")
+        name = self.string(doc.get("name", default_name), "name")
+        description = self.string(doc.get("description", ""), "description")
+        duration = self.number(doc.get("duration_s", 60.0), "duration_s", 0.0, strict=True)
+        seed = doc.get("seed", 0)
+        if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
+            self.fail("seed", "an integer >= 0", seed)
+        lidar_noise = self.number(doc.get("lidar_noise_m", 0.0), "lidar_noise_m", 0.0)
+        odom_noise = self.number(doc.get("odom_noise_m", 0.0), "odom_noise_m", 0.0)
+        raw_obs = doc.get("obstacles", [])
+        if not isinstance(raw_obs, list):
+            self.fail("obstacles", "an array of tables ([[obstacles]])", type(raw_obs).__name__)
+        obstacles = tuple(self.obstacle(o, f"obstacles[{i}]") for i, o in enumerate(raw_obs))
+        raw_robots = doc.get("robots", [])
+        if not isinstance(raw_robots, list) or not raw_robots:
+            self.fail("robots", "at least one [[robots]] table", detail="got none")
+        robots = tuple(self.robot(r, f"robots[{i}]") for i, r in enumerate(raw_robots))
+        self.check_robot_layout(robots, obstacles)
+        return Scenario(name=name, description=description, duration_s=duration, seed=seed,
+                        obstacles=obstacles, robots=robots, lidar_noise_m=lidar_noise,
+                        odom_noise_m=odom_noise, source=self.path)
+
+    def obstacle(self, raw, where: str) -> Obstacle:
+        tbl = self.table(raw, where)
+        kind = tbl.get("kind")
+        if kind not in _OBSTACLE_KEYS:
+            self.fail(f"{where}.kind", _one_of(_OBSTACLE_KEYS), kind)
+        self.keys(tbl, _OBSTACLE_KEYS[kind], where)
+        for k in _OBSTACLE_KEYS[kind]:
+            if k not in tbl and k not in ("yaw_deg", "thickness"):
+                self.fail(f"{where}.{k}", f"a value (required for a {kind})", detail="missing")
+        if kind == "circle":
+            return Obstacle("circle", c=self.vec2(tbl["center"], f"{where}.center"),
+                            r=self.number(tbl["radius"], f"{where}.radius", 0.0, strict=True))
+        if kind == "box":
+            size = self.vec2(tbl["size"], f"{where}.size")
+            if np.any(size <= 0):
+                self.fail(f"{where}.size", "[width, height] > 0 (m)", tbl["size"])
+            yaw = math.radians(self.number(tbl.get("yaw_deg", 0.0), f"{where}.yaw_deg"))
+            return Obstacle("box", c=self.vec2(tbl["center"], f"{where}.center"),
+                            half=0.5 * size, yaw=yaw)
+        if kind == "wall":
+            a = self.vec2(tbl["from"], f"{where}.from")
+            b = self.vec2(tbl["to"], f"{where}.to")
+            thick = self.number(tbl.get("thickness", DEFAULT_WALL_THICKNESS_M),
+                                f"{where}.thickness", 0.0, strict=True)
+            length = float(np.hypot(*(b - a)))
+            if length <= 0:
+                self.fail(f"{where}.to", "a point different from 'from'", tbl["to"])
+            # A wall is a box along the segment, its ends flush with the given points.
+            return Obstacle("box", c=0.5 * (a + b), half=np.array([0.5 * length, 0.5 * thick]),
+                            yaw=math.atan2(b[1] - a[1], b[0] - a[0]))
+        pts_raw = tbl["points"]
+        if not isinstance(pts_raw, list) or not 3 <= len(pts_raw) <= 64:
+            self.fail(f"{where}.points", "3 to 64 points [[x, y], ...]", pts_raw)
+        pts = np.array([self.vec2(p, f"{where}.points[{j}]") for j, p in enumerate(pts_raw)])
+        problem = polygon_problem(pts)
+        if problem:
+            self.fail(f"{where}.points", "a convex, simple polygon", detail=f"got {problem}")
+        return Obstacle("polygon", pts=pts)
+
+    def robot(self, raw, where: str) -> RobotSpec:
+        tbl = self.table(raw, where)
+        self.keys(tbl, _ROBOT_KEYS, where)
+        for k in ("name", "model", "start"):
+            if k not in tbl:
+                self.fail(f"{where}.{k}", "a value (required)", detail="missing")
+        name = self.string(tbl["name"], f"{where}.name")
+        try:
+            check_chunk(name, "name")
+        except ProtocolError:
+            self.fail(f"{where}.name", "1-64 characters of [A-Za-z0-9_-.]", name)
+        model_name = tbl["model"]
+        if model_name not in MODELS:
+            self.fail(f"{where}.model", _one_of(MODELS), model_name)
+        model = MODELS[model_name]
+        if "overrides" in tbl:
+            ov = self.table(tbl["overrides"], f"{where}.overrides")
+            try:
+                model = with_overrides(model, ov)
+            except ModelError as e:
+                self.fail(f"{where}.overrides.{e.field}", e.expected, detail=str(e))
+        start = self.vec2(tbl["start"], f"{where}.start")
+        yaw = math.radians(self.number(tbl.get("yaw_deg", 0.0), f"{where}.yaw_deg"))
+        if "goal" in tbl and "waypoints" in tbl:
+            self.fail(f"{where}.goal", "either goal or waypoints, not both",
+                      detail="got both")
+        if "goal" in tbl:
+            waypoints = (Waypoint(p=self.vec2(tbl["goal"], f"{where}.goal")),)
+            self.goal_shorthand.add(name)
+        else:
+            raw_wps = tbl.get("waypoints", [])
+            if not isinstance(raw_wps, list):
+                self.fail(f"{where}.waypoints", "an array of {p = [x, y], t = s, v = [vx, vy]}",
+                          type(raw_wps).__name__)
+            waypoints = tuple(self.waypoint(w, f"{where}.waypoints[{j}]")
+                              for j, w in enumerate(raw_wps))
+        last_t = -math.inf
+        for j, w in enumerate(waypoints):
+            if w.t is None:
+                continue
+            if w.t <= last_t:
+                self.fail(f"{where}.waypoints[{j}].t", f"a time > {last_t:g} s (increasing)",
+                          w.t)
+            last_t = w.t
+        tol = self.number(tbl.get("goal_tol_m", model.goal_tol_m), f"{where}.goal_tol_m",
+                          0.0, strict=True)
+        return RobotSpec(name=name, model=model, start_xy=start, start_yaw_rad=yaw,
+                         waypoints=waypoints, goal_tol_m=tol)
+
+    def waypoint(self, raw, where: str) -> Waypoint:
+        tbl = self.table(raw, where)
+        self.keys(tbl, _WAYPOINT_KEYS, where)
+        if "p" not in tbl:
+            self.fail(f"{where}.p", "a position [x, y] (m)", detail="missing")
+        t = self.number(tbl["t"], f"{where}.t", 0.0) if "t" in tbl else None
+        v = self.vec2(tbl["v"], f"{where}.v") if "v" in tbl else None
+        return Waypoint(p=self.vec2(tbl["p"], f"{where}.p"), t=t, v=v)
+
+    def check_robot_layout(self, robots, obstacles) -> None:
+        """Unique names, no overlapping start discs, no start/waypoint in an inflated obstacle."""
+        seen: dict[str, int] = {}
+        for i, r in enumerate(robots):
+            if r.name in seen:
+                self.fail(f"robots[{i}].name", "a unique robot name",
+                          detail=f"got {r.name!r} again (also robots[{seen[r.name]}])")
+            seen[r.name] = i
+        for i, r in enumerate(robots):
+            for j in range(i):
+                q = robots[j]
+                gap = float(np.hypot(*(r.start_xy - q.start_xy))) - r.model.radius_m \
+                    - q.model.radius_m
+                if gap < 0:
+                    self.fail(f"robots[{i}].start", f"a start clear of robots[{j}] ({q.name})",
+                              detail=f"got discs overlapping by {-gap:.3f} m")
+            for k, obs in enumerate(obstacles):
+                dist = obstacle_distance(obs, r.start_xy)
+                if dist < r.model.radius_m:
+                    self.fail(f"robots[{i}].start",
+                              f"a start clear of obstacles[{k}] by the robot radius "
+                              f"{r.model.radius_m:g} m", detail=_too_close(r.start_xy, dist))
+                for j, w in enumerate(r.waypoints):
+                    dist = obstacle_distance(obs, w.p)
+                    if dist < r.model.radius_m:
+                        wp = ("goal" if r.name in self.goal_shorthand
+                              else f"waypoints[{j}].p")
+                        self.fail(f"robots[{i}].{wp}",
+                                  f"a waypoint clear of obstacles[{k}] by the robot radius "
+                                  f"{r.model.radius_m:g} m", detail=_too_close(w.p, dist))
+
+
+def _too_close(p: np.ndarray, dist_m: float) -> str:
+    where = "inside it" if dist_m < 0 else f"only {dist_m:.3f} m from it"
+    return f"got [{p[0]:g}, {p[1]:g}] ({where})"
