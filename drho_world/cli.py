@@ -19,6 +19,7 @@ COMMAND_MODULES = [
     "drho_world.commands.record",
     "drho_world.commands.recover",
     "drho_world.commands.inspect",
+    "drho_world.commands.plot",
     "drho_world.commands.bench_world",
 ]
 
