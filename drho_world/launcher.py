@@ -130,7 +130,7 @@ class Monitor:
         lv = session.liveliness()
         self._subs = [
             session.declare_subscriber(keys.truth(), on_truth),
-            session.declare_subscriber(keys.robot("*", "diag"), on_diag),
+            session.declare_subscriber(f"{keys.prefix}/robot/*/diag", on_diag),
             lv.declare_subscriber(f"{keys.prefix}/ready/*", lambda s: on_token(s, self.ready),
                                   history=True),
             lv.declare_subscriber(keys.alive_all(), lambda s: on_token(s, self.alive),
@@ -339,7 +339,8 @@ class Launcher:
         print(line, end=end, file=self.out, flush=True)
 
     def _summarize(self, status: int, wall_s: float, sim_s: float) -> int:
-        from drho_world.metrics import format_summary, inspect_file
+        from drho_world.commands.inspect import inspect_file
+        from drho_world.metrics import format_summary
 
         path = Path(self.opts.record)
         try:
