@@ -24,7 +24,7 @@ class TransportError(RuntimeError):
 
 @dataclass
 class TransportOptions:
-    mode: str = "peer"
+    mode: str | None = "peer"  # None: keep the config file's mode
     listen: list[str] = field(default_factory=list)
     connect: list[str] = field(default_factory=list)
     config_file: str | None = None
@@ -37,8 +37,8 @@ def add_transport_args(parser: argparse.ArgumentParser, hub: bool = False) -> No
     ``DEFAULT_HUB`` by default instead of connecting to it.
     """
     g = parser.add_argument_group("zenoh transport")
-    g.add_argument("--mode", choices=("peer", "client", "router"), default="peer",
-                   help="Zenoh session mode (default: peer)")
+    g.add_argument("--mode", choices=("peer", "client", "router"), default=None,
+                   help="Zenoh session mode (default: peer, or the --zenoh-config file's mode)")
     g.add_argument("--listen", action="append", default=None, metavar="ENDPOINT",
                    help=("endpoint to listen on, repeatable (default: "
                          + (DEFAULT_HUB if hub else LOOPBACK_ANY) + ")"))
@@ -59,12 +59,13 @@ def options_from_args(args: argparse.Namespace) -> TransportOptions:
             listen = [DEFAULT_HUB if hub else LOOPBACK_ANY]
         if connect is None:
             connect = [] if hub else [DEFAULT_HUB]
-    return TransportOptions(args.mode, listen or [], connect or [], args.zenoh_config)
+    mode = args.mode if args.mode or args.zenoh_config else "peer"
+    return TransportOptions(mode, listen or [], connect or [], args.zenoh_config)
 
 
 def transport_argv(opts: TransportOptions) -> list[str]:
     """The flags that reproduce ``opts`` on another drho command line (used by launch)."""
-    argv = ["--mode", opts.mode]
+    argv = ["--mode", opts.mode] if opts.mode else []
     for e in opts.listen:
         argv += ["--listen", e]
     for e in opts.connect:
@@ -90,7 +91,8 @@ def make_config(opts: TransportOptions):
         cfg.insert_json5("scouting/multicast/enabled", "false")
         cfg.insert_json5("scouting/gossip/enabled", "true")
     try:
-        cfg.insert_json5("mode", json.dumps(opts.mode))
+        if opts.mode:
+            cfg.insert_json5("mode", json.dumps(opts.mode))
         if opts.listen:
             cfg.insert_json5("listen/endpoints", json.dumps(opts.listen))
         if opts.connect:
