@@ -50,6 +50,7 @@ class LaunchOptions:
     log_dir: str | None = None
     start_timeout_s: float = 60.0
     lockstep_timeout_s: float = 2.0
+    port: int | None = None
     extra_agent_args: list[str] = field(default_factory=list)
 
 
@@ -160,7 +161,7 @@ class Launcher:
         self.out = out
         self.children: list[Child] = []
         self._stop = threading.Event()
-        self.port = free_port()
+        self.port = opts.port or free_port()
         self.hub = f"tcp/127.0.0.1:{self.port}"
         record = Path(opts.record)
         self.log_dir = Path(opts.log_dir) if opts.log_dir else record.with_suffix(".logs")

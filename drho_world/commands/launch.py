@@ -41,6 +41,9 @@ def register(sub) -> None:
                    help="where each process's stdout/stderr go (default: RECORD with .logs)")
     p.add_argument("--start-timeout", type=float, default=60.0, metavar="S",
                    help="wall seconds to wait for the recorder and every agent to come up")
+    p.add_argument("--port", type=int, default=None, metavar="P",
+                   help="loopback TCP port the world listens on, for tools such as "
+                        "`drho-world goal --connect tcp/127.0.0.1:P` (default: a free port)")
     p.add_argument("--quiet", action="store_true", help="no progress lines")
     p.set_defaults(func=run)
 
@@ -56,5 +59,6 @@ def run(args) -> int:
         lockstep=args.lockstep, rtf=args.rtf, duration_s=args.duration, seed=args.seed,
         quiet=args.quiet, planner_config=args.planner_config, log_dir=args.log_dir,
         start_timeout_s=args.start_timeout, lockstep_timeout_s=args.lockstep_timeout,
+        port=args.port,
     )
     return Launcher(opts).run()

@@ -1,0 +1,122 @@
+"""The fleet end to end (issue 5 §3): real world, recorder and agent processes in lockstep,
+each run judged from its recorded MCAP through inspect."""
+
+from __future__ import annotations
+
+import time
+
+import msgpack
+import numpy as np
+import pytest
+
+from drho_world.commands.inspect import inspect_file
+from drho_world.mcap_io import RunFile
+from protocol import Clock, Goal, Keys, Waypoint, decode, encode
+from tests.helpers import wait_for
+
+pytestmark = pytest.mark.integration
+
+
+def launch(procs, tmp_path, ns, scenario, *extra, port=None, name="launch"):
+    args = ["launch", scenario, "--lockstep", "--rtf", "0", "--quiet", "--namespace", ns,
+            "--record", str(tmp_path / "run.mcap"), *extra]
+    if port is not None:
+        args += ["--port", str(port)]
+    return procs.start(*args, name=name)
+
+
+def finish(procs, proc, timeout_s=240.0):
+    try:
+        rc = proc.wait(timeout_s)
+    except Exception:
+        procs.stop(proc)
+        raise
+    out, err = procs.output(proc)
+    return rc, out, err
+
+
+def assert_clean_success(report, out, err):
+    context = f"\nstdout:\n{out[-3000:]}\nstderr:\n{err[-3000:]}"
+    assert report["robots"] > 0, context
+    assert report["reached"] == report["robots"], context
+    assert report["collisions"]["robot_robot"] == 0, context
+    assert report["collisions"]["robot_obstacle"] == 0, context
+    assert report["min_clearance_m"] is not None and report["min_clearance_m"] > 0, context
+    assert report["plan"]["cycles"] > 0, context
+
+
+@pytest.mark.parametrize("scenario", [
+    "empty-swap-2",            # two robots swapping head-on in the open
+    "circle-4",                # four discs in a circle swap
+    "intersection-4",          # four turtlebots through the paper's intersection
+    "unstructured-firefly",    # one firefly, unstructured field, three waypoints
+])
+def test_scenario_reaches_without_collision(procs, tmp_path, ns, scenario):
+    proc = launch(procs, tmp_path, ns, scenario)
+    rc, out, err = finish(procs, proc)
+    report = inspect_file(str(tmp_path / "run.mcap"))
+    assert_clean_success(report, out, err)
+    assert rc == 0, f"launch exit {rc}\n{out[-2000:]}\n{err[-2000:]}"
+    assert "success" in out  # the summary was printed
+
+
+def _connect(zsession_factory, port):
+    return zsession_factory(connect_port=port)
+
+
+def test_goal_changed_mid_run(procs, tmp_path, ns, port, zsession_factory):
+    keys = Keys(ns)
+    # Real time, so the goal arrives while the robots are still on their way.
+    proc = procs.start("launch", "empty-swap-2", "--lockstep", "--rtf", "1", "--quiet",
+                       "--namespace", ns, "--record", str(tmp_path / "run.mcap"),
+                       "--port", str(port), name="launch")
+    s = _connect(zsession_factory, port)
+    clock = {"t": 0.0}
+    s.declare_subscriber(keys.clock(), lambda smp: clock.update(
+        t=decode(Clock, smp.payload.to_bytes()).stamp))
+    wait_for(lambda: clock["t"] > 1.5, 90, what="the run to start")
+    new_goal = np.array([0.0, 2.5])
+    pub = s.declare_publisher(keys.goal("a"))
+    for _ in range(3):  # a put is best effort: repeat it (the agent just replaces the goal)
+        pub.put(encode(Goal(stamp=clock["t"], waypoints=(Waypoint(p=new_goal),))))
+        time.sleep(0.1)
+    rc, out, err = finish(procs, proc)
+    report = inspect_file(str(tmp_path / "run.mcap"))
+    assert_clean_success(report, out, err)
+    last = None
+    for m in RunFile(str(tmp_path / "run.mcap")).messages({"world/truth"}):
+        last = m.decode()
+    i = list(last.names).index("a")
+    np.testing.assert_allclose(last.goal[i], new_goal)
+    assert np.linalg.norm(last.p[i] - new_goal) < 0.25
+    assert rc == 0
+
+
+def test_agent_survives_garbage_and_counts_it(procs, tmp_path, ns, port, zsession_factory):
+    keys = Keys(ns)
+    proc = procs.start("launch", "empty-swap-2", "--lockstep", "--rtf", "1", "--quiet",
+                       "--namespace", ns, "--record", str(tmp_path / "run.mcap"),
+                       "--port", str(port), name="launch")
+    s = _connect(zsession_factory, port)
+    clock = {"t": 0.0}
+    s.declare_subscriber(keys.clock(), lambda smp: clock.update(
+        t=decode(Clock, smp.payload.to_bytes()).stamp))
+    wait_for(lambda: clock["t"] > 0.5, 90, what="the run to start")
+    state_pub = s.declare_publisher(keys.fleet_state())
+    odom_pub = s.declare_publisher(keys.odom("a"))
+    bad_state = msgpack.packb({"ver": 1, "stamp": 1.0, "p": b"\x00" * 3}, use_bin_type=True)
+    for i in range(40):
+        state_pub.put(b"\xc1garbage" if i % 2 else bad_state)
+        odom_pub.put(b"\xff\x00not odom")
+        time.sleep(0.02)
+    rc, out, err = finish(procs, proc)
+    report = inspect_file(str(tmp_path / "run.mcap"))
+    assert_clean_success(report, out, err)
+    dropped = {}
+    for m in RunFile(str(tmp_path / "run.mcap")).messages({"robot/a/diag", "robot/b/diag"}):
+        d = m.decode()
+        dropped[m.key] = d.dropped
+    # a heard garbage on fleet/state and on its own odometry; b only on fleet/state
+    assert dropped["robot/a/diag"] >= 80
+    assert dropped["robot/b/diag"] >= 40
+    assert rc == 0
