@@ -21,6 +21,7 @@ COMMAND_MODULES = [
     "drho_world.commands.inspect",
     "drho_world.commands.plot",
     "drho_world.commands.bench_world",
+    "drho_world.commands.bench",
 ]
 
 EXIT_OK, EXIT_FAILED, EXIT_USAGE, EXIT_CRASH = 0, 1, 2, 3

@@ -189,8 +189,15 @@ class Launcher:
         return ["--connect", self.hub, "--listen", "tcp/127.0.0.1:0"]
 
     def _scenario_arg(self) -> str:
+        """What every process loads: a file's absolute path, or the built-in name with the seed
+        folded in for random scenarios (``random-swap-10-s3``), so world and agents build the same
+        layout from the name alone."""
+        from drho_world.scenario import seeded_name
+
         s = self.opts.scenario
-        return str(Path(s).resolve()) if Path(s).is_file() else s
+        if Path(s).is_file():
+            return str(Path(s).resolve())
+        return seeded_name(s, self.opts.seed) if self.opts.seed is not None else s
 
     def start_world(self, n_robots: int) -> Child:
         o = self.opts
@@ -254,7 +261,7 @@ class Launcher:
 
         o = self.opts
         try:
-            scenario = load_scenario(o.scenario)
+            scenario = load_scenario(self._scenario_arg())
         except ScenarioError as exc:
             self._say(f"drho-world launch: {exc}")
             return EXIT_USAGE

@@ -1,8 +1,14 @@
 """Scenarios: TOML files (``tomllib``) or built-in names, validated into frozen dataclasses.
 
-``load_scenario("default")`` finds ``drho_world/scenarios/default.toml``; ``circle-N`` (and
-``circle-N-r<radius>``, ``circle-N-<model>``, ``circle-N-r<radius>-<model>``) are generated; any
-other argument is a path. The format is documented in ``docs/scenario-format.md``.
+``load_scenario("default")`` finds ``drho_world/scenarios/default.toml``; generated names are
+``circle-N`` (and ``circle-N-r<radius>``, ``circle-N-<model>``, ``circle-N-r<radius>-<model>``),
+``cross-N``, and the seeded random ones ``free-N``, ``free-dense-N``, ``free-mixed-N`` and
+``random-swap-N``; any other argument is a path. The format is documented in
+``docs/scenario-format.md``.
+
+Random scenarios are a pure function of their seed: ``load_scenario(name, seed)`` or the name
+suffix ``-s<seed>`` (``random-swap-10-s3``; the suffix names one layout completely, so every
+process handed that name builds the same one). Without either the seed is 0.
 
 Bad input raises one ``ScenarioError(path, field, expected, got)`` whose ``str`` is one line:
 ``scenarios/x.toml: robots[2].model: expected one of burger, ...; got 'tank'``.
@@ -14,6 +20,7 @@ from __future__ import annotations
 import math
 import re
 import tomllib
+import zlib
 from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
@@ -27,6 +34,10 @@ from protocol.keys import check_chunk
 
 SCENARIO_DIR = Path(__file__).resolve().parent / "scenarios"
 _CIRCLE = re.compile(r"^circle-(\d+)(?:-r(\d+(?:\.\d+)?))?(?:-([a-z]+))?$")
+_CROSS = re.compile(r"^cross-(\d+)$")
+_FREE = re.compile(r"^free(?:-(dense|mixed))?-(\d+)(?:-s(\d+))?$")
+_SWAP = re.compile(r"^random-swap-(\d+)(?:-s(\d+))?$")
+_SEEDED = (_FREE, _SWAP)  # the generated names whose layout depends on the seed
 # Built-in starts keep this clearance to each other (the generator's radius grows to keep it).
 START_CLEARANCE_M = 0.5
 
@@ -103,18 +114,63 @@ def list_scenarios() -> list[tuple[str, str]]:
         out.append((path.stem, desc))
     out.append(("circle-N", circle_description("N", 4.0, "disc")
                 + " (any N >= 2; circle-N-r<radius_m>, circle-N-<model> vary it)"))
+    out.append(("cross-N", cross_description("N", "N/4") + " (N a multiple of 4)"))
+    out.append(("free-N", free_description("N", "plain") + " (seeded; 2 <= N <= 40)"))
+    out.append(("free-dense-N", free_description("N", "dense") + " (seeded)"))
+    out.append(("free-mixed-N", free_description("N", "mixed") + " (seeded)"))
+    out.append(("random-swap-N", swap_description("N", SWAP_SIDE_M) + " (seeded)"))
     return out
 
 
-def load_scenario(name_or_path: str) -> Scenario:
-    """A built-in name (``default``, ``circle-8``...) or a TOML path -> validated ``Scenario``."""
+def is_random_scenario(name: str) -> bool:
+    """Whether the built-in ``name`` is generated from a seed (its layout changes with it).
+    A name that already carries ``-s<seed>`` is one fixed layout."""
+    for rx in _SEEDED:
+        m = rx.match(str(name))
+        if m:
+            return m.group(rx.groups) is None  # the seed suffix is each pattern's last group
+    return False
+
+
+def seeded_name(name: str, seed: int) -> str:
+    """The name of one random scenario's layout for ``seed`` (``free-6`` -> ``free-6-s2``); other
+    names are returned as they are."""
+    return f"{name}-s{int(seed)}" if is_random_scenario(name) else str(name)
+
+
+def load_scenario(name_or_path: str, seed: int | None = None) -> Scenario:
+    """A built-in name (``default``, ``circle-8``...) or a TOML path -> validated ``Scenario``.
+
+    ``seed`` (an integer >= 0) picks a random scenario's layout (unless the name fixes it with
+    ``-s<seed>``) and becomes ``Scenario.seed``, the world's noise seed, for every kind of
+    scenario. The same name and seed give the same scenario, bit for bit.
+    """
     arg = str(name_or_path)
+    if seed is not None and (isinstance(seed, bool) or not isinstance(seed, (int, np.integer))
+                             or seed < 0):
+        raise ScenarioError(arg, "seed", "an integer >= 0", seed)
+    sc = _load(arg, None if seed is None else int(seed))
+    return sc if seed is None or sc.seed == seed else replace(sc, seed=int(seed))
+
+
+def _load(arg: str, seed: int | None) -> Scenario:
     m = _CIRCLE.match(arg)
     if m:
         n = int(m.group(1))
         radius = float(m.group(2)) if m.group(2) else None
         model = m.group(3) or "disc"
         return circle_scenario(n, radius, model, name=arg)
+    m = _CROSS.match(arg)
+    if m:
+        return cross_scenario(int(m.group(1)), name=arg)
+    m = _FREE.match(arg)
+    if m:
+        layout = int(m.group(3)) if m.group(3) is not None else (seed or 0)
+        return free_scenario(int(m.group(2)), m.group(1) or "plain", seed=layout, name=arg)
+    m = _SWAP.match(arg)
+    if m:
+        layout = int(m.group(2)) if m.group(2) is not None else (seed or 0)
+        return random_swap_scenario(int(m.group(1)), seed=layout, name=arg)
     path = Path(arg)
     if not path.suffix and "/" not in arg and (SCENARIO_DIR / f"{arg}.toml").is_file():
         path = SCENARIO_DIR / f"{arg}.toml"
@@ -168,20 +224,19 @@ def circle_scenario(n: int, radius_m: float | None = None, model: str = "disc",
 
     ``radius_m`` None: 4 m, enlarged for large ``n`` so neighbours start >= 0.5 m apart.
     Starts are ``R (cos 2 pi i/n, sin 2 pi i/n)`` and goals exactly their negation; each robot
-    faces the centre.
+    faces the centre. The layout is exactly symmetric in floating point, not just to rounding:
+    for even ``n`` robot ``i + n/2`` starts at exactly ``-start[i]`` (so its goal is robot ``i``'s
+    start, bit for bit), and for ``n`` divisible by 4 each quarter is the previous one turned by
+    exactly 90 degrees. Symmetric scenes are where reciprocal methods jam, so no jitter.
     """
     name = name or f"circle-{n}"
     if n < 2:
         raise ScenarioError(name, "N", "at least 2 robots", n)
-    try:
-        spec = get_model(model)
-    except ModelError as e:
-        raise ScenarioError(name, "model", e.expected, model) from None
+    spec = _model(name, model)
     radius = circle_radius_for(n, spec.radius_m) if radius_m is None else float(radius_m)
     if not radius > 0:
         raise ScenarioError(name, "radius", "a radius > 0 m", radius)
-    th = 2 * math.pi * np.arange(n) / n
-    starts = radius * np.c_[np.cos(th), np.sin(th)]
+    starts = _symmetric_ring(n, radius)
     robots = tuple(
         RobotSpec(
             name=f"r{i}", model=spec, start_xy=starts[i].copy(),
@@ -192,10 +247,254 @@ def circle_scenario(n: int, radius_m: float | None = None, model: str = "disc",
     )
     # Straight across at v_max plus generous slack for the crowd in the middle.
     dur = duration_s or max(30.0, math.ceil(2 * radius / spec.v_max_mps * 3 + 10))
-    p = _Parser(name)
-    p.check_robot_layout(robots, ())
+    _Parser(name).check_robot_layout(robots, ())
     return Scenario(name=name, description=circle_description(n, radius, model),
                     duration_s=float(dur), seed=0, obstacles=(), robots=robots)
+
+
+def _symmetric_ring(n: int, radius_m: float) -> np.ndarray:
+    """``n`` points evenly on a circle from angle 0, using exact rotations where they exist."""
+    if n % 4 == 0:
+        q = n // 4
+        th = 2 * math.pi * np.arange(q) / n
+        quarter = radius_m * np.c_[np.cos(th), np.sin(th)]
+        quarter[0] = (radius_m, 0.0)
+        turns = [quarter]
+        for _ in range(3):  # (x, y) -> (-y, x): exact in floating point
+            turns.append(np.c_[-turns[-1][:, 1], turns[-1][:, 0]])
+        return np.vstack(turns)
+    if n % 2 == 0:
+        th = 2 * math.pi * np.arange(n // 2) / n
+        half = radius_m * np.c_[np.cos(th), np.sin(th)]
+        return np.vstack([half, -half])
+    th = 2 * math.pi * np.arange(n) / n
+    return radius_m * np.c_[np.cos(th), np.sin(th)]
+
+
+def _model(name: str, model: str) -> ModelSpec:
+    try:
+        return get_model(model)
+    except ModelError as e:
+        raise ScenarioError(name, "model", e.expected, model) from None
+
+
+def _duration(robots, factor: float = 2.5, slack_s: float = 5.0) -> float:
+    """``factor`` x the slowest straight-line time through the waypoints, plus ``slack_s`` for
+    turning on the spot and accelerating; rounded up to 5 s."""
+    worst = 0.0
+    for r in robots:
+        pts = [np.asarray(r.start_xy, float)] + [np.asarray(w.p, float) for w in r.waypoints]
+        length = sum(float(np.hypot(*(b - a))) for a, b in zip(pts, pts[1:], strict=False))
+        worst = max(worst, length / r.model.v_max_mps)
+    return float(5 * math.ceil((factor * worst + slack_s) / 5))
+
+
+def _rng(kind: str, seed: int) -> np.random.Generator:
+    # One stream per generator kind, so free-6-s1 and random-swap-6-s1 are unrelated.
+    return np.random.default_rng([int(seed), zlib.crc32(kind.encode())])
+
+
+def _sample_free(rng: np.random.Generator, placed: np.ndarray, radii: np.ndarray, radius_m: float,
+                 propose, tries: int = 2000) -> np.ndarray | None:
+    """A point from ``propose(rng)`` whose disc keeps START_CLEARANCE_M from every placed disc
+    (``placed`` k x 2, ``radii`` k); None if ``tries`` proposals all failed."""
+    for _ in range(tries):
+        p = propose(rng)
+        if p is None:
+            continue
+        if placed.size == 0:
+            return p
+        gap = np.hypot(*(placed - p).T) - radii - radius_m
+        if gap.min() >= START_CLEARANCE_M:
+            return p
+    return None
+
+
+# The paper's obstacle-free runs: random starts and yaws in +-10 m. Goals are random too, at a
+# moderate distance (turtlebots do 0.22 m/s) and biased towards the middle so paths cross.
+FREE_VARIANTS = {
+    # variant: (half side of the square, m; goal distance range, m; models in turn)
+    "plain": (10.0, (4.0, 8.0), ("burger",)),
+    "dense": (3.0, (3.0, 5.0), ("burger",)),
+    "mixed": (10.0, (4.0, 8.0), ("burger", "waffle")),
+}
+FREE_MAX_ROBOTS = 40
+
+
+def free_description(n, variant: str) -> str:
+    half, (d0, d1), models = FREE_VARIANTS[variant]
+    who = " and ".join(f"{m}s" for m in models) + (" alternating" if len(models) > 1 else "")
+    return (f"{n} turtlebots ({who}) with random starts, yaws and goals in +-{half:g} m "
+            f"({d0:g}-{d1:g} m trips), no obstacles")
+
+
+def free_scenario(n: int, variant: str = "plain", seed: int = 0,
+                  name: str | None = None) -> Scenario:
+    """The paper's obstacle-free experiment: ``n`` turtlebots, random starts in a square, random
+    whole-degree yaws (as the paper drew them), random goals ``d`` m away, all from ``seed``.
+
+    ``variant``: ``plain`` (burgers, +-10 m), ``dense`` (burgers, +-3 m), ``mixed`` (burgers
+    and waffles alternating, +-10 m). Starts and goals each keep START_CLEARANCE_M between discs.
+    """
+    name = name or (f"free-{n}" if variant == "plain" else f"free-{variant}-{n}")
+    if variant not in FREE_VARIANTS:
+        raise ScenarioError(name, "variant", _one_of(FREE_VARIANTS), variant)
+    if not 2 <= n <= FREE_MAX_ROBOTS:
+        raise ScenarioError(name, "N", f"2 to {FREE_MAX_ROBOTS} robots", n)
+    half, (d_min, d_max), models = FREE_VARIANTS[variant]
+    rng = _rng(f"free-{variant}", seed)
+    specs = [_model(name, models[i % len(models)]) for i in range(n)]
+    starts, goals = np.zeros((0, 2)), np.zeros((0, 2))
+    radii = np.zeros(0)
+    robots = []
+    for i, spec in enumerate(specs):
+        r = spec.radius_m
+        lim = half - r  # the whole disc inside the square
+
+        def start_at(g, lim=lim):
+            return g.uniform(-lim, lim, 2)
+
+        s = _sample_free(rng, starts, radii, r, start_at)
+
+        def goal_from(g, s=s, lim=lim):
+            # Heading towards the middle +-60 deg keeps goals inside and paths crossing.
+            d = g.uniform(d_min, d_max)
+            th = math.atan2(-s[1], -s[0]) + g.uniform(-math.pi / 3, math.pi / 3)
+            p = s + d * np.array([math.cos(th), math.sin(th)])
+            return p if np.all(np.abs(p) <= lim) else None
+
+        gl = None if s is None else _sample_free(rng, goals, radii, r, goal_from)
+        if s is None or gl is None:
+            raise ScenarioError(name, "N", f"robots that fit in +-{half:g} m with "
+                                f"{START_CLEARANCE_M:g} m between them", n)
+        yaw = math.radians(int(rng.integers(0, 360)))
+        robots.append(RobotSpec(name=f"{spec.name}{i}", model=spec, start_xy=s,
+                                start_yaw_rad=yaw, waypoints=(Waypoint(p=gl),),
+                                goal_tol_m=spec.goal_tol_m))
+        starts, goals = np.vstack([starts, s]), np.vstack([goals, gl])
+        radii = np.append(radii, r)
+    robots = tuple(robots)
+    _Parser(name).check_robot_layout(robots, ())
+    return Scenario(name=name, description=free_description(n, variant) + f", seed {seed}",
+                    duration_s=_duration(robots), seed=int(seed), obstacles=(), robots=robots)
+
+
+SWAP_SIDE_M = 10.0
+SWAP_MIN_TRIP_M = 3.0
+
+
+def swap_description(n, side_m: float) -> str:
+    return (f"{n} discs with random non-overlapping starts and goals in a {side_m:g} x {side_m:g}"
+            f" m square, trips >= {SWAP_MIN_TRIP_M:g} m, no obstacles")
+
+
+def random_swap_scenario(n: int, seed: int = 0, side_m: float = SWAP_SIDE_M,
+                         name: str | None = None) -> Scenario:
+    """The literature's random swap: ``n`` discs, starts and goals drawn uniformly in a square
+    of ``side_m`` (the whole disc inside), each set keeping START_CLEARANCE_M between discs, every
+    trip at least SWAP_MIN_TRIP_M long; all from ``seed``."""
+    name = name or f"random-swap-{n}"
+    if n < 2:
+        raise ScenarioError(name, "N", "at least 2 robots", n)
+    spec = _model(name, "disc")
+    lim = 0.5 * side_m - spec.radius_m
+    rng = _rng("random-swap", seed)
+    starts, goals = np.zeros((0, 2)), np.zeros((0, 2))
+    radii = np.zeros(0)
+    for _ in range(n):
+        s = _sample_free(rng, starts, radii, spec.radius_m, lambda g: g.uniform(-lim, lim, 2))
+
+        def goal_for(g, s=s):
+            p = g.uniform(-lim, lim, 2)
+            return p if np.hypot(*(p - s)) >= SWAP_MIN_TRIP_M else None
+
+        gl = None if s is None else _sample_free(rng, goals, radii, spec.radius_m, goal_for)
+        if s is None or gl is None:
+            raise ScenarioError(name, "N", f"discs that fit in {side_m:g} x {side_m:g} m with "
+                                f"{START_CLEARANCE_M:g} m between them", n)
+        starts, goals = np.vstack([starts, s]), np.vstack([goals, gl])
+        radii = np.append(radii, spec.radius_m)
+    robots = tuple(
+        RobotSpec(name=f"r{i}", model=spec, start_xy=starts[i].copy(),
+                  start_yaw_rad=float(math.atan2(*(goals[i] - starts[i])[::-1])),
+                  waypoints=(Waypoint(p=goals[i].copy()),), goal_tol_m=spec.goal_tol_m)
+        for i in range(n)
+    )
+    _Parser(name).check_robot_layout(robots, ())
+    return Scenario(name=name, description=swap_description(n, side_m) + f", seed {seed}",
+                    duration_s=_duration(robots, slack_s=10.0), seed=int(seed), obstacles=(),
+                    robots=robots)
+
+
+# The literature's cross: 3 m corridors (between wall faces) with arms reaching 10 m from the
+# centre; the walls are 0.1 m thick, like intersection-4's.
+CROSS_HALF_WIDTH_M = 1.5
+CROSS_ARM_M = 10.0
+CROSS_WALL_M = 0.1
+CROSS_START_M = 7.0  # the first row's distance from the centre
+CROSS_LANE_M = 0.6  # lateral offset of the two lanes
+CROSS_ROW_M = 1.2  # between rows further out
+
+
+def cross_walls(half_width_m: float = CROSS_HALF_WIDTH_M, arm_m: float = CROSS_ARM_M,
+                thickness_m: float = CROSS_WALL_M) -> tuple[Obstacle, ...]:
+    """The 8 walls (axis-aligned boxes) of a plus-shaped junction: corridors ``2 half_width_m``
+    wide between the wall faces, arms reaching ``arm_m`` from the centre. Each corner is an L
+    of two boxes; the four corners are exact mirror images."""
+    hw, t, a = half_width_m, thickness_m, arm_m
+    if not (hw > 0 and t > 0 and a > hw + t):
+        raise ValueError("cross_walls: need half_width > 0, thickness > 0, arm > half_width + "
+                         "thickness")
+    along = (np.array([0.5 * (hw + a), hw + 0.5 * t]), np.array([0.5 * (a - hw), 0.5 * t]))
+    across = (np.array([hw + 0.5 * t, 0.5 * (hw + t + a)]),
+              np.array([0.5 * t, 0.5 * (a - hw - t)]))
+    out = []
+    for sx, sy in ((1, 1), (-1, 1), (-1, -1), (1, -1)):
+        flip = np.array([sx, sy], float)
+        for c, half in (along, across):
+            out.append(Obstacle("box", c=c * flip, half=half.copy(), yaw=0.0))
+    return tuple(out)
+
+
+def cross_description(n, per_arm) -> str:
+    return (f"{n} discs, {per_arm} per arm of a cross of 3 m corridors (walls) with 10 m arms, "
+            f"each to the point opposite its start")
+
+
+def cross_scenario(n: int = 8, name: str | None = None) -> Scenario:
+    """``n`` discs (a multiple of 4), ``n/4`` per arm of a walled cross, in two lanes and rows
+    from CROSS_START_M outwards; each goes to its start's antipode in the opposite arm, so every
+    path meets the others in the junction. Exactly 4-fold symmetric (90 degree turns)."""
+    name = name or f"cross-{n}"
+    if n < 4 or n % 4:
+        raise ScenarioError(name, "N", "a multiple of 4 (robots per arm x 4 arms)", n)
+    k = n // 4
+    spec = _model(name, "disc")
+    arm = []  # the east arm's starts; the others are turns of it
+    for j in range(k):
+        d = CROSS_START_M + CROSS_ROW_M * (j // 2)
+        lane = CROSS_LANE_M if j % 2 == 0 else -CROSS_LANE_M
+        if k % 2 and j == k - 1:
+            lane = 0.0  # an odd last one takes the middle of its row
+        arm.append((d, lane))
+    if arm[-1][0] > CROSS_ARM_M - spec.radius_m - START_CLEARANCE_M:
+        raise ScenarioError(name, "N", f"at most {4 * 2 * 3} discs (3 rows per arm)", n)
+    east = np.array(arm, float)
+    quarters = [east]
+    for _ in range(3):
+        quarters.append(np.c_[-quarters[-1][:, 1], quarters[-1][:, 0]])
+    starts = np.vstack(quarters)
+    robots = tuple(
+        RobotSpec(name=f"r{i}", model=spec, start_xy=starts[i].copy(),
+                  start_yaw_rad=float(math.atan2(-starts[i, 1], -starts[i, 0])),
+                  waypoints=(Waypoint(p=-starts[i]),), goal_tol_m=spec.goal_tol_m)
+        for i in range(n)
+    )
+    obstacles = cross_walls()
+    _Parser(name).check_robot_layout(robots, obstacles)
+    return Scenario(name=name, description=cross_description(n, k),
+                    duration_s=_duration(robots, slack_s=10.0), seed=0, obstacles=obstacles,
+                    robots=robots)
 
 
 # ----------------------------------------------------------------------------------------------

@@ -1,0 +1,152 @@
+"""``drho-world bench [SUITE | SCENARIO ...]``: run scenarios as fleets and print one table."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import shutil
+import signal
+import sys
+import tempfile
+import threading
+from pathlib import Path
+
+
+def _seeds(text: str) -> int:
+    try:
+        k = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an integer >= 1, got {text!r}") from None
+    if k < 1:
+        raise argparse.ArgumentTypeError(f"expected an integer >= 1, got {text!r}")
+    return k
+
+
+def register(sub) -> None:
+    from drho_world.suites import SUITES
+
+    suites = "; ".join(f"{k}: {', '.join(v)}" for k, v in SUITES.items() if k != "all")
+    p = sub.add_parser(
+        "bench", help="run suites of scenarios as fleets (lockstep) and print their metrics",
+        description=(
+            "Run each scenario (once per seed 0..K-1 where it is random, once where it is fixed) "
+            "as a fleet in lockstep as fast as the machine allows, through `launch`; show "
+            "progress on stderr; print one table per scenario: success rate, collisions, min "
+            "clearance, makespan and its ratio to the straight-line lower bound (longest route "
+            "over v_max), path length ratio, plan rate, feedback p95, stalled robots. "
+            f"Suites: {suites}; all: paper + literature. Exit status: 0 when it ran (even if "
+            "runs failed: the table says so), 2 bad arguments, 3 a run crashed."),
+    )
+    p.add_argument("targets", nargs="*", metavar="SUITE|SCENARIO",
+                   help="suite names and/or scenario names or files (default: literature)")
+    p.add_argument("--seeds", type=_seeds, default=1, metavar="K",
+                   help="run random scenarios with seeds 0..K-1 (default: 1)")
+    p.add_argument("--json", default=None, metavar="FILE",
+                   help='write {"runs": [...], "summary": [...]} to FILE')
+    p.add_argument("--out-dir", default=None, metavar="DIR",
+                   help="keep every run's recording and logs in DIR (default: a temporary "
+                        "directory, removed when every run succeeded)")
+    p.add_argument("--planner-config", default=None, metavar="FILE",
+                   help="TOML file of planner parameter overrides passed to every agent")
+    p.add_argument("--start-timeout", type=float, default=60.0, metavar="S",
+                   help="wall seconds to wait for each fleet to come up (default: 60)")
+    p.add_argument("--list", action="store_true", help="list the runs and exit")
+    p.add_argument("--quiet", action="store_true", help="no progress on stderr")
+    p.set_defaults(func=run)
+
+
+def _err(msg: str) -> None:
+    print(f"drho-world bench: {msg}", file=sys.stderr, flush=True)
+
+
+def run(args: argparse.Namespace, runner=None) -> int:
+    """The command; ``runner`` replaces the launcher (tests)."""
+    from drho_world.bench import (
+        EXIT_USAGE,
+        BenchError,
+        BenchInterrupted,
+        LauncherRunner,
+        Progress,
+        aggregate,
+        bench_json,
+        exit_status,
+        format_table,
+        plan_runs,
+        run_bench,
+    )
+
+    try:
+        specs = plan_runs(args.targets or ["literature"], args.seeds)
+    except BenchError as exc:
+        _err(str(exc))
+        return EXIT_USAGE
+    if not args.start_timeout > 0:
+        _err(f"--start-timeout: expected a number > 0, got {args.start_timeout}")
+        return EXIT_USAGE
+    if args.planner_config and not Path(args.planner_config).is_file():
+        _err(f"--planner-config: no such file: {args.planner_config}")
+        return EXIT_USAGE
+    if args.json and not Path(args.json).resolve().parent.is_dir():
+        _err(f"--json: no such directory for {args.json}")
+        return EXIT_USAGE
+    if args.list:
+        for s in specs:
+            print(f"{s.name:<28} {s.robots:>3} robots  lower bound {s.lower_bound_s:6.1f} s  "
+                  f"duration {s.duration_s:6.1f} s")
+        return 0
+
+    temp = args.out_dir is None
+    try:
+        out_dir = Path(tempfile.mkdtemp(prefix="drho-bench-") if temp else args.out_dir)
+        out_dir.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        _err(f"--out-dir: {exc}")
+        return EXIT_USAGE
+    if runner is None:
+        runner = LauncherRunner(out_dir, planner_config=args.planner_config,
+                                start_timeout_s=args.start_timeout)
+
+    stop = threading.Event()
+
+    def on_signal(signum, frame) -> None:
+        stop.set()
+        raise KeyboardInterrupt  # the launcher stops its fleet cleanly on this
+
+    previous = {}
+    if threading.current_thread() is threading.main_thread():
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            previous[sig] = signal.signal(sig, on_signal)
+    progress = None if args.quiet else Progress(len(specs))
+    interrupted = False
+    try:
+        rows = run_bench(specs, runner, progress, stop)
+    except BenchInterrupted as exc:
+        rows, interrupted = exc.rows, True
+    finally:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+
+    print(format_table(aggregate(rows)) if rows else "no run finished", flush=True)
+    status = 130 if interrupted else exit_status(rows)
+    if interrupted:
+        _err(f"interrupted after {len(rows)} of {len(specs)} runs")
+    if args.json:
+        try:
+            Path(args.json).write_text(json.dumps(bench_json(rows), indent=1, default=_jsonable)
+                                       + "\n")
+        except OSError as exc:
+            _err(f"--json: {exc}")
+            status = status or EXIT_USAGE
+    all_ok = rows and len(rows) == len(specs) and all(r["status"] == 0 for r in rows)
+    if temp and all_ok:
+        shutil.rmtree(out_dir, ignore_errors=True)
+    else:
+        _err(f"recordings and logs in {out_dir}/")
+    return status
+
+
+def _jsonable(x):
+    """numpy scalars and arrays, for json.dumps."""
+    if hasattr(x, "tolist"):
+        return x.tolist()
+    return str(x)
