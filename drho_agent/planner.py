@@ -1,0 +1,517 @@
+"""One plan cycle, orchestrated (pure: no threads, no I/O; DESIGN.md §5 steps 4-8).
+
+``Planner.plan`` runs the feedback phase: align the static regions (built by the preparation
+phase along the last plan) with this cycle's sample times, predict every neighbour track at them,
+contract the regions, turn the waypoints into equalities and goal terms, build the QP and solve it
+with PIQP. It always returns a trajectory:
+
+1. the QP solved -> ``fallback="none"``;
+2. else the same problem with dynamic limits only at the knots (the paper's relaxed re-solve; in
+   hull mode the regions are then also applied at the samples only) -> ``"knots"``;
+3. else the previous plan, if it still covers ``now + prev_margin_s``, starts near the current
+   state and keeps out of this cycle's regions (a new neighbour may stand on it); it is
+   time-parameterised, so reusing it as is *is* the time shift -> ``"previous"``;
+4. else a braking trajectory within the limits -> ``"brake"``.
+
+The paper states "apply the previous solution, then re-solve relaxed"; in a receding horizon both
+can happen in one cycle, and a relaxed plan from the current state and the latest regions is better
+information than the previous plan, so it is tried first.
+
+Sample times are on an absolute grid ``t_k = ceil(t/tau)*tau + k*tau``, ``k = 0..K``, so regions
+that the preparation thread builds for the next cycle line up with the cycle that uses them.
+
+No end time given for a waypoint: the arrival time is estimated from distance, current speed
+towards it and the limits (a trapezoidal speed profile: the paper's Newton's-law rule), re-estimated
+every cycle; goals beyond the horizon are replaced by the point on the way to them that the profile
+reaches at the horizon end (a well-scaled pull instead of ``Q_final * (distance)^2``).
+
+Units: m, s, m/s, m/s^2, m/s^3.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, field, fields
+
+import numpy as np
+
+from drho_agent.association import predict_centres
+from drho_agent.bspline import SplineSpec, gram, sample_matrix
+from drho_agent.qp import PlanProblem, QPBuildError, build_qp
+from drho_agent.regions import Region, RegionSet, contract, range_regions
+from drho_agent.robot_size import Footprint
+from drho_agent.solver import QPSolver
+from protocol import Trajectory, evaluate
+
+
+@dataclass(frozen=True)
+class PlannerConfig:
+    """Planner parameters; ``from_model`` fills the robot-specific ones from a ModelSpec."""
+
+    order: int = 2
+    radius_m: float = 0.2
+    v_max_mps: float = 1.0
+    a_max_mps2: float = 2.0
+    j_max_mps3: float | None = None
+    horizon_s: float = 4.0
+    segment_s: float = 1.0
+    tau_s: float = 0.1
+    safety: str = "samples"  # "samples" (the paper) | "hull" (continuous-time safe)
+    hull_samples: int = 1  # hull mode: map regions of this many samples per segment (0 = all)
+    sensing_range_m: float = 3.5
+    limit_dirs: int = 4  # 2: per-axis box limits (paper); 4: octagon inside the norm limit
+    dyn_stride: int = 2  # dynamic limits at every 2nd sample (0.2 s): half the rows
+    w_lower: float = 0.05  # Q_{n-1}
+    w_upper: float = 0.5  # Q_n
+    w_final: float = 10.0
+    w_end_vel: float = 2.0
+    w_obs: float = 1.0
+    obs_kp: float = 10.0  # 1/m
+    obs_rho_m: float = 0.1
+    max_region_obstacles: int = 16
+    neighbour_tilt_rad: float = 0.0
+    neighbour_margin_m: float = 0.05  # added to each neighbour's footprint: prediction error
+    goal_tol_m: float = 0.1
+    eta_slack: float = 1.25  # arrival-time estimate = trapezoid time * this
+    min_lead_s: float = 0.3  # timed waypoints closer than this in time are treated as untimed
+    prev_margin_s: float = 1.0
+    prev_tol_m: float = 0.15
+    prev_tol_mps: float = 0.3
+    guard_s: float = 0.25
+    pad_to: int = 1  # QP inequality rows padded to a multiple of this (1: re-setup on change)
+    precond_iter: int = 0  # PIQP's Ruiz equilibration passes per setup/update
+
+    def __post_init__(self) -> None:
+        if self.order < 1 or self.order > 7:
+            raise ValueError(f"order: expected 1..7, got {self.order}")
+        if self.safety not in ("samples", "hull"):
+            raise ValueError(f"safety: expected 'samples' or 'hull', got {self.safety!r}")
+        if self.limit_dirs not in (2, 4):
+            raise ValueError(f"limit_dirs: expected 2 or 4, got {self.limit_dirs}")
+        n_seg = self.horizon_s / self.segment_s
+        if self.segment_s <= 0 or abs(n_seg - round(n_seg)) > 1e-9 or round(n_seg) < 1:
+            raise ValueError("horizon_s must be a positive multiple of segment_s")
+        for name in ("radius_m", "v_max_mps", "a_max_mps2", "tau_s", "sensing_range_m"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"{name}: expected > 0, got {getattr(self, name)}")
+
+    @classmethod
+    def from_model(cls, model=None, **overrides) -> PlannerConfig:
+        """From a ``drho_world.models.ModelSpec`` (or anything with its field names) + overrides.
+
+        Reads ``order, radius_m, v_max_mps, a_max_mps2, j_max_mps3, goal_tol_m`` and the LiDAR
+        range (``lidar.range_max_m``) as the sensing range.
+        """
+        kw: dict = {}
+        if model is not None:
+            for name in ("order", "radius_m", "v_max_mps", "a_max_mps2", "j_max_mps3",
+                         "goal_tol_m"):
+                if hasattr(model, name):
+                    kw[name] = getattr(model, name)
+            lidar = getattr(model, "lidar", None)
+            if lidar is not None and hasattr(lidar, "range_max_m"):
+                kw["sensing_range_m"] = float(lidar.range_max_m)
+        if kw.get("order", 2) < 3:
+            kw["j_max_mps3"] = None
+        known = {f.name for f in fields(cls)}
+        kw.update({k: v for k, v in overrides.items() if k in known})
+        unknown = set(overrides) - known
+        if unknown:
+            raise ValueError(f"unknown planner parameters: {sorted(unknown)}")
+        return cls(**kw)
+
+    @property
+    def spec(self) -> SplineSpec:
+        return SplineSpec(self.order + 1, int(round(self.horizon_s / self.segment_s)),
+                          self.segment_s)
+
+    @property
+    def limits(self) -> tuple:
+        """Limits of derivatives 1, 2, ...: velocity, acceleration, and jerk for n >= 3."""
+        lims = (self.v_max_mps, self.a_max_mps2)
+        return lims + ((self.j_max_mps3,) if self.order >= 3 else ())
+
+    @property
+    def n_init(self) -> int:
+        """Orders fixed by the current state: up to n-1, and at most p, v, a (all we have)."""
+        return min(self.order, 3)
+
+
+def sample_times(t_now_s: float, cfg: PlannerConfig) -> np.ndarray:
+    """Absolute sample grid ``ceil(t/tau)*tau + k*tau``, ``k = 0..horizon/tau`` (s)."""
+    tau = cfg.tau_s
+    first = math.ceil(t_now_s / tau - 1e-9) * tau
+    k = int(round(cfg.horizon_s / tau))
+    return first + tau * np.arange(k + 1)
+
+
+# ---- waypoints -----------------------------------------------------------------------------
+
+class WaypointQueue:
+    """The current waypoint list and which one is next. ``advance(p)`` moves past every waypoint
+    reached within ``tol_m``; the final waypoint stays (the robot holds it)."""
+
+    def __init__(self, waypoints: Sequence = (), tol_m: float = 0.1) -> None:
+        self.tol_m = float(tol_m)
+        self._wps: list = list(waypoints)
+        self.index = 0
+
+    def replace(self, waypoints: Sequence) -> None:
+        self._wps = list(waypoints)
+        self.index = 0
+
+    def advance(self, p) -> int:
+        """Skip reached waypoints; returns the index of the current one."""
+        p = np.asarray(p, float).reshape(2)
+        while self.index < len(self._wps) - 1:
+            if np.hypot(*(np.asarray(self._wps[self.index].p, float) - p)) <= self.tol_m:
+                self.index += 1
+            else:
+                break
+        return self.index
+
+    def remaining(self) -> list:
+        return self._wps[self.index:]
+
+    @property
+    def reached_final(self) -> bool:
+        return bool(self._wps) and self.index == len(self._wps) - 1
+
+    def __len__(self) -> int:
+        return len(self._wps) - self.index
+
+
+def arrival_time(dist_m: float, v_toward_mps: float, cfg: PlannerConfig,
+                 v_final_mps: float = 0.0) -> float:
+    """Time to cover ``dist_m`` and arrive at ``v_final_mps`` within the limits, s.
+
+    The paper's Newton's-law estimate made consistent with the limits: a trapezoidal speed
+    profile (accelerate at ``a_max`` to at most ``v_max``, cruise, brake), each change of
+    acceleration taking ``a_max/j_max`` longer when jerk is limited (order >= 3). Already too fast
+    to stop in time: the stop, plus coming back over the overshoot. Times ``eta_slack`` for what
+    the smoothness cost and the per-direction limits take away.
+    """
+    d = max(0.0, float(dist_m))
+    vm, am = cfg.v_max_mps, cfg.a_max_mps2
+    u0 = min(max(0.0, float(v_toward_mps)), vm)
+    vf = min(max(0.0, float(v_final_mps)), vm)
+    jerk_t = am / cfg.j_max_mps3 if (cfg.order >= 3 and cfg.j_max_mps3) else 0.0
+
+    def ramp(v_from: float, v_to: float) -> float:
+        return abs(v_to - v_from) / am + (jerk_t if abs(v_to - v_from) > 1e-9 else 0.0)
+
+    if d < 1e-9 and u0 < 1e-9:
+        return 0.0
+    stop_d = (u0**2 - vf**2) / (2 * am) if u0 > vf else 0.0
+    if stop_d > d:  # overshoot: brake, then come back from rest over the excess
+        back = arrival_time(stop_d - d, 0.0, cfg, vf) / cfg.eta_slack
+        return (ramp(u0, 0.0) + back) * cfg.eta_slack
+    d_acc = (vm**2 - u0**2) / (2 * am)
+    d_dec = (vm**2 - vf**2) / (2 * am)
+    if d_acc + d_dec <= d:
+        t = ramp(u0, vm) + ramp(vm, vf) + (d - d_acc - d_dec) / vm
+    else:
+        peak = math.sqrt(max(0.0, (2 * am * d + u0**2 + vf**2) / 2))
+        t = ramp(u0, peak) + ramp(peak, vf)
+    return t * cfg.eta_slack
+
+
+def reach_distance(time_s: float, v_toward_mps: float, cfg: PlannerConfig) -> float:
+    """Distance covered in ``time_s`` accelerating from ``v_toward`` to v_max (no braking), m.
+
+    No slack here: a goal point the plan can barely reach makes it go as fast as the limits allow.
+    """
+    vm, am = cfg.v_max_mps, cfg.a_max_mps2
+    u0 = min(max(0.0, v_toward_mps), vm)
+    t_acc = (vm - u0) / am
+    t = max(0.0, time_s)
+    if t <= t_acc:
+        return u0 * t + 0.5 * am * t * t
+    return u0 * t_acc + 0.5 * am * t_acc**2 + vm * (t - t_acc)
+
+
+@dataclass
+class GoalTerms:
+    equalities: list = field(default_factory=list)  # (t, p, v|None)
+    goals: list = field(default_factory=list)  # (t, p, weight)
+    end_velocity: tuple | None = None
+
+
+def goal_terms(t_now: float, p, v, waypoints: Sequence, cfg: PlannerConfig) -> GoalTerms:
+    """Waypoints -> QP equalities (timed, inside the horizon, reachable) and soft goal terms."""
+    p = np.asarray(p, float).reshape(2)
+    v = np.asarray(v, float).reshape(2)
+    out = GoalTerms()
+    t_end = t_now + cfg.horizon_s
+    wf = cfg.w_final
+    if not waypoints:
+        # Nothing to do: come to rest where braking would stop.
+        sp = float(np.hypot(*v))
+        stop = p + v * (sp / (2 * cfg.a_max_mps2)) if sp > 1e-9 else p
+        out.goals.append((t_end, stop, wf))
+        out.end_velocity = (np.zeros(2), cfg.w_end_vel)
+        return out
+    cur_t, cur_p, cur_v = t_now, p, v
+    last_eq_t = t_now
+    for i, wp in enumerate(waypoints):
+        last = i == len(waypoints) - 1
+        wp_p = np.asarray(wp.p, float).reshape(2)
+        wp_v = None if getattr(wp, "v", None) is None else np.asarray(wp.v, float).reshape(2)
+        d = float(np.hypot(*(wp_p - cur_p)))
+        timed = getattr(wp, "t", None) is not None
+        if timed:
+            t_w = float(wp.t)
+            lead = t_w - cur_t
+            # A timed waypoint we can still make (average speed well inside the limit).
+            timed = lead > cfg.min_lead_s and d <= 0.9 * cfg.v_max_mps * lead
+        if timed:
+            if t_w <= t_end:
+                out.equalities.append((t_w, wp_p, wp_v))
+                last_eq_t = t_w
+                cur_t, cur_p = t_w, wp_p
+                cur_v = wp_v if wp_v is not None else np.zeros(2)
+                if last:
+                    out.goals.append((t_end, wp_p, wf))
+                    out.end_velocity = (wp_v if wp_v is not None else np.zeros(2), cfg.w_end_vel)
+                    return out
+                continue
+            frac = (t_end - cur_t) / (t_w - cur_t)
+            out.goals.append((t_end, cur_p + frac * (wp_p - cur_p), wf))
+            return out
+        u = (wp_p - cur_p) / d if d > 1e-9 else np.zeros(2)
+        toward = float(cur_v @ u)
+        v_fin = 0.0 if last else cfg.v_max_mps
+        if wp_v is not None:
+            v_fin = float(np.hypot(*wp_v))
+        t_arr = cur_t + arrival_time(d, toward, cfg, v_fin)
+        if t_arr <= t_end:
+            out.goals.append((min(max(t_arr, last_eq_t + cfg.tau_s, t_now + cfg.tau_s), t_end),
+                              wp_p, wf))
+            if last:
+                if t_arr < t_end - 1e-9:
+                    out.goals.append((t_end, wp_p, wf))
+                out.end_velocity = (wp_v if wp_v is not None else np.zeros(2), cfg.w_end_vel)
+                return out
+            cur_t, cur_p = t_arr, wp_p
+            cur_v = u * v_fin if wp_v is None else wp_v
+            continue
+        reach = reach_distance(t_end - cur_t, toward, cfg)
+        out.goals.append((t_end, cur_p + u * min(d, reach), wf))
+        return out
+    return out
+
+
+# ---- results, fallbacks --------------------------------------------------------------------
+
+@dataclass
+class PlanResult:
+    traj: Trajectory
+    status: int
+    iterations: int
+    fallback: str  # "none" | "knots" | "previous" | "brake"
+    timings_ms: dict
+    regions: list  # contracted regions (b before the radius shrink), for Diag
+    region_times: np.ndarray
+    qp_rows: int = 0
+    qp_vars: int = 0
+
+
+def brake_trajectory(t_now: float, p, v, a, cfg: PlannerConfig) -> Trajectory:
+    """A stop from the current state, within the limits where the state allows (never fails).
+
+    Equality-constrained least squares (one small linear solve, no QP solver): the planner's
+    spline starts at the current state, ends at rest (derivatives 1..d-1 zero at the horizon
+    end), and follows a straight stop at a deceleration that starts at half the limit and is
+    halved until the velocity and acceleration stay within the limits (or the state's own
+    values) on a dense grid. Past its end a trajectory holds its last point.
+    """
+    spec = cfg.spec
+    d = spec.degree
+    p = np.asarray(p, float).reshape(2)
+    v = np.asarray(v, float).reshape(2)
+    a = np.asarray(a, float).reshape(2)
+    init = [np.zeros(2), v, a][: cfg.n_init]
+    speed = float(np.hypot(*v))
+    H = spec.horizon_s
+    tt = np.linspace(0.0, H, 81)
+    B = sample_matrix(spec, tt, 0)
+    E = np.vstack([sample_matrix(spec, [0.0], r) for r in range(len(init))]
+                  + [sample_matrix(spec, [H], r) for r in range(1, d)])
+    e_rhs = np.vstack(init + [np.zeros(2)] * (d - 1))
+    smooth = 1e-3 * (gram(spec, cfg.order) + gram(spec, max(1, cfg.order - 1)))
+    H_ls = B.T @ B + smooth
+    kkt = np.block([[2 * H_ls, E.T], [E, np.zeros((E.shape[0], E.shape[0]))]])
+    tgrid = t_now + np.linspace(0.0, H, 161)
+    v_lim = max(cfg.v_max_mps, speed) * 1.05 + 1e-6
+    a_lim = max(cfg.a_max_mps2, float(np.hypot(*a))) * 1.05 + 1e-6
+    dirv = v / speed if speed > 1e-9 else np.zeros(2)
+    dec = 0.5 * cfg.a_max_mps2
+    traj = None
+    for _ in range(8):
+        t_stop = min(speed / dec, 0.9 * H) if speed > 1e-9 else 0.0
+        dec_eff = speed / t_stop if t_stop > 0 else dec
+        tc = np.minimum(tt, t_stop)[:, None]
+        target = v * tc - 0.5 * dec_eff * dirv * tc**2
+        rhs = np.vstack([2 * B.T @ target, e_rhs])
+        sol = np.linalg.lstsq(kkt, rhs, rcond=None)[0][: spec.n_ctrl]
+        traj = Trajectory(stamp=t_now, t0=t_now, dt_knot=spec.dt_s, degree=d, ctrl=sol + p)
+        vel = np.linalg.norm(evaluate(traj, tgrid, 1), axis=1)
+        acc = np.linalg.norm(evaluate(traj, tgrid, 2), axis=1)
+        if vel.max() <= v_lim and acc.max() <= a_lim:
+            break
+        dec *= 0.6
+    return traj
+
+
+def _previous_ok(prev: Trajectory | None, t_now: float, p, v, cfg: PlannerConfig,
+                 regions: RegionSet | None = None) -> bool:
+    """The previous plan still covers ``now + prev_margin_s``, starts near the current state and
+    keeps out of this cycle's regions (new neighbours included) after the guard time."""
+    if prev is None or prev.t_end < t_now + cfg.prev_margin_s or prev.t0 > t_now + 1e-9:
+        return False
+    if prev.degree != cfg.order + 1:
+        return False
+    pos = evaluate(prev, t_now, 0)
+    vel = evaluate(prev, t_now, 1)
+    if (float(np.hypot(*(pos - p))) > cfg.prev_tol_m
+            or float(np.hypot(*(vel - v))) > cfg.prev_tol_mps):
+        return False
+    if regions is not None and len(regions):
+        late = regions.t >= t_now + cfg.guard_s
+        x = evaluate(prev, regions.t[late])
+        lhs = np.einsum("krj,kj->kr", regions.A[late], x)
+        viol = regions.valid[late] & (lhs > regions.b_safe[late] + 1e-3)
+        if np.any(viol):
+            return False
+    return True
+
+
+def _footprint_of(track, margin_m: float = 0.0) -> Footprint:
+    fp = getattr(track, "footprint", None)
+    if not isinstance(fp, Footprint):
+        fp = Footprint("circle", float(track.radius_m))
+    return Footprint(fp.kind, fp.half_m + margin_m) if margin_m else fp
+
+
+def align_regions(regions: Sequence[Region], region_times: np.ndarray | None,
+                  times: np.ndarray) -> RegionSet:
+    """The static region for each sample time: the one built for the nearest time (the
+    preparation ran for a cycle boundary that may differ from this one by a grid step)."""
+    rs = RegionSet.from_regions(regions)
+    rt = rs.t if region_times is None else np.asarray(region_times, float).reshape(-1)
+    if len(rt) == len(times) and (np.all(np.isnan(rt)) or np.allclose(rt, times, atol=1e-6)):
+        return rs.take(np.arange(len(times)), times)
+    rt = np.nan_to_num(rt, nan=np.inf)
+    idx = np.abs(rt[None, :] - times[:, None]).argmin(axis=1)
+    return rs.take(idx, times)
+
+
+class Planner:
+    """The per-robot planner: one ``QPSolver`` workspace and the last plan."""
+
+    def __init__(self, cfg: PlannerConfig) -> None:
+        self.cfg = cfg
+        self.solver = QPSolver(pad_to=cfg.pad_to, preconditioner_iter=cfg.precond_iter)
+        self.relaxed_solver = QPSolver(pad_to=cfg.pad_to, preconditioner_iter=cfg.precond_iter)
+        self.last: Trajectory | None = None
+        self.last_qp = None
+
+    def reference_points(self, t_s: float) -> tuple[np.ndarray, np.ndarray]:
+        """Sample times for a cycle at ``t_s`` and the last plan's positions at them (the points
+        the preparation phase builds static regions around); no rows before the first plan."""
+        times = sample_times(t_s, self.cfg)
+        if self.last is None:
+            return times, np.zeros((0, 2))
+        return times, evaluate(self.last, times)
+
+    def problem(self, t_now, p, v, a, terms: GoalTerms, times, regions, safety: str,
+                dyn_mode: str, ref_speed=None) -> PlanProblem:
+        cfg = self.cfg
+        init = np.array([p, v, a][: cfg.n_init], float)
+        return PlanProblem(
+            spec=cfg.spec, t0_s=t_now, init=init, limits=cfg.limits, sample_t_s=times,
+            regions=regions, region_mode=safety, dyn_mode=dyn_mode, dyn_stride=cfg.dyn_stride,
+            limit_dirs=cfg.limit_dirs, waypoints=terms.equalities, goals=terms.goals,
+            end_velocity=terms.end_velocity, w_lower=cfg.w_lower, w_upper=cfg.w_upper,
+            order=cfg.order, own_radius_m=cfg.radius_m, obs_weight=cfg.w_obs,
+            obs_kp=cfg.obs_kp, obs_rho_m=cfg.obs_rho_m, tau_s=cfg.tau_s, guard_s=cfg.guard_s,
+            ref_speed_mps=ref_speed, hull_samples=cfg.hull_samples,
+        )
+
+    def plan(self, t_now: float, p, v, a, waypoints, regions_static: Sequence[Region] | None,
+             tracks: Sequence = (), static_times: np.ndarray | None = None,
+             previous: Trajectory | None = None) -> PlanResult:
+        """One feedback cycle (see the module docstring). ``waypoints``: a ``WaypointQueue``
+        (advanced here) or a plain sequence of waypoints still to visit."""
+        cfg = self.cfg
+        timings = {"prediction": 0.0, "contraction": 0.0, "build": 0.0, "solve": 0.0}
+        p = np.asarray(p, float).reshape(2)
+        v = np.asarray(v, float).reshape(2)
+        a = np.asarray(a, float).reshape(2)
+        prev = previous if previous is not None else self.last
+        if isinstance(waypoints, WaypointQueue):
+            waypoints.advance(p)
+            wps = waypoints.remaining()
+        else:
+            wps = list(waypoints or ())
+        times = sample_times(t_now, cfg)
+        if regions_static:
+            static = align_regions(regions_static, static_times, times)
+        else:
+            pts = evaluate(prev, times) if prev is not None else np.tile(p, (len(times), 1))
+            static = range_regions(times, pts, cfg.sensing_range_m)
+
+        t0 = time.perf_counter()
+        tracks = list(tracks or ())
+        centres = predict_centres(tracks, times)
+        fps = [_footprint_of(tr, cfg.neighbour_margin_m) for tr in tracks]
+        if len(fps):
+            ok = np.all(np.isfinite(centres), axis=(1, 2))  # a broken prediction is skipped
+            if not np.all(ok):
+                centres = centres[ok]
+                fps = [f for f, keep in zip(fps, ok, strict=True) if keep]
+        t1 = time.perf_counter()
+        regions = contract(static, centres, fps, cfg.radius_m, cfg.neighbour_tilt_rad)
+        t2 = time.perf_counter()
+        timings["prediction"] = (t1 - t0) * 1e3
+        timings["contraction"] = (t2 - t1) * 1e3
+
+        terms = goal_terms(t_now, p, v, wps, cfg)
+        ref_speed = (np.linalg.norm(evaluate(prev, times, 1), axis=1) if prev is not None
+                     else np.zeros(len(times)))
+        attempts = [("none", self.solver, cfg.safety, "hull" if cfg.safety == "hull"
+                     else "samples"),
+                    ("knots", self.relaxed_solver, "samples", "knots")]
+        status, iters, rows, nvars = 0, 0, 0, 0
+        for label, solver, reg_mode, dyn_mode in attempts:
+            tb = time.perf_counter()
+            try:
+                qp = build_qp(self.problem(t_now, p, v, a, terms, times, regions, reg_mode,
+                                           dyn_mode, ref_speed))
+            except QPBuildError:
+                qp = None
+            timings["build"] += (time.perf_counter() - tb) * 1e3
+            if qp is None:
+                continue
+            res = solver.solve(qp)
+            timings["solve"] += res.solve_ms
+            if label == "none":
+                status, iters = res.status, res.iterations
+                rows, nvars = qp.G.shape[0] + qp.A.shape[0], qp.n
+            if res.solved:
+                traj = Trajectory(stamp=t_now, t0=t_now, dt_knot=cfg.segment_s,
+                                  degree=cfg.order + 1, ctrl=qp.ctrl(res.x))
+                self.last, self.last_qp = traj, qp
+                return PlanResult(traj, status, iters, label, timings, regions, times, rows,
+                                  nvars)
+        if _previous_ok(prev, t_now, p, v, cfg, regions):
+            traj = Trajectory(stamp=t_now, t0=prev.t0, dt_knot=prev.dt_knot, degree=prev.degree,
+                              ctrl=prev.ctrl)
+            self.last = traj
+            return PlanResult(traj, status, iters, "previous", timings, regions, times, rows,
+                              nvars)
+        traj = brake_trajectory(t_now, p, v, a, cfg)
+        self.last = traj
+        return PlanResult(traj, status, iters, "brake", timings, regions, times, rows, nvars)

@@ -1,0 +1,473 @@
+"""The planner's QP as one pure function: ``build_qp(PlanProblem) -> QP`` (paper §Trajectory
+generation; DESIGN.md §5 step 8).
+
+Decision variables: the control points of a uniform B-spline of degree ``d = n + 1`` per axis,
+``x = [Px_0..Px_{m-1}, Py_0..Py_{m-1}]``, in coordinates relative to the current position (keeps
+the numbers small whatever the map's origin). PIQP's form::
+
+    min 1/2 x'Px + c'x   s.t.  A x = b,   h_l <= G x <= h_u,   x_l <= x <= x_u
+
+Cost: ``Q_{n-1} integral ||x^(n-1)||^2 + Q_n integral ||x^(n)||^2`` (closed form, cached per
+structure), soft goal terms ``w ||x(t_g) - g||^2``, an optional end-velocity term, and the
+paper's exponential obstacle cost. That cost, ``phi(s) = w_obs |v_ref| tau exp(-K_p (s - rho))``
+of the clearance ``s`` to each nearby obstacle row (the paper's ``integral c(x) v dt``: per unit
+path length, so waiting near an obstacle costs nothing and a plan is not rewarded for postponing
+its approach), is replaced by its Gauss-Newton quadratic around
+the previous plan: ``s`` is linearised (it is exactly linear along the row's normal) and only
+``phi''(s) >= 0`` enters the Hessian. The exact Hessian would add ``phi'(s) * grad^2 s`` with
+``phi' < 0`` and ``grad^2 s`` PSD for a convex obstacle, i.e. a negative-semidefinite part that
+can make the QP non-convex; dropping it keeps ``P`` PSD (a convex QP every time).
+
+Constraints: initial derivatives (orders ``< n_init``) equal the current state; time-stamped
+waypoints inside the horizon (position, and velocity where given); ``x(t_k)`` in region k
+(``region_mode="samples"``, the paper) or each segment's control points inside the regions of its
+samples (``"hull"``: each segment's Bezier control points, so by the convex-hull property the
+continuous curve is safe); derivative limits
+at sample times (``dyn_mode="samples"``), at the knots only (``"knots"``, the paper's relaxed
+re-solve), or on the derivative control points (``"hull"``: limits hold everywhere).
+
+Rows are kept few (the main lever on solve time): a region row is dropped when the robot cannot
+reach it by that sample, given its speed limit (samples) or the control-point spread (hull); in
+hull mode duplicated and redundant rows of the intersected regions are removed exactly (2D
+duality: a row is needed iff its dual point is a vertex of the dual convex hull).
+
+Units: m, s; limits in m/s^r for derivative r.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from functools import lru_cache
+
+import numpy as np
+from scipy.spatial import ConvexHull
+
+from drho_agent.bspline import (
+    SplineSpec,
+    bezier_matrix,
+    diff_matrix,
+    gram,
+    sample_matrix,
+    segment_of,
+)
+from drho_agent.regions import SRC_NEIGHBOUR, SRC_OBSTACLE, Region, RegionSet
+
+
+class QPBuildError(ValueError):
+    """A plan problem that cannot be turned into a QP (inconsistent sizes or values)."""
+
+
+@dataclass
+class PlanProblem:
+    """Everything one QP needs. Times absolute (s); positions world frame (m)."""
+
+    spec: SplineSpec
+    t0_s: float
+    init: np.ndarray  # n_init x 2: derivatives 0..n_init-1 at t0 (p, v, a ...)
+    limits: tuple  # limit of derivative r = 1..len(limits), m/s^r (None = not limited)
+    sample_t_s: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    regions: Sequence[Region] = ()  # one per sample time (may be empty: no region rows)
+    region_mode: str = "samples"  # "samples" | "hull" | "none"
+    dyn_mode: str = "samples"  # "samples" | "knots" | "hull"
+    dyn_stride: int = 1  # dynamic limits at every dyn_stride-th sample (samples mode)
+    limit_dirs: int = 4  # 2: per-axis box (paper); 4: octagon inscribed in the norm ball
+    waypoints: Sequence = ()  # (t_s, p (2,), v (2,) | None) equalities
+    goals: Sequence = ()  # (t_s, p (2,), weight) soft position terms
+    end_velocity: tuple | None = None  # (v (2,), weight) at the horizon end
+    w_lower: float = 0.1  # Q_{n-1}
+    w_upper: float = 1.0  # Q_n
+    order: int = 2  # n
+    own_radius_m: float = 0.2
+    obs_weight: float = 0.0
+    obs_kp: float = 10.0  # 1/m
+    obs_rho_m: float = 0.1
+    obs_span_m: float = 0.5  # the quadratic model pushes outward this far (see _add_obstacle_cost)
+    tau_s: float = 0.1
+    ref_speed_mps: np.ndarray | None = None  # previous plan's speed at each sample (obstacle cost)
+    reach_margin_m: float = 0.1
+    guard_s: float = 0.25  # region rows this close to t0 are relaxed to the coasting point
+    hull_samples: int = 1  # hull mode: regions of this many samples per segment (0 = all)
+    ridge: float = 1e-9
+
+
+@dataclass
+class QP:
+    """PIQP-form matrices plus what is needed to read the solution back."""
+
+    P: np.ndarray
+    c: np.ndarray
+    A: np.ndarray
+    b: np.ndarray
+    G: np.ndarray
+    h_l: np.ndarray
+    h_u: np.ndarray
+    x_l: np.ndarray | None
+    x_u: np.ndarray | None
+    spec: SplineSpec
+    t0_s: float
+    origin: np.ndarray
+    meta: dict = field(default_factory=dict)
+
+    @property
+    def n(self) -> int:
+        return self.P.shape[0]
+
+    def ctrl(self, x: np.ndarray) -> np.ndarray:
+        """Solution vector -> control points (m x 2, world frame)."""
+        m = self.spec.n_ctrl
+        return np.c_[x[:m], x[m:]] + self.origin
+
+
+def _dirs(n: int) -> tuple[np.ndarray, float]:
+    """Limit directions and the factor on the limit (octagon inscribed in the norm ball)."""
+    if n == 2:
+        return np.eye(2), 1.0
+    if n == 4:
+        s = np.sqrt(0.5)
+        return np.array([[1.0, 0.0], [0.0, 1.0], [s, s], [s, -s]]), float(np.cos(np.pi / 8))
+    raise QPBuildError(f"limit_dirs: expected 2 or 4, got {n}")
+
+
+def _speed_bound(limit: float, n_dirs: int) -> float:
+    """Largest norm a vector can have when it meets the per-direction limit."""
+    return limit * (np.sqrt(2.0) if n_dirs == 2 else 1.0)
+
+
+@lru_cache(maxsize=32)
+def _cost_base(spec: SplineSpec, order: int, w_lower: float, w_upper: float) -> np.ndarray:
+    """Per-axis ``m x m`` Hessian of the derivative cost (the factor 2 of 1/2 x'Px included)."""
+    h = 2.0 * (w_lower * gram(spec, order - 1) + w_upper * gram(spec, order))
+    h.setflags(write=False)
+    return h
+
+
+@lru_cache(maxsize=512)
+def _rows_at(spec: SplineSpec, t_ns: tuple, r: int) -> np.ndarray:
+    out = sample_matrix(spec, np.array(t_ns, float) * 1e-9, r)
+    out.setflags(write=False)
+    return out
+
+
+def _samples(spec: SplineSpec, t_rel_s: np.ndarray, r: int = 0) -> np.ndarray:
+    """``sample_matrix`` cached on the (ns-rounded) times: the grid's offset from t0 takes only a
+    few values (cycle period vs tau), so the same matrices come back cycle after cycle."""
+    key = tuple(np.round(np.asarray(t_rel_s, float) * 1e9).astype(np.int64).tolist())
+    return _rows_at(spec, key, r)
+
+
+@lru_cache(maxsize=16)
+def _initial_rows(spec: SplineSpec, n_init: int) -> np.ndarray:
+    """Per-axis rows of derivatives 0..n_init-1 at t0."""
+    out = np.vstack([sample_matrix(spec, [0.0], r) for r in range(n_init)])
+    out.setflags(write=False)
+    return out
+
+
+def _two_axis_rows(a: np.ndarray, rows: np.ndarray) -> np.ndarray:
+    """Rows ``[a_x * B, a_y * B]`` (r x 2m) for directions ``a`` (r x 2) and maps ``rows``."""
+    return np.hstack([a[:, :1] * rows, a[:, 1:2] * rows])
+
+
+def build_qp(pb: PlanProblem) -> QP:
+    """Build the QP matrices for one plan problem (pure; see the module docstring)."""
+    spec = pb.spec
+    m = spec.n_ctrl
+    nv = 2 * m
+    init = np.asarray(pb.init, float).reshape(-1, 2)
+    if init.shape[0] < 1:
+        raise QPBuildError("init: need at least the position")
+    if init.shape[0] > spec.degree:
+        raise QPBuildError(f"init: {init.shape[0]} orders for a degree-{spec.degree} spline")
+    if not np.all(np.isfinite(init)):
+        raise QPBuildError("init: non-finite state")
+    origin = init[0].copy()
+    v0 = init[1] if init.shape[0] > 1 else np.zeros(2)
+    t0 = float(pb.t0_s)
+    H = spec.horizon_s
+    meta: dict = {}
+
+    # ---- cost -------------------------------------------------------------------------------
+    base = _cost_base(spec, pb.order, float(pb.w_lower), float(pb.w_upper))
+    Pm = np.zeros((nv, nv))
+    Pm[:m, :m] = base
+    Pm[m:, m:] = base
+    c = np.zeros(nv)
+    for t_g, g, w in pb.goals:
+        row = sample_matrix(spec, [t_g - t0], 0)[0]
+        gg = np.asarray(g, float) - origin
+        blk = 2.0 * w * np.outer(row, row)
+        Pm[:m, :m] += blk
+        Pm[m:, m:] += blk
+        c[:m] -= 2.0 * w * gg[0] * row
+        c[m:] -= 2.0 * w * gg[1] * row
+    if pb.end_velocity is not None:
+        v_end, w = pb.end_velocity
+        row = sample_matrix(spec, [H], 1)[0]
+        blk = 2.0 * w * np.outer(row, row)
+        Pm[:m, :m] += blk
+        Pm[m:, m:] += blk
+        c[:m] -= 2.0 * w * v_end[0] * row
+        c[m:] -= 2.0 * w * v_end[1] * row
+
+    t_k = np.asarray(pb.sample_t_s, float).reshape(-1)
+    regs = pb.regions if pb.region_mode != "none" and len(pb.regions) else []
+    if len(regs) and len(regs) != len(t_k):
+        raise QPBuildError(f"regions: {len(regs)} for {len(t_k)} sample times")
+    dt_k = t_k - t0
+    B0 = _samples(spec, dt_k, 0) if len(t_k) else np.zeros((0, m))
+
+    # Stacked region rows (relative coordinates), shared by cost and constraints.
+    if regs:
+        rset = RegionSet.from_regions(regs)
+        k_of, slot = np.nonzero(rset.valid)
+        ra = rset.A[k_of, slot]
+        shift = ra @ origin
+        rb = rset.b[k_of, slot] - shift
+        rs = rb - rset.shrink[k_of, slot]
+        rsrc = rset.src[k_of, slot]
+        rp = rset.p - origin
+    else:
+        k_of = np.zeros(0, int)
+        ra = np.zeros((0, 2))
+        rb = rs = np.zeros(0)
+        rsrc = np.zeros(0, np.uint8)
+        rp = np.zeros((0, 2))
+
+    if pb.obs_weight > 0 and len(rb):
+        _add_obstacle_cost(pb, Pm, c, B0, k_of, ra, rb, rsrc, rp)
+    if pb.ridge:
+        Pm[np.diag_indices(nv)] += pb.ridge
+
+    # ---- equalities -------------------------------------------------------------------------
+    rows_1 = [_initial_rows(spec, init.shape[0])]  # per-axis rows; both axes stacked below
+    rhs_1 = [init - np.vstack([origin, np.zeros((init.shape[0] - 1, 2))])]
+    for t_w, p_w, v_w in pb.waypoints:
+        tr = float(t_w) - t0
+        if not 0.0 < tr <= H + 1e-9:
+            raise QPBuildError(f"waypoint at t={t_w}: outside the horizon")
+        rows_1.append(sample_matrix(spec, [tr], 0))
+        rhs_1.append((np.asarray(p_w, float) - origin)[None])
+        if v_w is not None:
+            rows_1.append(sample_matrix(spec, [tr], 1))
+            rhs_1.append(np.asarray(v_w, float).reshape(1, 2))
+    per_axis = np.vstack(rows_1)
+    rhs = np.vstack(rhs_1)
+    A = np.zeros((2 * len(per_axis), nv))
+    A[0::2, :m] = per_axis
+    A[1::2, m:] = per_axis
+    b = rhs.reshape(-1)
+
+    # ---- inequalities -----------------------------------------------------------------------
+    dirs, fac = _dirs(pb.limit_dirs)
+    lims = [None if lim is None else float(lim) for lim in pb.limits]
+    v_lim = lims[0] if lims else None
+    v_reach = max(_speed_bound(v_lim, pb.limit_dirs), float(np.hypot(*v0))) if v_lim else None
+    g_parts, lo_parts, hi_parts = [], [], []
+
+    if len(regs) and pb.region_mode == "samples":
+        G_r, h_r = _sample_region_rows(pb, B0, dt_k, k_of, ra, rs, v0, init, v_reach)
+        g_parts.append(G_r)
+        hi_parts.append(h_r)
+        lo_parts.append(np.full(len(h_r), -np.inf))
+        meta["rows_region"] = len(h_r)
+    elif len(regs) and pb.region_mode == "hull":
+        # Map rows on each segment's Bezier points; neighbour rows at their sample times (a
+        # neighbour row holds only at its time: asking a whole 1 s segment to respect the
+        # neighbour's rows of all its samples is routinely infeasible when robots cross).
+        nb = rsrc == SRC_NEIGHBOUR
+        G_r, h_r = _hull_region_rows(pb, dt_k, k_of[~nb], ra[~nb], rs[~nb], v_reach)
+        G_n, h_n = _sample_region_rows(pb, B0, dt_k, k_of[nb], ra[nb], rs[nb], v0, init,
+                                       v_reach)
+        g_parts += [G_r, G_n]
+        hi_parts += [h_r, h_n]
+        lo_parts += [np.full(len(h_r), -np.inf), np.full(len(h_n), -np.inf)]
+        meta["rows_region"] = len(h_r) + len(h_n)
+    else:
+        meta["rows_region"] = 0
+    meta["rows_region_total"] = int(len(rs))
+
+    n_dyn = 0
+    for r, lim in enumerate(lims, start=1):
+        if lim is None or r > spec.degree:
+            continue
+        s_r = init[r] if r < init.shape[0] else None
+        rate = lims[r] if r < len(lims) and lims[r] is not None else None
+        if pb.dyn_mode == "hull":
+            D = diff_matrix(spec, r)
+            cp_count = D.shape[0]
+            bound = np.full((cp_count, len(dirs)), lim * fac)
+            if s_r is not None:
+                first = np.abs(dirs @ s_r) * (1 + 1e-6) + 1e-9
+                seg0 = min(cp_count, spec.degree - r + 1)
+                bound[:seg0] = np.maximum(bound[:seg0], first[None, :])
+            rows = np.vstack([_two_axis_rows(np.repeat(dirs[None, i], cp_count, 0), D)
+                              for i in range(len(dirs))])
+            bnd = bound.T.reshape(-1)
+        else:
+            if pb.dyn_mode == "knots":
+                tr = spec.knot_times()
+            else:
+                tr = dt_k[dt_k >= -1e-9][:: max(1, int(pb.dyn_stride))]
+                tr = np.unique(np.r_[tr, H]) if len(tr) else spec.knot_times()
+            tr = tr[(tr >= 0.0) & (tr <= H + 1e-9)]
+            if s_r is not None:
+                tr = tr[tr > 1e-9]  # the state fixes this order at t0
+            if len(tr) == 0:
+                continue
+            Br = _samples(spec, tr, r)
+            bound = np.full((len(tr), len(dirs)), lim * fac)
+            if s_r is not None:
+                # The state may exceed the limit (disturbance): allow it to come down at the
+                # next order's limit instead of making the QP infeasible.
+                decay = 0.5 * (rate if rate is not None else lim) * fac
+                first = np.abs(dirs @ s_r)[None, :] - decay * tr[:, None]
+                bound = np.maximum(bound, first + 1e-9)
+            rows = np.vstack([_two_axis_rows(np.repeat(dirs[None, i], len(tr), 0), Br)
+                              for i in range(len(dirs))])
+            bnd = bound.T.reshape(-1)
+        g_parts.append(rows)
+        hi_parts.append(bnd)
+        lo_parts.append(-bnd)
+        n_dyn += len(bnd)
+    meta["rows_dyn"] = n_dyn
+
+    if g_parts:
+        G = np.vstack(g_parts)
+        h_l = np.concatenate(lo_parts)
+        h_u = np.concatenate(hi_parts)
+    else:
+        G = np.zeros((0, nv))
+        h_l = h_u = np.zeros(0)
+    meta["rows_eq"] = len(b)
+    return QP(P=Pm, c=c, A=A, b=b, G=G, h_l=h_l, h_u=h_u, x_l=None, x_u=None, spec=spec,
+              t0_s=t0, origin=origin, meta=meta)
+
+
+def _sample_region_rows(pb, B0, dt_k, k_of, ra, rs, v0, init, v_reach):
+    """``a . x(t_k) <= b_safe`` for the rows the robot can reach by t_k."""
+    dt_row = dt_k[k_of]
+    ok = dt_row >= -1e-9
+    if v_reach is not None:
+        lims = pb.limits
+        a_lim = lims[1] if len(lims) > 1 and lims[1] is not None else None
+        reach = v_reach * np.maximum(dt_row, 0.0)
+        if a_lim is not None:
+            a_reach = _speed_bound(a_lim, pb.limit_dirs)
+            acc0 = float(np.hypot(*init[2])) if init.shape[0] > 2 else 0.0
+            a_reach = max(a_reach, acc0)
+            reach = np.minimum(reach, np.hypot(*v0) * dt_row + 0.5 * a_reach * dt_row**2)
+        ok &= rs <= reach + pb.reach_margin_m
+    # Guard: near t0 the state dictates x(t); a row the coasting point already violates can only
+    # make the QP infeasible, so it is relaxed to "no deeper than the current motion".
+    hu = rs[ok].copy()
+    early = dt_row[ok] < pb.guard_s
+    if np.any(early):
+        coast = v0[None, :] * dt_row[ok][early, None]
+        hu[early] = np.maximum(hu[early], np.einsum("ij,ij->i", ra[ok][early], coast) + 1e-6)
+    G = _two_axis_rows(ra[ok], B0[k_of[ok]])
+    return G, hu
+
+
+def _hull_region_rows(pb, dt_k, k_of, ra, rs, v_reach):
+    """Each segment's Bezier control points inside the regions of that segment's samples.
+
+    The convex hull of a segment's Bezier points contains the segment, so the continuous curve
+    stays in the intersection of those regions (the paper's future work). Bezier points are
+    per segment (linear in the segment's B-spline points), unlike the B-spline points, each of
+    which would have to lie in the regions of ``d + 1`` segments (about the whole horizon).
+
+    ``hull_samples``: how many of the segment's samples (spread over it, first included) give
+    their map rows. Every static region is obstacle-free, so one region already makes the segment
+    safe against the map; intersecting all of them (0, the literal reading) is safe too but much
+    tighter: on the bench grid it needed the relaxed fallback in 22 of 960 hull cycles, one region
+    (the segment's first sample: it also contains the knot shared with the previous segment) in
+    none. Neighbour rows are applied at their own samples either way (``build_qp``).
+    """
+    spec = pb.spec
+    m, d = spec.n_ctrl, spec.degree
+    C = bezier_matrix(d)
+    seg_k = segment_of(spec, np.maximum(dt_k, 0.0))
+    seg_row = seg_k[k_of]
+    valid = dt_k[k_of] >= -1e-9
+    # Reach of each B-spline point: p0 is a convex combination of P_0..P_d and consecutive points
+    # differ by at most v_reach*dt (the hull velocity limits); Bezier points via |C|.
+    i_all = np.arange(m)
+    spread = np.where(i_all <= d, np.maximum(i_all, d - i_all), i_all)
+    rho_b = spread * spec.dt_s * (v_reach if v_reach is not None else np.inf)
+    g_rows, h = [], []
+    for j in range(spec.n_seg):
+        rho_q = np.abs(C) @ rho_b[j : j + d + 1] + pb.reach_margin_m  # per Bezier point
+        in_seg = seg_row == j
+        if pb.hull_samples > 0:
+            ks = np.flatnonzero(seg_k == j)
+            if len(ks) > pb.hull_samples:
+                pick = ks[np.round(np.linspace(0, len(ks) - 1, pb.hull_samples)).astype(int)]
+                in_seg &= np.isin(k_of, pick)
+        sel = valid & in_seg & (rs <= rho_q.max())  # rows no Bezier point can reach go
+        a_j, b_j = _irredundant(ra[sel], rs[sel]) if sel.sum() > 6 else (ra[sel], rs[sel])
+        if not len(b_j):
+            continue
+        keep = b_j[None, :] <= rho_q[:, None]  # (d+1) x rows
+        pi, ri = np.nonzero(keep)
+        row = np.zeros((len(pi), 2 * m))
+        row[:, j : j + d + 1] = a_j[ri, :1] * C[pi]
+        row[:, m + j : m + j + d + 1] = a_j[ri, 1:2] * C[pi]
+        g_rows.append(row)
+        h.append(b_j[ri])
+    if not g_rows:
+        return np.zeros((0, 2 * m)), np.zeros(0)
+    return np.vstack(g_rows), np.concatenate(h)
+
+
+def _irredundant(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Drop rows of ``{x : a x <= b}`` (relative coordinates) implied by the others.
+
+    Rows with ``b > 0`` (the origin strictly inside): ``a_i/b_i`` are dual points, and a row is
+    needed iff its dual point is a vertex of the hull of all dual points and the origin (parallel
+    rows: the tighter one lies farther out). Rows with ``b <= 0`` are kept as they are (the origin
+    is not interior; no cheap exact test).
+    """
+    if len(b) <= 3:
+        return a, b
+    pos = b > 1e-9
+    n_pos = int(pos.sum())
+    if n_pos < 3:
+        return a, b
+    dual = a[pos] / b[pos, None]
+    try:
+        hull = ConvexHull(np.vstack([dual, np.zeros((1, 2))]))
+    except Exception:  # collinear or degenerate dual set: keep everything
+        return a, b
+    verts = hull.vertices[hull.vertices < n_pos]
+    keep = ~pos
+    keep[np.flatnonzero(pos)[verts]] = True
+    return a[keep], b[keep]
+
+
+def _add_obstacle_cost(pb, Pm, c, B0, k_of, ra, rb, rsrc, rp) -> None:
+    """Gauss-Newton quadratic of ``phi(s) = w |v| tau exp(-K_p (s - rho))`` per nearby row."""
+    s0 = rb - np.einsum("ij,ij->i", ra, rp[k_of]) - pb.own_radius_m  # clearance at p_k
+    # Only obstacles "inside the region" (the paper: the rest is accounted for by the region):
+    # here, rows whose obstacle comes within rho of the robot-sized safe region at p_k. Applied to
+    # every nearby row, the cost made plans wait far from a wall they had to approach.
+    sel = (rsrc == SRC_OBSTACLE) & (s0 < pb.obs_rho_m)
+    if not np.any(sel):
+        return
+    kp = pb.obs_kp
+    # Cap the exponent so a plan already inside the threshold gets a strong, finite push.
+    expo = np.minimum(-kp * (s0[sel] - pb.obs_rho_m), 4.0)
+    ds = pb.tau_s * (np.ones(len(rp)) if pb.ref_speed_mps is None
+                     else np.asarray(pb.ref_speed_mps, float).reshape(-1))
+    phi = pb.obs_weight * ds[k_of[sel]] * np.exp(expo)
+    d1 = -kp * phi
+    # Curvature |phi'|/L instead of phi'' = K_p |phi'|: the exact Taylor model of a decreasing
+    # exponential has its minimum only 1/K_p beyond the linearisation point, which pins the plan
+    # to the previous one (in closed loop a robot stalled a metre short of a wall); with |phi'|/L
+    # the model keeps pushing outward for L metres and stays convex.
+    d2 = -d1 / pb.obs_span_m
+    a = ra[sel]
+    w = _two_axis_rows(a, B0[k_of[sel]])  # rows: d s / d x = -w
+    x0 = np.einsum("ij,ij->i", a, rp[k_of[sel]])
+    Pm += (w * d2[:, None]).T @ w
+    c += w.T @ (-d1 - d2 * x0)

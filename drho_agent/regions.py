@@ -1,0 +1,488 @@
+"""Safe convex regions along the previous plan (paper §Moving volume, §Hyperplane; DESIGN §5).
+
+A ``Region`` is the polygon ``{x : A x <= b}`` around the reference point ``p`` (the previous plan
+at the sample time ``t_s``). Rows come from three sources (``src``): 0 a map obstacle, 1 a
+neighbour robot, 2 the sensing-range bound. ``b`` is before the robot-radius shrink (what Diag
+records and plots draw); the QP uses ``b_safe = b - shrink``.
+
+Two phases, as in the RTI split of the agent:
+
+- ``build_static_regions`` (preparation, along the last plan): per sample, obstacles nearest
+  first; each adds its supporting halfspace facing ``p_k`` (the extended edge of a box face, the
+  tangent of a circle, the perpendicular at a corner) unless a row already in the region has the
+  whole obstacle on its far side; bounded by a box of half-side ``range_m`` around ``p_k``.
+  Vectorised over samples: one numpy pass per rank of the nearest-first order.
+- ``contract`` (feedback, with the latest predictions): each predicted neighbour, inflated to its
+  rotation-free footprint, that enters the region adds its supporting hyperplane facing ``p_k``;
+  then every row is moved inward by the robot's own radius.
+
+A row can only be skipped when one existing row separates the whole obstacle: a sufficient test
+(an obstacle just outside a corner of the polygon still adds a row); it never makes a region unsafe,
+only sometimes smaller than necessary. Past ``max_region_obstacles`` rows, the range box shrinks
+to the square inscribed in the disc that reaches the nearest obstacle left out, so a capped region
+is still safe.
+
+Both phases return a ``RegionSet``: the K regions as padded arrays (what the QP builder consumes
+without a Python loop), which also indexes and iterates as ``Region`` objects.
+
+Degenerate cases (documented choices, never an exception):
+
+- ``p_k`` inside an obstacle: the row passes through ``p_k`` with the obstacle's exit normal (the
+  plan may not go deeper; the obstacle is then only partly excluded, which nothing can avoid).
+- a row that the radius shrink would move past ``p_k`` (the robot already closer than its radius):
+  shrunk only to ``p_k`` ("no closer than now"), so every static row keeps ``p_k`` feasible.
+- ``p_k`` closer to a neighbour than the sum of the two sizes (configuration-space overlap, the two
+  predictions conflict): split the difference: the separating line is put where each robot gives
+  way by half the overlap; the other robot, running the same rule, yields the other half. If that
+  empties the region, those neighbour rows fall back to passing through ``p_k``.
+- the previous plan passing through a neighbour (the normal facing the neighbour flips between
+  consecutive samples): the normal of the last sample before the flip is kept, so the robot is
+  asked to stay on its side instead of jumping to the far side.
+
+All lengths m, times s.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from drho_agent.obstacles import Circle, ConvexPolygon
+from drho_agent.robot_size import Footprint
+
+SRC_OBSTACLE = 0
+SRC_NEIGHBOUR = 1
+SRC_RANGE = 2
+
+_BOX_DIRS = np.array([[1.0, 0.0], [0.0, 1.0], [-1.0, 0.0], [0.0, -1.0]])
+
+
+@dataclass(eq=False)
+class Region:
+    """``{x : A x <= b - shrink}`` around ``p`` at time ``t_s`` (see the module docstring)."""
+
+    t_s: float
+    p: np.ndarray
+    A: np.ndarray
+    b: np.ndarray
+    src: np.ndarray
+    shrink: np.ndarray = field(default=None)  # type: ignore[assignment]
+
+    def __post_init__(self) -> None:
+        self.p = np.asarray(self.p, float).reshape(2)
+        self.A = np.asarray(self.A, float).reshape(-1, 2)
+        self.b = np.asarray(self.b, float).reshape(-1)
+        self.src = np.asarray(self.src, np.uint8).reshape(-1)
+        if self.shrink is None:
+            self.shrink = np.zeros(self.b.shape)
+        self.shrink = np.asarray(self.shrink, float).reshape(-1)
+
+    @property
+    def b_safe(self) -> np.ndarray:
+        return self.b - self.shrink
+
+    def __len__(self) -> int:
+        return int(self.b.size)
+
+    def contains(self, x, safe: bool = True, tol: float = 1e-9) -> bool:
+        """Whether point ``x`` satisfies every row (``safe``: after the shrink)."""
+        rhs = self.b_safe if safe else self.b
+        return bool(np.all(self.A @ np.asarray(x, float).reshape(2) <= rhs + tol))
+
+
+class RegionSet(Sequence):
+    """K regions stored as padded arrays (the vectorised form both phases and the QP use).
+
+    ``t`` (K), ``p`` (K x 2), ``A`` (K x R x 2), ``b``/``shrink`` (K x R), ``src`` (K x R) and
+    ``valid`` (K x R: which of the R slots hold a row). Indexing or iterating yields ``Region``
+    objects with only the valid rows, so a ``RegionSet`` can be used like ``list[Region]``.
+    """
+
+    def __init__(self, t, p, A, b, src, valid, shrink=None) -> None:
+        self.t = np.asarray(t, float).reshape(-1)
+        self.p = np.asarray(p, float).reshape(-1, 2)
+        self.A = np.asarray(A, float)
+        self.b = np.asarray(b, float)
+        self.src = np.asarray(src, np.uint8)
+        self.valid = np.asarray(valid, bool)
+        self.shrink = np.zeros(self.b.shape) if shrink is None else np.asarray(shrink, float)
+
+    @classmethod
+    def from_regions(cls, regions: Sequence[Region]) -> RegionSet:
+        if isinstance(regions, RegionSet):
+            return regions
+        n_k = len(regions)
+        n_r = max((len(r) for r in regions), default=0)
+        A = np.zeros((n_k, n_r, 2))
+        b = np.zeros((n_k, n_r))
+        src = np.zeros((n_k, n_r), np.uint8)
+        shrink = np.zeros((n_k, n_r))
+        valid = np.zeros((n_k, n_r), bool)
+        for k, r in enumerate(regions):
+            n = len(r)
+            A[k, :n], b[k, :n], src[k, :n], shrink[k, :n] = r.A, r.b, r.src, r.shrink
+            valid[k, :n] = True
+        return cls([r.t_s for r in regions], [r.p for r in regions], A, b, src, valid, shrink)
+
+    @property
+    def b_safe(self) -> np.ndarray:
+        return self.b - self.shrink
+
+    def take(self, idx, times=None) -> RegionSet:
+        """The regions at indices ``idx`` (optionally re-stamped with ``times``)."""
+        idx = np.asarray(idx, int)
+        t = self.t[idx] if times is None else times
+        return RegionSet(t, self.p[idx], self.A[idx], self.b[idx], self.src[idx],
+                         self.valid[idx], self.shrink[idx])
+
+    def __len__(self) -> int:
+        return int(self.t.size)
+
+    def __getitem__(self, k):
+        if isinstance(k, slice):
+            return [self[i] for i in range(*k.indices(len(self)))]
+        if k < 0:
+            k += len(self)
+        if not 0 <= k < len(self):
+            raise IndexError(k)
+        v = self.valid[k]
+        return Region(self.t[k], self.p[k], self.A[k][v], self.b[k][v], self.src[k][v],
+                      self.shrink[k][v])
+
+    def __iter__(self):
+        return (self[k] for k in range(len(self)))
+
+
+def _unit_rows(d: np.ndarray) -> np.ndarray:
+    n = np.linalg.norm(d, axis=-1, keepdims=True)
+    out = d / np.maximum(n, 1e-12)
+    tiny = n[..., 0] < 1e-12
+    if np.any(tiny):
+        out[tiny] = (1.0, 0.0)
+    return out
+
+
+def _obstacle_rows(obs, pts: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Supporting halfspace facing each point (K x 2, K), and signed distances (K)."""
+    if isinstance(obs, Circle):
+        a = _unit_rows(obs.centre - pts)
+        dist = np.linalg.norm(obs.centre - pts, axis=1)
+        sd = dist - obs.radius
+        b = a @ obs.centre - obs.radius
+        inside = sd < 0
+        if np.any(inside):
+            b[inside] = np.einsum("ij,ij->i", a[inside], pts[inside])
+        return a, b, sd
+    if isinstance(obs, ConvexPolygon):
+        v = obs.vertices
+        nrm, off = obs._normals, obs._offsets
+        seg = np.roll(v, -1, axis=0) - v
+        ap = pts[:, None, :] - v[None]
+        t = np.clip((ap * seg).sum(-1) / np.maximum((seg * seg).sum(-1), 1e-24), 0.0, 1.0)
+        q_all = v[None] + t[..., None] * seg[None]
+        d2 = ((q_all - pts[:, None, :]) ** 2).sum(-1)
+        idx = np.argmin(d2, axis=1)
+        q = q_all[np.arange(len(pts)), idx]
+        dist = np.sqrt(d2[np.arange(len(pts)), idx])
+        face = pts @ nrm.T - off
+        inside = np.all(face <= 0.0, axis=1)
+        a = _unit_rows(q - pts)
+        b = np.min(a @ v.T, axis=1)
+        sd = np.where(inside, -dist, dist)
+        if np.any(inside):
+            fi = np.argmax(face[inside], axis=1)
+            a[inside] = -nrm[fi]
+            b[inside] = np.einsum("ij,ij->i", a[inside], pts[inside])
+        return a, b, sd
+    raise TypeError(f"unsupported obstacle type {type(obs).__name__}")
+
+
+def _support_min(obs, dirs: np.ndarray) -> np.ndarray:
+    """``min_{x in obs} a . x`` for each direction (..., 2)."""
+    if isinstance(obs, Circle):
+        return dirs @ obs.centre - obs.radius * np.linalg.norm(dirs, axis=-1)
+    return np.min(dirs @ obs.vertices.T, axis=-1)
+
+
+def _bbox(obs) -> np.ndarray:
+    if isinstance(obs, Circle):
+        c, r = obs.centre, obs.radius
+        return np.array([c[0] - r, c[1] - r, c[0] + r, c[1] + r])
+    v = obs.vertices
+    return np.r_[v.min(axis=0), v.max(axis=0)]
+
+
+def _range_rows(pts: np.ndarray, range_m: float) -> tuple[np.ndarray, np.ndarray]:
+    b = pts @ _BOX_DIRS.T + range_m  # K x 4
+    return np.broadcast_to(_BOX_DIRS, (len(pts), 4, 2)), b
+
+
+def range_regions(times_s: np.ndarray, points_k: np.ndarray, range_m: float) -> RegionSet:
+    """Regions bounded by the sensing range only (no map yet)."""
+    pts = np.asarray(points_k, float).reshape(-1, 2)
+    a, b = _range_rows(pts, float(range_m))
+    n_k = len(pts)
+    return RegionSet(times_s, pts, a.copy(), b, np.full((n_k, 4), SRC_RANGE, np.uint8),
+                     np.ones((n_k, 4), bool))
+
+
+def build_static_regions(
+    points_k: np.ndarray,
+    obstacles_per_k: Sequence[Sequence],
+    range_m: float,
+    cfg=None,
+    times_s: np.ndarray | None = None,
+) -> RegionSet:
+    """Static regions (preparation phase) around each reference point.
+
+    ``points_k`` (K x 2, m): the previous plan at the sample times ``times_s`` (optional, only
+    recorded). ``obstacles_per_k[k]``: candidate obstacles for sample k (the runtime's local-map
+    query; any order, may repeat across samples). ``range_m``: half-side of the bounding box.
+    ``cfg.max_region_obstacles`` (default 16) caps the obstacle rows per region (nearest first);
+    past the cap the range box shrinks so that the region still excludes every obstacle.
+    Returns a ``RegionSet`` (a sequence of ``Region``).
+    """
+    pts = np.asarray(points_k, float).reshape(-1, 2)
+    n_k = len(pts)
+    t = np.full(n_k, np.nan) if times_s is None else np.asarray(times_s, float).reshape(-1)
+    max_rows = int(getattr(cfg, "max_region_obstacles", 16))
+    range_m = float(range_m)
+    # Unique obstacles over all samples, and which sample may use which.
+    uniq: dict[int, int] = {}
+    obs_list: list = []
+    same = all(o is obstacles_per_k[0] for o in obstacles_per_k) if n_k else True
+    for lst in obstacles_per_k[:1] if same else obstacles_per_k:
+        for o in lst:
+            if id(o) not in uniq:
+                uniq[id(o)] = len(obs_list)
+                obs_list.append(o)
+    n_o = len(obs_list)
+    if n_o == 0 or max_rows <= 0 or n_k == 0:
+        return range_regions(t, pts, range_m)
+    if same:
+        valid = np.ones((n_k, n_o), bool)
+    else:
+        valid = np.zeros((n_k, n_o), bool)
+        for k, lst in enumerate(obstacles_per_k):
+            for o in lst:
+                valid[k, uniq[id(o)]] = True
+    a = np.empty((n_k, n_o, 2))
+    b = np.empty((n_k, n_o))
+    sd = np.empty((n_k, n_o))
+    for j, o in enumerate(obs_list):
+        a[:, j], b[:, j], sd[:, j] = _obstacle_rows(o, pts)
+    # Obstacles entirely outside the range box are skipped.
+    bb = np.array([_bbox(o) for o in obs_list])  # n_o x 4 (xmin ymin xmax ymax)
+    lo = pts - range_m
+    hi = pts + range_m
+    out_of_range = (
+        (bb[None, :, 0] >= hi[:, None, 0]) | (bb[None, :, 2] <= lo[:, None, 0])
+        | (bb[None, :, 1] >= hi[:, None, 1]) | (bb[None, :, 3] <= lo[:, None, 1])
+    )
+    cand = valid & ~out_of_range
+    # sep[k, i, j]: row of obstacle i at sample k has all of obstacle j on its far side.
+    supp = np.empty((n_k, n_o, n_o))
+    for j, o in enumerate(obs_list):
+        supp[:, :, j] = _support_min(o, a)
+    sep = supp >= b[:, :, None] - 1e-9
+    order = np.argsort(np.where(cand, sd, np.inf), axis=1, kind="stable")
+    added = np.zeros((n_k, n_o), bool)
+    count = np.zeros(n_k, int)
+    first_left = np.full(n_k, np.inf)  # distance to the nearest obstacle left out by the cap
+    ar = np.arange(n_k)
+    for r in range(n_o):
+        j = order[:, r]
+        ok = cand[ar, j]
+        if not np.any(ok):
+            break  # sorted: every later rank is a non-candidate too
+        covered = np.any(added & sep[ar, :, j], axis=1)
+        need = ok & ~covered
+        capped = need & (count >= max_rows)
+        first_left = np.where(capped & np.isinf(first_left), sd[ar, j], first_left)
+        take = need & ~capped
+        added[ar, j] |= take
+        count += take
+    # Pack the chosen rows, nearest first, then the four range rows.
+    n_r = int(count.max())
+    sorted_added = np.take_along_axis(added, order, axis=1)
+    slot = np.cumsum(sorted_added, axis=1) - 1
+    kk, rr = np.nonzero(sorted_added)
+    jj = order[kk, rr]
+    A = np.zeros((n_k, n_r + 4, 2))
+    B = np.zeros((n_k, n_r + 4))
+    src = np.full((n_k, n_r + 4), SRC_OBSTACLE, np.uint8)
+    ok_rows = np.zeros((n_k, n_r + 4), bool)
+    A[kk, slot[kk, rr]] = a[kk, jj]
+    B[kk, slot[kk, rr]] = b[kk, jj]
+    ok_rows[kk, slot[kk, rr]] = True
+    # Past the cap, the range box shrinks to the square inscribed in the disc that reaches the
+    # nearest left-out obstacle (sorted nearest first, so it excludes every one left out).
+    half = np.minimum(range_m, np.maximum(first_left, 0.0) / np.sqrt(2.0))
+    box_a, box_b = _range_rows(pts, 0.0)
+    box_b = box_b + half[:, None]
+    A[:, n_r:] = box_a
+    B[:, n_r:] = box_b
+    src[:, n_r:] = SRC_RANGE
+    ok_rows[:, n_r:] = True
+    return RegionSet(t, pts, A, B, src, ok_rows)
+
+
+def contract(
+    regions: Sequence[Region],
+    centres: np.ndarray,
+    footprints: Sequence[Footprint],
+    own_radius_m: float,
+    tilt_rad: float = 0.0,
+) -> RegionSet:
+    """Feedback phase: add neighbour rows, then shrink every row by ``own_radius_m``.
+
+    ``regions``: static regions (a ``RegionSet`` or a list of ``Region``), each with its
+    reference point ``p`` and time ``t_s``. ``centres`` (N x K x 2, m): each neighbour's predicted
+    centre at each region's time; ``footprints``: their rotation-free shapes. ``tilt_rad`` turns
+    each neighbour row's normal clockwise (a fleet-wide convention that breaks head-on symmetry:
+    both robots lean to their right); 0 is the paper's plain supporting hyperplane. Returns a new
+    ``RegionSet``; the input is not modified.
+    """
+    rs = RegionSet.from_regions(regions)
+    n_k = len(rs)
+    r_own = float(own_radius_m)
+    n_nb = len(footprints)
+    if n_k == 0:
+        return rs
+    centres = np.asarray(centres, float).reshape(n_nb, n_k, 2)
+    pts = rs.p
+    sa = rs.A
+    sb = np.where(rs.valid, rs.b, np.inf)
+    nb_a = np.zeros((n_k, n_nb, 2))
+    nb_b = np.zeros((n_k, n_nb))
+    take = np.zeros((n_k, n_nb), bool)
+    if n_nb:
+        C = centres.transpose(1, 0, 2)  # K x N x 2
+        half = np.array([fp.half_m for fp in footprints])
+        square = np.array([fp.kind == "square" for fp in footprints])
+        P = pts[:, None, :]
+        d = P - C
+        dist_c = np.linalg.norm(d, axis=-1)
+        q_circle = C + d * np.minimum(1.0, half / np.maximum(dist_c, 1e-12))[..., None]
+        q_square = C + np.clip(d, -half[None, :, None], half[None, :, None])
+        q = np.where(square[None, :, None], q_square, q_circle)
+        inside = np.linalg.norm(q - P, axis=-1) < 1e-9
+        a = _unit_rows(np.where(inside[..., None], C - P, q - P))
+        if tilt_rad:
+            c, s = np.cos(tilt_rad), np.sin(tilt_rad)
+            a = a @ np.array([[c, s], [-s, c]]).T  # clockwise by tilt_rad
+        # The reference points come from the previous plan, which may pass *through* the
+        # neighbour (it was planned before the neighbour was known, or its prediction moved). A
+        # normal that flips between consecutive samples would then ask the robot to be on the
+        # far side of the neighbour later: keep the last normal before the flip (the robot must
+        # stay on its side). Normals that turn gradually (passing beside) follow.
+        frozen = np.zeros((n_k, n_nb), bool)
+        flip = np.einsum("kjd,kjd->kj", a[1:], a[:-1]) < 0.0
+        for j in np.flatnonzero(np.any(flip, axis=0)):  # rare: walk from the first flip on
+            for k in range(int(np.argmax(flip[:, j])) + 1, n_k):
+                if a[k, j] @ a[k - 1, j] < 0.0:
+                    a[k, j] = a[k - 1, j]
+                    frozen[k, j] = True
+
+        def support(normals: np.ndarray, cj: np.ndarray) -> np.ndarray:
+            """min over footprint j (centre cj, K x N x 2 broadcast) of normal . x."""
+            l1 = np.abs(normals[..., 0]) + np.abs(normals[..., 1])
+            return np.sum(normals * cj, axis=-1) - half * np.where(square, l1, 1.0)
+
+        gap = support(a, C) - np.einsum("kjd,kd->kj", a, pts)
+        nb_a = a
+        nb_gap = gap
+        # Overlap in configuration space: put the line where each robot yields half.
+        split = np.where(frozen, 0.0, 0.5 * np.maximum(0.0, r_own - gap))
+        nb_b = np.einsum("kjd,kd->kj", a, pts) + gap + split
+        # Enters the (unshrunk) static region: no static row separates it.
+        dots = np.einsum("krd,kjd->krj", sa, C)
+        l1 = (np.abs(sa[..., 0]) + np.abs(sa[..., 1]))[..., None]
+        sup = dots - half * np.where(square, l1, 1.0)
+        enters = ~np.any(sup >= sb[..., None] - 1e-9, axis=1)
+        # Row of neighbour i against the footprint of neighbour j.
+        dots_nb = np.einsum("kid,kjd->kij", nb_a, C)
+        l1_nb = (np.abs(nb_a[..., 0]) + np.abs(nb_a[..., 1]))[..., None]
+        supp_nb = dots_nb - half * np.where(square, l1_nb, 1.0)
+        sep = supp_nb >= nb_b[:, :, None] - 1e-9
+        order = np.argsort(np.where(enters, nb_gap, np.inf), axis=1, kind="stable")
+        ar = np.arange(n_k)
+        for r in range(n_nb):
+            j = order[:, r]
+            ok = enters[ar, j]
+            if not np.any(ok):
+                break
+            covered = np.any(take & sep[ar, :, j], axis=1)
+            take[ar, j] |= ok & ~covered
+        keep = np.any(take, axis=0)  # drop neighbour columns no region uses
+        nb_a, nb_b, take = nb_a[:, keep], nb_b[:, keep], take[:, keep]
+    A = np.concatenate([sa, nb_a], axis=1)
+    b = np.concatenate([rs.b, nb_b], axis=1)
+    n_nbk = nb_b.shape[1]
+    src = np.concatenate([rs.src, np.full((n_k, n_nbk), SRC_NEIGHBOUR, np.uint8)], axis=1)
+    valid = np.concatenate([rs.valid, take], axis=1)
+    slack = b - np.einsum("krj,kj->kr", A, pts)
+    static = src != SRC_NEIGHBOUR
+    # Static rows never exclude p_k: shrink at most down to p_k.
+    shrink = np.where(static, np.clip(slack, 0.0, r_own), r_own)
+    out = RegionSet(rs.t, pts, A, b, src, valid, shrink)
+    conflict = np.flatnonzero(np.any(valid & ~static & (slack < r_own), axis=1))
+    if conflict.size:
+        empty = conflict[~_has_point(A[conflict], (b - shrink)[conflict], valid[conflict],
+                                     pts[conflict])]
+        for k in empty:
+            v = valid[k]
+            if len(polygon(A[k][v], (b[k] - shrink[k])[v], pts[k], big_m=1e4)) < 3:
+                nb = ~static[k]
+                shrink[k, nb] = np.clip(slack[k, nb], 0.0, r_own)
+    return out
+
+
+def _has_point(A: np.ndarray, b: np.ndarray, valid: np.ndarray, start: np.ndarray,
+               iters: int = 12) -> np.ndarray:
+    """Cheap non-emptiness witness per region (K x R rows): project the start point onto the most
+    violated row a few times. True = a feasible point was found (False is inconclusive)."""
+    x = start.copy()
+    b = np.where(valid, b, np.inf)
+    for _ in range(iters):
+        viol = np.einsum("krj,kj->kr", A, x) - b
+        worst = np.argmax(viol, axis=1)
+        w = viol[np.arange(len(x)), worst]
+        if np.all(w <= 1e-9):
+            break
+        step = np.maximum(w, 0.0) + 1e-6
+        x -= (step * (w > 1e-9))[:, None] * A[np.arange(len(x)), worst]
+    return np.all(np.einsum("krj,kj->kr", A, x) <= b + 1e-7, axis=1)
+
+
+def polygon(A: np.ndarray, b: np.ndarray, centre: np.ndarray, big_m: float = 1e3) -> np.ndarray:
+    """Vertices (CCW, n x 2) of ``{x : A x <= b}`` clipped to a box of ``big_m`` around ``centre``;
+    an empty (0 x 2) array if the set is empty."""
+    c = np.asarray(centre, float).reshape(2)
+    poly = c + big_m * np.array([[1.0, 1.0], [-1.0, 1.0], [-1.0, -1.0], [1.0, -1.0]])
+    for a_i, b_i in zip(np.asarray(A, float), np.asarray(b, float), strict=True):
+        if len(poly) == 0:
+            break
+        poly = _clip(poly, a_i, b_i)
+    return poly
+
+
+def _clip(poly: np.ndarray, a: np.ndarray, b: float) -> np.ndarray:
+    val = poly @ a - b
+    ins = val <= 1e-12
+    if np.all(ins):
+        return poly
+    if not np.any(ins):
+        return np.zeros((0, 2))
+    out = []
+    n = len(poly)
+    for i in range(n):
+        j = (i + 1) % n
+        if ins[i]:
+            out.append(poly[i])
+        if ins[i] != ins[j]:
+            s = val[i] / (val[i] - val[j])
+            out.append(poly[i] + s * (poly[j] - poly[i]))
+    return np.array(out) if out else np.zeros((0, 2))

@@ -1,0 +1,237 @@
+"""Per-cycle orchestration: sample grid, waypoints, goal terms, fallbacks."""
+
+from __future__ import annotations
+
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+
+from drho_agent.obstacles import Box
+from drho_agent.planner import (
+    Planner,
+    PlannerConfig,
+    WaypointQueue,
+    align_regions,
+    arrival_time,
+    brake_trajectory,
+    goal_terms,
+    sample_times,
+)
+from drho_agent.regions import build_static_regions
+from drho_agent.solver import SolveResult
+from protocol import Trajectory, Waypoint, evaluate
+
+CFG2 = PlannerConfig(order=2, radius_m=0.2, v_max_mps=1.0, a_max_mps2=2.0, sensing_range_m=5.0)
+CFG4 = PlannerConfig(order=4, radius_m=0.3, v_max_mps=1.5, a_max_mps2=2.5, j_max_mps3=8.0,
+                     sensing_range_m=5.0)
+
+
+def speed_acc(traj: Trajectory, t0: float):
+    t = t0 + np.linspace(0.0, traj.t_end - t0, 401)
+    return (np.linalg.norm(evaluate(traj, t, 1), axis=1),
+            np.linalg.norm(evaluate(traj, t, 2), axis=1))
+
+
+def test_sample_times_are_on_an_absolute_grid():
+    for t in (0.0, 0.04, 0.1, 3.333, 12.96):
+        ts = sample_times(t, CFG2)
+        assert len(ts) == 41
+        assert ts[0] >= t - 1e-9 and ts[0] < t + 0.1
+        assert np.allclose(np.round(ts / 0.1), ts / 0.1, atol=1e-6)
+    # Regions prepared for the next cycle line up with that cycle's samples.
+    assert np.allclose(sample_times(0.08, CFG2), sample_times(0.1, CFG2))
+
+
+def test_config_from_models():
+    models = pytest.importorskip("drho_world.models")
+    burger = PlannerConfig.from_model(models.MODELS["burger"])
+    assert burger.order == 2 and burger.j_max_mps3 is None and burger.limits == (0.22, 1.0)
+    assert burger.sensing_range_m == 3.5 and burger.radius_m == models.MODELS["burger"].radius_m
+    firefly = PlannerConfig.from_model(models.MODELS["firefly"], safety="hull")
+    assert firefly.order == 4 and firefly.limits == (1.5, 2.5, 8.0) and firefly.safety == "hull"
+    assert firefly.spec.degree == 5 and firefly.spec.n_ctrl == 9
+    plain = PlannerConfig.from_model(SimpleNamespace(order=2, radius_m=0.1, v_max_mps=0.5,
+                                                     a_max_mps2=1.0, j_max_mps3=None))
+    assert plain.v_max_mps == 0.5
+    with pytest.raises(ValueError):
+        PlannerConfig.from_model(None, no_such_thing=1)
+    with pytest.raises(ValueError):
+        PlannerConfig(safety="sometimes")
+    with pytest.raises(ValueError):
+        PlannerConfig(horizon_s=3.5, segment_s=1.0)
+
+
+def test_waypoint_queue_advances_and_holds_the_last():
+    wps = [Waypoint(p=np.array([1.0, 0.0])), Waypoint(p=np.array([2.0, 0.0])),
+           Waypoint(p=np.array([3.0, 0.0]))]
+    q = WaypointQueue(wps, tol_m=0.1)
+    assert q.advance([0.0, 0.0]) == 0 and len(q) == 3
+    assert q.advance([0.95, 0.0]) == 1
+    assert q.advance([3.0, 0.0]) == 1  # not at waypoint 1 yet
+    assert q.advance([2.0, 0.05]) == 2 and q.reached_final
+    assert q.advance([3.0, 0.0]) == 2 and len(q.remaining()) == 1  # the final one stays
+    q.replace(wps[:1])
+    assert q.index == 0 and len(q) == 1
+
+
+def test_arrival_time_follows_the_limits():
+    times = [arrival_time(d, 0.0, CFG2) for d in (0.1, 0.5, 1.0, 3.0, 10.0)]
+    assert all(b > a for a, b in zip(times, times[1:], strict=False))
+    assert arrival_time(10.0, 0.0, CFG2) >= 10.0 / CFG2.v_max_mps
+    assert arrival_time(10.0, 1.0, CFG2) < arrival_time(10.0, 0.0, CFG2)
+    # Too fast to stop before the goal: it takes longer than the naive distance/speed.
+    assert arrival_time(0.05, 1.0, CFG2) > 0.5
+    # Jerk-limited robots need longer for the same move.
+    cfg4 = PlannerConfig(**{**CFG4.__dict__, "v_max_mps": 1.0, "a_max_mps2": 2.0})
+    assert arrival_time(3.0, 0.0, cfg4) > arrival_time(3.0, 0.0, CFG2)
+
+
+def test_goal_terms():
+    p, v = np.zeros(2), np.zeros(2)
+    # Timed, reachable, inside the horizon: an equality; then hold there.
+    gt = goal_terms(10.0, p, v, [Waypoint(p=np.array([1.0, 0.0]), t=12.0)], CFG2)
+    assert len(gt.equalities) == 1 and gt.equalities[0][0] == 12.0
+    assert np.allclose(gt.goals[-1][1], [1.0, 0.0]) and gt.end_velocity is not None
+    # Timed beyond the horizon: pulled to where it should be at the horizon end.
+    gt = goal_terms(10.0, p, v, [Waypoint(p=np.array([4.0, 0.0]), t=18.0)], CFG2)
+    assert not gt.equalities and np.allclose(gt.goals[0][1], [2.0, 0.0])
+    # Timed but unreachable in time: treated as "as soon as possible".
+    gt = goal_terms(10.0, p, v, [Waypoint(p=np.array([9.0, 0.0]), t=12.0)], CFG2)
+    assert not gt.equalities
+    # Untimed and far: a point on the way, no farther than the robot can get.
+    gt = goal_terms(10.0, p, v, [Waypoint(p=np.array([30.0, 40.0]))], CFG2)
+    (t_g, g, _), = gt.goals
+    assert t_g == pytest.approx(14.0)
+    assert np.allclose(g / np.hypot(*g), [0.6, 0.8]) and np.hypot(*g) <= 4.0 + 1e-9
+    # Untimed and near: at its arrival time and held to the end, at rest.
+    gt = goal_terms(10.0, p, v, [Waypoint(p=np.array([0.5, 0.0]))], CFG2)
+    assert len(gt.goals) == 2 and 10.0 < gt.goals[0][0] < 14.0
+    assert np.allclose(gt.end_velocity[0], 0.0)
+    # Nothing to do: come to rest where braking would stop.
+    gt = goal_terms(10.0, p, np.array([1.0, 0.0]), [], CFG2)
+    assert np.allclose(gt.goals[0][1], [0.25, 0.0])
+
+
+def _plan_once(cfg, monkeypatch=None, fail=(), previous=None, tracks=(), wps=None):
+    planner = Planner(cfg)
+    for name in fail:
+        monkeypatch.setattr(getattr(planner, name), "solve",
+                            lambda qp: SolveResult(None, -2, 3, 0.1))
+    t = 5.0
+    p, v = np.array([0.0, 0.0]), np.array([0.5, 0.0])
+    a = np.zeros(2)
+    times = sample_times(t, cfg)
+    pts = p + v * (times - t)[:, None]
+    regions = build_static_regions(pts, [[Box([3.0, 0.0], [0.2, 1.0])]] * len(times),
+                                   cfg.sensing_range_m, cfg, times_s=times)
+    wq = wps if wps is not None else [Waypoint(p=np.array([6.0, 1.5]))]
+    res = planner.plan(t, p, v, a, wq, regions, tracks, static_times=times, previous=previous)
+    return res, (t, p, v, a)
+
+
+@pytest.mark.parametrize("cfg", [CFG2, CFG4])
+def test_plan_solves_and_reports(cfg):
+    res, (t, p, v, a) = _plan_once(cfg)
+    assert res.fallback == "none" and res.status == 1 and res.iterations > 0
+    assert res.traj.stamp == t and res.traj.t0 == t and res.traj.degree == cfg.order + 1
+    assert np.allclose(evaluate(res.traj, t), p, atol=1e-6)
+    assert np.allclose(evaluate(res.traj, t, 1), v, atol=1e-6)
+    assert set(res.timings_ms) >= {"prediction", "contraction", "build", "solve"}
+    assert len(res.regions) == len(res.region_times) == 41
+    assert res.qp_vars == 2 * cfg.spec.n_ctrl
+
+
+@pytest.mark.parametrize("cfg", [CFG2, CFG4])
+def test_fallback_knots(monkeypatch, cfg):
+    res, (t, p, v, a) = _plan_once(cfg, monkeypatch, fail=("solver",))
+    assert res.fallback == "knots" and res.status == -2
+    assert np.allclose(evaluate(res.traj, t), p, atol=1e-6)
+    assert np.allclose(evaluate(res.traj, t, 1), v, atol=1e-6)
+    knots = t + cfg.spec.knot_times()
+    lims = cfg.limits
+    for r, lim in enumerate(lims, start=1):
+        vals = np.linalg.norm(evaluate(res.traj, knots[1:], r), axis=1)
+        assert vals.max() <= lim + 1e-5
+
+
+@pytest.mark.parametrize("cfg", [CFG2, CFG4])
+def test_fallback_previous(monkeypatch, cfg):
+    first, (t, p, v, a) = _plan_once(cfg)
+    prev = Trajectory(stamp=t - 0.04, t0=t - 0.04, dt_knot=1.0, degree=cfg.order + 1,
+                      ctrl=first.traj.ctrl)
+    # Make its state at t the one we plan from.
+    p, v = evaluate(prev, t), evaluate(prev, t, 1)
+    planner = Planner(cfg)
+    for name in ("solver", "relaxed_solver"):
+        monkeypatch.setattr(getattr(planner, name), "solve",
+                            lambda qp: SolveResult(None, -2, 3, 0.1))
+    res = planner.plan(t, p, v, evaluate(prev, t, 2), [Waypoint(p=np.array([6.0, 1.5]))], None,
+                       (), previous=prev)
+    assert res.fallback == "previous"
+    assert res.traj.stamp == t and res.traj.t0 == prev.t0
+    assert np.allclose(res.traj.ctrl, prev.ctrl)
+
+
+@pytest.mark.parametrize("cfg", [CFG2, CFG4])
+def test_fallback_brake_is_within_limits(monkeypatch, cfg):
+    res, (t, p, v, a) = _plan_once(cfg, monkeypatch, fail=("solver", "relaxed_solver"))
+    assert res.fallback == "brake"
+    assert np.allclose(evaluate(res.traj, t), p, atol=1e-6)
+    assert np.allclose(evaluate(res.traj, t, 1), v, atol=1e-6)
+    speed, acc = speed_acc(res.traj, t)
+    assert speed.max() <= cfg.v_max_mps * 1.05 + 1e-6
+    assert acc.max() <= cfg.a_max_mps2 * 1.05 + 1e-6
+    assert speed[-1] < 1e-3
+
+
+def test_previous_that_runs_into_a_new_neighbour_is_not_reused(monkeypatch):
+    first, (t, p, v, a) = _plan_once(CFG2)
+    prev = first.traj
+    ahead = evaluate(prev, t + 1.0)
+
+    class Parked:  # a neighbour standing on the previous plan
+        radius_m = 0.3
+
+        def predict(self, ts):
+            return np.tile(ahead, (len(ts), 1))
+
+    planner = Planner(CFG2)
+    for name in ("solver", "relaxed_solver"):
+        monkeypatch.setattr(getattr(planner, name), "solve",
+                            lambda qp: SolveResult(None, -2, 3, 0.1))
+    res = planner.plan(t, p, v, a, [Waypoint(p=np.array([6.0, 1.5]))], None, [Parked()],
+                       previous=prev)
+    assert res.fallback == "brake"
+
+
+def test_really_infeasible_problem_falls_back_without_solver_tricks():
+    # A timed waypoint behind the wall: the regions forbid it, both QPs are infeasible.
+    res, (t, p, v, a) = _plan_once(CFG2, wps=[Waypoint(p=np.array([3.5, 0.0]), t=9.0)])
+    assert res.fallback in ("previous", "brake") and res.status != 1
+    assert np.allclose(evaluate(res.traj, t), p, atol=1e-6)
+
+
+@pytest.mark.parametrize("cfg", [CFG2, CFG4])
+@pytest.mark.parametrize("speed", [0.0, 0.7, 1.6])
+def test_brake_trajectory(cfg, speed):
+    v = np.array([speed, 0.3 * speed])
+    traj = brake_trajectory(2.0, np.array([1.0, 1.0]), v, np.zeros(2), cfg)
+    assert np.allclose(evaluate(traj, 2.0), [1.0, 1.0]) and np.allclose(evaluate(traj, 2.0, 1), v)
+    s, acc = speed_acc(traj, 2.0)
+    assert s.max() <= max(cfg.v_max_mps, np.hypot(*v)) * 1.05 + 1e-6
+    assert acc.max() <= cfg.a_max_mps2 * 1.05 + 1e-6
+    assert s[-1] < 1e-3
+
+
+def test_misaligned_static_regions_are_matched_by_time():
+    times = sample_times(1.0, CFG2)
+    pts = np.c_[times, np.zeros_like(times)]
+    regions = build_static_regions(pts, [[]] * len(times), 5.0, times_s=times)
+    later = sample_times(1.1, CFG2)  # one grid step later
+    aligned = align_regions(regions, times, later)
+    assert np.allclose(aligned.t, later)
+    assert np.allclose(aligned.p[:-1], pts[1:])  # shifted by one sample
+    assert np.allclose(aligned.p[-1], pts[-1])  # beyond the end: the last one
+    same = align_regions(list(regions), None, times)
+    assert np.allclose(same.p, pts)

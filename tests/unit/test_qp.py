@@ -1,0 +1,200 @@
+"""The B-spline QP (pure builder) and its PIQP adapter."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from drho_agent.bspline import SplineSpec, segment_of
+from drho_agent.obstacles import Box, Circle, Triangle
+from drho_agent.qp import QP, PlanProblem, build_qp
+from drho_agent.regions import SRC_NEIGHBOUR, build_static_regions, contract
+from drho_agent.robot_size import footprint
+from drho_agent.solver import STATUS_INVALID, STATUS_SOLVED, QPSolver
+from protocol import Trajectory, evaluate
+
+OCT = np.cos(np.pi / 8)
+DIRS = np.array([[1.0, 0.0], [0.0, 1.0], [np.sqrt(0.5), np.sqrt(0.5)],
+                 [np.sqrt(0.5), -np.sqrt(0.5)]])
+
+
+def scene(order: int):
+    """A robot at the origin moving right, a cluttered map, two neighbours, a goal ahead."""
+    obstacles = [Box([2.2, 1.2], [0.6, 0.3], 0.2), Circle([1.8, -1.0], 0.4),
+                 Triangle([[3.5, -0.2], [4.2, 0.4], [3.6, 0.8]]), Circle([-1.0, 1.0], 0.3)]
+    t0 = 10.02
+    times = np.ceil(t0 / 0.1 - 1e-9) * 0.1 + 0.1 * np.arange(41)
+    v0 = np.array([0.4, 0.1])
+    pts = np.zeros((41, 2)) + v0 * np.minimum(times - t0, 1.5)[:, None]  # a plausible previous plan
+    static = build_static_regions(pts, [obstacles] * 41, 5.0, times_s=times)
+    nb_c = np.stack([np.array([2.5, -2.0]) + np.outer(times - t0, [0.0, 0.5]),
+                     np.array([-1.5, -1.5]) + np.outer(times - t0, [0.2, 0.0])])
+    regions = contract(static, nb_c, [footprint([0.2]), footprint([0.14, 0.18, 0.19])], 0.2)
+    init = np.array([[0.0, 0.0], v0, [0.1, 0.0]])[: min(order, 3)]
+    lims = (1.0, 2.0) + ((8.0,) if order >= 3 else ())
+    return obstacles, times, regions, init, lims, t0
+
+
+def problem(order, region_mode="samples", dyn_mode="samples", **kw):
+    obstacles, times, regions, init, lims, t0 = scene(order)
+    pb = PlanProblem(
+        spec=SplineSpec(order + 1, 4, 1.0), t0_s=t0, init=init, limits=lims, sample_t_s=times,
+        regions=regions, region_mode=region_mode, dyn_mode=dyn_mode, order=order,
+        goals=[(t0 + 4.0, np.array([6.0, 0.5]), 10.0)], obs_weight=1.0,
+        ref_speed_mps=np.full(41, 0.4), **kw)
+    return pb, obstacles
+
+
+def solve(pb: PlanProblem) -> tuple[Trajectory, QP]:
+    qp = build_qp(pb)
+    res = QPSolver().solve(qp)
+    assert res.status == STATUS_SOLVED, res
+    traj = Trajectory(stamp=pb.t0_s, t0=pb.t0_s, dt_knot=pb.spec.dt_s, degree=pb.spec.degree,
+                      ctrl=qp.ctrl(res.x))
+    return traj, qp
+
+
+@pytest.mark.parametrize("order", [2, 4])
+def test_samples_mode_meets_every_constraint_at_the_samples(order):
+    pb, _ = problem(order, waypoints=[])
+    t_w, p_w = pb.t0_s + 2.5, np.array([1.1, 0.2])
+    pb.waypoints = [(t_w, p_w, np.array([0.5, 0.0]))]
+    assert all(reg.contains(p_w) for reg in pb.regions)  # a reachable, safe waypoint
+    traj, qp = solve(pb)
+    # Initial state.
+    for r in range(pb.init.shape[0]):
+        assert np.allclose(evaluate(traj, pb.t0_s, r), pb.init[r], atol=1e-5)
+    # Waypoint (position and velocity).
+    assert np.allclose(evaluate(traj, t_w), p_w, atol=1e-5)
+    assert np.allclose(evaluate(traj, t_w, 1), [0.5, 0.0], atol=1e-5)
+    # Every region row at its sample time (including the rows the builder left out as
+    # unreachable: they must hold anyway).
+    for t_k, reg in zip(pb.sample_t_s, pb.regions, strict=True):
+        x = evaluate(traj, t_k)
+        assert np.all(reg.A @ x <= reg.b_safe + 1e-5)
+    # Dynamic limits at the constrained samples (every dyn_stride-th).
+    t_dyn = pb.sample_t_s[:: pb.dyn_stride]
+    for r, lim in enumerate(pb.limits, start=1):
+        vals = evaluate(traj, t_dyn[t_dyn > pb.t0_s], r)
+        assert np.max(np.abs(vals @ DIRS.T)) <= lim * OCT + 1e-5
+    assert qp.meta["rows_region"] < qp.meta["rows_region_total"]  # unreachable rows dropped
+
+
+@pytest.mark.parametrize("order", [2, 4])
+@pytest.mark.parametrize("hull_samples", [0, 1])
+def test_hull_mode_is_safe_and_within_limits_on_a_dense_grid(order, hull_samples):
+    pb, obstacles = problem(order, region_mode="hull", dyn_mode="hull",
+                            hull_samples=hull_samples)
+    traj, _ = solve(pb)
+    spec = pb.spec
+    dense = pb.t0_s + np.linspace(0.0, spec.horizon_s, 801)
+    seg_dense = segment_of(spec, dense - pb.t0_s)
+    seg_k = segment_of(spec, pb.sample_t_s - pb.t0_s)
+    x = evaluate(traj, dense)
+    for j in range(spec.n_seg):
+        xs = x[seg_dense == j]
+        ks = np.flatnonzero(seg_k == j)
+        for k in ks if hull_samples == 0 else ks[:1]:
+            reg = pb.regions[k]
+            static = reg.src != SRC_NEIGHBOUR
+            assert np.all(xs @ reg.A[static].T <= reg.b_safe[static] + 1e-5)
+    # Clear of every obstacle by the robot radius, everywhere, not just at the samples.
+    for obs in obstacles:
+        assert np.min(obs.signed_distance_many(x)) >= pb.own_radius_m - 1e-5
+    for r, lim in enumerate(pb.limits, start=1):
+        vals = evaluate(traj, dense, r)
+        assert np.max(np.abs(vals @ DIRS.T)) <= lim * OCT + 1e-5
+    # Neighbour rows hold at their samples.
+    for t_k, reg in zip(pb.sample_t_s, pb.regions, strict=True):
+        nb = reg.src == SRC_NEIGHBOUR
+        assert np.all(reg.A[nb] @ evaluate(traj, t_k) <= reg.b_safe[nb] + 1e-5)
+    for r in range(pb.init.shape[0]):
+        assert np.allclose(evaluate(traj, pb.t0_s, r), pb.init[r], atol=1e-5)
+
+
+def test_knots_mode_limits_only_at_the_knots():
+    pb, _ = problem(2, dyn_mode="knots")
+    traj, qp = solve(pb)
+    knots = pb.t0_s + pb.spec.knot_times()
+    for r, lim in enumerate(pb.limits, start=1):
+        vals = evaluate(traj, knots[1:] if r == 1 else knots, r)
+        assert np.max(np.abs(vals @ DIRS.T)) <= lim * OCT + 1e-5
+    assert qp.meta["rows_dyn"] <= 2 * 4 * len(knots)
+
+
+def test_goal_and_end_velocity_terms_pull_the_plan():
+    spec = SplineSpec(3, 4, 1.0)
+    pb = PlanProblem(spec=spec, t0_s=0.0, init=np.zeros((2, 2)), limits=(1.0, 2.0),
+                     goals=[(2.0, np.array([1.0, 0.5]), 50.0), (4.0, np.array([1.0, 0.5]), 50.0)],
+                     end_velocity=(np.zeros(2), 10.0), region_mode="none")
+    traj, _ = solve(pb)
+    assert np.allclose(evaluate(traj, 2.0), [1.0, 0.5], atol=0.05)
+    assert np.allclose(evaluate(traj, 4.0), [1.0, 0.5], atol=0.02)
+    assert np.hypot(*evaluate(traj, 4.0, 1)) < 0.05
+
+
+def test_state_above_the_limit_is_allowed_to_come_down():
+    # Moving at 1.3 m/s with a 1 m/s limit (pushed): still solvable, and decelerating.
+    spec = SplineSpec(3, 4, 1.0)
+    pb = PlanProblem(spec=spec, t0_s=0.0, init=np.array([[0.0, 0.0], [1.3, 0.0]]),
+                     limits=(1.0, 2.0), sample_t_s=0.1 * np.arange(41),
+                     goals=[(4.0, np.array([8.0, 0.0]), 10.0)], region_mode="none")
+    traj, _ = solve(pb)
+    speed = np.linalg.norm(evaluate(traj, np.linspace(0.2, 4.0, 20), 1), axis=1)
+    assert speed[0] < 1.3 and speed[-1] <= 1.0 + 1e-3
+
+
+# ---- the adapter --------------------------------------------------------------------------
+
+def tiny_qp(n_rows: int = 3, shift: float = 0.0) -> QP:
+    spec = SplineSpec(1, 1, 1.0)
+    G = np.vstack([np.eye(4)[: min(n_rows, 4)], np.ones((max(0, n_rows - 4), 4))])
+    return QP(P=np.eye(4), c=np.array([-1.0, -2.0, 0.5, shift]), A=np.zeros((0, 4)),
+              b=np.zeros(0), G=G, h_l=np.full(n_rows, -np.inf), h_u=np.full(n_rows, 1.5),
+              x_l=None, x_u=None, spec=spec, t0_s=0.0, origin=np.zeros(2))
+
+
+def test_adapter_sets_up_once_and_updates_on_the_same_structure():
+    s = QPSolver()
+    r1 = s.solve(tiny_qp())
+    r2 = s.solve(tiny_qp(shift=-3.0))
+    assert r1.solved and r2.solved
+    assert np.allclose(r1.x, [1.0, 1.5, -0.5, 0.0], atol=1e-5)
+    assert np.isclose(r2.x[3], 3.0, atol=1e-5)
+    assert (s.setups, s.updates) == (1, 1)
+    s.solve(tiny_qp(n_rows=5))  # structure changed: a fresh setup, never a wrong-size update
+    assert s.setups == 2
+
+
+def test_adapter_pads_rows_to_keep_updating():
+    s = QPSolver(pad_to=8)
+    xs = [s.solve(tiny_qp(n_rows=n)).x for n in (3, 4, 5, 6)]
+    assert s.setups == 1 and s.updates == 3
+    ref = [QPSolver().solve(tiny_qp(n_rows=n)).x for n in (3, 4, 5, 6)]
+    for a, b in zip(xs, ref, strict=True):
+        assert np.allclose(a, b, atol=1e-5)
+
+
+def test_adapter_rejects_bad_shapes_and_values_without_calling_piqp():
+    s = QPSolver()
+    bad = tiny_qp()
+    bad.h_u = np.ones(2)
+    r = s.solve(bad)
+    assert r.status == STATUS_INVALID and r.x is None and "G/h" in r.message
+    nan = tiny_qp()
+    nan.P = nan.P.copy()
+    nan.P[0, 0] = np.nan
+    assert s.solve(nan).status == STATUS_INVALID
+    crossed = tiny_qp()
+    crossed.h_l = np.full(3, 2.0)
+    assert s.solve(crossed).status == STATUS_INVALID
+    assert s.setups == 0
+    assert s.solve(tiny_qp()).solved  # still usable
+
+
+def test_adapter_reports_infeasible_problems():
+    qp = tiny_qp(n_rows=3)
+    qp.A = np.array([[1.0, 0.0, 0.0, 0.0]])
+    qp.b = np.array([3.0])  # x0 = 3 but x0 <= 1.5
+    r = QPSolver().solve(qp)
+    assert r.status == -2 and r.x is None

@@ -1,0 +1,269 @@
+"""Safe regions: static (preparation) and contracted by neighbours (feedback)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, assume, given, settings
+from hypothesis import strategies as st
+
+from drho_agent.obstacles import Box, Circle, ConvexPolygon, Triangle
+from drho_agent.regions import (
+    SRC_NEIGHBOUR,
+    SRC_OBSTACLE,
+    SRC_RANGE,
+    Region,
+    RegionSet,
+    build_static_regions,
+    contract,
+    polygon,
+)
+from drho_agent.robot_size import Footprint, footprint
+
+RANGE = 5.0
+
+
+def boundary_points(obs, n: int = 240) -> np.ndarray:
+    if isinstance(obs, Circle):
+        th = np.linspace(0.0, 2 * np.pi, n, endpoint=False)
+        return obs.centre + obs.radius * np.c_[np.cos(th), np.sin(th)]
+    v = obs.vertices
+    w = np.roll(v, -1, axis=0)
+    s = np.linspace(0.0, 1.0, max(2, n // len(v)), endpoint=False)[:, None, None]
+    return (v + s * (w - v)).reshape(-1, 2)
+
+
+def footprint_points(fp: Footprint, c: np.ndarray, n: int = 240) -> np.ndarray:
+    if fp.kind == "circle":
+        return boundary_points(Circle(c, fp.half_m), n)
+    return boundary_points(Box(c, [fp.half_m, fp.half_m]), n)
+
+
+def assert_excludes(reg: Region, obs, clearance: float = 0.0, safe: bool = False) -> None:
+    """The region (unshrunk, or the shrunk one with ``safe``) keeps ``clearance`` from ``obs``."""
+    b = reg.b_safe if safe else reg.b
+    poly = polygon(reg.A, b, reg.p)
+    assert len(poly) >= 3, "empty region"
+    region = ConvexPolygon(poly)
+    d = region.signed_distance_many(boundary_points(obs))
+    assert d.min() >= clearance - 1e-6, f"{obs!r} within {d.min():.4f} of the region"
+    # ... and the obstacle does not swallow the region either.
+    assert np.all([obs.signed_distance(v) >= -1e-6 for v in poly])
+
+
+circles = st.builds(
+    lambda x, y, r: Circle([x, y], r),
+    st.floats(-4, 4), st.floats(-4, 4), st.floats(0.1, 1.0),
+)
+boxes = st.builds(
+    lambda x, y, hx, hy, yaw: Box([x, y], [hx, hy], yaw),
+    st.floats(-4, 4), st.floats(-4, 4), st.floats(0.05, 1.0), st.floats(0.05, 1.0),
+    st.floats(0, np.pi),
+)
+triangles = st.builds(
+    lambda x, y, r, a0: Triangle(np.array([x, y]) + r * np.c_[np.cos(a0 + np.array([0, 2.2, 4.1])),
+                                                            np.sin(a0 + np.array([0, 2.2, 4.1]))]),
+    st.floats(-4, 4), st.floats(-4, 4), st.floats(0.15, 1.0), st.floats(0, 2 * np.pi),
+)
+obstacle_lists = st.lists(st.one_of(circles, boxes, triangles), min_size=1, max_size=12)
+points = st.tuples(st.floats(-4, 4), st.floats(-4, 4))
+
+
+@settings(max_examples=120, deadline=None, suppress_health_check=[HealthCheck.filter_too_much])
+@given(obstacle_lists, st.lists(points, min_size=1, max_size=4))
+def test_static_regions_contain_the_point_and_exclude_every_obstacle(obstacles, pts):
+    pts = np.array(pts, float)
+    assume(all(o.signed_distance(p) > 1e-3 for o in obstacles for p in pts))
+    regions = build_static_regions(pts, [obstacles] * len(pts), RANGE)
+    assert len(regions) == len(pts)
+    for p, reg in zip(pts, regions, strict=True):
+        assert reg.contains(p, safe=False)
+        assert np.allclose(np.linalg.norm(reg.A, axis=1), 1.0)
+        assert set(reg.src.tolist()) <= {SRC_OBSTACLE, SRC_RANGE}
+        for obs in obstacles:
+            assert_excludes(reg, obs)
+        # Nearest first: the first obstacle row belongs to the nearest obstacle.
+        if np.any(reg.src == SRC_OBSTACLE):
+            nearest = min(obstacles, key=lambda o: o.signed_distance(p))
+            a0, b0 = reg.A[0], reg.b[0]
+            assert np.all(boundary_points(nearest) @ a0 >= b0 - 1e-6)
+
+
+@settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.filter_too_much])
+@given(obstacle_lists, points, st.floats(0.1, 0.4))
+def test_shrunk_regions_keep_the_robot_radius_from_obstacles(obstacles, p, r_own):
+    p = np.array(p, float)
+    assume(all(o.signed_distance(p) > r_own + 1e-3 for o in obstacles))
+    (reg,) = contract(build_static_regions(p[None], [obstacles], RANGE), np.zeros((0, 1, 2)), [],
+                      r_own)
+    assert reg.contains(p)
+    for obs in obstacles:
+        assert_excludes(reg, obs, clearance=r_own, safe=True)
+
+
+def test_obstacle_cap_keeps_regions_safe():
+    rng = np.random.default_rng(3)
+    obstacles = [Circle(c, 0.15) for c in rng.uniform(-3, 3, size=(60, 2))
+                 if np.hypot(*c) > 0.5]
+
+    class Cfg:
+        max_region_obstacles = 3
+
+    (reg,) = build_static_regions(np.zeros((1, 2)), [obstacles], RANGE, Cfg())
+    assert np.sum(reg.src == SRC_OBSTACLE) <= 3
+    assert reg.contains(np.zeros(2), safe=False)
+    for obs in obstacles:
+        assert_excludes(reg, obs)
+
+
+def test_point_inside_an_obstacle_is_handled():
+    obstacles = [Box([0.0, 0.0], [1.0, 0.5]), Circle([3.0, 0.0], 1.0)]
+    pts = np.array([[0.9, 0.1], [3.2, 0.1], [5.0, 0.0]])
+    regions = build_static_regions(pts, [obstacles] * 3, RANGE)
+    for p, reg in zip(pts, regions, strict=True):
+        assert reg.contains(p, safe=False)
+        assert len(polygon(reg.A, reg.b, reg.p)) >= 3
+    # Inside the box near its right face: the plan may leave through that face, not go deeper.
+    r0 = regions[0]
+    assert r0.contains([1.2, 0.1], safe=False) and not r0.contains([0.5, 0.1], safe=False)
+
+
+def test_per_sample_candidate_lists():
+    a, b = Circle([2.0, 0.0], 0.5), Circle([-2.0, 0.0], 0.5)
+    pts = np.zeros((2, 2))
+    regions = build_static_regions(pts, [[a], [b]], RANGE)
+    assert regions[0].contains([-2.0, 0.0], safe=False)  # b not a candidate at sample 0
+    assert not regions[0].contains([2.0, 0.0], safe=False)
+    assert regions[1].contains([2.0, 0.0], safe=False)
+    assert not regions[1].contains([-2.0, 0.0], safe=False)
+
+
+fps = st.one_of(st.floats(0.1, 0.5).map(lambda r: footprint([r])),
+                st.tuples(st.floats(0.1, 0.6), st.floats(0.1, 0.6)).map(
+                    lambda lw: footprint([lw[0], lw[1], 0.2])))
+
+
+@settings(max_examples=120, deadline=None, suppress_health_check=[HealthCheck.filter_too_much])
+@given(st.lists(st.one_of(circles, boxes), max_size=6),
+       st.lists(st.tuples(points, fps), min_size=1, max_size=6), points, st.floats(0.1, 0.4))
+def test_contraction_separates_the_point_from_every_inflated_neighbour(obstacles, nbs, p, r_own):
+    p = np.array(p, float)
+    assume(all(o.signed_distance(p) > r_own + 1e-3 for o in obstacles))
+    centres = np.array([c for c, _ in nbs], float)
+    feet = [f for _, f in nbs]
+    # Non-conflicting configurations: each neighbour's footprint at least r_own from p.
+    assume(all(np.min(np.linalg.norm(footprint_points(f, c) - p, axis=1)) > r_own + 1e-3
+               and not _inside(f, c, p) for c, f in zip(centres, feet, strict=True)))
+    static = build_static_regions(p[None], [obstacles], RANGE)
+    (reg,) = contract(static, centres[:, None, :], feet, r_own)
+    assert reg.contains(p)
+    safe = ConvexPolygon(polygon(reg.A, reg.b_safe, reg.p))
+    for c, f in zip(centres, feet, strict=True):
+        d = safe.signed_distance_many(footprint_points(f, c))
+        assert d.min() >= r_own - 1e-6
+    for obs in obstacles:
+        assert_excludes(reg, obs, clearance=r_own, safe=True)
+
+
+def _inside(f: Footprint, c, p) -> bool:
+    d = np.asarray(p) - c
+    return (np.hypot(*d) <= f.half_m if f.kind == "circle"
+            else bool(np.all(np.abs(d) <= f.half_m)))
+
+
+def test_contraction_skips_neighbours_outside_the_region():
+    wall = Box([1.0, 0.0], [0.1, 2.0])
+    static = build_static_regions(np.zeros((1, 2)), [[wall]], RANGE)
+    behind = np.array([[[2.0, 0.0]]])  # behind the wall: the wall row already separates it
+    (reg,) = contract(static, behind, [footprint([0.2])], 0.2)
+    assert not np.any(reg.src == SRC_NEIGHBOUR)
+    ahead = np.array([[[-1.0, 0.0]]])
+    (reg,) = contract(static, ahead, [footprint([0.2])], 0.2)
+    assert np.sum(reg.src == SRC_NEIGHBOUR) == 1
+
+
+def test_overlapping_robots_split_the_difference():
+    # Two robots of radius 0.2 whose centres are 0.3 apart: overlap 0.1, each yields 0.05.
+    static = build_static_regions(np.zeros((1, 2)), [[]], RANGE)
+    (reg,) = contract(static, np.array([[[0.3, 0.0]]]), [footprint([0.2])], 0.2)
+    row = reg.src == SRC_NEIGHBOUR
+    assert row.sum() == 1
+    assert np.allclose(reg.A[row][0], [1.0, 0.0])
+    assert reg.b_safe[row][0] == pytest.approx(-0.05)
+    assert len(polygon(reg.A, reg.b_safe, reg.p)) >= 3
+    # The other robot, by the same rule, yields the other half: together they separate.
+    (other,) = contract(build_static_regions(np.array([[0.3, 0.0]]), [[]], RANGE),
+                        np.zeros((1, 1, 2)), [footprint([0.2])], 0.2)
+    row_o = other.src == SRC_NEIGHBOUR
+    assert other.b_safe[row_o][0] - other.A[row_o][0] @ [0.3, 0.0] == pytest.approx(-0.05)
+
+
+def test_conflict_that_would_empty_the_region_falls_back_through_the_point():
+    # Squeezed between two neighbours closer than the robot's size on both sides.
+    static = build_static_regions(np.zeros((1, 2)), [[]], RANGE)
+    centres = np.array([[[0.25, 0.0]], [[-0.25, 0.0]]])
+    (reg,) = contract(static, centres, [footprint([0.2]), footprint([0.2])], 0.2)
+    assert reg.contains(np.zeros(2))
+    assert len(polygon(reg.A, reg.b_safe, reg.p)) >= 3
+
+
+def test_neighbour_exactly_at_the_point_does_not_crash():
+    static = build_static_regions(np.array([[1.0, 1.0]]), [[]], RANGE)
+    (reg,) = contract(static, np.array([[[1.0, 1.0]]]), [footprint([0.2])], 0.2)
+    assert np.all(np.isfinite(reg.A)) and np.all(np.isfinite(reg.b_safe))
+    assert len(polygon(reg.A, reg.b_safe, reg.p)) >= 3
+
+
+def test_tilt_turns_the_neighbour_row_clockwise():
+    static = build_static_regions(np.zeros((1, 2)), [[]], RANGE)
+    (plain,) = contract(static, np.array([[[1.0, 0.0]]]), [footprint([0.2])], 0.2)
+    (tilted,) = contract(static, np.array([[[1.0, 0.0]]]), [footprint([0.2])], 0.2, 0.3)
+    a = tilted.A[tilted.src == SRC_NEIGHBOUR][0]
+    assert np.allclose(plain.A[plain.src == SRC_NEIGHBOUR][0], [1.0, 0.0])
+    assert a[1] < 0 and np.isclose(np.arctan2(a[1], a[0]), -0.3)
+    # Still excludes the neighbour and contains the point.
+    assert tilted.contains(np.zeros(2))
+    safe = ConvexPolygon(polygon(tilted.A, tilted.b_safe, tilted.p))
+    assert safe.signed_distance_many(footprint_points(footprint([0.2]), np.array([1.0, 0]))).min() \
+        >= 0.2 - 1e-6
+
+
+def test_region_set_behaves_like_a_list_of_regions():
+    obstacles = [Circle([1.5, 0.0], 0.3)]
+    pts = np.array([[0.0, 0.0], [0.5, 0.0], [1.0, 1.0]])
+    rs = build_static_regions(pts, [obstacles] * 3, RANGE, times_s=np.array([0.0, 0.1, 0.2]))
+    assert isinstance(rs, RegionSet) and len(rs) == 3
+    regs = list(rs)
+    assert [r.t_s for r in regs] == [0.0, 0.1, 0.2]
+    back = RegionSet.from_regions(regs)
+    for r1, r2 in zip(back, regs, strict=True):
+        assert np.allclose(r1.A, r2.A) and np.allclose(r1.b, r2.b)
+        assert (r1.src == r2.src).all()
+    assert rs[-1].t_s == 0.2
+    contracted = contract(regs, np.zeros((0, 3, 2)), [], 0.2)
+    assert np.allclose(contracted[0].b - contracted[0].b_safe, 0.2)
+
+
+def test_previous_plan_through_a_neighbour_keeps_the_robot_on_its_side():
+    # The previous plan drives straight through a parked neighbour: after it would have passed,
+    # the rows still face the way the robot came from (no jump to the far side).
+    pts = np.c_[np.linspace(-1.45, 1.55, 31), np.zeros(31)]
+    static = build_static_regions(pts, [[]] * 31, RANGE)
+    parked = np.zeros((1, 31, 2))
+    regs = contract(static, parked, [footprint([0.2])], 0.2)
+    for k, reg in enumerate(regs):
+        row = reg.src == SRC_NEIGHBOUR
+        assert row.sum() == 1
+        assert np.allclose(reg.A[row][0], [1.0, 0.0]), f"sample {k}"
+        assert not reg.contains([0.5, 0.0]) and not reg.contains([1.5, 0.0])
+
+
+def test_previous_plan_beside_a_neighbour_passes_on_that_side():
+    # Slightly below the neighbour's centre: the rows turn through "stay below it".
+    pts = np.c_[np.linspace(-1.45, 1.55, 31), np.zeros(31)]
+    static = build_static_regions(pts, [[]] * 31, RANGE)
+    parked = np.tile([0.0, 0.05], (1, 31, 1))
+    regs = contract(static, parked, [footprint([0.2])], 0.2)
+    normals = np.array([reg.A[reg.src == SRC_NEIGHBOUR][0] for reg in regs])
+    assert np.all(normals[:, 1] >= -1e-9)  # always pointing up at it: the robot stays below
+    assert normals[0, 0] > 0.99 and normals[-1, 0] < -0.99
