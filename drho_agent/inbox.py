@@ -47,6 +47,10 @@ class Inbox:
         with self.cond:
             return self._slots.get(slot)
 
+    def peek_locked(self, slot: str) -> Stamped | None:
+        """``slot``'s message for a predicate already running under ``cond`` (see ``wait``)."""
+        return self._slots.get(slot)
+
     def take(self, slot: str) -> Stamped | None:
         """Remove and return ``slot``'s message (None if nothing new)."""
         with self.cond:

@@ -78,7 +78,7 @@ class AgentRuntime:
         self.tracker = Tracker()
         self.planner = Planner(planner_cfg)
         self.cfg = planner_cfg
-        self.waypoints = WaypointQueue(list(robot.waypoints))
+        self.waypoints = WaypointQueue(list(robot.waypoints), tol_m=robot.goal_tol_m)
         self.size = np.asarray(robot.model.size, dtype=float)
         self._stop = threading.Event()
         self._prep_wake = threading.Event()
@@ -222,16 +222,9 @@ class AgentRuntime:
         last_odom_seq = -1
         braking = False
         while not self._stop.is_set():
-            due = self._next_cycle_s
-
-            def ready() -> bool:
-                o = self.inbox._slots.get("odom")
-                return self._stop.is_set() or (
-                    o is not None and o.seq != last_odom_seq
-                    and (due is None or o.msg.stamp >= due - 1e-9)
-                )
-
-            got = self.inbox.wait(ready, 0.1)
+            got = self.inbox.wait(
+                lambda due=self._next_cycle_s, seen=last_odom_seq: self._stop.is_set()
+                or self._odom_due(due, seen), 0.1)
             if self._stop.is_set():
                 return
             if not got:
@@ -245,6 +238,11 @@ class AgentRuntime:
             t = odom.msg.stamp
             self._next_cycle_s = (math.floor(t / period + 1e-6) + 1) * period
             self._cycle(odom)
+
+    def _odom_due(self, due: float | None, seen_seq: int) -> bool:
+        """A new odometry message at or past the next cycle boundary (called under the lock)."""
+        o = self.inbox.peek_locked("odom")
+        return o is not None and o.seq != seen_seq and (due is None or o.msg.stamp >= due - 1e-9)
 
     def _lost(self) -> bool:
         """No odometry for ``lost_timeout_s`` wall, and the world is not just pausing (lockstep
