@@ -73,6 +73,8 @@ class PlannerConfig:
     max_region_obstacles: int = 16
     neighbour_tilt_rad: float = 0.0
     neighbour_margin_m: float = 0.05  # added to each neighbour's footprint: prediction error
+    neighbour_share: float = 1.0  # fraction of the free gap to a neighbour this robot may close
+    neighbour_slack_w: float = 0.0  # > 0: neighbour rows soft with this weight (see qp.py)
     goal_tol_m: float = 0.1
     eta_slack: float = 1.25  # arrival-time estimate = trapezoid time * this
     min_lead_s: float = 0.3  # timed waypoints closer than this in time are treated as untimed
@@ -438,6 +440,7 @@ class Planner:
             order=cfg.order, own_radius_m=cfg.radius_m, obs_weight=cfg.w_obs,
             obs_kp=cfg.obs_kp, obs_rho_m=cfg.obs_rho_m, tau_s=cfg.tau_s, guard_s=cfg.guard_s,
             ref_speed_mps=ref_speed, hull_samples=cfg.hull_samples,
+            nb_slack_weight=cfg.neighbour_slack_w,
         )
 
     def plan(self, t_now: float, p, v, a, waypoints, regions_static: Sequence[Region] | None,
@@ -473,7 +476,8 @@ class Planner:
                 centres = centres[ok]
                 fps = [f for f, keep in zip(fps, ok, strict=True) if keep]
         t1 = time.perf_counter()
-        regions = contract(static, centres, fps, cfg.radius_m, cfg.neighbour_tilt_rad)
+        regions = contract(static, centres, fps, cfg.radius_m, cfg.neighbour_tilt_rad,
+                           cfg.neighbour_share)
         t2 = time.perf_counter()
         timings["prediction"] = (t1 - t0) * 1e3
         timings["contraction"] = (t2 - t1) * 1e3

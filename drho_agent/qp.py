@@ -88,6 +88,7 @@ class PlanProblem:
     reach_margin_m: float = 0.1
     guard_s: float = 0.25  # region rows this close to t0 are relaxed to the coasting point
     hull_samples: int = 1  # hull mode: regions of this many samples per segment (0 = all)
+    nb_slack_weight: float = 0.0  # > 0: neighbour rows soft (per-segment slack), see build_qp
     ridge: float = 1e-9
 
 
@@ -114,9 +115,9 @@ class QP:
         return self.P.shape[0]
 
     def ctrl(self, x: np.ndarray) -> np.ndarray:
-        """Solution vector -> control points (m x 2, world frame)."""
+        """Solution vector -> control points (m x 2, world frame); slack variables follow."""
         m = self.spec.n_ctrl
-        return np.c_[x[:m], x[m:]] + self.origin
+        return np.c_[x[:m], x[m:2 * m]] + self.origin
 
 
 def _dirs(n: int) -> tuple[np.ndarray, float]:
@@ -265,8 +266,11 @@ def build_qp(pb: PlanProblem) -> QP:
     v_reach = max(_speed_bound(v_lim, pb.limit_dirs), float(np.hypot(*v0))) if v_lim else None
     g_parts, lo_parts, hi_parts = [], [], []
 
+    nb_rows = []  # (row index in G, sample index) of neighbour rows, for the soft variant
     if len(regs) and pb.region_mode == "samples":
-        G_r, h_r = _sample_region_rows(pb, B0, dt_k, k_of, ra, rs, v0, init, v_reach)
+        G_r, h_r, kept = _sample_region_rows(pb, B0, dt_k, k_of, ra, rs, v0, init, v_reach)
+        nb_rows = [(i, k) for i, (src, k) in enumerate(zip(rsrc[kept], k_of[kept], strict=True))
+                   if src == SRC_NEIGHBOUR]
         g_parts.append(G_r)
         hi_parts.append(h_r)
         lo_parts.append(np.full(len(h_r), -np.inf))
@@ -277,8 +281,9 @@ def build_qp(pb: PlanProblem) -> QP:
         # neighbour's rows of all its samples is routinely infeasible when robots cross).
         nb = rsrc == SRC_NEIGHBOUR
         G_r, h_r = _hull_region_rows(pb, dt_k, k_of[~nb], ra[~nb], rs[~nb], v_reach)
-        G_n, h_n = _sample_region_rows(pb, B0, dt_k, k_of[nb], ra[nb], rs[nb], v0, init,
-                                       v_reach)
+        G_n, h_n, kept = _sample_region_rows(pb, B0, dt_k, k_of[nb], ra[nb], rs[nb], v0, init,
+                                             v_reach)
+        nb_rows = [(len(h_r) + i, k) for i, k in enumerate(k_of[nb][kept])]
         g_parts += [G_r, G_n]
         hi_parts += [h_r, h_n]
         lo_parts += [np.full(len(h_r), -np.inf), np.full(len(h_n), -np.inf)]
@@ -340,8 +345,41 @@ def build_qp(pb: PlanProblem) -> QP:
         G = np.zeros((0, nv))
         h_l = h_u = np.zeros(0)
     meta["rows_eq"] = len(b)
+    if pb.nb_slack_weight > 0 and nb_rows:
+        Pm, c, A, G, h_l, h_u = _soften_neighbour_rows(pb, spec, dt_k, nb_rows, Pm, c, A, G,
+                                                       h_l, h_u)
+        meta["slack_vars"] = spec.n_seg
     return QP(P=Pm, c=c, A=A, b=b, G=G, h_l=h_l, h_u=h_u, x_l=None, x_u=None, spec=spec,
               t0_s=t0, origin=origin, meta=meta)
+
+
+def _soften_neighbour_rows(pb, spec, dt_k, nb_rows, Pm, c, A, G, h_l, h_u):
+    """Neighbour rows become ``a . x(t_k) <= b + s_j`` with one slack ``s_j >= 0`` per segment.
+
+    A neighbour row can be impossible to meet: the other robot came closer than its prediction
+    said, or both are already too close to brake apart within the limits. Hard rows then make
+    the whole QP infeasible and the planner falls back to an old plan or a brake, which ignore
+    *every* new constraint. With an exact penalty (a linear weight far above any multiplier of
+    the feasible problem, plus a quadratic term for a unique minimiser) the soft QP returns the
+    hard solution whenever that exists, and otherwise the plan that intrudes least, still obeying
+    the map, the dynamics and the initial state. Map rows stay hard.
+    """
+    n_s = spec.n_seg
+    nv = Pm.shape[0]
+    w = float(pb.nb_slack_weight)
+    P2 = np.zeros((nv + n_s, nv + n_s))
+    P2[:nv, :nv] = Pm
+    P2[nv:, nv:] = np.eye(n_s) * 2.0 * w
+    c2 = np.r_[c, np.full(n_s, 10.0 * w)]  # linear part: 10 w per m of intrusion
+    A2 = np.hstack([A, np.zeros((A.shape[0], n_s))])
+    G2 = np.hstack([G, np.zeros((G.shape[0], n_s))])
+    seg = segment_of(spec, np.maximum(dt_k, 0.0))
+    for i, k in nb_rows:
+        G2[i, nv + seg[k]] = -1.0
+    # 0 <= s_j <= 10 m as rows (finite bounds keep PIQP well scaled).
+    S = np.hstack([np.zeros((n_s, nv)), np.eye(n_s)])
+    return (P2, c2, A2, np.vstack([G2, S]), np.r_[h_l, np.zeros(n_s)],
+            np.r_[h_u, np.full(n_s, 10.0)])
 
 
 def _sample_region_rows(pb, B0, dt_k, k_of, ra, rs, v0, init, v_reach):
@@ -366,7 +404,7 @@ def _sample_region_rows(pb, B0, dt_k, k_of, ra, rs, v0, init, v_reach):
         coast = v0[None, :] * dt_row[ok][early, None]
         hu[early] = np.maximum(hu[early], np.einsum("ij,ij->i", ra[ok][early], coast) + 1e-6)
     G = _two_axis_rows(ra[ok], B0[k_of[ok]])
-    return G, hu
+    return G, hu, ok
 
 
 def _hull_region_rows(pb, dt_k, k_of, ra, rs, v_reach):

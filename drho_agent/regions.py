@@ -335,6 +335,7 @@ def contract(
     footprints: Sequence[Footprint],
     own_radius_m: float,
     tilt_rad: float = 0.0,
+    share: float = 1.0,
 ) -> RegionSet:
     """Feedback phase: add neighbour rows, then shrink every row by ``own_radius_m``.
 
@@ -342,8 +343,12 @@ def contract(
     reference point ``p`` and time ``t_s``. ``centres`` (N x K x 2, m): each neighbour's predicted
     centre at each region's time; ``footprints``: their rotation-free shapes. ``tilt_rad`` turns
     each neighbour row's normal clockwise (a fleet-wide convention that breaks head-on symmetry:
-    both robots lean to their right); 0 is the paper's plain supporting hyperplane. Returns a new
-    ``RegionSet``; the input is not modified.
+    both robots lean to their right); 0 is the paper's plain supporting hyperplane. ``share``: the
+    fraction of the free gap between this robot (at ``p``) and the inflated neighbour that this
+    robot may close. 1 is the paper (the supporting hyperplane of the neighbour itself); 0.5 splits
+    the gap as buffered Voronoi cells do, which is reciprocally safe when both robots predict each
+    other well: two robots that both close the whole gap at once can meet in the middle, two that
+    each close half cannot. Returns a new ``RegionSet``; the input is not modified.
     """
     rs = RegionSet.from_regions(regions)
     n_k = len(rs)
@@ -394,9 +399,12 @@ def contract(
         gap = support(a, C) - np.einsum("kjd,kd->kj", a, pts)
         nb_a = a
         nb_gap = gap
-        # Overlap in configuration space: put the line where each robot yields half.
-        split = np.where(frozen, 0.0, 0.5 * np.maximum(0.0, r_own - gap))
-        nb_b = np.einsum("kjd,kd->kj", a, pts) + gap + split
+        # The free gap is gap - r_own (negative: overlap in configuration space). This robot may
+        # close ``share`` of it; in an overlap each robot yields its share of the way out. A
+        # frozen row (the old plan runs through the neighbour) asks the robot to stay put.
+        free = gap - r_own
+        nb_b = np.einsum("kjd,kd->kj", a, pts) + np.where(
+            frozen, gap, r_own + np.where(free < 0.0, 0.5, share) * free)
         # Enters the (unshrunk) static region: no static row separates it.
         dots = np.einsum("krd,kjd->krj", sa, C)
         l1 = (np.abs(sa[..., 0]) + np.abs(sa[..., 1]))[..., None]
