@@ -396,13 +396,27 @@ def _sample_region_rows(pb, B0, dt_k, k_of, ra, rs, v0, init, v_reach):
             a_reach = max(a_reach, acc0)
             reach = np.minimum(reach, np.hypot(*v0) * dt_row + 0.5 * a_reach * dt_row**2)
         ok &= rs <= reach + pb.reach_margin_m
-    # Guard: near t0 the state dictates x(t); a row the coasting point already violates can only
-    # make the QP infeasible, so it is relaxed to "no deeper than the current motion".
+    # Guard: near t0 the state dictates x(t); a row that even the hardest braking away from it
+    # cannot meet would only make the QP infeasible, so it is relaxed to "no deeper than braking
+    # allows". (Relaxing it to the coasting point instead let robots creep into each other: a
+    # neighbour row hit at speed was re-relaxed every cycle.) Braking reach along -a over dt:
+    # order 2 (free initial acceleration) a_max dt^2/2, order >= 3 (acceleration given, jerk
+    # limited) j_max dt^3/6; half of it, since the spline cannot brake bang-bang.
     hu = rs[ok].copy()
     early = dt_row[ok] < pb.guard_s
     if np.any(early):
-        coast = v0[None, :] * dt_row[ok][early, None]
-        hu[early] = np.maximum(hu[early], np.einsum("ij,ij->i", ra[ok][early], coast) + 1e-6)
+        dt_e = dt_row[ok][early]
+        a0 = init[2] if init.shape[0] > 2 else np.zeros(2)
+        coast = v0[None, :] * dt_e[:, None] + 0.5 * a0[None, :] * dt_e[:, None] ** 2
+        lims = pb.limits
+        if init.shape[0] > 2:
+            j_lim = lims[2] if len(lims) > 2 and lims[2] is not None else 0.0
+            brake = 0.5 * j_lim * dt_e**3 / 6.0
+        else:
+            a_lim = lims[1] if len(lims) > 1 and lims[1] is not None else 0.0
+            brake = 0.5 * a_lim * dt_e**2 / 2.0
+        floor = np.einsum("ij,ij->i", ra[ok][early], coast) - brake + 1e-6
+        hu[early] = np.maximum(hu[early], floor)
     G = _two_axis_rows(ra[ok], B0[k_of[ok]])
     return G, hu, ok
 

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import argparse
 import signal
 import sys
 import threading
@@ -20,20 +19,23 @@ def register(sub) -> None:
             "anonymous fleet/state channel; publishes its trajectory, its anonymous state and a "
             "diagnostics record every plan cycle. Stops cleanly on SIGINT/SIGTERM."
         ),
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
     )
     p.add_argument("--robot", required=True, metavar="NAME", help="this robot's name")
     p.add_argument("--scenario", default="default",
-                   help="built-in scenario name or TOML file the robot is described in")
-    p.add_argument("--namespace", default="default", help="Zenoh key namespace (drho/<ns>/...)")
+                   help="built-in scenario name or TOML file the robot is described in "
+                        "(default: default)")
+    p.add_argument("--namespace", default="default",
+                   help="Zenoh key namespace, drho/<ns>/... (default: default)")
     p.add_argument("--planner-config", default=None, metavar="FILE",
-                   help="TOML file of planner parameter overrides (keys of PlannerConfig)")
+                   help="TOML file of planner parameter overrides (keys of PlannerConfig, "
+                        "see the README)")
     p.add_argument("--plan-period", type=float, default=0.04, metavar="S",
-                   help="feedback cycle period in sim seconds (25 Hz as in the paper)")
+                   help="feedback cycle period in sim seconds (default: 0.04, 25 Hz as in the "
+                        "paper)")
     p.add_argument("--perception", choices=("paper", "lsq"), default=None,
                    help="obstacle shape method (default: the perception module's default)")
     p.add_argument("--lost-timeout", type=float, default=1.0, metavar="S",
-                   help="wall seconds without clock/odometry before braking")
+                   help="wall seconds without clock/odometry before braking (default: 1)")
     add_transport_args(p)
     p.set_defaults(func=run)
 
