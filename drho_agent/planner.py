@@ -71,10 +71,14 @@ class PlannerConfig:
     obs_kp: float = 10.0  # 1/m
     obs_rho_m: float = 0.1
     max_region_obstacles: int = 16
-    neighbour_tilt_rad: float = 0.0
-    neighbour_margin_m: float = 0.05  # added to each neighbour's footprint: prediction error
-    neighbour_share: float = 1.0  # fraction of the free gap to a neighbour this robot may close
-    neighbour_slack_w: float = 0.0  # > 0: neighbour rows soft with this weight (see qp.py)
+    # Neighbour contraction (measured on circle-8/16, cross-8, empty-swap-2 in lockstep; the
+    # paper's settings 0 / 0.05 / 1.0 / hard collided in all three crossing scenes): a right-hand
+    # tilt breaks head-on symmetry, a 0.1 m margin covers prediction error, each robot closes
+    # half the free gap (reciprocal, BVC-style) and neighbour rows are soft (exact penalty).
+    neighbour_tilt_rad: float = 0.2
+    neighbour_margin_m: float = 0.1  # added to each neighbour's footprint: prediction error
+    neighbour_share: float = 0.5  # fraction of the free gap to a neighbour this robot may close
+    neighbour_slack_w: float = 1000.0  # > 0: neighbour rows soft with this weight (see qp.py)
     goal_tol_m: float = 0.1
     eta_slack: float = 1.25  # arrival-time estimate = trapezoid time * this
     min_lead_s: float = 0.3  # timed waypoints closer than this in time are treated as untimed
