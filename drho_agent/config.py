@@ -47,11 +47,12 @@ def load_overrides(path: str | None) -> dict:
         raise ConfigError(f"{path}: not valid TOML: {exc}") from None
 
 
-def planner_config_for(model, overrides_path: str | None = None):
-    """A ``PlannerConfig`` for robot model ``model`` (a ``drho_world.models.ModelSpec``)."""
+def planner_config_for(robot, overrides_path: str | None = None):
+    """A ``PlannerConfig`` for ``robot`` (a ``drho_world.scenario.RobotSpec``): its model's
+    figures, its own goal tolerance (a scenario may set one per robot), then the overrides."""
     from drho_agent.planner import PlannerConfig
 
-    base = PlannerConfig.from_model(model)
+    base = PlannerConfig.from_model(robot.model, goal_tol_m=robot.goal_tol_m)
     overrides = load_overrides(overrides_path)
     known = {f.name: f for f in dataclasses.fields(PlannerConfig)}
     changes = {}

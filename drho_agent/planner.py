@@ -121,6 +121,13 @@ class PlannerConfig:
                 kw["sensing_range_m"] = float(lidar.range_max_m)
         if kw.get("order", 2) < 3:
             kw["j_max_mps3"] = None
+        else:
+            # Measured (lockstep, default and unstructured-firefly scenes): jerk-limited aerial
+            # robots stalled or grazed obstacles with map rows at the samples only, and were clean
+            # with each segment's control points in its region (continuous-time safe). For the
+            # agile 2nd-order robots the hull's tighter rows left less room to evade neighbours
+            # (circle-8, cross-8 collided in hull mode, not in samples mode).
+            kw["safety"] = "hull"
         known = {f.name for f in fields(cls)}
         kw.update({k: v for k, v in overrides.items() if k in known})
         unknown = set(overrides) - known

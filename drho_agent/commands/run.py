@@ -52,7 +52,7 @@ def run(args) -> int:
         keys = Keys(args.namespace)
         scenario = load_scenario(args.scenario)
         robot = scenario.robot(args.robot)
-        cfg = planner_config_for(robot.model, args.planner_config)
+        cfg = planner_config_for(robot, args.planner_config)
     except (ScenarioError, ConfigError, ProtocolError) as exc:
         print(f"{prog}: {exc}", file=sys.stderr)
         return 2
