@@ -48,6 +48,10 @@ class AgentError(RuntimeError):
 @dataclass
 class RuntimeOptions:
     plan_period_s: float = 0.04
+    # Regions along the last plan are rebuilt on every scan and otherwise at most this often (sim
+    # s): they are aligned by time to each cycle's samples, and rebuilding them every 40 ms cycle
+    # cost as much CPU as the feedback phase itself, which starves a 7-agent fleet on 2 cores.
+    regions_period_s: float = 0.12
     lost_timeout_s: float = 1.0
     perception_method: str | None = None  # None = the perception module's default
     query_margin_m: float = 1.0
@@ -86,6 +90,7 @@ class AgentRuntime:
         self._plan: Trajectory | None = None
         self._next_cycle_s: float | None = None
         self._static: tuple | None = None  # (times, regions) from the preparation thread
+        self._static_t = -1e9  # sim time the preparation thread last built regions for
         self._neighbours: list = []
         self._prep_ms = 0.0
         self._threads: list[threading.Thread] = []
@@ -214,6 +219,7 @@ class AgentRuntime:
             regions = build_static_regions(points, [candidates] * len(times),
                                            self.cfg.sensing_range_m, self.cfg)
             self._static = (times, regions)
+            self._static_t = float(odom.msg.stamp)
             self._prep_ms = (time.perf_counter() - t0) * 1e3
 
     # -- feedback ---------------------------------------------------------------------------
@@ -291,7 +297,8 @@ class AgentRuntime:
         latency_ms = (time.perf_counter() - odom.wall_s) * 1e3
         feedback_ms = (time.perf_counter() - t_start) * 1e3
         self._plan = result.traj
-        self._prep_wake.set()
+        if self._static is None or o.stamp - self._static_t >= self.opts.regions_period_s:
+            self._prep_wake.set()
         self._pubs["state"].put(encode(State(stamp=o.stamp, p=o.p, v=o.v, a=o.a, size=self.size)))
         self._pubs["diag"].put(encode(self._diag(o.stamp, result, feedback_ms, latency_ms,
                                                  len(tracks))))

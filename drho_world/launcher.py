@@ -41,7 +41,7 @@ class LaunchOptions:
     scenario: str = "default"
     record: str = "run.mcap"
     namespace: str = "default"
-    lockstep: bool = False
+    lockstep: bool = True
     rtf: float = 1.0
     duration_s: float | None = None
     seed: int | None = None
