@@ -64,17 +64,22 @@ def _connect(zsession_factory, port):
     return zsession_factory(connect_port=port)
 
 
-def test_goal_changed_mid_run(procs, tmp_path, ns, port, zsession_factory):
+def start_swap_with_session(procs, tmp_path, ns, port, zsession_factory, after_s):
+    """empty-swap-2 at real time (lockstep capped at rtf 1), so a test session connected to the
+    world can act while the robots are on their way; returns (launch process, session, clock)."""
     keys = Keys(ns)
-    # Real time, so the goal arrives while the robots are still on their way.
-    proc = procs.start("launch", "empty-swap-2", "--lockstep", "--rtf", "1", "--quiet",
-                       "--namespace", ns, "--record", str(tmp_path / "run.mcap"),
-                       "--port", str(port), name="launch")
+    proc = launch(procs, tmp_path, ns, "empty-swap-2", "--rtf", "1", port=port)
     s = _connect(zsession_factory, port)
     clock = {"t": 0.0}
     s.declare_subscriber(keys.clock(), lambda smp: clock.update(
         t=decode(Clock, smp.payload.to_bytes()).stamp))
-    wait_for(lambda: clock["t"] > 1.5, 90, what="the run to start")
+    wait_for(lambda: clock["t"] > after_s, 90, what="the run to start")
+    return proc, s, clock
+
+
+def test_goal_changed_mid_run(procs, tmp_path, ns, port, zsession_factory):
+    keys = Keys(ns)
+    proc, s, clock = start_swap_with_session(procs, tmp_path, ns, port, zsession_factory, 1.5)
     new_goal = np.array([0.0, 2.5])
     pub = s.declare_publisher(keys.goal("a"))
     for _ in range(3):  # a put is best effort: repeat it (the agent just replaces the goal)
@@ -94,14 +99,7 @@ def test_goal_changed_mid_run(procs, tmp_path, ns, port, zsession_factory):
 
 def test_agent_survives_garbage_and_counts_it(procs, tmp_path, ns, port, zsession_factory):
     keys = Keys(ns)
-    proc = procs.start("launch", "empty-swap-2", "--lockstep", "--rtf", "1", "--quiet",
-                       "--namespace", ns, "--record", str(tmp_path / "run.mcap"),
-                       "--port", str(port), name="launch")
-    s = _connect(zsession_factory, port)
-    clock = {"t": 0.0}
-    s.declare_subscriber(keys.clock(), lambda smp: clock.update(
-        t=decode(Clock, smp.payload.to_bytes()).stamp))
-    wait_for(lambda: clock["t"] > 0.5, 90, what="the run to start")
+    proc, s, _ = start_swap_with_session(procs, tmp_path, ns, port, zsession_factory, 0.5)
     state_pub = s.declare_publisher(keys.fleet_state())
     odom_pub = s.declare_publisher(keys.odom("a"))
     bad_state = msgpack.packb({"ver": 1, "stamp": 1.0, "p": b"\x00" * 3}, use_bin_type=True)
