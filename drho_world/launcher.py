@@ -233,7 +233,8 @@ class Launcher:
         return None
 
     def stop_all(self) -> None:
-        """Agents first (so the recorder still hears their last words), then the recorder."""
+        """The world (if still running), then the agents, then the recorder last, so it still
+        records everyone's final messages."""
         for role, grace in (("world", 10.0), ("agent", 10.0), ("recorder", 30.0)):
             group = [c for c in self.children if c.role == role and c.proc.poll() is None]
             for c in group:
