@@ -41,10 +41,6 @@ from protocol import (
 )
 
 
-class AgentError(RuntimeError):
-    """The agent cannot run (bad configuration or transport)."""
-
-
 @dataclass
 class RuntimeOptions:
     plan_period_s: float = 0.04
@@ -54,7 +50,6 @@ class RuntimeOptions:
     regions_period_s: float = 0.12
     lost_timeout_s: float = 1.0
     perception_method: str | None = None  # None = the perception module's default
-    query_margin_m: float = 1.0
 
 
 class AgentRuntime:
@@ -187,10 +182,12 @@ class AgentRuntime:
         from protocol import evaluate
 
         while not self._stop.is_set():
-            self._prep_wake.wait(0.1)
+            woken = self._prep_wake.wait(0.1)
             self._prep_wake.clear()
             if self._stop.is_set():
                 return
+            if not woken and self._static is not None:
+                continue  # no scan and no new plan due: nothing to rebuild
             odom = self.inbox.get("odom")
             if odom is None:
                 continue

@@ -63,18 +63,6 @@ def options_from_args(args: argparse.Namespace) -> TransportOptions:
     return TransportOptions(mode, listen or [], connect or [], args.zenoh_config)
 
 
-def transport_argv(opts: TransportOptions) -> list[str]:
-    """The flags that reproduce ``opts`` on another drho command line (used by launch)."""
-    argv = ["--mode", opts.mode] if opts.mode else []
-    for e in opts.listen:
-        argv += ["--listen", e]
-    for e in opts.connect:
-        argv += ["--connect", e]
-    if opts.config_file:
-        argv += ["--zenoh-config", opts.config_file]
-    return argv
-
-
 def make_config(opts: TransportOptions):
     import zenoh
 
