@@ -154,6 +154,14 @@ class RegionSet(Sequence):
     def __iter__(self):
         return (self[k] for k in range(len(self)))
 
+    def packed(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The valid rows of every region flattened in order, for compact messages: per-region
+        row counts (K), rows ``[a_x, a_y, b]`` (sum of counts x 3) and their sources. One
+        vectorised pass (a Region object per cycle and region cost ~1 ms per plan cycle)."""
+        counts = self.valid.sum(axis=1).astype(np.int32)
+        rows = np.concatenate([self.A[self.valid], self.b[self.valid][:, None]], axis=1)
+        return counts, rows, self.src[self.valid]
+
 
 def _unit_rows(d: np.ndarray) -> np.ndarray:
     n = np.linalg.norm(d, axis=-1, keepdims=True)

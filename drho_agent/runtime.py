@@ -302,12 +302,10 @@ class AgentRuntime:
         self.cycles += 1
 
     def _diag(self, stamp, result, feedback_ms, latency_ms, n_tracks) -> Diag:
-        times, counts, rows, src = [], [], [], []
-        for t_k, reg in zip(result.region_times, result.regions, strict=False):
-            times.append(t_k)
-            counts.append(len(reg.b))
-            rows.append(np.c_[reg.A, reg.b])
-            src.append(reg.src)
+        from drho_agent.regions import RegionSet
+
+        regions = RegionSet.from_regions(result.regions)
+        counts, rows, src = regions.packed()
         t = result.timings_ms
         return Diag(
             stamp=stamp,
@@ -321,12 +319,10 @@ class AgentRuntime:
             tracks=n_tracks,
             obstacles=len(self.local_map),
             dropped=self.inbox.dropped_total,
-            region_t=np.asarray(times, float),
-            region_counts=np.asarray(counts, np.int32),
-            region_ab=(np.vstack(rows).astype(np.float32) if rows
-                       else np.zeros((0, 3), np.float32)),
-            region_src=(np.concatenate(src).astype(np.uint8) if src
-                        else np.zeros(0, np.uint8)),
+            region_t=np.asarray(result.region_times, float)[: len(counts)],
+            region_counts=counts,
+            region_ab=rows.astype(np.float32),
+            region_src=src.astype(np.uint8),
         )
 
 

@@ -267,3 +267,16 @@ def test_previous_plan_beside_a_neighbour_passes_on_that_side():
     normals = np.array([reg.A[reg.src == SRC_NEIGHBOUR][0] for reg in regs])
     assert np.all(normals[:, 1] >= -1e-9)  # always pointing up at it: the robot stays below
     assert normals[0, 0] > 0.99 and normals[-1, 0] < -0.99
+
+
+def test_packed_rows_match_the_regions_one_by_one():
+    # Regions of different row counts (padded slots must not leak into the packed rows).
+    pts = np.array([[0.0, 0.0], [1.0, 0.2], [2.0, 0.5]])
+    obs = [[Circle(np.array([0.5, 1.5]), 0.3)], [], [Box(np.array([2.5, -1.0]), (0.4, 0.4), 0.3)]]
+    rs = build_static_regions(pts, obs, 3.0, None)
+    assert len({len(r) for r in rs}) > 1
+    counts, rows, src = rs.packed()
+    assert counts.tolist() == [len(r) for r in rs]
+    want = np.vstack([np.c_[r.A, r.b] for r in rs])
+    np.testing.assert_array_equal(rows, want)
+    np.testing.assert_array_equal(src, np.concatenate([r.src for r in rs]))
