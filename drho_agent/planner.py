@@ -79,6 +79,7 @@ class PlannerConfig:
     neighbour_margin_m: float = 0.1  # added to each neighbour's footprint: prediction error
     neighbour_share: float = 0.5  # fraction of the free gap to a neighbour this robot may close
     neighbour_slack_w: float = 1000.0  # > 0: neighbour rows soft with this weight (see qp.py)
+    map_slack_w: float = 10000.0  # > 0: map rows soft too, weighing more (see qp._soften_rows)
     goal_tol_m: float = 0.1
     eta_slack: float = 1.25  # arrival-time estimate = trapezoid time * this
     min_lead_s: float = 0.3  # timed waypoints closer than this in time are treated as untimed
@@ -451,7 +452,7 @@ class Planner:
             order=cfg.order, own_radius_m=cfg.radius_m, obs_weight=cfg.w_obs,
             obs_kp=cfg.obs_kp, obs_rho_m=cfg.obs_rho_m, tau_s=cfg.tau_s, guard_s=cfg.guard_s,
             ref_speed_mps=ref_speed, hull_samples=cfg.hull_samples,
-            nb_slack_weight=cfg.neighbour_slack_w,
+            nb_slack_weight=cfg.neighbour_slack_w, map_slack_weight=cfg.map_slack_w,
         )
 
     def plan(self, t_now: float, p, v, a, waypoints, regions_static: Sequence[Region] | None,

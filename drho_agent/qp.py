@@ -22,7 +22,9 @@ Constraints: initial derivatives (orders ``< n_init``) equal the current state; 
 waypoints inside the horizon (position, and velocity where given); ``x(t_k)`` in region k
 (``region_mode="samples"``, the paper) or each segment's control points inside the regions of its
 samples (``"hull"``: each segment's Bezier control points, so by the convex-hull property the
-continuous curve is safe); derivative limits
+continuous curve is safe; the first segment, which the robot flies only until the next plan, at
+its samples); soft rows (exact penalty, ``_soften_rows``) for neighbours and, on the first
+segment and by at most ``map_slack_max_m``, for the map; derivative limits
 at sample times (``dyn_mode="samples"``), at the knots only (``"knots"``, the paper's relaxed
 re-solve), or on the derivative control points (``"hull"``: limits hold everywhere).
 
@@ -89,6 +91,8 @@ class PlanProblem:
     guard_s: float = 0.25  # region rows this close to t0 are relaxed to the coasting point
     hull_samples: int = 1  # hull mode: regions of this many samples per segment (0 = all)
     nb_slack_weight: float = 0.0  # > 0: neighbour rows soft (per-segment slack), see build_qp
+    map_slack_weight: float = 0.0  # > 0: first-segment map rows soft, see _soften_rows
+    map_slack_max_m: float = 0.1  # how far (m) a soft map row may be intruded
     ridge: float = 1e-9
 
 
@@ -266,24 +270,37 @@ def build_qp(pb: PlanProblem) -> QP:
     v_reach = max(_speed_bound(v_lim, pb.limit_dirs), float(np.hypot(*v0))) if v_lim else None
     g_parts, lo_parts, hi_parts = [], [], []
 
-    nb_rows = []  # (row index in G, sample index) of neighbour rows, for the soft variant
+    # Segment of each region row in G, per slack group (neighbour / map), for the soft variants.
+    seg_k = segment_of(spec, np.maximum(dt_k, 0.0)) if len(t_k) else np.zeros(0, int)
+    nb_rows: list[tuple[int, int]] = []  # (row index in G, segment)
+    map_rows: list[tuple[int, int]] = []
     if len(regs) and pb.region_mode == "samples":
         G_r, h_r, kept = _sample_region_rows(pb, B0, dt_k, k_of, ra, rs, v0, init, v_reach)
-        nb_rows = [(i, k) for i, (src, k) in enumerate(zip(rsrc[kept], k_of[kept], strict=True))
-                   if src == SRC_NEIGHBOUR]
+        for i, (src, k) in enumerate(zip(rsrc[kept], k_of[kept], strict=True)):
+            (nb_rows if src == SRC_NEIGHBOUR else map_rows).append((i, int(seg_k[k])))
+        map_rows = [r for r in map_rows if r[1] == 0]
         g_parts.append(G_r)
         hi_parts.append(h_r)
         lo_parts.append(np.full(len(h_r), -np.inf))
         meta["rows_region"] = len(h_r)
     elif len(regs) and pb.region_mode == "hull":
-        # Map rows on each segment's Bezier points; neighbour rows at their sample times (a
-        # neighbour row holds only at its time: asking a whole 1 s segment to respect the
-        # neighbour's rows of all its samples is routinely infeasible when robots cross).
+        # Map rows on the Bezier points of every segment but the first; neighbour rows at their
+        # sample times (a neighbour row holds only at its time: asking a whole 1 s segment to
+        # respect the neighbour's rows of all its samples is routinely infeasible when robots
+        # cross). The first segment's map rows go at its samples, with the guard: its Bezier
+        # points are nearly fixed by the state, so hull rows there made the QP infeasible
+        # whenever a fast robot's regions moved (aerial robots beside obstacles), and the robot
+        # only ever flies the first plan period of it before the next plan (0.1 s samples: a
+        # chord error of a tau^2/8, ~3 mm at 2.5 m/s^2).
         nb = rsrc == SRC_NEIGHBOUR
-        G_r, h_r = _hull_region_rows(pb, dt_k, k_of[~nb], ra[~nb], rs[~nb], v_reach)
-        G_n, h_n, kept = _sample_region_rows(pb, B0, dt_k, k_of[nb], ra[nb], rs[nb], v0, init,
-                                             v_reach)
-        nb_rows = [(len(h_r) + i, k) for i, k in enumerate(k_of[nb][kept])]
+        at_samples = nb | (seg_k[k_of] == 0)
+        G_r, h_r = _hull_region_rows(pb, dt_k, k_of[~at_samples], ra[~at_samples],
+                                        rs[~at_samples], v_reach)
+        G_n, h_n, kept = _sample_region_rows(pb, B0, dt_k, k_of[at_samples], ra[at_samples],
+                                             rs[at_samples], v0, init, v_reach)
+        for i, (is_nb, k) in enumerate(zip(nb[at_samples][kept], k_of[at_samples][kept],
+                                           strict=True)):
+            (nb_rows if is_nb else map_rows).append((len(h_r) + i, int(seg_k[k])))
         g_parts += [G_r, G_n]
         hi_parts += [h_r, h_n]
         lo_parts += [np.full(len(h_r), -np.inf), np.full(len(h_n), -np.inf)]
@@ -345,41 +362,58 @@ def build_qp(pb: PlanProblem) -> QP:
         G = np.zeros((0, nv))
         h_l = h_u = np.zeros(0)
     meta["rows_eq"] = len(b)
-    if pb.nb_slack_weight > 0 and nb_rows:
-        Pm, c, A, G, h_l, h_u = _soften_neighbour_rows(pb, spec, dt_k, nb_rows, Pm, c, A, G,
-                                                       h_l, h_u)
-        meta["slack_vars"] = spec.n_seg
+    groups = [(w, rows, cap) for w, rows, cap in (
+        (pb.nb_slack_weight, nb_rows, 10.0),
+        (pb.map_slack_weight, map_rows, pb.map_slack_max_m)) if w > 0 and rows]
+    n_plain = len(c)
+    if groups:
+        Pm, c, A, G, h_l, h_u = _soften_rows(groups, Pm, c, A, G, h_l, h_u)
+    meta["slack_vars"] = len(c) - n_plain
     return QP(P=Pm, c=c, A=A, b=b, G=G, h_l=h_l, h_u=h_u, x_l=None, x_u=None, spec=spec,
               t0_s=t0, origin=origin, meta=meta)
 
 
-def _soften_neighbour_rows(pb, spec, dt_k, nb_rows, Pm, c, A, G, h_l, h_u):
-    """Neighbour rows become ``a . x(t_k) <= b + s_j`` with one slack ``s_j >= 0`` per segment.
+def _soften_rows(groups, Pm, c, A, G, h_l, h_u):
+    """Region rows become ``a . x <= b + s_j`` with one slack ``0 <= s_j <= cap`` per segment.
 
     A neighbour row can be impossible to meet: the other robot came closer than its prediction
-    said, or both are already too close to brake apart within the limits. Hard rows then make
-    the whole QP infeasible and the planner falls back to an old plan or a brake, which ignore
-    *every* new constraint. With an exact penalty (a linear weight far above any multiplier of
-    the feasible problem, plus a quadratic term for a unique minimiser) the soft QP returns the
-    hard solution whenever that exists, and otherwise the plan that intrudes least, still obeying
-    the map, the dynamics and the initial state. Map rows stay hard.
+    said, or both are already too close to brake apart within the limits. A map row of the first
+    segment can be too: in hull mode that segment's Bezier points are nearly fixed by the state,
+    and a region rebuilt around a new plan (or a robot pushed off its plan) can leave one of them
+    outside; fast aerial robots hit this beside obstacles. Hard rows then make the whole QP
+    infeasible and the planner falls back to a relaxed plan, an old plan or a brake, which ignore
+    constraints the soft QP still weighs (measured: a firefly whose hull QP went infeasible beside
+    an obstacle flew 0.7 s of relaxed fallback plans into a waffle). With an exact penalty (a
+    linear weight far above any multiplier of the feasible problem, plus a quadratic term for a
+    unique minimiser) the soft QP returns the hard solution whenever that exists, and otherwise
+    the plan that intrudes least, still obeying the dynamics and the initial state.
+
+    ``groups``: (weight, [(row of G, segment)], cap in m); one slack per segment that has rows. Map rows are soft only on the first
+    segment and by at most ``map_slack_max_m``: that is all the state can force, and a plan
+    that needs more (a timed waypoint behind a wall) must stay infeasible, not cut the wall.
+    Their weight is higher than the neighbours': a wall does not move out of the way.
     """
-    n_s = spec.n_seg
     nv = Pm.shape[0]
-    w = float(pb.nb_slack_weight)
-    P2 = np.zeros((nv + n_s, nv + n_s))
+    cols = []  # (weight, cap) per new slack column
+    assign = []  # (row of G, column)
+    for w, rows, cap in groups:
+        idx = np.array(rows, int).reshape(-1, 2)
+        segs, col_of = np.unique(idx[:, 1], return_inverse=True)
+        assign += zip(idx[:, 0], nv + len(cols) + col_of, strict=True)
+        cols += [(w, cap)] * len(segs)
+    n_new = len(cols)
+    w, caps = (np.array(x, float) for x in zip(*cols, strict=True))
+    P2 = np.zeros((nv + n_new, nv + n_new))
     P2[:nv, :nv] = Pm
-    P2[nv:, nv:] = np.eye(n_s) * 2.0 * w
-    c2 = np.r_[c, np.full(n_s, 10.0 * w)]  # linear part: 10 w per m of intrusion
-    A2 = np.hstack([A, np.zeros((A.shape[0], n_s))])
-    G2 = np.hstack([G, np.zeros((G.shape[0], n_s))])
-    seg = segment_of(spec, np.maximum(dt_k, 0.0))
-    for i, k in nb_rows:
-        G2[i, nv + seg[k]] = -1.0
-    # 0 <= s_j <= 10 m as rows (finite bounds keep PIQP well scaled).
-    S = np.hstack([np.zeros((n_s, nv)), np.eye(n_s)])
-    return (P2, c2, A2, np.vstack([G2, S]), np.r_[h_l, np.zeros(n_s)],
-            np.r_[h_u, np.full(n_s, 10.0)])
+    P2[nv + np.arange(n_new), nv + np.arange(n_new)] = 2.0 * w
+    c2 = np.r_[c, 10.0 * w]  # linear part: 10 w per m of intrusion
+    G2 = np.hstack([G, np.zeros((G.shape[0], n_new))])
+    r_i, c_i = (np.array(x, int) for x in zip(*assign, strict=True))
+    G2[r_i, c_i] = -1.0
+    A2 = np.hstack([A, np.zeros((A.shape[0], n_new))])
+    # The bounds as rows (finite bounds keep PIQP well scaled).
+    S = np.hstack([np.zeros((n_new, nv)), np.eye(n_new)])
+    return (P2, c2, A2, np.vstack([G2, S]), np.r_[h_l, np.zeros(n_new)], np.r_[h_u, caps])
 
 
 def _sample_region_rows(pb, B0, dt_k, k_of, ra, rs, v0, init, v_reach):

@@ -198,3 +198,38 @@ def test_adapter_reports_infeasible_problems():
     qp.b = np.array([3.0])  # x0 = 3 but x0 <= 1.5
     r = QPSolver().solve(qp)
     assert r.status == -2 and r.x is None
+
+
+@pytest.mark.parametrize("order,mode", [(2, "samples"), (4, "hull")])
+def test_soft_rows_return_the_hard_solution_when_it_exists(order, mode):
+    dyn = "hull" if mode == "hull" else "samples"
+    hard, _ = solve(problem(order, region_mode=mode, dyn_mode=dyn)[0])
+    soft, qp = solve(problem(order, region_mode=mode, dyn_mode=dyn, nb_slack_weight=1000.0,
+                             map_slack_weight=10000.0)[0])
+    assert 1 <= qp.meta["slack_vars"] <= 2 * qp.spec.n_seg
+    dense = hard.t0 + np.linspace(0.0, 4.0, 81)
+    assert np.max(np.abs(evaluate(hard, dense) - evaluate(soft, dense))) < 1e-3
+
+
+@pytest.mark.parametrize("order,mode", [(2, "samples"), (4, "hull")])
+def test_soft_map_rows_turn_an_infeasible_start_into_the_least_intrusion(order, mode):
+    # The robot already 5 cm past a map row of the first samples' regions and moving deeper
+    # (pushed off its plan): hard rows are infeasible; soft ones give a plan that intrudes at
+    # most by the cap, turns back and meets every row later in the horizon.
+    pb, _ = problem(order, region_mode=mode, dyn_mode="samples")
+    a = np.array([[1.0, 0.0]])
+    pb.regions = list(pb.regions)
+    for reg in pb.regions[:8]:
+        reg.A, reg.b = np.r_[reg.A, a], np.r_[reg.b, -0.05]
+        reg.src, reg.shrink = np.r_[reg.src, 0].astype(np.uint8), np.r_[reg.shrink, 0.0]
+    assert QPSolver().solve(build_qp(pb)).status == -2
+    pb.map_slack_weight = 10000.0
+    pb.map_slack_max_m = 0.25  # jerk-limited braking from 0.4 m/s alone goes ~0.14 m past it
+    traj, qp = solve(pb)
+    assert qp.meta["slack_vars"] == 1  # map rows are soft on the first segment only
+    x = evaluate(traj, pb.sample_t_s)
+    viol = np.array([np.max(reg.A @ xk - reg.b_safe) for reg, xk in zip(pb.regions, x,
+                                                                         strict=True)])
+    assert np.all(viol[:8] <= pb.map_slack_max_m + 1e-4)
+    assert np.all(viol[10:] <= 1e-4)  # the next segments meet every row
+    assert viol[7] < np.max(viol[:8])  # it turns back
