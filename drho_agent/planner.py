@@ -40,7 +40,14 @@ import numpy as np
 from drho_agent.association import predict_centres
 from drho_agent.bspline import SplineSpec, gram, sample_matrix
 from drho_agent.qp import PlanProblem, QPBuildError, build_qp
-from drho_agent.regions import Region, RegionSet, contract, range_regions
+from drho_agent.regions import (
+    Region,
+    RegionSet,
+    build_corridor_regions,
+    build_static_regions,
+    contract,
+    range_regions,
+)
 from drho_agent.robot_size import Footprint
 from drho_agent.solver import QPSolver
 from protocol import Trajectory, evaluate
@@ -164,11 +171,19 @@ def sample_times(t_now_s: float, cfg: PlannerConfig) -> np.ndarray:
 # ---- waypoints -----------------------------------------------------------------------------
 
 class WaypointQueue:
-    """The current waypoint list and which one is next. ``advance(p)`` moves past every waypoint
-    reached within ``tol_m``; the final waypoint stays (the robot holds it)."""
+    """The current waypoint list and which one is next. ``advance(p, v)`` moves past every
+    waypoint reached within ``tol_m``, and past an intermediate one the robot went by within
+    ``pass_radius_m`` and is now moving away from; the final waypoint stays (the robot holds it).
 
-    def __init__(self, waypoints: Sequence = (), tol_m: float = 0.1) -> None:
+    Why the second rule: an untimed intermediate waypoint is a soft goal that the plan trades
+    against the next one, so at speed the robot cuts the corner by a few tenths of a metre; with
+    only the tolerance it then turned back for the missed point and orbited it (measured: a firefly
+    circled 0.25-0.5 m off its second waypoint for 45 s)."""
+
+    def __init__(self, waypoints: Sequence = (), tol_m: float = 0.1,
+                 pass_radius_m: float | None = None) -> None:
         self.tol_m = float(tol_m)
+        self.pass_radius_m = 3.0 * self.tol_m if pass_radius_m is None else float(pass_radius_m)
         self._wps: list = list(waypoints)
         self.index = 0
 
@@ -176,11 +191,15 @@ class WaypointQueue:
         self._wps = list(waypoints)
         self.index = 0
 
-    def advance(self, p) -> int:
-        """Skip reached waypoints; returns the index of the current one."""
+    def advance(self, p, v=None) -> int:
+        """Skip reached (or passed) waypoints; returns the index of the current one."""
         p = np.asarray(p, float).reshape(2)
+        v = None if v is None else np.asarray(v, float).reshape(2)
         while self.index < len(self._wps) - 1:
-            if np.hypot(*(np.asarray(self._wps[self.index].p, float) - p)) <= self.tol_m:
+            off = np.asarray(self._wps[self.index].p, float) - p
+            dist = float(np.hypot(*off))
+            passed = (v is not None and dist <= self.pass_radius_m and float(v @ off) < 0.0)
+            if dist <= self.tol_m or passed:
                 self.index += 1
             else:
                 break
@@ -409,6 +428,18 @@ def _footprint_of(track, margin_m: float = 0.0) -> Footprint:
     return Footprint(fp.kind, fp.half_m + margin_m) if margin_m else fp
 
 
+def prepare_regions(times: np.ndarray, points: np.ndarray, candidates: Sequence, t0_s: float,
+                    cfg: PlannerConfig) -> RegionSet:
+    """The preparation phase's static regions along the last plan (``points`` at ``times``) for a
+    plan starting at ``t0_s``: per sample (the paper) in samples mode, per segment (corridors
+    seeded by the last plan, see ``build_corridor_regions``) in hull mode."""
+    if cfg.safety == "hull":
+        return build_corridor_regions(points, candidates, cfg.sensing_range_m, times, t0_s,
+                                      cfg.segment_s, cfg)
+    return build_static_regions(points, [candidates] * len(times), cfg.sensing_range_m, cfg,
+                                times_s=times)
+
+
 def align_regions(regions: Sequence[Region], region_times: np.ndarray | None,
                   times: np.ndarray) -> RegionSet:
     """The static region for each sample time: the one built for the nearest time (the
@@ -467,7 +498,7 @@ class Planner:
         a = np.asarray(a, float).reshape(2)
         prev = previous if previous is not None else self.last
         if isinstance(waypoints, WaypointQueue):
-            waypoints.advance(p)
+            waypoints.advance(p, v)
             wps = waypoints.remaining()
         else:
             wps = list(waypoints or ())

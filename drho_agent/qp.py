@@ -388,8 +388,9 @@ def _soften_rows(groups, Pm, c, A, G, h_l, h_u):
     unique minimiser) the soft QP returns the hard solution whenever that exists, and otherwise
     the plan that intrudes least, still obeying the dynamics and the initial state.
 
-    ``groups``: (weight, [(row of G, segment)], cap in m); one slack per segment that has rows. Map rows are soft only on the first
-    segment and by at most ``map_slack_max_m``: that is all the state can force, and a plan
+    ``groups``: (weight, [(row of G, segment)], cap in m); one slack per segment that has rows.
+    Map rows are soft only on the first segment and by at most ``map_slack_max_m``: that is all
+    the state can force, and a plan
     that needs more (a timed waypoint behind a wall) must stay infeasible, not cut the wall.
     Their weight is higher than the neighbours': a wall does not move out of the way.
     """
@@ -463,12 +464,14 @@ def _hull_region_rows(pb, dt_k, k_of, ra, rs, v_reach):
     per segment (linear in the segment's B-spline points), unlike the B-spline points, each of
     which would have to lie in the regions of ``d + 1`` segments (about the whole horizon).
 
-    ``hull_samples``: how many of the segment's samples (spread over it, first included) give
-    their map rows. Every static region is obstacle-free, so one region already makes the segment
-    safe against the map; intersecting all of them (0, the literal reading) is safe too but much
-    tighter: on the bench grid it needed the relaxed fallback in 22 of 960 hull cycles, one region
-    (the segment's first sample: it also contains the knot shared with the previous segment) in
-    none. Neighbour rows are applied at their own samples either way (``build_qp``).
+    ``hull_samples``: how many of the segment's samples (spread over it) give their map rows.
+    Every static region is obstacle-free, so one region already makes the segment safe against
+    the map; intersecting all of them (0, the literal reading) is safe too but much tighter: on
+    the bench grid it needed the relaxed fallback in 22 of 960 hull cycles, one region in none.
+    One region: the segment's middle sample's, since in hull mode the preparation phase builds
+    one corridor per segment (``regions.build_corridor_regions``) for a plan start that may be a
+    cycle off this one, and the middle sample lies in the right corridor either way. Neighbour
+    rows are applied at their own samples either way (``build_qp``).
     """
     spec = pb.spec
     m, d = spec.n_ctrl, spec.degree
@@ -487,7 +490,9 @@ def _hull_region_rows(pb, dt_k, k_of, ra, rs, v_reach):
         in_seg = seg_row == j
         if pb.hull_samples > 0:
             ks = np.flatnonzero(seg_k == j)
-            if len(ks) > pb.hull_samples:
+            if len(ks) > pb.hull_samples == 1:
+                pick = ks[len(ks) // 2:len(ks) // 2 + 1]  # the middle: robust to a shifted t0
+            elif len(ks) > pb.hull_samples:
                 pick = ks[np.round(np.linspace(0, len(ks) - 1, pb.hull_samples)).astype(int)]
                 in_seg &= np.isin(k_of, pick)
         sel = valid & in_seg & (rs <= rho_q.max())  # rows no Bezier point can reach go

@@ -337,6 +337,108 @@ def build_static_regions(
     return RegionSet(t, pts, A, B, src, ok_rows)
 
 
+def build_corridor_regions(
+    points_k: np.ndarray,
+    obstacles: Sequence,
+    range_m: float,
+    times_s: np.ndarray,
+    t0_s: float,
+    segment_s: float,
+    cfg=None,
+    lead: int = 2,
+) -> RegionSet:
+    """Hull mode: one region per spline segment, shared by that segment's samples, that contains
+    the previous plan over the whole segment plus ``lead`` samples beyond its end.
+
+    Why: a segment's Bezier hull must lie in one convex region. The region of a single point (the
+    segment's first sample, ``build_static_regions``) ends where the tangents of two obstacles
+    flanking a gap meet, short of the gap; the whole next second of the plan then has to fit
+    before that apex, the plan built from it stops there too, and the next regions are built
+    around the stopped plan: a fixed point (measured: a firefly hovered 45 s before the gap
+    between a circle and a box). Seeding the region with the previous plan over the segment (a
+    safe-flight-corridor seed, as corridor planners use for path segments) lets the new plan go at
+    least as far as the old one, and the ``lead`` samples as far again as the time that passed.
+
+    Per obstacle, the row is the candidate (its supporting halfspace facing one of the seed
+    points) that leaves every seed point the most room; when no candidate has every seed point on
+    its safe side (the old plan grazed the obstacle), the row facing the segment's first point is
+    kept, as the point rule would. The box is the seed's bounding box grown by ``range_m``. More
+    than ``cfg.max_region_obstacles`` obstacles near a seed: that segment keeps the point rule
+    (its range box shrinks to stay safe, which a corridor box cannot do as simply).
+    ``t0_s``: the start of the plan the regions are for (segments are ``[t0 + j dt, ...)``).
+    """
+    pts = np.asarray(points_k, float).reshape(-1, 2)
+    t = np.asarray(times_s, float).reshape(-1)
+    n_k = len(pts)
+    point_rs = build_static_regions(pts, [obstacles] * n_k, range_m, cfg, times_s=t)
+    if n_k == 0:
+        return point_rs
+    max_rows = int(getattr(cfg, "max_region_obstacles", 16))
+    seg = np.floor((t - t0_s) / segment_s + 1e-9).astype(int)
+    uniq = list({id(o): o for o in obstacles}.values())
+    n_o = len(uniq)
+    if n_o:
+        a = np.empty((n_k, n_o, 2))
+        b = np.empty((n_k, n_o))
+        sd = np.empty((n_k, n_o))
+        for j, o in enumerate(uniq):
+            a[:, j], b[:, j], sd[:, j] = _obstacle_rows(o, pts)
+        bb = np.array([_bbox(o) for o in uniq])
+    n_r = n_o + 4
+    A = np.zeros((n_k, n_r, 2))
+    B = np.zeros((n_k, n_r))
+    src = np.full((n_k, n_r), SRC_OBSTACLE, np.uint8)
+    ok = np.zeros((n_k, n_r), bool)
+    use_point = np.zeros(n_k, bool)
+    for j in np.unique(seg):
+        mine = np.flatnonzero(seg == j)
+        seed = np.arange(mine[0], min(n_k, mine[-1] + 1 + lead))
+        lo = pts[seed].min(axis=0) - range_m
+        hi = pts[seed].max(axis=0) + range_m
+        rows_a, rows_b = [], []
+        if n_o:
+            near = ~((bb[:, 0] >= hi[0]) | (bb[:, 2] <= lo[0])
+                     | (bb[:, 1] >= hi[1]) | (bb[:, 3] <= lo[1]))
+            if near.sum() > max_rows:
+                use_point[mine] = True
+                continue
+            cand_a, cand_b = a[seed][:, near], b[seed][:, near]  # candidates x obstacles
+            # room[c, o, s]: how far seed point s is inside candidate row c of obstacle o.
+            room = cand_b[:, :, None] - np.einsum("cod,sd->cos", cand_a, pts[seed])
+            worst = room.min(axis=2)
+            best = worst.argmax(axis=0)
+            cols = np.arange(near.sum())
+            pick = np.where(worst[best, cols] >= 0.0, best, 0)
+            rows_a, rows_b = cand_a[pick, cols], cand_b[pick, cols]
+        n_j = len(rows_b)
+        A[mine, :n_j] = rows_a
+        B[mine, :n_j] = rows_b
+        ok[mine, :n_j] = True
+        A[mine, n_j:n_j + 4] = _BOX_DIRS
+        B[mine, n_j:n_j + 4] = np.r_[hi[0], hi[1], -lo[0], -lo[1]]  # rows of _BOX_DIRS
+        src[mine, n_j:n_j + 4] = SRC_RANGE
+        ok[mine, n_j:n_j + 4] = True
+    out = RegionSet(t, pts, A, B, src, ok)
+    if np.any(use_point):
+        idx = np.flatnonzero(use_point)
+        width = max(out.A.shape[1], point_rs.A.shape[1])
+        out = _pad(out, width)
+        pr = _pad(point_rs, width)
+        for name in ("A", "b", "src", "valid", "shrink"):
+            getattr(out, name)[idx] = getattr(pr, name)[idx]
+    return out
+
+
+def _pad(rs: RegionSet, width: int) -> RegionSet:
+    """The same regions with ``width`` row slots (extra slots invalid)."""
+    extra = width - rs.A.shape[1]
+    if extra <= 0:
+        return rs
+    rows = ((0, 0), (0, extra))
+    return RegionSet(rs.t, rs.p, np.pad(rs.A, (*rows, (0, 0))), np.pad(rs.b, rows),
+                     np.pad(rs.src, rows), np.pad(rs.valid, rows), np.pad(rs.shrink, rows))
+
+
 def contract(
     regions: Sequence[Region],
     centres: np.ndarray,

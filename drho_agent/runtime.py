@@ -177,8 +177,7 @@ class AgentRuntime:
     # -- preparation ------------------------------------------------------------------------
     def _preparation_loop(self) -> None:
         from drho_agent.perception import update_map
-        from drho_agent.planner import sample_times
-        from drho_agent.regions import build_static_regions
+        from drho_agent.planner import prepare_regions, sample_times
         from protocol import evaluate
 
         while not self._stop.is_set():
@@ -213,8 +212,7 @@ class AgentRuntime:
             centre = points.mean(axis=0)
             reach = float(np.max(np.linalg.norm(points - centre, axis=1)))
             candidates = self.local_map.query(centre, reach + self.cfg.sensing_range_m)
-            regions = build_static_regions(points, [candidates] * len(times),
-                                           self.cfg.sensing_range_m, self.cfg)
+            regions = prepare_regions(times, points, candidates, t_next, self.cfg)
             self._static = (times, regions)
             self._static_t = float(odom.msg.stamp)
             self._prep_ms = (time.perf_counter() - t0) * 1e3
@@ -282,7 +280,7 @@ class AgentRuntime:
         goal = self.inbox.take("goal")
         if goal is not None:
             self.waypoints.replace(list(goal.msg.waypoints))
-        self.waypoints.advance(o.p)
+        self.waypoints.advance(o.p, o.v)
         static = self._static
         result = self.planner.plan(
             o.stamp, o.p, o.v, o.a, self.waypoints.remaining(),

@@ -75,6 +75,23 @@ def test_waypoint_queue_advances_and_holds_the_last():
     assert q.index == 0 and len(q) == 1
 
 
+def test_waypoint_queue_moves_past_an_intermediate_waypoint_it_went_by():
+    wps = [Waypoint(p=np.array([1.0, 0.0])), Waypoint(p=np.array([1.0, 3.0]))]
+    q = WaypointQueue(wps, tol_m=0.1)  # pass radius 0.3 m
+    # Cutting the corner 0.2 m inside: still approaching, then moving away.
+    assert q.advance([0.8, -0.1], [1.0, 0.5]) == 0
+    assert q.advance([0.85, 0.15], [1.0, 0.2]) == 0  # closest approach still ahead (v . off > 0)
+    assert q.advance([0.85, 0.25], [0.0, 1.0]) == 1  # going away within 0.3 m: passed
+    # Going away from it farther than the pass radius: not passed (it must come back).
+    q = WaypointQueue(wps, tol_m=0.1)
+    assert q.advance([0.5, 0.0], [-1.0, 0.0]) == 0
+    # The final waypoint is never skipped, whatever the velocity.
+    q = WaypointQueue(wps, tol_m=0.1)
+    assert q.advance([1.0, 0.0], [0.0, 1.0]) == 1
+    assert q.advance([1.0, 2.8], [0.0, -1.0]) == 1
+    assert [w.p.tolist() for w in q.remaining()] == [[1.0, 3.0]]
+
+
 def test_arrival_time_follows_the_limits():
     times = [arrival_time(d, 0.0, CFG2) for d in (0.1, 0.5, 1.0, 3.0, 10.0)]
     assert all(b > a for a, b in zip(times, times[1:], strict=False))

@@ -14,6 +14,7 @@ from drho_agent.regions import (
     SRC_RANGE,
     Region,
     RegionSet,
+    build_corridor_regions,
     build_static_regions,
     contract,
     polygon,
@@ -280,3 +281,64 @@ def test_packed_rows_match_the_regions_one_by_one():
     want = np.vstack([np.c_[r.A, r.b] for r in rs])
     np.testing.assert_array_equal(rows, want)
     np.testing.assert_array_equal(src, np.concatenate([r.src for r in rs]))
+
+
+def _old_plan(start, vel, wait_s=0.0, n=41, t0=20.0):
+    times = t0 + 0.1 * np.arange(n)
+    moving = np.maximum(times - t0 - wait_s, 0.0)
+    return times, np.asarray(start, float) + moving[:, None] * np.asarray(vel, float)
+
+
+@settings(max_examples=80, deadline=None, suppress_health_check=[HealthCheck.filter_too_much])
+@given(obstacle_lists, points, st.tuples(st.floats(-1, 1), st.floats(-1, 1)))
+def test_corridor_regions_exclude_every_obstacle(obstacles, start, vel):
+    times, pts = _old_plan(start, vel)
+    assume(all(o.signed_distance(p) > 1e-3 for o in obstacles for p in pts))
+    regions = build_corridor_regions(pts, obstacles, RANGE, times, times[0], 1.0)
+    assert len(regions) == len(pts)
+    for reg in regions:
+        assert np.allclose(np.linalg.norm(reg.A, axis=1), 1.0)
+        # Obstacle-free: every obstacle lies beyond one of the rows.
+        for obs in obstacles:
+            beyond = [np.all(boundary_points(obs) @ a >= bb - 1e-6) for a, bb in zip(reg.A, reg.b,
+                                                                                   strict=True)]
+            assert any(beyond), f"{obs!r} not excluded"
+
+
+def test_corridor_regions_hold_the_whole_segment_and_reach_through_a_gap():
+    # The measured stall: a plan waiting 1 s west of the gap between a circle and a box, then
+    # going east through it. The point rule's region ends at the apex of the two tangents (about
+    # 0.5 m from the point); the corridor of each segment holds every old point of that segment
+    # (plus the lead) and reaches through the gap.
+    obs = [Circle([0.2, 3.6], 0.5), Box([0.8, 1.2], [0.35, 0.35], np.pi / 4)]
+    times, pts = _old_plan([-0.53, 2.89], [0.9, -0.3], wait_s=1.0)
+    corr = build_corridor_regions(pts, obs, 3.5, times, times[0], 1.0)
+    point = build_static_regions(pts, [obs] * len(pts), 3.5, None, times_s=times)
+    seg = np.floor((times - times[0]) / 1.0 + 1e-9).astype(int)
+    for k, reg in enumerate(corr):
+        seed = np.flatnonzero(seg == seg[k])
+        seed = np.arange(seed[0], min(len(pts), seed[-1] + 3))
+        assert np.all(pts[seed] @ reg.A.T <= reg.b + 1e-9)
+        assert np.array_equal(reg.A, corr[seed[0]].A)  # one region per segment
+
+    def reach(reg, p, d):
+        ad = reg.A @ d
+        room = reg.b - 0.3 - reg.A @ p  # after a 0.3 m radius shrink
+        return np.min(np.where(ad > 1e-9, room / np.where(ad > 1e-9, ad, 1.0), np.inf))
+
+    east = np.array([0.95, -0.32])
+    assert reach(corr[10], pts[10], east) > 2 * reach(point[10], pts[10], east)
+    assert reach(corr[20], pts[20], east) > 2.0 > reach(point[20], pts[20], east)
+
+
+def test_corridor_regions_fall_back_to_the_point_rule_past_the_obstacle_cap():
+    class Cfg:
+        max_region_obstacles = 2
+
+    obs = [Circle([x, 1.0], 0.2) for x in (-1.0, 0.0, 1.0, 2.0)]
+    times, pts = _old_plan([-1.0, 0.0], [0.5, 0.0])
+    corr = build_corridor_regions(pts, obs, 3.0, times, times[0], 1.0, Cfg())
+    point = build_static_regions(pts, [obs] * len(pts), 3.0, Cfg(), times_s=times)
+    for c, p in zip(corr, point, strict=True):
+        np.testing.assert_allclose(c.A, p.A)
+        np.testing.assert_allclose(c.b, p.b)
