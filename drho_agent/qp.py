@@ -390,8 +390,8 @@ def _soften_rows(groups, Pm, c, A, G, h_l, h_u):
 
     ``groups``: (weight, [(row of G, segment)], cap in m); one slack per segment that has rows.
     Map rows are soft only on the first segment and by at most ``map_slack_max_m``: that is all
-    the state can force, and a plan
-    that needs more (a timed waypoint behind a wall) must stay infeasible, not cut the wall.
+    the state can force, and a plan that needs more (a timed waypoint behind a wall) must stay
+    infeasible, not cut the wall.
     Their weight is higher than the neighbours': a wall does not move out of the way.
     """
     nv = Pm.shape[0]
