@@ -370,9 +370,8 @@ def build_corridor_regions(
     pts = np.asarray(points_k, float).reshape(-1, 2)
     t = np.asarray(times_s, float).reshape(-1)
     n_k = len(pts)
-    point_rs = build_static_regions(pts, [obstacles] * n_k, range_m, cfg, times_s=t)
     if n_k == 0:
-        return point_rs
+        return build_static_regions(pts, [], range_m, cfg, times_s=t)
     max_rows = int(getattr(cfg, "max_region_obstacles", 16))
     seg = np.floor((t - t0_s) / segment_s + 1e-9).astype(int)
     uniq = list({id(o): o for o in obstacles}.values())
@@ -420,6 +419,7 @@ def build_corridor_regions(
         ok[mine, n_j:n_j + 4] = True
     out = RegionSet(t, pts, A, B, src, ok)
     if np.any(use_point):
+        point_rs = build_static_regions(pts, [obstacles] * n_k, range_m, cfg, times_s=t)
         idx = np.flatnonzero(use_point)
         width = max(out.A.shape[1], point_rs.A.shape[1])
         out = _pad(out, width)
