@@ -6,12 +6,16 @@ contract the regions, turn the waypoints into equalities and goal terms, build t
 with PIQP. It always returns a trajectory:
 
 1. the QP solved -> ``fallback="none"``;
-2. else the same problem with dynamic limits only at the knots (the paper's relaxed re-solve; in
-   hull mode the regions are then also applied at the samples only) -> ``"knots"``;
-3. else the previous plan, if it still covers ``now + prev_margin_s``, starts near the current
+2. hull mode only: else the paper's form (regions and limits at the samples) -> ``"samples"``;
+   the hull rows of consecutive segments can be jointly infeasible for a fast robot on a bend
+   while the sampled problem is not, and the sampled plan keeps the limits where the relaxed one
+   below does not;
+3. else the same problem with dynamic limits only at the knots (the paper's relaxed re-solve;
+   regions at the samples) -> ``"knots"``;
+4. else the previous plan, if it still covers ``now + prev_margin_s``, starts near the current
    state and keeps out of this cycle's regions (a new neighbour may stand on it); it is
    time-parameterised, so reusing it as is *is* the time shift -> ``"previous"``;
-4. else a braking trajectory within the limits -> ``"brake"``.
+5. else a braking trajectory within the limits -> ``"brake"``.
 
 The paper states "apply the previous solution, then re-solve relaxed"; in a receding horizon both
 can happen in one cycle, and a relaxed plan from the current state and the latest regions is better
@@ -343,7 +347,7 @@ class PlanResult:
     traj: Trajectory
     status: int
     iterations: int
-    fallback: str  # "none" | "knots" | "previous" | "brake"
+    fallback: str  # "none" | "samples" | "knots" | "previous" | "brake"
     timings_ms: dict
     regions: list  # contracted regions (b before the radius shrink), for Diag
     region_times: np.ndarray
@@ -460,6 +464,7 @@ class Planner:
         self.cfg = cfg
         self.solver = QPSolver(pad_to=cfg.pad_to, preconditioner_iter=cfg.precond_iter)
         self.relaxed_solver = QPSolver(pad_to=cfg.pad_to, preconditioner_iter=cfg.precond_iter)
+        self.samples_solver = QPSolver(pad_to=cfg.pad_to, preconditioner_iter=cfg.precond_iter)
         self.last: Trajectory | None = None
         self.last_qp = None
 
@@ -528,9 +533,12 @@ class Planner:
         terms = goal_terms(t_now, p, v, wps, cfg)
         ref_speed = (np.linalg.norm(evaluate(prev, times, 1), axis=1) if prev is not None
                      else np.zeros(len(times)))
-        attempts = [("none", self.solver, cfg.safety, "hull" if cfg.safety == "hull"
-                     else "samples"),
-                    ("knots", self.relaxed_solver, "samples", "knots")]
+        if cfg.safety == "hull":
+            attempts = [("none", self.solver, "hull", "hull"),
+                        ("samples", self.samples_solver, "samples", "samples")]
+        else:
+            attempts = [("none", self.solver, "samples", "samples")]
+        attempts.append(("knots", self.relaxed_solver, "samples", "knots"))
         status, iters, rows, nvars = 0, 0, 0, 0
         for label, solver, reg_mode, dyn_mode in attempts:
             tb = time.perf_counter()

@@ -173,6 +173,23 @@ def test_fallback_knots(monkeypatch, cfg):
         assert vals.max() <= lim + 1e-5
 
 
+def test_hull_mode_falls_back_to_the_sampled_qp_then_to_the_knots():
+    from dataclasses import replace
+
+    cfg = replace(CFG4, safety="hull")
+    ok, (t, *_) = _plan_once(cfg)
+    assert ok.fallback == "none"
+    res, (t, p, v, a) = _plan_once(cfg, pytest.MonkeyPatch(), fail=("solver",))
+    assert res.fallback == "samples" and res.status == -2
+    assert np.allclose(evaluate(res.traj, t), p, atol=1e-6)
+    ts = sample_times(t, cfg)[:: cfg.dyn_stride]
+    ts = ts[ts > t]
+    for r, lim in enumerate(cfg.limits, start=1):  # limits at the samples (octagon inside)
+        assert np.linalg.norm(evaluate(res.traj, ts, r), axis=1).max() <= lim + 1e-5
+    res, _ = _plan_once(cfg, pytest.MonkeyPatch(), fail=("solver", "samples_solver"))
+    assert res.fallback == "knots"
+
+
 @pytest.mark.parametrize("cfg", [CFG2, CFG4])
 def test_fallback_previous(monkeypatch, cfg):
     first, (t, p, v, a) = _plan_once(cfg)

@@ -240,3 +240,4 @@ def test_soft_map_rows_turn_an_infeasible_start_into_the_least_intrusion(order, 
     assert np.all(viol[:8] <= pb.map_slack_max_m + 1e-4)
     assert np.all(viol[10:] <= 1e-4)  # the next segments meet every row
     assert viol[7] < np.max(viol[:8])  # it turns back
+
