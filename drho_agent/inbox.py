@@ -36,12 +36,14 @@ class Inbox:
         self._last_log: dict[str, float] = {}
         self._log = log
 
-    def put(self, slot: str, msg: object) -> None:
-        """Replace ``slot`` with ``msg`` (latest wins) and wake any waiter."""
+    def put(self, slot: str, msg: object, wake: bool = True) -> None:
+        """Replace ``slot`` with ``msg`` (latest wins); ``wake``: and wake any waiter (only for
+        what a waiter waits for: each wake-up is a thread switch and a GIL hand-over)."""
         with self.cond:
             self._seq += 1
             self._slots[slot] = Stamped(msg, time.perf_counter(), self._seq)
-            self.cond.notify_all()
+            if wake:
+                self.cond.notify_all()
 
     def get(self, slot: str) -> Stamped | None:
         with self.cond:

@@ -125,10 +125,12 @@ class AgentRuntime:
             "state": self.session.declare_publisher(k.fleet_state(), express=True),
             "diag": self.session.declare_publisher(k.diag(self.name)),
         }
-        self._subscribe(k.clock(), Clock, lambda m: self.inbox.put("clock", m))
+        # Only odometry wakes the feedback thread (it waits for the odometry that crosses a cycle
+        # boundary); clock, scan and goal are read when it runs.
+        self._subscribe(k.clock(), Clock, lambda m: self.inbox.put("clock", m, wake=False))
         self._subscribe(k.odom(self.name), Odom, self._on_odom)
         self._subscribe(k.scan(self.name), Scan, self._on_scan)
-        self._subscribe(k.goal(self.name), Goal, lambda m: self.inbox.put("goal", m))
+        self._subscribe(k.goal(self.name), Goal, lambda m: self.inbox.put("goal", m, wake=False))
         self._subscribe(k.fleet_state(), State, self.inbox.push_state, remote_only=True)
         self._token = self.session.liveliness().declare_token(k.alive(self.name))
         for target, name in ((self._preparation_loop, "preparation"),
@@ -138,7 +140,7 @@ class AgentRuntime:
             self._threads.append(t)
 
     def _on_scan(self, msg: Scan) -> None:
-        self.inbox.put("scan", msg)
+        self.inbox.put("scan", msg, wake=False)
         self._prep_wake.set()
 
     def stop(self) -> None:
