@@ -71,6 +71,9 @@ class PlannerConfig:
     tau_s: float = 0.1
     safety: str = "samples"  # "samples" (the paper) | "hull" (continuous-time safe)
     hull_samples: int = 1  # hull mode: map regions of this many samples per segment (0 = all)
+    # Static regions: "corridor" (seeded by the last plan over each segment in hull mode, over
+    # each sample and the next two in samples mode) or "point" (the paper: around each sample).
+    regions: str = "corridor"
     sensing_range_m: float = 3.5
     limit_dirs: int = 4  # 2: per-axis box limits (paper); 4: octagon inside the norm limit
     dyn_stride: int = 2  # dynamic limits at every 2nd sample (0.2 s): half the rows
@@ -106,6 +109,8 @@ class PlannerConfig:
             raise ValueError(f"order: expected 1..7, got {self.order}")
         if self.safety not in ("samples", "hull"):
             raise ValueError(f"safety: expected 'samples' or 'hull', got {self.safety!r}")
+        if self.regions not in ("corridor", "point"):
+            raise ValueError(f"regions: expected 'corridor' or 'point', got {self.regions!r}")
         if self.limit_dirs not in (2, 4):
             raise ValueError(f"limit_dirs: expected 2 or 4, got {self.limit_dirs}")
         n_seg = self.horizon_s / self.segment_s
@@ -432,16 +437,30 @@ def _footprint_of(track, margin_m: float = 0.0) -> Footprint:
     return Footprint(fp.kind, fp.half_m + margin_m) if margin_m else fp
 
 
+def _clamp_norm(x: np.ndarray, limit: float) -> np.ndarray:
+    """``x`` scaled down to norm ``limit`` if longer. Used on the measured acceleration (an initial
+    condition from order 3 on): a contact impulse shows up in odometry as 10+ m/s^2, from which no
+    plan within the jerk and speed limits exists, so every QP failed and the robot braked blind
+    into the next contact (measured in intersection-aerial-13). The controller absorbs the gap."""
+    n = float(np.hypot(*x))
+    return x * (limit / n) if n > limit else x
+
+
 def prepare_regions(times: np.ndarray, points: np.ndarray, candidates: Sequence, t0_s: float,
                     cfg: PlannerConfig) -> RegionSet:
     """The preparation phase's static regions along the last plan (``points`` at ``times``) for a
-    plan starting at ``t0_s``: per sample (the paper) in samples mode, per segment (corridors
-    seeded by the last plan, see ``build_corridor_regions``) in hull mode."""
+    plan starting at ``t0_s``. ``cfg.regions == "corridor"``: seeded by the last plan (see
+    ``build_corridor_regions``) over each segment in hull mode, over each sample and the next two
+    in samples mode, so a plan can always get as far as the last one and then some; ``"point"``:
+    the paper's region around each sample."""
+    if cfg.regions == "point":
+        return build_static_regions(points, [candidates] * len(times), cfg.sensing_range_m, cfg,
+                                    times_s=times)
     if cfg.safety == "hull":
         return build_corridor_regions(points, candidates, cfg.sensing_range_m, times, t0_s,
                                       cfg.segment_s, cfg)
-    return build_static_regions(points, [candidates] * len(times), cfg.sensing_range_m, cfg,
-                                times_s=times)
+    return build_corridor_regions(points, candidates, cfg.sensing_range_m, times,
+                                  float(times[0]) if len(times) else t0_s, cfg.tau_s, cfg)
 
 
 def align_regions(regions: Sequence[Region], region_times: np.ndarray | None,
@@ -500,7 +519,7 @@ class Planner:
         timings = {"prediction": 0.0, "contraction": 0.0, "build": 0.0, "solve": 0.0}
         p = np.asarray(p, float).reshape(2)
         v = np.asarray(v, float).reshape(2)
-        a = np.asarray(a, float).reshape(2)
+        a = _clamp_norm(np.asarray(a, float).reshape(2), cfg.a_max_mps2)
         prev = previous if previous is not None else self.last
         if isinstance(waypoints, WaypointQueue):
             waypoints.advance(p, v)

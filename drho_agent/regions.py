@@ -374,53 +374,52 @@ def build_corridor_regions(
         return build_static_regions(pts, [], range_m, cfg, times_s=t)
     max_rows = int(getattr(cfg, "max_region_obstacles", 16))
     seg = np.floor((t - t0_s) / segment_s + 1e-9).astype(int)
+    segs, seg_idx = np.unique(seg, return_inverse=True)  # sample -> row of the segment tables
+    n_j = len(segs)
+    # Seeds (n_j x S): each segment's samples plus ``lead``, padded by repeating the last one
+    # (a repeated point changes no minimum), so every segment is handled in one numpy pass.
+    first = np.searchsorted(seg_idx, np.arange(n_j))
+    last = np.r_[first[1:], n_k] - 1
+    stop = np.minimum(last + lead, n_k - 1)
+    width = int(np.max(stop - first)) + 1
+    seeds = np.minimum(first[:, None] + np.arange(width)[None, :], stop[:, None])
+    sp = pts[seeds]  # n_j x S x 2
+    lo = sp.min(axis=1) - range_m
+    hi = sp.max(axis=1) + range_m
     uniq = list({id(o): o for o in obstacles}.values())
     n_o = len(uniq)
+    A_j = np.zeros((n_j, n_o + 4, 2))
+    B_j = np.zeros((n_j, n_o + 4))
+    ok_j = np.zeros((n_j, n_o + 4), bool)
+    use_point = np.zeros(n_j, bool)
     if n_o:
         a = np.empty((n_k, n_o, 2))
         b = np.empty((n_k, n_o))
-        sd = np.empty((n_k, n_o))
         for j, o in enumerate(uniq):
-            a[:, j], b[:, j], sd[:, j] = _obstacle_rows(o, pts)
+            a[:, j], b[:, j], _ = _obstacle_rows(o, pts)
         bb = np.array([_bbox(o) for o in uniq])
-    n_r = n_o + 4
-    A = np.zeros((n_k, n_r, 2))
-    B = np.zeros((n_k, n_r))
-    src = np.full((n_k, n_r), SRC_OBSTACLE, np.uint8)
-    ok = np.zeros((n_k, n_r), bool)
-    use_point = np.zeros(n_k, bool)
-    for j in np.unique(seg):
-        mine = np.flatnonzero(seg == j)
-        seed = np.arange(mine[0], min(n_k, mine[-1] + 1 + lead))
-        lo = pts[seed].min(axis=0) - range_m
-        hi = pts[seed].max(axis=0) + range_m
-        rows_a, rows_b = [], []
-        if n_o:
-            near = ~((bb[:, 0] >= hi[0]) | (bb[:, 2] <= lo[0])
-                     | (bb[:, 1] >= hi[1]) | (bb[:, 3] <= lo[1]))
-            if near.sum() > max_rows:
-                use_point[mine] = True
-                continue
-            cand_a, cand_b = a[seed][:, near], b[seed][:, near]  # candidates x obstacles
-            # room[c, o, s]: how far seed point s is inside candidate row c of obstacle o.
-            room = cand_b[:, :, None] - np.einsum("cod,sd->cos", cand_a, pts[seed])
-            worst = room.min(axis=2)
-            best = worst.argmax(axis=0)
-            cols = np.arange(near.sum())
-            pick = np.where(worst[best, cols] >= 0.0, best, 0)
-            rows_a, rows_b = cand_a[pick, cols], cand_b[pick, cols]
-        n_j = len(rows_b)
-        A[mine, :n_j] = rows_a
-        B[mine, :n_j] = rows_b
-        ok[mine, :n_j] = True
-        A[mine, n_j:n_j + 4] = _BOX_DIRS
-        B[mine, n_j:n_j + 4] = np.r_[hi[0], hi[1], -lo[0], -lo[1]]  # rows of _BOX_DIRS
-        src[mine, n_j:n_j + 4] = SRC_RANGE
-        ok[mine, n_j:n_j + 4] = True
-    out = RegionSet(t, pts, A, B, src, ok)
+        near = ~((bb[None, :, 0] >= hi[:, None, 0]) | (bb[None, :, 2] <= lo[:, None, 0])
+                 | (bb[None, :, 1] >= hi[:, None, 1]) | (bb[None, :, 3] <= lo[:, None, 1]))
+        use_point = near.sum(axis=1) > max_rows
+        ca, cb = a[seeds], b[seeds]  # candidates: n_j x S(c) x n_o (x 2)
+        # room[j, c, o, s]: how far seed point s is inside candidate row c of obstacle o.
+        room = cb[..., None] - np.einsum("jcod,jsd->jcos", ca, sp)
+        worst = room.min(axis=3)  # n_j x S x n_o
+        best = worst.argmax(axis=1)  # n_j x n_o
+        jj, oo = np.meshgrid(np.arange(n_j), np.arange(n_o), indexing="ij")
+        pick = np.where(worst[jj, best, oo] >= 0.0, best, 0)
+        A_j[:, :n_o] = ca[jj, pick, oo]
+        B_j[:, :n_o] = cb[jj, pick, oo]
+        ok_j[:, :n_o] = near
+    A_j[:, n_o:] = _BOX_DIRS
+    B_j[:, n_o:] = np.c_[hi[:, 0], hi[:, 1], -lo[:, 0], -lo[:, 1]]  # rows of _BOX_DIRS
+    ok_j[:, n_o:] = True
+    src_j = np.full((n_j, n_o + 4), SRC_OBSTACLE, np.uint8)
+    src_j[:, n_o:] = SRC_RANGE
+    out = RegionSet(t, pts, A_j[seg_idx], B_j[seg_idx], src_j[seg_idx], ok_j[seg_idx])
     if np.any(use_point):
         point_rs = build_static_regions(pts, [obstacles] * n_k, range_m, cfg, times_s=t)
-        idx = np.flatnonzero(use_point)
+        idx = np.flatnonzero(use_point[seg_idx])
         width = max(out.A.shape[1], point_rs.A.shape[1])
         out = _pad(out, width)
         pr = _pad(point_rs, width)

@@ -60,19 +60,14 @@ def test_scenario_reaches_without_collision(procs, tmp_path, ns, scenario):
 
 
 def test_firefly_through_the_field_along_three_waypoints(procs, tmp_path, ns):
-    """One firefly, unstructured field, three waypoints. Safety is asserted; reaching is not yet:
-    the firefly sometimes hovers short of its second waypoint (a planner stall still being
-    diagnosed, see the launch issue's note), and then the test reports an expected failure."""
+    """One firefly (hull mode), unstructured field, three waypoints: it used to hover before the
+    gap between two obstacles (point regions; now one corridor per segment) and to circle its
+    second waypoint (now passed when gone by within three tolerances)."""
     proc = launch(procs, tmp_path, ns, "unstructured-firefly")
     rc, out, err = finish(procs, proc)
     report = inspect_file(str(tmp_path / "run.mcap"))
-    context = f"\nstdout:\n{out[-3000:]}\nstderr:\n{err[-3000:]}"
-    assert report["collisions"] == {"robot_robot": 0, "robot_obstacle": 0}, context
-    assert report["min_clearance_m"] is not None and report["min_clearance_m"] > 0, context
-    assert report["plan"]["cycles"] > 0, context
-    if report["reached"] != report["robots"]:
-        pytest.xfail(f"known intermittent stall: stalled {report['stalled']}")
-    assert rc == 0, context
+    assert_clean_success(report, out, err)
+    assert rc == 0, f"launch exit {rc}\n{out[-2000:]}\n{err[-2000:]}"
 
 
 def _connect(zsession_factory, port):

@@ -270,3 +270,17 @@ def test_misaligned_static_regions_are_matched_by_time():
     assert np.allclose(aligned.p[-1], pts[-1])  # beyond the end: the last one
     same = align_regions(list(regions), None, times)
     assert np.allclose(same.p, pts)
+
+
+def test_an_impact_sized_acceleration_is_clamped_to_the_limit():
+    # Odometry right after a contact: 12 m/s^2 against a 2.5 m/s^2 limit. Planning from it
+    # exactly is infeasible under the jerk limit; the planner plans from the clamped value.
+    planner = Planner(CFG4)
+    t, p, v = 3.0, np.zeros(2), np.array([-0.38, -0.07])
+    res = planner.plan(t, p, v, np.array([12.17, -0.2]), [Waypoint(p=np.array([-3.0, 0.0]))],
+                       None, ())
+    assert res.fallback == "none"
+    a0 = evaluate(res.traj, t, 2)
+    assert np.hypot(*a0) == pytest.approx(CFG4.a_max_mps2, rel=1e-4)
+    assert np.allclose(a0 / np.hypot(*a0), np.array([12.17, -0.2]) / np.hypot(12.17, -0.2),
+                       atol=1e-4)
