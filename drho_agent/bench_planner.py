@@ -7,7 +7,7 @@ The robot runs its planner in closed loop with an ideal integrator for ``cycles`
 so the regions are built along real previous plans (the RTI preparation) and the QPs are the ones
 the planner meets in motion. Phases, in wall ms:
 
-- preparation: static regions along the last plan (``build_static_regions``);
+- preparation: static regions along the last plan (``planner.prepare_regions``);
 - feedback: association + prediction + contraction + QP build + PIQP solve (the latency that
   matters: between a new state and the trajectory planned from it);
 - each phase separately, and the same QPs solved by a second solver (daqp, a dual active-set
@@ -25,8 +25,13 @@ import numpy as np
 
 from drho_agent.association import Tracker
 from drho_agent.obstacles import Box, Circle, Triangle
-from drho_agent.planner import Planner, PlannerConfig, WaypointQueue, sample_times
-from drho_agent.regions import build_static_regions
+from drho_agent.planner import (
+    Planner,
+    PlannerConfig,
+    WaypointQueue,
+    prepare_regions,
+    sample_times,
+)
 from protocol import State, Waypoint, evaluate
 
 MODELS = {
@@ -135,8 +140,7 @@ def run_row(n_neighbours: int, n_obstacles: int, order: int, safety: str, cycles
         reach = float(np.max(np.linalg.norm(pts - centre, axis=1))) + cfg.sensing_range_m
         cand = [o for o in pb.obstacles
                 if np.hypot(*(o.centre - centre)) - o.bounding_radius <= reach]
-        regions = build_static_regions(pts, [cand] * len(times), cfg.sensing_range_m, cfg,
-                                       times_s=times)
+        regions = prepare_regions(times, pts, cand, t, cfg)
         phases["preparation"].append((time.perf_counter() - t_p) * 1e3)
         # Feedback: states of the neighbours at this time, then plan.
         t_f = time.perf_counter()
