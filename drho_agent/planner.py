@@ -85,6 +85,7 @@ class PlannerConfig:
     obs_kp: float = 10.0  # 1/m
     obs_rho_m: float = 0.1
     max_region_obstacles: int = 16
+    map_margin_m: float = 0.05  # kept from map obstacles beyond the radius (perception error)
     # Neighbour contraction (measured on circle-8/16, cross-8, empty-swap-2 in lockstep; the
     # paper's settings 0 / 0.05 / 1.0 / hard collided in all three crossing scenes): a right-hand
     # tilt breaks head-on symmetry, a 0.1 m margin covers prediction error, each robot closes
@@ -544,7 +545,7 @@ class Planner:
                 fps = [f for f, keep in zip(fps, ok, strict=True) if keep]
         t1 = time.perf_counter()
         regions = contract(static, centres, fps, cfg.radius_m, cfg.neighbour_tilt_rad,
-                           cfg.neighbour_share)
+                           cfg.neighbour_share, cfg.map_margin_m)
         t2 = time.perf_counter()
         timings["prediction"] = (t1 - t0) * 1e3
         timings["contraction"] = (t2 - t1) * 1e3

@@ -445,8 +445,12 @@ def contract(
     own_radius_m: float,
     tilt_rad: float = 0.0,
     share: float = 1.0,
+    map_margin_m: float = 0.0,
 ) -> RegionSet:
-    """Feedback phase: add neighbour rows, then shrink every row by ``own_radius_m``.
+    """Feedback phase: add neighbour rows, then shrink every row by ``own_radius_m`` (map obstacle
+    rows by ``map_margin_m`` more: shapes fitted to LiDAR points end up to a ray spacing short at
+    a wall's end, and tracking lags the plan by millimetres; without it fast robots grazed wall
+    ends the plan cleared by exactly their radius).
 
     ``regions``: static regions (a ``RegionSet`` or a list of ``Region``), each with its
     reference point ``p`` and time ``t_s``. ``centres`` (N x K x 2, m): each neighbour's predicted
@@ -543,7 +547,8 @@ def contract(
     slack = b - np.einsum("krj,kj->kr", A, pts)
     static = src != SRC_NEIGHBOUR
     # Static rows never exclude p_k: shrink at most down to p_k.
-    shrink = np.where(static, np.clip(slack, 0.0, r_own), r_own)
+    want = np.where(src == SRC_OBSTACLE, r_own + float(map_margin_m), r_own)
+    shrink = np.where(static, np.clip(slack, 0.0, want), r_own)
     out = RegionSet(rs.t, pts, A, b, src, valid, shrink)
     conflict = np.flatnonzero(np.any(valid & ~static & (slack < r_own), axis=1))
     if conflict.size:

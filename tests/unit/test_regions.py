@@ -342,3 +342,17 @@ def test_corridor_regions_fall_back_to_the_point_rule_past_the_obstacle_cap():
     for c, p in zip(corr, point, strict=True):
         np.testing.assert_allclose(c.A, p.A)
         np.testing.assert_allclose(c.b, p.b)
+
+
+@settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.filter_too_much])
+@given(obstacle_lists, points, st.floats(0.1, 0.4), st.floats(0.01, 0.1))
+def test_map_margin_keeps_that_much_more_from_obstacles_only(obstacles, p, r_own, margin):
+    p = np.array(p, float)
+    assume(all(o.signed_distance(p) > r_own + margin + 1e-3 for o in obstacles))
+    static = build_static_regions(p[None], [obstacles], RANGE)
+    (reg,) = contract(static, np.zeros((0, 1, 2)), [], r_own, map_margin_m=margin)
+    assert reg.contains(p)
+    for obs in obstacles:
+        assert_excludes(reg, obs, clearance=r_own + margin, safe=True)
+    rng = reg.src == SRC_RANGE
+    np.testing.assert_allclose(reg.shrink[rng], r_own)  # the range box is not a wall
