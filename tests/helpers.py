@@ -95,3 +95,10 @@ def wait_for(pred, timeout: float = 20.0, interval: float = 0.05, what: str = "c
             return v
         time.sleep(interval)
     pytest.fail(f"timed out after {timeout} s waiting for {what}")
+
+
+def clearances_needed(robot):
+    """A built-in scenario's start and final goal keep 0.5 m from obstacles beyond the robot's
+    radius (the paper's layouts); a route waypoint in between, which threads a gap, 0.3 m."""
+    pts = [robot.start_xy] + [w.p for w in robot.waypoints]
+    return [(p, 0.5 if i in (0, len(pts) - 1) else 0.3) for i, p in enumerate(pts)]

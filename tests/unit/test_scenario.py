@@ -17,6 +17,7 @@ from drho_world.scenario import (
     polygon_problem,
 )
 from protocol import Obstacle
+from tests.helpers import clearances_needed
 
 BUILTINS = ["default", "empty-swap-2", "circle-8", "intersection-4", "unstructured-firefly"]
 
@@ -46,8 +47,8 @@ def test_builtin_starts_keep_half_a_metre_clear(name):
     sc = load_scenario(name)
     for i, r in enumerate(sc.robots):
         for obs in sc.obstacles:
-            for p in [r.start_xy] + [w.p for w in r.waypoints]:
-                assert obstacle_distance(obs, p) - r.model.radius_m >= 0.5 - 1e-9, (r.name, p)
+            for p, need in clearances_needed(r):
+                assert obstacle_distance(obs, p) - r.model.radius_m >= need - 1e-9, (r.name, p)
         for q in sc.robots[:i]:
             gap = np.hypot(*(r.start_xy - q.start_xy)) - r.model.radius_m - q.model.radius_m
             assert gap >= 0.5 - 1e-9, (r.name, q.name)

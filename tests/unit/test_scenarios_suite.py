@@ -27,6 +27,7 @@ from drho_world.suites import (
     makespan_ratio,
     robot_lower_bound_s,
 )
+from tests.helpers import clearances_needed
 
 NEW_FILES = ["intersection-10", "intersection-aerial-13", "unstructured-7",
              "unstructured-aerial-8"]
@@ -58,9 +59,9 @@ def test_every_scenario_loads_clear_for_every_seed(name, seed):
     assert _gaps(goals, radii).min() > 0.0  # every robot can be at its goal at once
     for r in sc.robots:
         assert r.goal_tol_m > 0 and r.waypoints
-        for p in [r.start_xy] + [w.p for w in r.waypoints]:
+        for p, need in clearances_needed(r):
             for obs in sc.obstacles:
-                assert obstacle_distance(obs, p) - r.model.radius_m >= 0.5 - 1e-9, (r.name, p)
+                assert obstacle_distance(obs, p) - r.model.radius_m >= need - 1e-9, (r.name, p)
     # Long enough to finish, not so long that a stuck run wastes the bench's time.
     lb = lower_bound_s(sc)
     assert 2.0 * lb <= sc.duration_s <= 6.0 * lb + 20.0, (lb, sc.duration_s)
