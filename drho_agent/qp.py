@@ -272,12 +272,20 @@ def build_qp(pb: PlanProblem) -> QP:
 
     # Segment of each region row in G, per slack group (neighbour / map), for the soft variants.
     seg_k = segment_of(spec, np.maximum(dt_k, 0.0)) if len(t_k) else np.zeros(0, int)
-    nb_rows: list[tuple[int, int]] = []  # (row index in G, segment)
+    # Neighbour slack groups: one per sample on the first segment, one per segment after. A slack
+    # relaxes every row of its group by the same amount, so with one per segment a row the state
+    # could not meet late in the first second loosened every neighbour row of that second
+    # (measured on circle-8: plans 0.2 m inside neighbour rows at 0.5 s, then a contact).
+    nb_group = np.where(seg_k == 0, np.arange(len(seg_k)), len(seg_k) + seg_k)
+    nb_rows: list[tuple[int, int]] = []  # (row index in G, slack group)
     map_rows: list[tuple[int, int]] = []
     if len(regs) and pb.region_mode == "samples":
         G_r, h_r, kept = _sample_region_rows(pb, B0, dt_k, k_of, ra, rs, v0, init, v_reach)
         for i, (src, k) in enumerate(zip(rsrc[kept], k_of[kept], strict=True)):
-            (nb_rows if src == SRC_NEIGHBOUR else map_rows).append((i, int(seg_k[k])))
+            if src == SRC_NEIGHBOUR:
+                nb_rows.append((i, int(nb_group[k])))
+            else:
+                map_rows.append((i, int(seg_k[k])))
         map_rows = [r for r in map_rows if r[1] == 0]
         g_parts.append(G_r)
         hi_parts.append(h_r)
@@ -300,7 +308,10 @@ def build_qp(pb: PlanProblem) -> QP:
                                              rs[at_samples], v0, init, v_reach)
         for i, (is_nb, k) in enumerate(zip(nb[at_samples][kept], k_of[at_samples][kept],
                                            strict=True)):
-            (nb_rows if is_nb else map_rows).append((len(h_r) + i, int(seg_k[k])))
+            if is_nb:
+                nb_rows.append((len(h_r) + i, int(nb_group[k])))
+            else:
+                map_rows.append((len(h_r) + i, int(seg_k[k])))
         g_parts += [G_r, G_n]
         hi_parts += [h_r, h_n]
         lo_parts += [np.full(len(h_r), -np.inf), np.full(len(h_n), -np.inf)]
@@ -388,7 +399,8 @@ def _soften_rows(groups, Pm, c, A, G, h_l, h_u):
     unique minimiser) the soft QP returns the hard solution whenever that exists, and otherwise
     the plan that intrudes least, still obeying the dynamics and the initial state.
 
-    ``groups``: (weight, [(row of G, segment)], cap in m); one slack per segment that has rows.
+    ``groups``: (weight, [(row of G, slack group)], cap in m); one slack per group that has
+    rows (neighbours: per sample on the first segment, per segment after; map: per segment).
     Map rows are soft only on the first segment and by at most ``map_slack_max_m``: that is all
     the state can force, and a plan that needs more (a timed waypoint behind a wall) must stay
     infeasible, not cut the wall.

@@ -156,8 +156,8 @@ def test_plan_solves_and_reports(cfg):
     assert np.allclose(evaluate(res.traj, t, 1), v, atol=1e-6)
     assert set(res.timings_ms) >= {"prediction", "contraction", "build", "solve"}
     assert len(res.regions) == len(res.region_times) == 41
-    # Control points, plus at most one slack per segment for each soft row group.
-    assert 2 * cfg.spec.n_ctrl <= res.qp_vars <= 2 * cfg.spec.n_ctrl + 2 * cfg.spec.n_seg
+    # Control points, plus slacks: the map's first segment (no neighbours here: no others).
+    assert 2 * cfg.spec.n_ctrl <= res.qp_vars <= 2 * cfg.spec.n_ctrl + 1
 
 
 @pytest.mark.parametrize("cfg", [CFG2, CFG4])

@@ -241,3 +241,21 @@ def test_soft_map_rows_turn_an_infeasible_start_into_the_least_intrusion(order, 
     assert np.all(viol[10:] <= 1e-4)  # the next segments meet every row
     assert viol[7] < np.max(viol[:8])  # it turns back
 
+
+
+def test_an_impossible_neighbour_row_does_not_loosen_the_others_of_the_first_second():
+    # Sample 8 (0.8 s ahead) asks for x <= -1 m, out of braking reach; sample 3 asks for
+    # y <= -0.01 m (the plan would pass at -0.0004 m), which the state can meet. Each sample of
+    # the first second has its own slack, so the impossible row costs its own intrusion and the
+    # possible one still holds (with one slack per segment it was ignored).
+    pb, _ = problem(2, nb_slack_weight=1000.0)
+    pb.regions = list(pb.regions)
+    for k, (a, b) in ((8, ([1.0, 0.0], -1.0)), (3, ([0.0, 1.0], -0.01))):
+        reg = pb.regions[k]
+        reg.A, reg.b = np.r_[reg.A, [a]], np.r_[reg.b, b]
+        reg.src = np.r_[reg.src, SRC_NEIGHBOUR].astype(np.uint8)
+        reg.shrink = np.r_[reg.shrink, 0.0]
+    traj, qp = solve(pb)
+    x3, x8 = evaluate(traj, pb.sample_t_s[3]), evaluate(traj, pb.sample_t_s[8])
+    assert x8[0] > -1.0 + 0.3  # the impossible row is intruded ...
+    assert x3[1] <= -0.01 + 1e-4  # ... and buys no leeway for the possible one
