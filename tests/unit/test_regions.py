@@ -349,6 +349,9 @@ def test_corridor_regions_fall_back_to_the_point_rule_past_the_obstacle_cap():
 def test_map_margin_keeps_that_much_more_from_obstacles_only(obstacles, p, r_own, margin):
     p = np.array(p, float)
     assume(all(o.signed_distance(p) > r_own + margin + 1e-3 for o in obstacles))
+    # Inside the range box: one touching its edge is excluded by the box row (no margin: the box
+    # is the sensing limit, not a wall).
+    assume(all(np.max(np.abs(boundary_points(o) - p)) < RANGE - 0.1 for o in obstacles))
     static = build_static_regions(p[None], [obstacles], RANGE)
     (reg,) = contract(static, np.zeros((0, 1, 2)), [], r_own, map_margin_m=margin)
     assert reg.contains(p)
