@@ -94,6 +94,7 @@ class PlannerConfig:
     neighbour_margin_m: float = 0.1  # added to each neighbour's footprint: prediction error
     neighbour_share: float = 0.5  # fraction of the free gap to a neighbour this robot may close
     neighbour_slack_w: float = 1000.0  # > 0: neighbour rows soft with this weight (see qp.py)
+    share_by_speed: bool = True  # split the gap by closing speed (see gap_shares), else evenly
     map_slack_w: float = 10000.0  # > 0: map rows soft too, weighing more (see qp._soften_rows)
     goal_tol_m: float = 0.1
     eta_slack: float = 1.25  # arrival-time estimate = trapezoid time * this
@@ -438,6 +439,33 @@ def _footprint_of(track, margin_m: float = 0.0) -> Footprint:
     return Footprint(fp.kind, fp.half_m + margin_m) if margin_m else fp
 
 
+def gap_shares(p, v, neighbour_states, base: float = 0.5, floor_mps: float = 0.1,
+               lo: float = 0.2, hi: float = 0.8) -> np.ndarray:
+    """The fraction of the free gap to each neighbour this robot may close, by closing speed.
+
+    An even split (``base`` 0.5, buffered-Voronoi style) asks a fast robot to stop within half
+    the gap to a slow one, which it cannot: measured, a neo at 1.1 m/s (jerk-limited) met a
+    waffle at 0.15 m/s whose half of the gap it could not brake in, and the soft rows let it in.
+    Each robot's share is its closing speed ``u`` toward the other (plus ``floor_mps``) over the
+    sum of both: ``(u_i + f) / (u_i + u_j + 2 f)``, clipped to ``[lo, hi]``. The neighbour,
+    seeing the same two velocities, takes the complement, so the two shares still add up to the
+    whole gap; equal speeds (head-on swaps, the circle) keep the even split. ``neighbour_states``:
+    ``(t, p, v, a)`` per neighbour (its newest state)."""
+    p = np.asarray(p, float).reshape(2)
+    v = np.asarray(v, float).reshape(2)
+    out = np.full(len(neighbour_states), float(base))
+    for j, (_, pj, vj, _) in enumerate(neighbour_states):
+        n = np.asarray(pj, float) - p
+        d = float(np.hypot(*n))
+        if d < 1e-9:
+            continue
+        n /= d
+        u_i = max(0.0, float(v @ n))
+        u_j = max(0.0, -float(np.asarray(vj, float) @ n))
+        out[j] = np.clip(2.0 * base * (u_i + floor_mps) / (u_i + u_j + 2.0 * floor_mps), lo, hi)
+    return out
+
+
 def _clamp_norm(x: np.ndarray, limit: float) -> np.ndarray:
     """``x`` scaled down to norm ``limit`` if longer. Used on the measured acceleration (an initial
     condition from order 3 on): a contact impulse shows up in odometry as 10+ m/s^2, from which no
@@ -538,14 +566,17 @@ class Planner:
         tracks = list(tracks or ())
         centres = predict_centres(tracks, times)
         fps = [_footprint_of(tr, cfg.neighbour_margin_m) for tr in tracks]
+        shares = (gap_shares(p, v, [tr.newest_state() for tr in tracks], cfg.neighbour_share)
+                  if cfg.share_by_speed else np.full(len(tracks), cfg.neighbour_share))
         if len(fps):
             ok = np.all(np.isfinite(centres), axis=(1, 2))  # a broken prediction is skipped
             if not np.all(ok):
                 centres = centres[ok]
                 fps = [f for f, keep in zip(fps, ok, strict=True) if keep]
+                shares = shares[ok]
         t1 = time.perf_counter()
         regions = contract(static, centres, fps, cfg.radius_m, cfg.neighbour_tilt_rad,
-                           cfg.neighbour_share, cfg.map_margin_m)
+                           shares, cfg.map_margin_m)
         t2 = time.perf_counter()
         timings["prediction"] = (t1 - t0) * 1e3
         timings["contraction"] = (t2 - t1) * 1e3

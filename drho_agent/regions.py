@@ -444,7 +444,7 @@ def contract(
     footprints: Sequence[Footprint],
     own_radius_m: float,
     tilt_rad: float = 0.0,
-    share: float = 1.0,
+    share: float | np.ndarray = 1.0,
     map_margin_m: float = 0.0,
 ) -> RegionSet:
     """Feedback phase: add neighbour rows, then shrink every row by ``own_radius_m`` (map obstacle
@@ -458,10 +458,11 @@ def contract(
     each neighbour row's normal clockwise (a fleet-wide convention that breaks head-on symmetry:
     both robots lean to their right); 0 is the paper's plain supporting hyperplane. ``share``: the
     fraction of the free gap between this robot (at ``p``) and the inflated neighbour that this
-    robot may close. 1 is the paper (the supporting hyperplane of the neighbour itself); 0.5 splits
-    the gap as buffered Voronoi cells do, which is reciprocally safe when both robots predict each
-    other well: two robots that both close the whole gap at once can meet in the middle, two that
-    each close half cannot. Returns a new ``RegionSet``; the input is not modified.
+    robot may close, one for all or one per neighbour. 1 is the paper (the supporting hyperplane of
+    the neighbour itself); 0.5 splits the gap as buffered Voronoi cells do, which is reciprocally
+    safe when both robots predict each other well: two robots that both close the whole gap at
+    once can meet in the middle, two that each close complementary shares cannot. Returns a new
+    ``RegionSet``; the input is not modified.
     """
     rs = RegionSet.from_regions(regions)
     n_k = len(rs)

@@ -284,3 +284,21 @@ def test_an_impact_sized_acceleration_is_clamped_to_the_limit():
     assert np.hypot(*a0) == pytest.approx(CFG4.a_max_mps2, rel=1e-4)
     assert np.allclose(a0 / np.hypot(*a0), np.array([12.17, -0.2]) / np.hypot(12.17, -0.2),
                        atol=1e-4)
+
+
+def test_gap_shares_split_by_closing_speed_and_add_up_to_the_whole_gap():
+    from drho_agent.planner import gap_shares
+
+    pa, pb = np.array([0.0, 0.0]), np.array([2.0, 0.0])
+    st = lambda p, v: (0.0, p, np.asarray(v, float), np.zeros(2))  # noqa: E731
+    # Head-on at equal speeds, or both still: the even split.
+    assert gap_shares(pa, [1.0, 0.0], [st(pb, [-1.0, 0.0])])[0] == pytest.approx(0.5)
+    assert gap_shares(pa, [0.0, 0.0], [st(pb, [0.0, 0.0])])[0] == pytest.approx(0.5)
+    # A fast robot closing on a slow one takes more, the slow one the complement.
+    va, vb = np.array([1.0, 0.3]), np.array([-0.15, 0.1])
+    sa = gap_shares(pa, va, [st(pb, vb)])[0]
+    sb = gap_shares(pb, vb, [st(pa, va)])[0]
+    assert 0.5 < sa <= 0.8 and sa + sb == pytest.approx(1.0)
+    # Moving away does not earn a share; clipped at the floor.
+    assert gap_shares(pa, [-1.0, 0.0], [st(pb, [2.0, 0.0])])[0] == pytest.approx(0.5)
+    assert gap_shares(pa, [0.0, 0.0], [st(pb, [-3.0, 0.0])])[0] == pytest.approx(0.2)

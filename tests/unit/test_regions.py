@@ -359,3 +359,16 @@ def test_map_margin_keeps_that_much_more_from_obstacles_only(obstacles, p, r_own
         assert_excludes(reg, obs, clearance=r_own + margin, safe=True)
     rng = reg.src == SRC_RANGE
     np.testing.assert_allclose(reg.shrink[rng], r_own)  # the range box is not a wall
+
+
+def test_contract_takes_one_share_per_neighbour():
+    # Two discs on either side of the robot, 2 m away: the row toward each sits at its share of
+    # the free gap (2 - 0.2 own - 0.3 neighbour = 1.5 m) from the robot.
+    static = build_static_regions(np.zeros((1, 2)), [[]], RANGE)
+    centres = np.array([[[2.0, 0.0]], [[-2.0, 0.0]]])
+    fps = [footprint([0.3]), footprint([0.3])]
+    (reg,) = contract(static, centres, fps, 0.2, share=np.array([0.8, 0.2]))
+    nb = reg.src == SRC_NEIGHBOUR
+    b = {int(np.sign(a[0])): bb for a, bb in zip(reg.A[nb], reg.b[nb], strict=True)}
+    assert b[1] == pytest.approx(0.2 + 0.8 * 1.5)
+    assert b[-1] == pytest.approx(0.2 + 0.2 * 1.5)
