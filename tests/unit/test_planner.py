@@ -231,6 +231,9 @@ def test_previous_that_runs_into_a_new_neighbour_is_not_reused(monkeypatch):
         def predict(self, ts):
             return np.tile(ahead, (len(ts), 1))
 
+        def newest_state(self):
+            return t, ahead, np.zeros(2), np.zeros(2)
+
     planner = Planner(CFG2)
     for name in ("solver", "relaxed_solver"):
         monkeypatch.setattr(getattr(planner, name), "solve",
