@@ -95,7 +95,6 @@ class PlannerConfig:
     neighbour_share: float = 0.5  # fraction of the free gap to a neighbour this robot may close
     neighbour_slack_w: float = 1000.0  # > 0: neighbour rows soft with this weight (see qp.py)
     share_by_speed: bool = True  # split the gap by closing speed (see gap_shares), else evenly
-    commit_full_share: bool = True  # whole gap within the stopping time (see committed_shares)
     map_slack_w: float = 10000.0  # > 0: map rows soft too, weighing more (see qp._soften_rows)
     goal_tol_m: float = 0.1
     eta_slack: float = 1.25  # arrival-time estimate = trapezoid time * this
@@ -467,24 +466,6 @@ def gap_shares(p, v, neighbour_states, base: float = 0.5, floor_mps: float = 0.1
     return out
 
 
-def committed_shares(shares: np.ndarray, dt_s: np.ndarray, v, cfg: PlannerConfig) -> np.ndarray:
-    """Shares per sample (K x N): the whole free gap for samples within this robot's stopping
-    time, ``shares`` after.
-
-    Rows are placed relative to the last plan's points, so against a near neighbour each cycle's
-    plan may close its share of what is left, and the rows of the next second sit ever closer to
-    where the robot already is. A fast robot, which cannot stop within that share, made the QP
-    infeasible there, and the soft rows let it into the margin (measured: a jerk-limited firefly
-    at 1.1 m/s into a nearly stopped burger, 1.8 mm). Within the stopping time the motion is
-    committed anyway, so the split is moot there; the rows then stand at the boundary of the
-    neighbour's inflated footprint as predicted (it keeps coming), which is still safe for both.
-    Stopping time: ``|v| / a_max`` plus ``a_max / j_max`` for a jerk-limited robot."""
-    speed = float(np.hypot(*np.asarray(v, float).reshape(2)))
-    t_stop = speed / cfg.a_max_mps2 + (cfg.a_max_mps2 / cfg.j_max_mps3 if cfg.j_max_mps3 else 0.0)
-    dt = np.asarray(dt_s, float).reshape(-1, 1)
-    return np.where(dt < t_stop, 1.0, np.asarray(shares, float).reshape(1, -1))
-
-
 def _clamp_norm(x: np.ndarray, limit: float) -> np.ndarray:
     """``x`` scaled down to norm ``limit`` if longer. Used on the measured acceleration (an initial
     condition from order 3 on): a contact impulse shows up in odometry as 10+ m/s^2, from which no
@@ -593,8 +574,6 @@ class Planner:
                 centres = centres[ok]
                 fps = [f for f, keep in zip(fps, ok, strict=True) if keep]
                 shares = shares[ok]
-        if cfg.commit_full_share and len(shares):
-            shares = committed_shares(shares, times - t_now, v, cfg)
         t1 = time.perf_counter()
         regions = contract(static, centres, fps, cfg.radius_m, cfg.neighbour_tilt_rad,
                            shares, cfg.map_margin_m)

@@ -305,17 +305,3 @@ def test_gap_shares_split_by_closing_speed_and_add_up_to_the_whole_gap():
     # Moving away does not earn a share; clipped at the floor.
     assert gap_shares(pa, [-1.0, 0.0], [st(pb, [2.0, 0.0])])[0] == pytest.approx(0.5)
     assert gap_shares(pa, [0.0, 0.0], [st(pb, [-3.0, 0.0])])[0] == pytest.approx(0.2)
-
-
-def test_committed_shares_give_the_whole_gap_within_the_stopping_time():
-    from drho_agent.planner import committed_shares
-
-    dt = np.arange(41) * 0.1
-    out = committed_shares(np.array([0.5, 0.7]), dt, [1.0, 0.0], CFG4)  # 1/2.5 + 2.5/8 s
-    t_stop = 1.0 / 2.5 + 2.5 / 8.0
-    assert out.shape == (41, 2)
-    assert np.all(out[dt < t_stop] == 1.0)
-    assert np.all(out[dt >= t_stop] == [0.5, 0.7])
-    # At rest without a jerk limit: nothing is committed.
-    still = committed_shares(np.array([0.5]), dt, [0.0, 0.0], CFG2)
-    assert np.all(still == 0.5)
