@@ -75,6 +75,9 @@ points = st.tuples(st.floats(-4, 4), st.floats(-4, 4))
 def test_static_regions_contain_the_point_and_exclude_every_obstacle(obstacles, pts):
     pts = np.array(pts, float)
     assume(all(o.signed_distance(p) > 1e-3 for o in obstacles for p in pts))
+    # Inside the range box (one touching its edge is excluded by the box row, not its own).
+    assume(all(np.max(np.abs(boundary_points(o) - p)) < RANGE - 0.1 for o in obstacles
+               for p in pts))
     regions = build_static_regions(pts, [obstacles] * len(pts), RANGE)
     assert len(regions) == len(pts)
     for p, reg in zip(pts, regions, strict=True):
