@@ -439,6 +439,20 @@ def _footprint_of(track, margin_m: float = 0.0) -> Footprint:
     return Footprint(fp.kind, fp.half_m + margin_m) if margin_m else fp
 
 
+def neighbour_margin(v, cfg: PlannerConfig) -> float:
+    """Margin (m) added to every neighbour's footprint: ``neighbour_margin_m``, plus, for a
+    jerk-limited robot, half the distance it covers while its deceleration ramps up
+    (``|v| a_max / j_max / 2``). Rows only ask for a stop within the robot's share of the gap,
+    and the guard credits half of the braking reach; a firefly or neo at 1 m/s needed ~0.15 m
+    more than that before its braking took hold, and grazed slow turtlebots by 1-2 mm (3 of 5
+    default runs clean without it). Robots without a jerk limit brake at once: nothing added."""
+    extra = 0.0
+    if cfg.j_max_mps3 and cfg.order >= 3:
+        speed = float(np.hypot(*np.asarray(v, float).reshape(2)))
+        extra = 0.5 * speed * cfg.a_max_mps2 / cfg.j_max_mps3
+    return cfg.neighbour_margin_m + extra
+
+
 def gap_shares(p, v, neighbour_states, base: float = 0.5, floor_mps: float = 0.1,
                lo: float = 0.2, hi: float = 0.8) -> np.ndarray:
     """The fraction of the free gap to each neighbour this robot may close, by closing speed.
@@ -565,7 +579,7 @@ class Planner:
         t0 = time.perf_counter()
         tracks = list(tracks or ())
         centres = predict_centres(tracks, times)
-        fps = [_footprint_of(tr, cfg.neighbour_margin_m) for tr in tracks]
+        fps = [_footprint_of(tr, neighbour_margin(v, cfg)) for tr in tracks]
         shares = (gap_shares(p, v, [tr.newest_state() for tr in tracks], cfg.neighbour_share)
                   if cfg.share_by_speed else np.full(len(tracks), cfg.neighbour_share))
         if len(fps):

@@ -305,3 +305,12 @@ def test_gap_shares_split_by_closing_speed_and_add_up_to_the_whole_gap():
     # Moving away does not earn a share; clipped at the floor.
     assert gap_shares(pa, [-1.0, 0.0], [st(pb, [2.0, 0.0])])[0] == pytest.approx(0.5)
     assert gap_shares(pa, [0.0, 0.0], [st(pb, [-3.0, 0.0])])[0] == pytest.approx(0.2)
+
+
+def test_jerk_limited_robots_keep_more_margin_the_faster_they_go():
+    from drho_agent.planner import neighbour_margin
+
+    assert neighbour_margin([1.0, 0.0], CFG2) == pytest.approx(CFG2.neighbour_margin_m)
+    assert neighbour_margin([0.0, 0.0], CFG4) == pytest.approx(CFG4.neighbour_margin_m)
+    m = neighbour_margin([0.6, 0.8], CFG4)  # 1 m/s, a_max 2.5, j_max 8
+    assert m == pytest.approx(CFG4.neighbour_margin_m + 0.5 * 2.5 / 8.0)
