@@ -277,16 +277,11 @@ def build_qp(pb: PlanProblem) -> QP:
     # could not meet late in the first second loosened every neighbour row of that second
     # (measured on circle-8: plans 0.2 m inside neighbour rows at 0.5 s, then a contact).
     nb_group = np.where(seg_k == 0, np.arange(len(seg_k)), len(seg_k) + seg_k)
-    nb_rows: list[tuple[int, int]] = []  # (row index in G, slack group)
-    map_rows: list[tuple[int, int]] = []
+    nb_rows = map_rows = np.zeros((0, 2), int)  # (row index in G, slack group)
     if len(regs) and pb.region_mode == "samples":
         G_r, h_r, kept = _sample_region_rows(pb, B0, dt_k, k_of, ra, rs, v0, init, v_reach)
-        for i, (src, k) in enumerate(zip(rsrc[kept], k_of[kept], strict=True)):
-            if src == SRC_NEIGHBOUR:
-                nb_rows.append((i, int(nb_group[k])))
-            else:
-                map_rows.append((i, int(seg_k[k])))
-        map_rows = [r for r in map_rows if r[1] == 0]
+        nb_rows, map_rows = _slack_rows(0, rsrc[kept] == SRC_NEIGHBOUR, k_of[kept], seg_k,
+                                        nb_group)
         g_parts.append(G_r)
         hi_parts.append(h_r)
         lo_parts.append(np.full(len(h_r), -np.inf))
@@ -306,12 +301,8 @@ def build_qp(pb: PlanProblem) -> QP:
                                         rs[~at_samples], v_reach)
         G_n, h_n, kept = _sample_region_rows(pb, B0, dt_k, k_of[at_samples], ra[at_samples],
                                              rs[at_samples], v0, init, v_reach)
-        for i, (is_nb, k) in enumerate(zip(nb[at_samples][kept], k_of[at_samples][kept],
-                                           strict=True)):
-            if is_nb:
-                nb_rows.append((len(h_r) + i, int(nb_group[k])))
-            else:
-                map_rows.append((len(h_r) + i, int(seg_k[k])))
+        nb_rows, map_rows = _slack_rows(len(h_r), nb[at_samples][kept],
+                                        k_of[at_samples][kept], seg_k, nb_group)
         g_parts += [G_r, G_n]
         hi_parts += [h_r, h_n]
         lo_parts += [np.full(len(h_r), -np.inf), np.full(len(h_n), -np.inf)]
@@ -375,7 +366,7 @@ def build_qp(pb: PlanProblem) -> QP:
     meta["rows_eq"] = len(b)
     groups = [(w, rows, cap) for w, rows, cap in (
         (pb.nb_slack_weight, nb_rows, 10.0),
-        (pb.map_slack_weight, map_rows, pb.map_slack_max_m)) if w > 0 and rows]
+        (pb.map_slack_weight, map_rows, pb.map_slack_max_m)) if w > 0 and len(rows)]
     n_plain = len(c)
     if groups:
         Pm, c, A, G, h_l, h_u = _soften_rows(groups, Pm, c, A, G, h_l, h_u)
@@ -407,26 +398,36 @@ def _soften_rows(groups, Pm, c, A, G, h_l, h_u):
     Their weight is higher than the neighbours': a wall does not move out of the way.
     """
     nv = Pm.shape[0]
-    cols = []  # (weight, cap) per new slack column
-    assign = []  # (row of G, column)
-    for w, rows, cap in groups:
-        idx = np.array(rows, int).reshape(-1, 2)
-        segs, col_of = np.unique(idx[:, 1], return_inverse=True)
-        assign += zip(idx[:, 0], nv + len(cols) + col_of, strict=True)
-        cols += [(w, cap)] * len(segs)
-    n_new = len(cols)
-    w, caps = (np.array(x, float) for x in zip(*cols, strict=True))
+    r_i, c_i, w, caps = [], [], [], []
+    for wt, rows, cap in groups:
+        groups_used, col_of = np.unique(rows[:, 1], return_inverse=True)
+        r_i.append(rows[:, 0])
+        c_i.append(nv + sum(len(x) for x in w) + col_of)
+        w.append(np.full(len(groups_used), float(wt)))
+        caps.append(np.full(len(groups_used), float(cap)))
+    r_i, c_i, w, caps = (np.concatenate(x) for x in (r_i, c_i, w, caps))
+    n_new = len(w)
     P2 = np.zeros((nv + n_new, nv + n_new))
     P2[:nv, :nv] = Pm
     P2[nv + np.arange(n_new), nv + np.arange(n_new)] = 2.0 * w
     c2 = np.r_[c, 10.0 * w]  # linear part: 10 w per m of intrusion
     G2 = np.hstack([G, np.zeros((G.shape[0], n_new))])
-    r_i, c_i = (np.array(x, int) for x in zip(*assign, strict=True))
     G2[r_i, c_i] = -1.0
     A2 = np.hstack([A, np.zeros((A.shape[0], n_new))])
     # The bounds as rows (finite bounds keep PIQP well scaled).
     S = np.hstack([np.zeros((n_new, nv)), np.eye(n_new)])
     return (P2, c2, A2, np.vstack([G2, S]), np.r_[h_l, np.zeros(n_new)], np.r_[h_u, caps])
+
+
+def _slack_rows(first: int, is_nb: np.ndarray, k: np.ndarray, seg_k: np.ndarray,
+                nb_group: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Slack assignments ``(row of G, group)`` (n x 2) of region rows ``first, first + 1, ...``
+    (``is_nb``: a neighbour row; ``k``: its sample): every neighbour row, in ``nb_group``; the map
+    rows of the first segment only (group 0, see ``_soften_rows``)."""
+    i = first + np.arange(len(k))
+    on_map = ~is_nb & (seg_k[k] == 0)
+    return (np.c_[i[is_nb], nb_group[k[is_nb]]],
+            np.c_[i[on_map], np.zeros(int(on_map.sum()), int)])
 
 
 def _sample_region_rows(pb, B0, dt_k, k_of, ra, rs, v0, init, v_reach):
