@@ -50,6 +50,7 @@ class LaunchOptions:
     log_dir: str | None = None
     start_timeout_s: float = 60.0
     lockstep_timeout_s: float = 2.0
+    lockstep_lag: int = 1
     port: int | None = None
     extra_agent_args: list[str] = field(default_factory=list)
 
@@ -86,12 +87,12 @@ class Child:
 
 
 class Monitor:
-    """The launcher's own Zenoh session: readiness tokens, progress from truth and diag."""
+    """The launcher's own Zenoh session: readiness tokens, progress from truth and trajectories."""
 
     def __init__(self, session, keys) -> None:
         import zenoh
 
-        from protocol import Diag, ProtocolError, Truth, decode
+        from protocol import ProtocolError, Trajectory, Truth, decode
 
         self._lock = threading.Lock()
         self.ready: set[str] = set()
@@ -111,9 +112,11 @@ class Monitor:
                 self.reached = int(t.reached.sum())
                 self.robots = len(t.names)
 
-        def on_diag(sample) -> None:
+        def on_traj(sample) -> None:
+            # Trajectories, not diag: one per plan cycle as well, but a tenth of the bytes (diag
+            # carries the cycle's region polygons) to move and decode.
             try:
-                d = decode(Diag, sample.payload.to_bytes())
+                d = decode(Trajectory, sample.payload.to_bytes())
             except ProtocolError:
                 return
             name = str(sample.key_expr).split("/")[-2]
@@ -131,7 +134,7 @@ class Monitor:
         lv = session.liveliness()
         self._subs = [
             session.declare_subscriber(keys.truth(), on_truth),
-            session.declare_subscriber(f"{keys.prefix}/robot/*/diag", on_diag),
+            session.declare_subscriber(f"{keys.prefix}/robot/*/traj", on_traj),
             lv.declare_subscriber(f"{keys.prefix}/ready/*", lambda s: on_token(s, self.ready),
                                   history=True),
             lv.declare_subscriber(keys.alive_all(), lambda s: on_token(s, self.alive),
@@ -205,7 +208,8 @@ class Launcher:
                 "--quiet", "--stop-when-reached", "--rtf", str(o.rtf),
                 "--wait-agents", str(o.start_timeout_s), *self._net(hub=True)]
         if o.lockstep:
-            argv += ["--lockstep", "--lockstep-timeout", str(o.lockstep_timeout_s)]
+            argv += ["--lockstep", "--lockstep-timeout", str(o.lockstep_timeout_s),
+                     "--lockstep-lag", str(o.lockstep_lag)]
         if o.duration_s is not None:
             argv += ["--duration", str(o.duration_s)]
         if o.seed is not None:

@@ -9,9 +9,17 @@ Publications (DESIGN.md §2): ``clock`` at 100 Hz sim time (and at every lockste
 complete, ``world/map`` at 1 Hz (and as a queryable), ``world/events`` as they happen.
 
 Time (DESIGN.md §3): free-running, sim time follows ``rtf`` x wall time (``rtf`` 0: as fast as
-the machine goes). In lockstep, at each plan-period boundary the world publishes clock and odom,
-then waits until every live agent (liveliness token at ``alive/<name>``) has sent a trajectory
-stamped at or after the boundary, or a wall-clock timeout; ``rtf`` then only caps the speed.
+the machine goes). In lockstep, at each plan-period boundary the world publishes clock and odom
+and waits until every live agent (liveliness token at ``alive/<name>``) has sent a trajectory
+stamped at or after a boundary, or a wall-clock timeout; ``rtf`` then only caps the speed.
+``lockstep_lag`` 1 (the default) is pipelined: the world simulates the next period while the
+agents plan, and at the next boundary waits for the answers to the previous one, applies them
+and only then publishes the new boundary. Every plan then takes effect exactly one period after
+the odometry it was planned from (a fixed 40 ms latency, about what a loaded real robot has),
+and the world's and the agents' work overlap instead of alternating. Lag 0: each plan takes
+effect at its own boundary (zero latency; the two halves of the work alternate). In lockstep,
+inbound messages are applied only at boundaries, so the run does not depend on when an answer
+arrives within a period.
 
 The scheduling, pacing, lockstep and drop-counting parts are small pure classes, testable without
 a network; ``WorldNode`` wires them to Zenoh.
@@ -295,6 +303,7 @@ class NodeOptions:
     lockstep: bool = False
     plan_period_s: float = 0.04
     lockstep_timeout_s: float = 2.0  # wall
+    lockstep_lag: int = 1  # plan periods between an odometry boundary and its plan taking effect
     wait_agents_s: float = 0.0  # wall; hold sim time at 0 until every agent is live
     clock_period_s: float = 0.01
     odom_period_s: float = 0.02
@@ -602,14 +611,22 @@ class WorldNode:
             self._lockstep_wait(self.sim.t)
         pacer.rebase(self.sim.t, self._now())
 
+        lag = o.lockstep and o.lockstep_lag > 0
+        answered_to = self.sim.t  # the boundary whose answers were last waited for
         while not self._stopping:
-            self._apply_inbound()
+            if not o.lockstep:
+                self._apply_inbound()
             if self.sim.t >= o.duration_s - end_eps:
                 ended_by = "duration"
                 break
             self.sim.step()
             t = self.sim.t
             boundary = o.lockstep and plan.due(t)
+            if boundary and lag and t < o.duration_s - end_eps:
+                # The answers to the previous boundary (planned while this period was
+                # simulated) take effect now, before the agents hear of this boundary.
+                self._lockstep_wait(answered_to)
+                answered_to = t
             self._publish(sched, boundary)
             if o.stop_when_reached:
                 if self.sim.all_reached():
@@ -620,7 +637,7 @@ class WorldNode:
                         break
                 else:
                     reached_since = None
-            if boundary and t < o.duration_s - end_eps:
+            if boundary and not lag and t < o.duration_s - end_eps:
                 self._lockstep_wait(t)
             delay = pacer.delay_s(t, self._now())
             while delay > 0 and not self._stopping:

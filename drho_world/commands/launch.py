@@ -32,6 +32,11 @@ def register(sub) -> None:
                         "(default: --lockstep)")
     p.add_argument("--lockstep-timeout", type=float, default=2.0, metavar="S",
                    help="wall-clock seconds the world waits for a plan in lockstep (default: 2)")
+    p.add_argument("--lockstep-lag", type=int, choices=(0, 1), default=1, metavar="N",
+                   help="plan periods between the odometry a plan answers and the plan taking "
+                        "effect in the world: 1 overlaps the world's next period with the "
+                        "agents' planning (a fixed 40 ms latency), 0 alternates them (zero "
+                        "latency, slower) (default: 1)")
     p.add_argument("--rtf", type=float, default=1.0, metavar="X",
                    help="real-time factor: sim time runs at X times wall time (0 = as fast as "
                         "possible; with --lockstep the agents set the pace) (default: 1)")
@@ -64,6 +69,6 @@ def run(args) -> int:
         lockstep=args.lockstep, rtf=args.rtf, duration_s=args.duration, seed=args.seed,
         quiet=args.quiet, planner_config=args.planner_config, log_dir=args.log_dir,
         start_timeout_s=args.start_timeout, lockstep_timeout_s=args.lockstep_timeout,
-        port=args.port,
+        lockstep_lag=args.lockstep_lag, port=args.port,
     )
     return Launcher(opts).run()

@@ -60,6 +60,11 @@ def register(sub) -> None:
     p.add_argument("--lockstep-timeout", type=positive, default=2.0, metavar="S",
                    help="lockstep: wall seconds to wait for late agents before stepping on "
                         "anyway; counted (default: 2)")
+    p.add_argument("--lockstep-lag", type=int, choices=(0, 1), default=1, metavar="N",
+                   help="lockstep: plan periods between a boundary's odometry and the plans "
+                        "answering it taking effect; 1 simulates the next period while the "
+                        "agents plan (pipelined, a fixed one-period latency), 0 waits for the "
+                        "plans before simulating on (zero latency, slower) (default: 1)")
     p.add_argument("--wait-agents", type=non_negative, default=None, metavar="S",
                    help="hold sim time at 0 (publishing clock, odom, map) until every robot's "
                         "agent is live, at most S wall seconds (default: 30 with --lockstep, "
@@ -124,7 +129,8 @@ def run(args: argparse.Namespace) -> int:
     opts = NodeOptions(
         duration_s=duration, rtf=args.rtf, stop_when_reached=args.stop_when_reached,
         lockstep=args.lockstep, plan_period_s=args.plan_period,
-        lockstep_timeout_s=args.lockstep_timeout, wait_agents_s=wait_agents,
+        lockstep_timeout_s=args.lockstep_timeout, lockstep_lag=args.lockstep_lag,
+        wait_agents_s=wait_agents,
         progress=not args.quiet,
     )
 

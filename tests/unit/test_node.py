@@ -216,6 +216,7 @@ class FakeSim:
         self.physics_dt_s = 0.005
         self.robot_names = list(names)
         self.trajs: dict[str, list] = {n: [] for n in names}
+        self.applied_at: dict[str, list] = {}  # (trajectory stamp, sim time it was applied)
         self.goals: dict[str, list] = {n: [] for n in names}
         self.reached_after_s = reached_after_s
         self._steps = 0
@@ -238,6 +239,7 @@ class FakeSim:
         if traj.degree > 5:
             raise FakeSimError("degree above 5")
         self.trajs[name].append(traj)
+        self.applied_at.setdefault(name, []).append((traj.stamp, self.t))
 
     def set_goal(self, name, goal):
         self.goals[name].append(goal)
@@ -436,18 +438,40 @@ def test_stop_from_another_thread_ends_the_run():
     assert len(s.undeclared) >= 4 + 2 * 2
 
 
-def _answering_agent(s, k, names):
-    """Answer every odom of ``names`` with a trajectory stamped at the odom's stamp."""
+def _answering_agent(s, k, names, period_s=None):
+    """Answer every odom of ``names`` (only those on a ``period_s`` boundary, like a real agent,
+    when given) with a trajectory stamped at the odom's stamp."""
     def hook(key, data):
         for n in names:
             if key == k.odom(n):
                 stamp = protocol.decode(protocol.Odom, data).stamp
+                if period_s and abs(stamp / period_s - round(stamp / period_s)) > 1e-6:
+                    continue
                 s.send(k.traj(n), protocol.encode(_traj(stamp)))
     s.on_put.append(hook)
 
 
+@pytest.mark.parametrize("lag", [0, 1])
+def test_lockstep_applies_each_answer_lag_periods_after_its_boundary(lag):
+    node, sim, s, k, _ = make_node(duration_s=0.4, lockstep=True, lockstep_timeout_s=5.0,
+                                   plan_period_s=0.04, lockstep_lag=lag)
+    for n in ("a", "b"):
+        s.alive_cb(FakeSample(k.alive(n)))
+    _answering_agent(s, k, ["a", "b"], period_s=0.04)
+    summary = node.run()
+    assert summary.lockstep_timeouts == 0
+    applied = sim.applied_at["a"]
+    boundaries = [st for st, _ in applied]
+    assert len(set(boundaries)) >= 9  # every boundary 0 .. 0.36 answered
+    for stamp, at in applied:
+        # The first boundary (t = 0) is always waited for in place: there is no plan yet.
+        expect = stamp if stamp < 1e-9 else stamp + lag * 0.04
+        assert at == pytest.approx(expect, abs=1e-9), (stamp, at)
+
+
 def test_lockstep_with_answering_agents_never_times_out():
-    node, sim, s, k, _ = make_node(duration_s=0.4, lockstep=True, lockstep_timeout_s=5.0)
+    node, sim, s, k, _ = make_node(duration_s=0.4, lockstep=True, lockstep_timeout_s=5.0,
+                                   lockstep_lag=0)
     for n in ("a", "b"):
         s.alive_cb(FakeSample(k.alive(n)))
     _answering_agent(s, k, ["a", "b"])
