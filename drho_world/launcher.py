@@ -50,7 +50,7 @@ class LaunchOptions:
     log_dir: str | None = None
     start_timeout_s: float = 60.0
     lockstep_timeout_s: float = 2.0
-    lockstep_lag: int = 1
+    lockstep_lag: int = 0
     port: int | None = None
     extra_agent_args: list[str] = field(default_factory=list)
 

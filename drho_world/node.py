@@ -12,14 +12,16 @@ Time (DESIGN.md §3): free-running, sim time follows ``rtf`` x wall time (``rtf`
 the machine goes). In lockstep, at each plan-period boundary the world publishes clock and odom
 and waits until every live agent (liveliness token at ``alive/<name>``) has sent a trajectory
 stamped at or after a boundary, or a wall-clock timeout; ``rtf`` then only caps the speed.
-``lockstep_lag`` 1 (the default) is pipelined: the world simulates the next period while the
-agents plan, and at the next boundary waits for the answers to the previous one, applies them
-and only then publishes the new boundary. Every plan then takes effect exactly one period after
-the odometry it was planned from (a fixed 40 ms latency, about what a loaded real robot has),
-and the world's and the agents' work overlap instead of alternating. Lag 0: each plan takes
-effect at its own boundary (zero latency; the two halves of the work alternate). In lockstep,
-inbound messages are applied only at boundaries, so the run does not depend on when an answer
-arrives within a period.
+``lockstep_lag`` 0 (the default): each plan takes effect at the boundary it answers (zero
+latency; the world and the agents take turns). Lag 1 is pipelined: the world simulates the next
+period while the agents plan, and at the next boundary waits for the answers to the previous one,
+applies them and only then publishes the new boundary, so every plan takes effect exactly one
+period after its odometry: a deterministic plan latency. Measured on the default fleet (2 cores,
+lockstep capped at real time): lag 1 did not run faster (0.85x against 0.89x real time: the
+machine is CPU-bound, not waiting on turns), and both circle-16 and default collided with lag 1
+(2-4 contacts of 2-4 mm) and not with lag 0: the planner does not compensate its latency yet. In
+lockstep, inbound messages are applied only at boundaries, so a run does not depend on when an
+answer arrives within a period.
 
 The scheduling, pacing, lockstep and drop-counting parts are small pure classes, testable without
 a network; ``WorldNode`` wires them to Zenoh.
@@ -303,7 +305,7 @@ class NodeOptions:
     lockstep: bool = False
     plan_period_s: float = 0.04
     lockstep_timeout_s: float = 2.0  # wall
-    lockstep_lag: int = 1  # plan periods between an odometry boundary and its plan taking effect
+    lockstep_lag: int = 0  # plan periods between an odometry boundary and its plan taking effect
     wait_agents_s: float = 0.0  # wall; hold sim time at 0 until every agent is live
     clock_period_s: float = 0.01
     odom_period_s: float = 0.02

@@ -32,11 +32,11 @@ def register(sub) -> None:
                         "(default: --lockstep)")
     p.add_argument("--lockstep-timeout", type=float, default=2.0, metavar="S",
                    help="wall-clock seconds the world waits for a plan in lockstep (default: 2)")
-    p.add_argument("--lockstep-lag", type=int, choices=(0, 1), default=1, metavar="N",
+    p.add_argument("--lockstep-lag", type=int, choices=(0, 1), default=0, metavar="N",
                    help="plan periods between the odometry a plan answers and the plan taking "
-                        "effect in the world: 1 overlaps the world's next period with the "
-                        "agents' planning (a fixed 40 ms latency), 0 alternates them (zero "
-                        "latency, slower) (default: 1)")
+                        "effect: 0 none; 1 the world simulates the next period while the agents "
+                        "plan (a deterministic 40 ms plan latency, to test the planner against "
+                        "it) (default: 0)")
     p.add_argument("--rtf", type=float, default=1.0, metavar="X",
                    help="real-time factor: sim time runs at X times wall time (0 = as fast as "
                         "possible; with --lockstep the agents set the pace) (default: 1)")

@@ -60,11 +60,12 @@ def register(sub) -> None:
     p.add_argument("--lockstep-timeout", type=positive, default=2.0, metavar="S",
                    help="lockstep: wall seconds to wait for late agents before stepping on "
                         "anyway; counted (default: 2)")
-    p.add_argument("--lockstep-lag", type=int, choices=(0, 1), default=1, metavar="N",
+    p.add_argument("--lockstep-lag", type=int, choices=(0, 1), default=0, metavar="N",
                    help="lockstep: plan periods between a boundary's odometry and the plans "
-                        "answering it taking effect; 1 simulates the next period while the "
-                        "agents plan (pipelined, a fixed one-period latency), 0 waits for the "
-                        "plans before simulating on (zero latency, slower) (default: 1)")
+                        "answering it taking effect. 0: each plan acts at its own boundary "
+                        "(zero latency). 1: the world simulates the next period while the agents "
+                        "plan, so every plan acts one period late: a deterministic 40 ms "
+                        "latency, for testing the planner against it (default: 0)")
     p.add_argument("--wait-agents", type=non_negative, default=None, metavar="S",
                    help="hold sim time at 0 (publishing clock, odom, map) until every robot's "
                         "agent is live, at most S wall seconds (default: 30 with --lockstep, "
