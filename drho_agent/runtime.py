@@ -119,11 +119,17 @@ class AgentRuntime:
         self.inbox.put("odom", msg)
 
     def start(self) -> None:
+        import zenoh
+
         k = self.keys
         self._pubs = {
             "traj": self.session.declare_publisher(k.traj(self.name), express=True),
             "state": self.session.declare_publisher(k.fleet_state(), express=True),
-            "diag": self.session.declare_publisher(k.diag(self.name)),
+            # Diag blocks on a full queue rather than drop: it is the cycle's record (with the
+            # default, drop, a tenth of the diags of a loaded 7-robot fleet never reached the
+            # recorder). It is put after the trajectory, so a wait never delays a plan.
+            "diag": self.session.declare_publisher(
+                k.diag(self.name), congestion_control=zenoh.CongestionControl.BLOCK),
         }
         # Only odometry wakes the feedback thread (it waits for the odometry that crosses a cycle
         # boundary); clock, scan and goal are read when it runs.
