@@ -97,6 +97,9 @@ class PlannerConfig:
     share_by_speed: bool = True  # split the gap by closing speed (see gap_shares), else evenly
     map_slack_w: float = 10000.0  # > 0: map rows soft too, weighing more (see qp._soften_rows)
     goal_tol_m: float = 0.1
+    # Aim at a guide point around mapped obstacles instead of the next waypoint while the straight
+    # line to it is blocked (drho_agent.guide; the runtime's preparation thread computes it).
+    guide: bool = True
     eta_slack: float = 1.25  # arrival-time estimate = trapezoid time * this
     min_lead_s: float = 0.3  # timed waypoints closer than this in time are treated as untimed
     prev_margin_s: float = 1.0

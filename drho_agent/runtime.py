@@ -25,6 +25,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from drho_agent.guide import GuideConfig
 from drho_agent.inbox import Inbox
 from protocol import (
     Clock,
@@ -36,6 +37,7 @@ from protocol import (
     Scan,
     State,
     Trajectory,
+    Waypoint,
     decode,
     encode,
 )
@@ -50,6 +52,7 @@ class RuntimeOptions:
     regions_period_s: float = 0.12
     lost_timeout_s: float = 1.0
     perception_method: str | None = None  # None = the perception module's default
+    guide_max_age_s: float = 0.5  # sim s a guide point from the preparation thread stays in use
 
 
 class AgentRuntime:
@@ -88,6 +91,8 @@ class AgentRuntime:
         self._static_t = -1e9  # sim time the preparation thread last built regions for
         self._neighbours: list = []
         self._prep_ms = 0.0
+        self._via: tuple = (-1e9, None)  # (sim time, guide point or None), from preparation
+        self.guide_cfg = GuideConfig()
         self._threads: list[threading.Thread] = []
         self._subs: list = []
         self._pubs: dict = {}
@@ -221,9 +226,21 @@ class AgentRuntime:
             reach = float(np.max(np.linalg.norm(points - centre, axis=1)))
             candidates = self.local_map.query(centre, reach + self.cfg.sensing_range_m)
             regions = prepare_regions(times, points, candidates, t_next, self.cfg)
+            if self.cfg.guide:
+                self._via = (float(odom.msg.stamp), self._guide(robot_xy))
             self._static = (times, regions)
             self._static_t = float(odom.msg.stamp)
             self._prep_ms = (time.perf_counter() - t0) * 1e3
+
+    def _guide(self, robot_xy) -> np.ndarray | None:
+        """A guide point around mapped obstacles toward the next waypoint (see guide.py)."""
+        from drho_agent.guide import guide_point
+
+        wps = self.waypoints.remaining()
+        if not wps:
+            return None
+        obstacles = self.local_map.query(robot_xy, self.guide_cfg.window_m * 1.5)
+        return guide_point(robot_xy, wps[0].p, obstacles, self.cfg.radius_m, self.guide_cfg)
 
     # -- feedback ---------------------------------------------------------------------------
     def _feedback_loop(self) -> None:
@@ -288,10 +305,16 @@ class AgentRuntime:
         goal = self.inbox.take("goal")
         if goal is not None:
             self.waypoints.replace(list(goal.msg.waypoints))
+            self._via = (-1e9, None)  # computed for the old goal
         self.waypoints.advance(o.p, o.v)
+        wps = self.waypoints.remaining()
+        via = self._via
+        if wps and via[1] is not None and o.stamp - via[0] <= self.opts.guide_max_age_s:
+            # The guide point replaces the waypoints while the line is blocked (see guide.py).
+            wps = [Waypoint(p=via[1])]
         static = self._static
         result = self.planner.plan(
-            o.stamp, o.p, o.v, o.a, self.waypoints.remaining(),
+            o.stamp, o.p, o.v, o.a, wps,
             static[1] if static is not None else None, tracks,
             static_times=static[0] if static is not None else None,
             previous=self._plan,

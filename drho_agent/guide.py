@@ -1,0 +1,140 @@
+"""A guide point around mapped obstacles, for when the straight line to the goal is blocked.
+
+The paper's planner is local: convex regions around the last plan and a pull toward a point on
+the straight line to the goal. When a mapped obstacle stands square across that line, the region's
+face toward it is perpendicular to the pull, nothing pulls sideways, and the plan waits in front
+of it: the terminal point is pinned to the face whenever the robot moves, so moving now or later
+costs the same and the receding horizon keeps postponing it (measured in the default scene: a disc
+sat still for 34 s 0.4 m short of a circle's face, its QP solved every cycle). MADER (JPS) and
+EGO-Swarm (A*) steer by a guide path for this reason. Here: a shortest path on an 8-connected grid
+over the local map, in a window around the robot, to the goal (or, when the goal lies outside the
+window, to the window edge cell with the least path length plus straight-line distance on), and the
+farthest point of that path the robot can see in a straight line. The runtime's preparation
+thread recomputes it as the robot moves, and while the line is blocked the planner aims at it
+*instead of* the waypoint: as an intermediate waypoint before the goal it still left the plan's
+end pulled toward the goal, and the regions of the late samples, seeded by that end, kept the
+plan's tail pinned to the face even after the robot had rounded the corner (measured in closed
+loop, 14 scenes with a wall, boxes, a circle across the line, orders 2 and 4: without a guide 8
+stalled; with the guide as an intermediate waypoint 5; with the guide as the target none).
+
+Pure: no I/O, no threads. Units: m. Graph search by ``scipy.sparse.csgraph.dijkstra``.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import dijkstra
+
+
+@dataclass(frozen=True)
+class GuideConfig:
+    cell_m: float = 0.1  # grid resolution
+    window_m: float = 4.0  # half side of the square window around the robot
+    clearance_m: float = 0.1  # kept from obstacles beyond the robot's radius
+    look_m: float = 3.0  # how far along the straight line a blockage counts
+    left_cost: float = 0.05  # extra relative cost of cells left of the line: a fixed tie-break
+
+
+def _clearance(pts: np.ndarray, obstacles: Sequence) -> np.ndarray:
+    """Distance (m) from each point to the nearest obstacle (negative inside)."""
+    d = np.full(len(pts), np.inf)
+    for ob in obstacles:
+        d = np.minimum(d, ob.signed_distance_many(pts))
+    return d
+
+
+def line_blocked(p, goal, obstacles: Sequence, radius_m: float,
+                 cfg: GuideConfig = GuideConfig()) -> bool:
+    """Whether the segment from ``p`` toward ``goal`` (its first ``look_m``) comes within
+    ``radius_m + clearance_m`` of an obstacle, beyond the robot's own cell (a robot already
+    passing close to a wall is not blocked by it)."""
+    p = np.asarray(p, float).reshape(2)
+    goal = np.asarray(goal, float).reshape(2)
+    off = goal - p
+    dist = float(np.hypot(*off))
+    if not obstacles or dist < 1e-9:
+        return False
+    s = np.arange(cfg.cell_m, min(dist, cfg.look_m) + 1e-9, 0.5 * cfg.cell_m)
+    if s.size == 0:
+        return False
+    pts = p + s[:, None] * (off / dist)
+    need = radius_m + cfg.clearance_m
+    here = float(_clearance(p[None, :], obstacles)[0])
+    # Points nearer the obstacles than the robot is now, and within the margin.
+    return bool(np.any(_clearance(pts, obstacles) < min(need, here - 1e-6)))
+
+
+def guide_point(p, goal, obstacles: Sequence, radius_m: float,
+                cfg: GuideConfig = GuideConfig()) -> np.ndarray | None:
+    """The point to aim at instead of ``goal`` (m, world frame), or None when the straight line
+    is clear, or no free path leaves the robot's cell."""
+    p = np.asarray(p, float).reshape(2)
+    goal = np.asarray(goal, float).reshape(2)
+    if not line_blocked(p, goal, obstacles, radius_m, cfg):
+        return None
+    h = cfg.cell_m
+    n_half = int(round(cfg.window_m / h))
+    n = 2 * n_half + 1
+    ax = (np.arange(n) - n_half) * h
+    gx, gy = np.meshgrid(p[0] + ax, p[1] + ax, indexing="ij")
+    centres = np.column_stack([gx.ravel(), gy.ravel()])
+    free = _clearance(centres, obstacles) >= radius_m + cfg.clearance_m
+    start = n_half * n + n_half
+    free[start] = True  # the robot's own cell, even when it stands inside the margin
+    free = free.reshape(n, n)
+
+    # A small extra cost left of the line p -> goal, so that of two mirror-image ways around an
+    # obstacle the same one wins every time (no dithering between recomputations).
+    u = goal - p
+    left = (u[0] * (gy - p[1]) - u[1] * (gx - p[0])) > 0
+    w_cell = 1.0 + cfg.left_cost * left
+    idx = np.arange(n * n).reshape(n, n)
+    rows, cols, wts = [], [], []
+    for di, dj in ((1, 0), (0, 1), (1, 1), (1, -1)):
+        j0, j1 = max(0, -dj), n - max(0, dj)  # cells (i, j) whose (i + di, j + dj) exists
+        a = (slice(0, n - di), slice(j0, j1))
+        b = (slice(di, n), slice(j0 + dj, j1 + dj))
+        ok = free[a] & free[b]
+        step = h * np.hypot(di, dj)
+        rows.append(idx[a][ok])
+        cols.append(idx[b][ok])
+        wts.append(step * 0.5 * (w_cell[a][ok] + w_cell[b][ok]))
+    r, c, w = np.concatenate(rows), np.concatenate(cols), np.concatenate(wts)
+    graph = coo_matrix((w, (r, c)), shape=(n * n, n * n)).tocsr()
+    dist, pred = dijkstra(graph, directed=False, indices=start, return_predecessors=True)
+    reach = np.isfinite(dist)
+    if reach.sum() <= 1:
+        return None
+    gi = np.rint((goal - p) / h).astype(int) + n_half
+    if np.all((gi >= 0) & (gi < n)):
+        target = int(gi[0] * n + gi[1])  # the goal's own cell
+        if not reach[target]:
+            return None
+    else:
+        # Exits: window edge cells; beyond the window the way is taken to be straight.
+        edge = np.zeros((n, n), bool)
+        edge[[0, -1], :] = True
+        edge[:, [0, -1]] = True
+        total = np.where(reach & edge.ravel(), dist + np.hypot(*(centres - goal).T), np.inf)
+        target = int(np.argmin(total))
+        if not np.isfinite(total[target]):
+            return None
+    path = [target]
+    while path[-1] != start and pred[path[-1]] >= 0:
+        path.append(int(pred[path[-1]]))
+    path.reverse()  # start ... target
+    nodes = centres[path]
+    nodes[0] = p
+    # The farthest node along the path whose straight segment from p stays on free cells.
+    k = np.linspace(0.0, 1.0, int(np.ceil(cfg.window_m * 1.5 / h)) + 1)
+    seg = p + k[None, :, None] * (nodes[:, None, :] - p)  # nodes x samples x 2
+    ij = np.clip(np.rint((seg - p) / h).astype(int) + n_half, 0, n - 1)
+    visible = np.all(free[ij[..., 0], ij[..., 1]], axis=1)
+    last = int(np.argmin(visible)) - 1 if not np.all(visible) else len(nodes) - 1
+    if last <= 0:
+        return None
+    return nodes[last].copy()

@@ -1,0 +1,111 @@
+"""The guide point around mapped obstacles (drho_agent.guide), alone and in the closed loop."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from drho_agent.guide import GuideConfig, guide_point, line_blocked
+from drho_agent.obstacles import Box, Circle
+from drho_agent.planner import Planner, PlannerConfig, WaypointQueue, prepare_regions, sample_times
+from protocol import Waypoint, evaluate
+from tests.unit.test_closed_loop import MODELS, PERIOD
+
+R = 0.2
+
+
+def test_no_obstacle_or_a_clear_line_gives_no_guide():
+    c = Circle(np.array([2.0, 0.0]), 0.5)
+    assert guide_point(np.zeros(2), np.array([5.0, 0.0]), [], R) is None
+    assert guide_point(np.zeros(2), np.array([0.0, 5.0]), [c], R) is None
+    assert not line_blocked(np.zeros(2), np.array([0.0, 5.0]), [c], R)
+
+
+def test_a_circle_square_across_the_line_is_passed_on_the_right_with_clearance():
+    c = Circle(np.array([2.0, 0.0]), 0.5)
+    p, goal = np.zeros(2), np.array([5.0, 0.0])
+    assert line_blocked(p, goal, [c], R)
+    q = guide_point(p, goal, [c], R)
+    assert q is not None
+    assert q[1] < -0.3  # right of the line heading +x: the fixed tie-break
+    assert c.signed_distance(q) >= R + GuideConfig().clearance_m - 1e-9
+    # The segment to it is clear (it is a point the robot can aim at directly).
+    seg = p + np.linspace(0, 1, 50)[:, None] * (q - p)
+    assert c.signed_distance_many(seg).min() >= R + GuideConfig().clearance_m - 0.1
+    # It is on the way: going there shortens the remaining straight distance to the goal.
+    assert np.hypot(*(goal - q)) < np.hypot(*(goal - p))
+
+
+def test_a_wall_is_rounded_at_its_nearer_end():
+    wall = Box(np.array([2.5, 0.6]), np.array([0.1, 1.2]))  # y in [-0.6, 1.8]
+    q = guide_point(np.zeros(2), np.array([5.0, -0.9]), [wall], R)
+    assert q is not None and q[1] < -0.6 - R  # below the wall's lower end
+    assert wall.signed_distance(q) >= R
+
+
+def test_a_robot_passing_along_a_wall_is_not_blocked_by_it():
+    wall = Box(np.array([2.0, 0.45]), np.array([2.0, 0.1]))  # a long wall 0.35 m to the left
+    assert not line_blocked(np.zeros(2), np.array([5.0, 0.0]), [wall], R)
+
+
+def test_an_enclosed_robot_gets_no_guide():
+    walls = [Box(np.array([0.0, 1.0]), np.array([1.2, 0.1])),
+             Box(np.array([0.0, -1.0]), np.array([1.2, 0.1])),
+             Box(np.array([1.0, 0.0]), np.array([0.1, 1.2])),
+             Box(np.array([-1.0, 0.0]), np.array([0.1, 1.2]))]
+    assert guide_point(np.zeros(2), np.array([5.0, 0.0]), walls, R) is None
+
+
+SCENES = {
+    "wall across the line": [Box(np.array([2.0, 0.0]), np.array([0.15, 0.6]))],
+    "box across the line": [Box(np.array([2.0, 0.0]), np.array([0.4, 0.4]))],
+    "long wall, off centre": [Box(np.array([2.5, 0.3]), np.array([0.1, 1.5]))],
+    "two boxes": [Box(np.array([1.8, 0.5]), np.array([0.3, 0.3])),
+                  Box(np.array([3.2, -0.5]), np.array([0.3, 0.3]))],
+    "circle": [Circle(np.array([2.0, 0.0]), 0.6)],
+}
+GOAL = np.array([5.0, 0.0])
+
+
+def _run(order: int, obstacles: list, use_guide: bool, seconds: float = 20.0):
+    """Planner + ideal integrator from the origin to GOAL, as the runtime drives it: corridor
+    regions along the last plan, and the guide point (when there is one) as the only waypoint."""
+    cfg = PlannerConfig(safety="samples" if order == 2 else "hull", **MODELS[order])
+    planner = Planner(cfg)
+    queue = WaypointQueue([Waypoint(p=GOAL)], tol_m=0.1)
+    p, v, a = np.zeros(2), np.zeros(2), np.zeros(2)
+    t, clearance = 0.0, np.inf
+    for _ in range(int(seconds / PERIOD)):
+        times = sample_times(t, cfg)
+        pts = (evaluate(planner.last, times) if planner.last is not None
+               else np.tile(p, (len(times), 1)))
+        regions = prepare_regions(times, pts, obstacles, t, cfg)
+        queue.advance(p, v)
+        wps = queue.remaining()
+        via = guide_point(p, wps[0].p, obstacles, cfg.radius_m) if use_guide else None
+        if via is not None:
+            wps = [Waypoint(p=via)]
+        res = planner.plan(t, p, v, a, wps, regions, [], static_times=times)
+        executed = evaluate(res.traj, t + np.linspace(0.0, PERIOD, 9))
+        clearance = min(clearance, min(float(o.signed_distance_many(executed).min())
+                                       for o in obstacles) - cfg.radius_m)
+        t += PERIOD
+        p, v, a = (evaluate(res.traj, t, r) for r in range(3))
+        if np.hypot(*(p - GOAL)) < 0.1 and np.hypot(*v) < 0.05:
+            break
+    return p, t, clearance
+
+
+@pytest.mark.parametrize("order", [2, 4])
+@pytest.mark.parametrize("scene", sorted(SCENES))
+def test_a_goal_behind_obstacles_is_reached_with_the_guide(order, scene):
+    p, t, clearance = _run(order, SCENES[scene], use_guide=True)
+    assert np.hypot(*(p - GOAL)) < 0.1, f"stuck at {p} after {t:.1f} s"
+    assert clearance > 0.0
+
+
+def test_without_the_guide_the_planner_waits_in_front_of_a_wall():
+    # Why the guide exists: the local planner alone, pulled straight at the goal, stops facing a
+    # wall square across its way (if this ever reaches, measure whether the guide is still needed).
+    p, t, _ = _run(2, SCENES["wall across the line"], use_guide=False, seconds=10.0)
+    assert p[0] < 1.7 and abs(p[1]) < 0.3  # still in front of the wall's face (x = 1.85)
