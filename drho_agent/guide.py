@@ -39,11 +39,14 @@ class GuideConfig:
     left_cost: float = 0.05  # extra relative cost of cells left of the line: a fixed tie-break
 
 
-def _clearance(pts: np.ndarray, obstacles: Sequence) -> np.ndarray:
-    """Distance (m) from each point to the nearest obstacle (negative inside)."""
+def _clearance(pts: np.ndarray, obstacles: Sequence, cap_m: float = np.inf) -> np.ndarray:
+    """Distance (m) from each point to the nearest obstacle (negative inside), exact up to
+    ``cap_m``: points farther than that from an obstacle's bounding circle skip it."""
     d = np.full(len(pts), np.inf)
     for ob in obstacles:
-        d = np.minimum(d, ob.signed_distance_many(pts))
+        near = np.hypot(*(pts - ob.centre).T) < ob.bounding_radius + cap_m
+        if np.any(near):
+            d[near] = np.minimum(d[near], ob.signed_distance_many(pts[near]))
     return d
 
 
@@ -82,7 +85,8 @@ def guide_point(p, goal, obstacles: Sequence, radius_m: float,
     ax = (np.arange(n) - n_half) * h
     gx, gy = np.meshgrid(p[0] + ax, p[1] + ax, indexing="ij")
     centres = np.column_stack([gx.ravel(), gy.ravel()])
-    free = _clearance(centres, obstacles) >= radius_m + cfg.clearance_m
+    need = radius_m + cfg.clearance_m
+    free = _clearance(centres, obstacles, need + h) >= need
     start = n_half * n + n_half
     free[start] = True  # the robot's own cell, even when it stands inside the margin
     free = free.reshape(n, n)
