@@ -142,3 +142,39 @@ def guide_point(p, goal, obstacles: Sequence, radius_m: float,
     if last <= 0:
         return None
     return nodes[last].copy()
+
+
+class StallTrigger:
+    """When to use the guide: once the robot has moved slower than ``speed_mps`` for ``after_s``
+    (sim s) while not at its final goal, until ``release()`` (the runtime releases it when the
+    straight line is clear again).
+
+    Why not always: aiming at a guide point stops the plan at it (it is the plan's last waypoint,
+    recomputed as the robot moves), and in a cluttered field that is slower and can dither between
+    routes where the local planner alone flows (measured: a firefly along three waypoints through
+    12 obstacles reached in 27 s without the guide and circled for 50 s with it always on). The
+    guide is for the case the local planner cannot get out of: standing still in front of a face.
+    """
+
+    def __init__(self, speed_mps: float, after_s: float = 1.0) -> None:
+        self.speed_mps = float(speed_mps)
+        self.after_s = float(after_s)
+        self.engaged = False
+        self._slow_since: float | None = None
+
+    def update(self, t_s: float, speed_mps: float, at_goal: bool) -> bool:
+        """Feed one state; returns whether the guide is engaged."""
+        if at_goal:
+            self.release()
+            return False
+        if speed_mps >= self.speed_mps:
+            self._slow_since = None
+        elif self._slow_since is None:
+            self._slow_since = t_s
+        if self._slow_since is not None and t_s - self._slow_since >= self.after_s - 1e-9:
+            self.engaged = True
+        return self.engaged
+
+    def release(self) -> None:
+        self.engaged = False
+        self._slow_since = None

@@ -25,7 +25,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from drho_agent.guide import GuideConfig
+from drho_agent.guide import GuideConfig, StallTrigger
 from drho_agent.inbox import Inbox
 from protocol import (
     Clock,
@@ -53,6 +53,7 @@ class RuntimeOptions:
     lost_timeout_s: float = 1.0
     perception_method: str | None = None  # None = the perception module's default
     guide_max_age_s: float = 0.5  # sim s a guide point from the preparation thread stays in use
+    guide_after_s: float = 1.0  # sim s of standing still (not at the goal) before the guide is used
 
 
 class AgentRuntime:
@@ -93,6 +94,8 @@ class AgentRuntime:
         self._prep_ms = 0.0
         self._via: tuple = (-1e9, None)  # (sim time, guide point or None), from preparation
         self.guide_cfg = GuideConfig()
+        # Stalled: slower than a tenth of the robot's top speed (0.022-0.15 m/s by model).
+        self.stall = StallTrigger(0.1 * planner_cfg.v_max_mps, self.opts.guide_after_s)
         self._threads: list[threading.Thread] = []
         self._subs: list = []
         self._pubs: dict = {}
@@ -226,8 +229,11 @@ class AgentRuntime:
             reach = float(np.max(np.linalg.norm(points - centre, axis=1)))
             candidates = self.local_map.query(centre, reach + self.cfg.sensing_range_m)
             regions = prepare_regions(times, points, candidates, t_next, self.cfg)
-            if self.cfg.guide:
-                self._via = (float(odom.msg.stamp), self._guide(robot_xy))
+            if self.cfg.guide and self.stall.engaged:
+                via = self._guide(robot_xy)
+                if via is None:
+                    self.stall.release()  # the straight line is clear again
+                self._via = (float(odom.msg.stamp), via)
             self._static = (times, regions)
             self._static_t = float(odom.msg.stamp)
             self._prep_ms = (time.perf_counter() - t0) * 1e3
@@ -306,10 +312,15 @@ class AgentRuntime:
         if goal is not None:
             self.waypoints.replace(list(goal.msg.waypoints))
             self._via = (-1e9, None)  # computed for the old goal
+            self.stall.release()
         self.waypoints.advance(o.p, o.v)
         wps = self.waypoints.remaining()
+        at_goal = self.waypoints.reached_final and bool(wps) and float(
+            np.hypot(*(np.asarray(wps[-1].p) - o.p))) <= self.waypoints.tol_m
+        engaged = self.stall.update(o.stamp, float(np.hypot(*o.v)), at_goal or not wps)
         via = self._via
-        if wps and via[1] is not None and o.stamp - via[0] <= self.opts.guide_max_age_s:
+        if (engaged and wps and via[1] is not None
+                and o.stamp - via[0] <= self.opts.guide_max_age_s):
             # The guide point replaces the waypoints while the line is blocked (see guide.py).
             wps = [Waypoint(p=via[1])]
         static = self._static

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from drho_agent.guide import GuideConfig, guide_point, line_blocked
+from drho_agent.guide import GuideConfig, StallTrigger, guide_point, line_blocked
 from drho_agent.obstacles import Box, Circle
 from drho_agent.planner import Planner, PlannerConfig, WaypointQueue, prepare_regions, sample_times
 from protocol import Waypoint, evaluate
@@ -109,3 +109,25 @@ def test_without_the_guide_the_planner_waits_in_front_of_a_wall():
     # wall square across its way (if this ever reaches, measure whether the guide is still needed).
     p, t, _ = _run(2, SCENES["wall across the line"], use_guide=False, seconds=10.0)
     assert p[0] < 1.7 and abs(p[1]) < 0.3  # still in front of the wall's face (x = 1.85)
+
+
+def test_the_stall_trigger_engages_after_standing_still_and_holds_until_released():
+    st = StallTrigger(speed_mps=0.1, after_s=1.0)
+    assert not st.update(0.0, 0.5, at_goal=False)
+    assert not st.update(0.5, 0.05, at_goal=False)  # slow since 0.5
+    assert not st.update(1.4, 0.05, at_goal=False)
+    assert st.update(1.5, 0.05, at_goal=False)  # 1 s slow: engaged
+    assert st.update(2.0, 0.8, at_goal=False)  # moving again does not disengage by itself
+    st.release()
+    assert not st.update(2.1, 0.05, at_goal=False)
+    assert not st.update(3.0, 0.05, at_goal=False)
+    assert st.update(3.1, 0.05, at_goal=False)
+
+
+def test_the_stall_trigger_never_engages_at_the_goal_or_when_moving():
+    st = StallTrigger(speed_mps=0.1, after_s=1.0)
+    for k in range(100):
+        assert not st.update(0.1 * k, 0.0, at_goal=True)
+    st2 = StallTrigger(speed_mps=0.1, after_s=1.0)
+    for k in range(100):  # slow moments shorter than after_s, in between fast ones
+        assert not st2.update(0.1 * k, 0.05 if k % 5 else 0.5, at_goal=False)
