@@ -53,6 +53,7 @@ class RuntimeOptions:
     lost_timeout_s: float = 1.0
     perception_method: str | None = None  # None = the perception module's default
     guide_max_age_s: float = 0.5  # sim s a guide point from the preparation thread stays in use
+    regions_wait_s: float = 0.03  # wall s the feedback waits for a region rebuild it asked for
     guide_after_s: float = 1.0  # sim s of standing still (not at the goal) before the guide is used
 
 
@@ -85,6 +86,11 @@ class AgentRuntime:
         self.size = np.asarray(robot.model.size, dtype=float)
         self._stop = threading.Event()
         self._prep_wake = threading.Event()
+        # Region rebuilds the feedback thread asked for, and the newest one finished (see
+        # _await_regions).
+        self._prep_cond = threading.Condition()
+        self._prep_req = 0
+        self._prep_done = 0
         # Shared between the threads: replaced whole (atomic reference swaps), never mutated.
         self._plan: Trajectory | None = None
         self._next_cycle_s: float | None = None
@@ -160,6 +166,8 @@ class AgentRuntime:
     def stop(self) -> None:
         self._stop.set()
         self._prep_wake.set()
+        with self._prep_cond:
+            self._prep_cond.notify_all()
         with self.inbox.cond:
             self.inbox.cond.notify_all()
         for t in self._threads:
@@ -206,6 +214,7 @@ class AgentRuntime:
             odom = self.inbox.get("odom")
             if odom is None:
                 continue
+            req = self._prep_req  # the requests this build answers (it reads the newest plan)
             t0 = time.perf_counter()
             robot_xy = odom.msg.p
             scan = self.inbox.take("scan")
@@ -237,6 +246,9 @@ class AgentRuntime:
             self._static = (times, regions)
             self._static_t = float(odom.msg.stamp)
             self._prep_ms = (time.perf_counter() - t0) * 1e3
+            with self._prep_cond:
+                self._prep_done = max(self._prep_done, req)
+                self._prep_cond.notify_all()
 
     def _guide(self, robot_xy) -> np.ndarray | None:
         """A guide point around mapped obstacles toward the next waypoint (see guide.py)."""
@@ -323,6 +335,7 @@ class AgentRuntime:
                 and o.stamp - via[0] <= self.opts.guide_max_age_s):
             # The guide point replaces the waypoints while the line is blocked (see guide.py).
             wps = [Waypoint(p=via[1])]
+        self._await_regions()
         static = self._static
         result = self.planner.plan(
             o.stamp, o.p, o.v, o.a, wps,
@@ -335,11 +348,25 @@ class AgentRuntime:
         feedback_ms = (time.perf_counter() - t_start) * 1e3
         self._plan = result.traj
         if self._static is None or o.stamp - self._static_t >= self.opts.regions_period_s:
+            with self._prep_cond:
+                self._prep_req += 1
             self._prep_wake.set()
         self._pubs["state"].put(encode(State(stamp=o.stamp, p=o.p, v=o.v, a=o.a, size=self.size)))
         self._pubs["diag"].put(encode(self._diag(o.stamp, result, feedback_ms, latency_ms,
                                                  len(tracks))))
         self.cycles += 1
+
+    def _await_regions(self) -> None:
+        """Wait (at most ``regions_wait_s`` wall) for the region rebuild asked for by an earlier
+        cycle. It normally finished long ago (1-4 ms of work in a 40 ms period); on a loaded
+        machine it may not have run yet, and planning with regions built along a plan several
+        cycles old let robots into each other (a 1 mm contact in a 4-robot circle swap, seen only
+        while a benchmark loaded both cores). Lockstep waits for plans anyway; free-running, the
+        wait is bounded and rare."""
+        with self._prep_cond:
+            if self._prep_done < self._prep_req:
+                self._prep_cond.wait_for(lambda: self._prep_done >= self._prep_req
+                                         or self._stop.is_set(), self.opts.regions_wait_s)
 
     def _diag(self, stamp, result, feedback_ms, latency_ms, n_tracks) -> Diag:
         from drho_agent.regions import RegionSet
