@@ -17,6 +17,9 @@ plan's tail pinned to the face even after the robot had rounded the corner (meas
 loop, 14 scenes with a wall, boxes, a circle across the line, orders 2 and 4: without a guide 8
 stalled; with the guide as an intermediate waypoint 5; with the guide as the target none).
 
+The runtime asks for a guide point only after the robot has stood still short of its goal
+(``StallTrigger``): where the local planner flows, aiming at a guide point is slower.
+
 Pure: no I/O, no threads. Units: m. Graph search by ``scipy.sparse.csgraph.dijkstra``.
 """
 
