@@ -80,12 +80,18 @@ def _neighbour_rows(d) -> int:
     return int(np.count_nonzero(np.asarray(d.region_src) == SRC_NEIGHBOUR))
 
 
+def _has_obstacle_rows(d) -> bool:
+    return bool(np.any(np.asarray(d.region_src) == SRC_OBSTACLE))
+
+
 def load_run(path: str | Path, *, regions: bool = False, robot: str | None = None,
              at_s: float | None = None) -> RunData:
     """Read map and truth (and, with ``regions``, one diag cycle) from a recording.
 
     The cycle is ``robot``'s diag nearest to ``at_s``; without ``at_s``, the cycle with the most
-    neighbour rows (the most contraction); without ``robot``, the first robot that has diag.
+    neighbour rows (the most contraction) among those whose regions have obstacle rows (at the
+    start, before the first scans reach the regions, every robot is near and nothing else bounds
+    them); without ``robot``, the first robot that has diag.
     """
     run = RunFile(path)
 
@@ -100,7 +106,7 @@ def load_run(path: str | Path, *, regions: bool = False, robot: str | None = Non
 
     data = RunData(robot=robot)
     samples = []
-    best: dict[str, tuple[float, object]] = {}  # robot -> (score, diag); lower score is better
+    best: dict[str, tuple[tuple, object]] = {}  # robot -> (score, diag); lower score is better
     trajs: dict[str, list] = {}
     map_seen = False
     for m in run.messages(wanted):
@@ -129,8 +135,8 @@ def load_run(path: str | Path, *, regions: bool = False, robot: str | None = Non
             if leaf == "traj":
                 trajs.setdefault(name, []).append(msg)
             elif len(msg.region_counts):
-                score = (abs(msg.stamp - at_s) if at_s is not None
-                         else -_neighbour_rows(msg))
+                score = ((abs(msg.stamp - at_s), 0) if at_s is not None
+                         else (0 if _has_obstacle_rows(msg) else 1, -_neighbour_rows(msg)))
                 if name not in best or score < best[name][0]:
                     best[name] = (score, msg)
 

@@ -24,8 +24,9 @@ def register(sub) -> None:
     p.add_argument("--robot", default=None, metavar="NAME",
                    help="robot for --kind regions (default: the first with diag)")
     p.add_argument("--at", type=float, default=None, metavar="T",
-                   help="sim time (s) of the plan cycle for --kind regions (default: the cycle "
-                        "with the most neighbour halfspaces)")
+                   help="sim time (s) of the plan cycle for --kind regions (default: of the "
+                        "cycles with obstacle halfspaces, the one with the most neighbour "
+                        "halfspaces)")
     p.set_defaults(func=run)
 
 

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -11,8 +13,8 @@ from matplotlib.image import imread  # noqa: E402
 
 from drho_world import plot  # noqa: E402
 from drho_world.cli import main  # noqa: E402
-from protocol import Keys  # noqa: E402
-from tests.unit.test_mcap_io import synthetic_run, write_run  # noqa: E402
+from protocol import Keys, encode  # noqa: E402
+from tests.unit.test_mcap_io import _diag, synthetic_run, write_run  # noqa: E402
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 
@@ -56,6 +58,25 @@ def test_regions_picks_the_cycle_nearest_the_time(recording):
     assert data.diag.stamp == pytest.approx(1.0)  # diag every 0.04 s
     assert data.traj is not None and data.traj.stamp == pytest.approx(data.diag.stamp)
     assert data.names == ["a", "b"] and data.p.shape == (data.t.size, 2, 2)
+
+
+def test_regions_default_prefers_cycles_with_a_map(tmp_path):
+    # An early cycle with many neighbour rows but no obstacle rows (before the first scans reach
+    # the regions) loses to the cycles whose regions have obstacle rows.
+    keys = Keys("plot")
+    items = synthetic_run(keys, duration_s=3.0)
+    early = _diag(0.5, np.zeros(2), np.ones(2), k_regions=10)
+    src = np.asarray(early.region_src)
+    early = dataclasses.replace(early, obstacles=0,
+                                region_src=np.where(src == 0, 2, src).astype(np.uint8))
+    items.append((keys.diag("a"), encode(early), items[-1][2] + 1))
+    path = tmp_path / "run.mcap"
+    write_run(path, keys, items)
+    data = plot.load_run(path, regions=True, robot="a")
+    assert data.diag.stamp != pytest.approx(0.5)
+    assert np.any(np.asarray(data.diag.region_src) == 0)
+    # Asked for that time, it is still drawn.
+    assert plot.load_run(path, regions=True, robot="a", at_s=0.5).diag.obstacles == 0
 
 
 def test_regions_cli(recording, tmp_path):
