@@ -209,7 +209,13 @@ class AgentRuntime:
             self._prep_wake.clear()
             if self._stop.is_set():
                 return
-            if not woken and self._static is not None:
+            # The request count, read after the clear, is what decides: a request whose wake came
+            # between the wait timing out and the clear would otherwise be lost, and the next
+            # cycle would wait for it in vain (seen: up to the whole wait, on turtlebots, whose
+            # 5 Hz scans are the only other wake).
+            with self._prep_cond:
+                pending = self._prep_req > self._prep_done
+            if not woken and not pending and self._static is not None:
                 continue  # no scan and no new plan due: nothing to rebuild
             odom = self.inbox.get("odom")
             if odom is None:
