@@ -92,6 +92,7 @@ class PlannerConfig:
     # half the free gap (reciprocal, BVC-style) and neighbour rows are soft (exact penalty).
     neighbour_tilt_rad: float = 0.2
     neighbour_margin_m: float = 0.1  # added to each neighbour's footprint: prediction error
+    jerk_margin_factor: float = 1.0  # jerk-limited robots add this x |v| a_max / j_max (m)
     neighbour_share: float = 0.5  # fraction of the free gap to a neighbour this robot may close
     neighbour_slack_w: float = 1000.0  # > 0: neighbour rows soft with this weight (see qp.py)
     share_by_speed: bool = True  # split the gap by closing speed (see gap_shares), else evenly
@@ -444,15 +445,16 @@ def _footprint_of(track, margin_m: float = 0.0) -> Footprint:
 
 def neighbour_margin(v, cfg: PlannerConfig) -> float:
     """Margin (m) added to every neighbour's footprint: ``neighbour_margin_m``, plus, for a
-    jerk-limited robot, half the distance it covers while its deceleration ramps up
-    (``|v| a_max / j_max / 2``). Rows only ask for a stop within the robot's share of the gap,
-    and the guard credits half of the braking reach; a firefly or neo at 1 m/s needed ~0.15 m
-    more than that before its braking took hold, and grazed slow turtlebots by 1-2 mm (3 of 5
-    default runs clean without it). Robots without a jerk limit brake at once: nothing added."""
+    jerk-limited robot, ``jerk_margin_factor`` times the distance it covers while its deceleration
+    ramps up (``|v| a_max / j_max``). Rows only ask for a stop within the robot's share of the gap,
+    and a jerk-limited stop needs about half that ramp distance more than the rows assume; with
+    exactly that (factor 0.5) a neo at 0.6-0.8 m/s still touched a waiting burger by 1-2 mm in 2
+    of 6 default runs, and with twice it (1.0) 3 of 3 default runs, unstructured-aerial-8 and
+    unstructured-firefly were clean. Robots without a jerk limit brake at once: nothing added."""
     extra = 0.0
     if cfg.j_max_mps3 and cfg.order >= 3:
         speed = float(np.hypot(*np.asarray(v, float).reshape(2)))
-        extra = 0.5 * speed * cfg.a_max_mps2 / cfg.j_max_mps3
+        extra = cfg.jerk_margin_factor * speed * cfg.a_max_mps2 / cfg.j_max_mps3
     return cfg.neighbour_margin_m + extra
 
 

@@ -313,4 +313,5 @@ def test_jerk_limited_robots_keep_more_margin_the_faster_they_go():
     assert neighbour_margin([1.0, 0.0], CFG2) == pytest.approx(CFG2.neighbour_margin_m)
     assert neighbour_margin([0.0, 0.0], CFG4) == pytest.approx(CFG4.neighbour_margin_m)
     m = neighbour_margin([0.6, 0.8], CFG4)  # 1 m/s, a_max 2.5, j_max 8
-    assert m == pytest.approx(CFG4.neighbour_margin_m + 0.5 * 2.5 / 8.0)
+    assert m == pytest.approx(CFG4.neighbour_margin_m + CFG4.jerk_margin_factor * 2.5 / 8.0)
+    assert CFG4.jerk_margin_factor == pytest.approx(1.0)  # the default (see neighbour_margin)
