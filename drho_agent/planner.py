@@ -227,6 +227,13 @@ class WaypointQueue:
     def reached_final(self) -> bool:
         return bool(self._wps) and self.index == len(self._wps) - 1
 
+    def at_final(self, p) -> bool:
+        """At the final waypoint: it is the current one and ``p`` is within the tolerance."""
+        if not self.reached_final:
+            return False
+        off = np.asarray(self._wps[-1].p, float) - np.asarray(p, float).reshape(2)
+        return float(np.hypot(*off)) <= self.tol_m
+
     def __len__(self) -> int:
         return len(self._wps) - self.index
 

@@ -25,7 +25,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from drho_agent.guide import GuideConfig, StallTrigger
+from drho_agent.guide import GuideConfig, StallTrigger, guide_point
 from drho_agent.inbox import Inbox
 from protocol import (
     Clock,
@@ -85,10 +85,11 @@ class AgentRuntime:
         self.waypoints = WaypointQueue(list(robot.waypoints), tol_m=robot.goal_tol_m)
         self.size = np.asarray(robot.model.size, dtype=float)
         self._stop = threading.Event()
-        self._prep_wake = threading.Event()
-        # Region rebuilds the feedback thread asked for, and the newest one finished (see
-        # _await_regions).
+        # The preparation thread's work, under one condition: a scan to map, and region rebuilds
+        # the feedback thread asked for against the newest one finished (see _await_regions).
+        # Counts, not an event, so a wake cannot be lost between a wait timing out and a clear.
         self._prep_cond = threading.Condition()
+        self._scan_pending = False
         self._prep_req = 0
         self._prep_done = 0
         # Shared between the threads: replaced whole (atomic reference swaps), never mutated.
@@ -161,11 +162,12 @@ class AgentRuntime:
 
     def _on_scan(self, msg: Scan) -> None:
         self.inbox.put("scan", msg, wake=False)
-        self._prep_wake.set()
+        with self._prep_cond:
+            self._scan_pending = True
+            self._prep_cond.notify_all()
 
     def stop(self) -> None:
         self._stop.set()
-        self._prep_wake.set()
         with self._prep_cond:
             self._prep_cond.notify_all()
         with self.inbox.cond:
@@ -205,22 +207,22 @@ class AgentRuntime:
         from protocol import evaluate
 
         while not self._stop.is_set():
-            woken = self._prep_wake.wait(0.1)
-            self._prep_wake.clear()
+            with self._prep_cond:
+                # (With an Event that was set and cleared, a request whose wake came between the
+                # wait timing out and the clear was lost, and the next cycle waited for it in
+                # vain: the whole wait, on turtlebots, whose 5 Hz scans were the only other wake.)
+                woken = self._prep_cond.wait_for(
+                    lambda: self._stop.is_set() or self._scan_pending
+                    or self._prep_req > self._prep_done, 0.1)
+                self._scan_pending = False
+                req = self._prep_req  # the requests this build answers (it reads the newest plan)
             if self._stop.is_set():
                 return
-            # The request count, read after the clear, is what decides: a request whose wake came
-            # between the wait timing out and the clear would otherwise be lost, and the next
-            # cycle would wait for it in vain (seen: up to the whole wait, on turtlebots, whose
-            # 5 Hz scans are the only other wake).
-            with self._prep_cond:
-                pending = self._prep_req > self._prep_done
-            if not woken and not pending and self._static is not None:
+            if not woken and self._static is not None:
                 continue  # no scan and no new plan due: nothing to rebuild
             odom = self.inbox.get("odom")
             if odom is None:
                 continue
-            req = self._prep_req  # the requests this build answers (it reads the newest plan)
             t0 = time.perf_counter()
             robot_xy = odom.msg.p
             scan = self.inbox.take("scan")
@@ -258,8 +260,6 @@ class AgentRuntime:
 
     def _guide(self, robot_xy) -> np.ndarray | None:
         """A guide point around mapped obstacles toward the next waypoint (see guide.py)."""
-        from drho_agent.guide import guide_point
-
         wps = self.waypoints.remaining()
         if not wps:
             return None
@@ -333,9 +333,8 @@ class AgentRuntime:
             self.stall.release()
         self.waypoints.advance(o.p, o.v)
         wps = self.waypoints.remaining()
-        at_goal = self.waypoints.reached_final and bool(wps) and float(
-            np.hypot(*(np.asarray(wps[-1].p) - o.p))) <= self.waypoints.tol_m
-        engaged = self.stall.update(o.stamp, float(np.hypot(*o.v)), at_goal or not wps)
+        engaged = self.stall.update(o.stamp, float(np.hypot(*o.v)),
+                                    self.waypoints.at_final(o.p) or not wps)
         via = self._via
         if (engaged and wps and via[1] is not None
                 and o.stamp - via[0] <= self.opts.guide_max_age_s):
@@ -356,7 +355,7 @@ class AgentRuntime:
         if self._static is None or o.stamp - self._static_t >= self.opts.regions_period_s:
             with self._prep_cond:
                 self._prep_req += 1
-            self._prep_wake.set()
+                self._prep_cond.notify_all()
         self._pubs["state"].put(encode(State(stamp=o.stamp, p=o.p, v=o.v, a=o.a, size=self.size)))
         self._pubs["diag"].put(encode(self._diag(o.stamp, result, feedback_ms, latency_ms,
                                                  len(tracks))))

@@ -70,9 +70,12 @@ def test_waypoint_queue_advances_and_holds_the_last():
     assert q.advance([0.95, 0.0]) == 1
     assert q.advance([3.0, 0.0]) == 1  # not at waypoint 1 yet
     assert q.advance([2.0, 0.05]) == 2 and q.reached_final
+    assert not q.at_final([2.0, 0.05])  # the final one is current, but still 1 m away
     assert q.advance([3.0, 0.0]) == 2 and len(q.remaining()) == 1  # the final one stays
+    assert q.at_final([3.05, 0.0]) and not q.at_final([3.2, 0.0])
     q.replace(wps[:1])
     assert q.index == 0 and len(q) == 1
+    assert not WaypointQueue([], tol_m=0.1).at_final([0.0, 0.0])
 
 
 def test_waypoint_queue_moves_past_an_intermediate_waypoint_it_went_by():
