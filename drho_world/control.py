@@ -24,6 +24,8 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from functools import lru_cache
+from operator import mul
 
 import numpy as np
 
@@ -53,6 +55,10 @@ class PlanReference:
     products. Outside the valid span the reference is the clamped end point *at rest*:
     ``evaluate`` reports the end's derivatives there, but holding a point while feeding forward
     a velocity would make the robot overshoot and come back.
+
+    A plan is replaced at the agents' rate (25 Hz) and evaluated only on the one or two segments
+    that rate leaves time for, so segments are prepared lazily, on first use, in plain floats
+    (numpy's per-call overhead dominates arrays this small).
     """
 
     def __init__(self, traj: Trajectory) -> None:
@@ -62,33 +68,90 @@ class PlanReference:
         self.n_seg = len(ctrl) - d
         if self.n_seg < 1:
             raise ValueError(f"degree {d} needs at least {d + 1} control points, got {len(ctrl)}")
-        m = basis_matrix(d)
-        idx = np.arange(self.n_seg)[:, None] + np.arange(d + 1)[None, :]
-        coef = np.einsum("ik,skc->sic", m, ctrl[idx])  # (n_seg, d+1 powers, 2)
-        # coefs[r][s] are the power coefficients (in u) of the r-th time derivative on segment s.
-        self.coefs = []
-        for r in range(4):
-            if r > d:
-                self.coefs.append(None)
-                continue
-            k = np.arange(r, d + 1)
-            fall = np.array([math.perm(int(i), r) for i in k], float)
-            self.coefs.append(coef[:, k, :] * fall[None, :, None] / self.dt**r)
+        if ctrl.ndim != 2 or ctrl.shape[1] != 2:
+            raise ValueError(f"ctrl: expected k x 2 control points, got shape {ctrl.shape}")
+        self._ctrl = ctrl
+        self._xs = ctrl[:, 0].tolist()
+        self._ys = ctrl[:, 1].tolist()
+        self._m, self._fall = _segment_constants(d)
+        self._dt_pow = [self.dt**r for r in range(4)]
+        self._powers = range(d + 1)
+        self._segs: dict[int, tuple] = {}
+        self._coefs: list | None = None
+
+    @property
+    def coefs(self) -> list:
+        """``coefs[r][s]``: power coefficients (in u) of the r-th time derivative on segment s
+        (``(n_seg, d+1-r, 2)`` arrays; None for r > degree)."""
+        if self._coefs is None:
+            d = self.degree
+            m = basis_matrix(d)
+            idx = np.arange(self.n_seg)[:, None] + np.arange(d + 1)[None, :]
+            coef = np.einsum("ik,skc->sic", m, self._ctrl[idx])  # (n_seg, d+1 powers, 2)
+            out = []
+            for r in range(4):
+                if r > d:
+                    out.append(None)
+                    continue
+                k = np.arange(r, d + 1)
+                fall = np.array([math.perm(int(i), r) for i in k], float)
+                out.append(coef[:, k, :] * fall[None, :, None] / self.dt**r)
+            self._coefs = out
+        return self._coefs
+
+    def _segment(self, j: int) -> tuple:
+        """Per derivative r (0..min(3, d)): the x and y power coefficients on segment ``j``."""
+        d = self.degree
+        xs, ys = self._xs[j: j + d + 1], self._ys[j: j + d + 1]
+        cx, cy = [], []
+        for row in self._m:  # coef[i] = sum_k M[i, k] P[j + k] (same order as numpy's einsum)
+            ax = ay = 0.0
+            for mk, x, y in zip(row, xs, ys, strict=True):
+                ax += mk * x
+                ay += mk * y
+            cx.append(ax)
+            cy.append(ay)
+        seg = []
+        for r, fall in enumerate(self._fall):
+            dtr = self._dt_pow[r]
+            seg.append(([c * f / dtr for c, f in zip(cx[r:], fall, strict=True)],
+                        [c * f / dtr for c, f in zip(cy[r:], fall, strict=True)]))
+        seg = tuple(seg)
+        self._segs[j] = seg
+        return seg
+
+    def at_xy(self, t_s: float) -> tuple[float, float, float, float, float, float, float, float]:
+        """The reference at ``t_s`` as plain floats ``(px, py, vx, vy, ax, ay, jx, jy)``."""
+        n_seg = self.n_seg
+        s = (t_s - self.t0) / self.dt
+        outside = s < 0.0 or s > n_seg
+        s = min(max(s, 0.0), float(n_seg))
+        j = min(int(s), n_seg - 1)
+        u = s - j
+        seg = self._segs.get(j)
+        if seg is None:
+            seg = self._segment(j)
+        pw = [u**i for i in self._powers]
+        out = [0.0] * 8
+        for r, (cx, cy) in enumerate(seg if not outside else seg[:1]):
+            out[2 * r] = sum(map(mul, pw, cx))
+            out[2 * r + 1] = sum(map(mul, pw, cy))
+        return tuple(out)
 
     def at(self, t_s: float) -> Ref:
-        s = (t_s - self.t0) / self.dt
-        outside = s < 0.0 or s > self.n_seg
-        s = min(max(s, 0.0), float(self.n_seg))
-        j = min(int(s), self.n_seg - 1)
-        u = s - j
-        pw = u ** np.arange(self.degree + 1)
-        out = []
-        for r, c in enumerate(self.coefs):
-            if c is None or (outside and r > 0):
-                out.append(np.zeros(2))
-            else:
-                out.append(pw[: self.degree + 1 - r] @ c[j])
-        return Ref(*out)
+        px, py, vx, vy, ax, ay, jx, jy = self.at_xy(t_s)
+        return Ref(np.array([px, py]), np.array([vx, vy]), np.array([ax, ay]),
+                   np.array([jx, jy]))
+
+
+@lru_cache(maxsize=16)
+def _segment_constants(d: int) -> tuple[tuple, tuple]:
+    """The degree's basis matrix rows and, per derivative r <= min(3, d), the falling factorials
+    ``i!/(i-r)!`` of the powers i = r..d."""
+    m = tuple(tuple(row) for row in basis_matrix(d).tolist())
+    fall = tuple(tuple(float(math.perm(i, r)) for i in range(r, d + 1))
+                 for r in range(min(3, d) + 1))
+    return m, fall
 
 
 def reference(traj: Trajectory, t_s: float) -> Ref:
@@ -136,67 +199,142 @@ def clip_norm(x: np.ndarray, limit: float) -> np.ndarray:
     return x * (limit / n) if n > limit else x
 
 
+def hypot2(x: float, y: float) -> float:
+    """``np.hypot(x, y)`` for two floats, bit for bit, without numpy's per-call overhead.
+
+    CPython's ``abs(complex)`` is the C library's ``hypot``, the function numpy's ufunc calls;
+    ``math.hypot`` is a different algorithm that can differ in the last bit.
+    """
+    return abs(complex(x, y))
+
+
+def _clip_norm_xy(x: float, y: float, limit: float) -> tuple[float, float]:
+    n = abs(complex(x, y))
+    if n > limit:
+        f = limit / n
+        return x * f, y * f
+    return x, y
+
+
 def _toward(current: float, target: float, max_step: float) -> float:
     return current + min(max(target - current, -max_step), max_step)
 
 
-def track_diff(model: ModelSpec, state: DiffState, p: np.ndarray, yaw_rad: float,
-               ref: Ref | None, dt_s: float) -> tuple[DiffState, Command]:
-    """Unicycle tracking (Kanayama) for a diff-drive robot at ``p`` (m) heading ``yaw_rad``."""
-    g = model.gains
+def _ref_xy(ref: Ref | None) -> tuple | None:
     if ref is None:
-        v_target, w_target, ref_yaw = 0.0, 0.0, state.ref_yaw_rad
+        return None
+    return (float(ref.p[0]), float(ref.p[1]), float(ref.v[0]), float(ref.v[1]),
+            float(ref.a[0]), float(ref.a[1]), float(ref.j[0]), float(ref.j[1]))
+
+
+# The controllers' arithmetic, on plain floats; ``ref`` is ``PlanReference.at_xy``'s 8-tuple
+# (or None). ``drho_world.sim`` calls these directly at 200 Hz per robot; the ``track_*``
+# functions below are the same laws on arrays and dataclasses.
+
+
+def diff_step(model: ModelSpec, v_mps: float, w_rps: float, ref_yaw_rad: float, px: float,
+              py: float, yaw_rad: float, ref: tuple | None,
+              dt_s: float) -> tuple[float, float, float]:
+    """One Kanayama step (see ``track_diff``): the new (speed, yaw rate, reference heading)."""
+    if ref is None:
+        v_target, w_target, ref_yaw = 0.0, 0.0, ref_yaw_rad
     else:
-        v_r = float(np.hypot(ref.v[0], ref.v[1]))
+        rpx, rpy, rvx, rvy, rax, ray = ref[:6]
+        g = model.gains
+        v_r = abs(complex(rvx, rvy))
         if v_r > V_REF_EPS:
-            ref_yaw = math.atan2(ref.v[1], ref.v[0])
-            w_r = float(ref.v[0] * ref.a[1] - ref.v[1] * ref.a[0]) / (v_r * v_r)
+            ref_yaw = math.atan2(rvy, rvx)
+            w_r = (rvx * ray - rvy * rax) / (v_r * v_r)
         else:
-            ref_yaw, w_r = state.ref_yaw_rad, 0.0
+            ref_yaw, w_r = ref_yaw_rad, 0.0
         c, s = math.cos(yaw_rad), math.sin(yaw_rad)
-        dx, dy = float(ref.p[0] - p[0]), float(ref.p[1] - p[1])
+        dx, dy = rpx - px, rpy - py
         e_x = c * dx + s * dy  # along-track error in the robot frame, m
         e_y = -s * dx + c * dy  # cross-track error, m
         e_th = wrap_angle(ref_yaw - yaw_rad)
         v_target = v_r * math.cos(e_th) + g.kx * e_x
         w_target = w_r + g.ky * v_r * e_y + g.kth * 2.0 * math.sin(0.5 * e_th)
-    v_target = min(max(v_target, -model.v_max_mps), model.v_max_mps)
-    w_target = min(max(w_target, -model.yaw_rate_max_rps), model.yaw_rate_max_rps)
-    v = _toward(state.v_mps, v_target, model.a_max_mps2 * dt_s)
-    w = _toward(state.w_rps, w_target, model.yaw_acc_max_rps2 * dt_s)
+    v_max, w_max = model.v_max_mps, model.yaw_rate_max_rps
+    v_target = min(max(v_target, -v_max), v_max)
+    w_target = min(max(w_target, -w_max), w_max)
+    v = _toward(v_mps, v_target, model.a_max_mps2 * dt_s)
+    w = _toward(w_rps, w_target, model.yaw_acc_max_rps2 * dt_s)
+    return v, w, ref_yaw
+
+
+def aerial_step(model: ModelSpec, ax: float, ay: float, px: float, py: float, vx: float,
+                vy: float, ref: tuple | None,
+                dt_s: float) -> tuple[float, float, float, float]:
+    """One multirotor step (see ``track_aerial``): the new achieved acceleration and the
+    velocity command, ``(ax, ay, vx_cmd, vy_cmd)``."""
+    tau = model.attitude_tau_s
+    if ref is None:
+        if tau > 0:
+            cx, cy = -vx / tau - ax, -vy / tau - ay
+        else:
+            cx, cy = -vx / dt_s, -vy / dt_s
+    else:
+        g = model.gains
+        rpx, rpy, rvx, rvy, rax, ray, rjx, rjy = ref
+        kp, kd = g.kp, g.kd
+        cx = rax + tau * rjx + kp * (rpx - px) + kd * (rvx - vx)
+        cy = ray + tau * rjy + kp * (rpy - py) + kd * (rvy - vy)
+    cx, cy = _clip_norm_xy(cx, cy, model.a_max_mps2)
+    # Exact discretisation of the lag over one step.
+    alpha = 1.0 - math.exp(-dt_s / tau) if tau > 0 else 1.0
+    ax = ax + alpha * (cx - ax)
+    ay = ay + alpha * (cy - ay)
+    nx, ny = _clip_norm_xy(vx + ax * dt_s, vy + ay * dt_s, model.v_max_mps)
+    if ref is None and abs(complex(nx, ny)) < 1e-4 and abs(complex(ax, ay)) < 1e-3:
+        return 0.0, 0.0, 0.0, 0.0  # settled: hold exactly still
+    return ax, ay, nx, ny
+
+
+def holonomic_step(model: ModelSpec, px: float, py: float, vx: float, vy: float,
+                   ref: tuple | None, dt_s: float) -> tuple[float, float]:
+    """One disc step (see ``track_holonomic``): the velocity command."""
+    if ref is None:
+        cx, cy = -vx / dt_s, -vy / dt_s  # stop in one step if the limit allows; clipped below
+    else:
+        g = model.gains
+        rpx, rpy, rvx, rvy, rax, ray = ref[:6]
+        cx = rax + g.kp * (rpx - px) + g.kd * (rvx - vx)
+        cy = ray + g.kp * (rpy - py) + g.kd * (rvy - vy)
+    ax, ay = _clip_norm_xy(cx, cy, model.a_max_mps2)
+    return _clip_norm_xy(vx + ax * dt_s, vy + ay * dt_s, model.v_max_mps)
+
+
+def track_diff(model: ModelSpec, state: DiffState, p: np.ndarray, yaw_rad: float,
+               ref: Ref | None, dt_s: float) -> tuple[DiffState, Command]:
+    """Unicycle tracking (Kanayama) for a diff-drive robot at ``p`` (m) heading ``yaw_rad``."""
+    yaw = float(yaw_rad)
+    v, w, ref_yaw = diff_step(model, float(state.v_mps), float(state.w_rps),
+                              float(state.ref_yaw_rad), float(p[0]), float(p[1]), yaw,
+                              _ref_xy(ref), dt_s)
     new = DiffState(v_mps=v, w_rps=w, ref_yaw_rad=ref_yaw)
-    return new, Command(v_xy=np.array([v * math.cos(yaw_rad), v * math.sin(yaw_rad)]),
+    return new, Command(v_xy=np.array([v * math.cos(yaw), v * math.sin(yaw)]),
                         yaw_rate_rps=w, speed_mps=v)
 
 
 def track_aerial(model: ModelSpec, state: AerialState, p: np.ndarray, v: np.ndarray,
                  ref: Ref | None, dt_s: float) -> tuple[AerialState, Command]:
-    """PD + feed-forward through a first-order attitude lag, for a multirotor at ``p``, ``v``."""
-    g = model.gains
-    tau = model.attitude_tau_s
-    if ref is None:
-        # Brake: state feedback on (v, a) through the lag, u = -k1 v - k2 a, places a double
-        # pole at -1/tau (tau s^2 + (1 + k2) s + k1 with k1 = 1/tau, k2 = 1): no overshoot.
-        a_cmd = (-v / tau - state.a_mps2) if tau > 0 else -v / dt_s
-    else:
-        a_cmd = ref.a + tau * ref.j + g.kp * (ref.p - p) + g.kd * (ref.v - v)
-    a_cmd = clip_norm(np.asarray(a_cmd, float), model.a_max_mps2)
-    # Exact discretisation of the lag over one step.
-    alpha = 1.0 - math.exp(-dt_s / tau) if tau > 0 else 1.0
-    a = state.a_mps2 + alpha * (a_cmd - state.a_mps2)
-    v_next = clip_norm(v + a * dt_s, model.v_max_mps)
-    if ref is None and float(np.hypot(*v_next)) < 1e-4 and float(np.hypot(*a)) < 1e-3:
-        v_next, a = np.zeros(2), np.zeros(2)  # settled: hold exactly still
-    return AerialState(a_mps2=a), Command(v_xy=v_next)
+    """PD + feed-forward through a first-order attitude lag, for a multirotor at ``p``, ``v``.
+
+    Brake (``ref`` None): state feedback on (v, a) through the lag, u = -k1 v - k2 a, places a
+    double pole at -1/tau (tau s^2 + (1 + k2) s + k1 with k1 = 1/tau, k2 = 1): no overshoot.
+    Otherwise ``a_cmd = a_ref + tau j_ref + kp (p_ref - p) + kd (v_ref - v)``, clipped to
+    ``a_max``, through the lag's exact discretisation; the velocity command is clipped to
+    ``v_max``.
+    """
+    a = np.asarray(state.a_mps2, float)
+    ax, ay, vx, vy = aerial_step(model, float(a[0]), float(a[1]), float(p[0]), float(p[1]),
+                                 float(v[0]), float(v[1]), _ref_xy(ref), dt_s)
+    return AerialState(a_mps2=np.array([ax, ay])), Command(v_xy=np.array([vx, vy]))
 
 
 def track_holonomic(model: ModelSpec, p: np.ndarray, v: np.ndarray, ref: Ref | None,
                     dt_s: float) -> Command:
     """PD + feed-forward for a holonomic disc at ``p`` (m), ``v`` (m/s)."""
-    g = model.gains
-    if ref is None:
-        a_cmd = -v / dt_s  # stop in one step if the limit allows; clipped below
-    else:
-        a_cmd = ref.a + g.kp * (ref.p - p) + g.kd * (ref.v - v)
-    a = clip_norm(np.asarray(a_cmd, float), model.a_max_mps2)
-    return Command(v_xy=clip_norm(v + a * dt_s, model.v_max_mps))
+    vx, vy = holonomic_step(model, float(p[0]), float(p[1]), float(v[0]), float(v[1]),
+                            _ref_xy(ref), dt_s)
+    return Command(v_xy=np.array([vx, vy]))

@@ -53,31 +53,72 @@ def cast_rays(
         origins = np.broadcast_to(origins.reshape(1, 2), (n, 2))
     if origins.shape != (n, 2):
         raise ValueError(f"origins_xy: expected shape ({n}, 2), got {origins.shape}")
-    out = np.full(n, np.inf)
     if n == 0 or range_max_m <= 0.0:
-        return out
+        return np.full(n, np.inf)
     flt = shape_filter if shape_filter is not None else pymunk.ShapeFilter()
-    ends = np.empty((n, 2))
-    ends[:, 0] = origins[:, 0] + range_max_m * np.cos(angles)
-    ends[:, 1] = origins[:, 1] + range_max_m * np.sin(angles)
-    pairs = zip(origins.tolist(), ends.tolist(), strict=True)
+    seg = np.empty((n, 4))
+    seg[:, :2] = origins
+    seg[:, 2] = origins[:, 0] + range_max_m * np.cos(angles)
+    seg[:, 3] = origins[:, 1] + range_max_m * np.sin(angles)
+    out = cast_segments(space, seg, [(ray_filter(flt), n)])
+    out *= range_max_m
+    out[out < range_min_m] = np.inf
+    return out
+
+
+class _CFilter:
+    """A ``ShapeFilter`` converted once to Chipmunk's struct (a ray query takes it by value)."""
+
+    __slots__ = ("ptr", "value")
+
+    def __init__(self, flt: pymunk.ShapeFilter) -> None:
+        self.ptr = _ffi.new("cpShapeFilter *", (flt.group, flt.categories, flt.mask))
+        self.value = self.ptr[0]  # a view into ``ptr``'s memory, kept alive with it
+
+
+def ray_filter(shape_filter: pymunk.ShapeFilter):
+    """``shape_filter`` in the form ``cast_segments`` takes (convert once, reuse per ray)."""
+    return _CFilter(shape_filter) if _LOW_LEVEL else shape_filter
+
+
+def cast_segments(space: pymunk.Space, seg: np.ndarray, filters: list) -> np.ndarray:
+    """The first hit along each segment ``seg[i] = (x0, y0, x1, y1)`` (n x 4, m), as the
+    fraction ``alpha`` of the segment's length (n,), +inf where nothing is hit.
+
+    ``filters``: runs ``(ray_filter(...), count)`` covering the n segments in order (one run per
+    sensor). Many robots' rays can go in one call: the per-call overhead is paid once, the
+    per-ray cost is little more than Chipmunk's query itself.
+    """
+    seg = np.ascontiguousarray(seg, dtype=float)
+    if seg.ndim != 2 or seg.shape[1] != 4:
+        raise ValueError(f"seg: expected shape (n, 4), got {seg.shape}")
+    n = len(seg)
+    alphas = []
+    hit = alphas.append
+    inf = math.inf
     if _LOW_LEVEL:
         # pymunk has no batched query, and its wrapper builds a Shape and a SegmentQueryInfo per
-        # hit; calling Chipmunk through pymunk's own cffi handle halves the cost of a ray.
+        # hit: call Chipmunk through pymunk's own cffi handle, with the end points read straight
+        # from the (x0, y0, x1, y1) rows as cpVect pairs.
+        vec = _ffi.from_buffer("cpVect[]", seg)
         info = _ffi.new("cpSegmentQueryInfo *")
         cspace = space._space
         query = _lib.cpSpaceSegmentQueryFirst
-        null = _ffi.NULL
-        for i, (a, b) in enumerate(pairs):
-            if query(cspace, a, b, 0.0, flt, info) != null:
-                out[i] = info.alpha * range_max_m
+        i = 0
+        for flt, count in filters:
+            f = flt.value
+            for k in range(i, i + 2 * count, 2):
+                hit(info.alpha if query(cspace, vec[k], vec[k + 1], 0.0, f, info) else inf)
+            i += 2 * count
     else:  # pragma: no cover - a pymunk without the cffi module layout of 7.x
-        for i, (a, b) in enumerate(pairs):
-            hit = space.segment_query_first(a, b, 0.0, flt)
-            if hit is not None:
-                out[i] = hit.alpha * range_max_m
-    out[out < range_min_m] = np.inf
-    return out
+        rows = iter(seg.tolist())
+        for flt, count in filters:
+            for _, (xa, ya, xb, yb) in zip(range(count), rows, strict=False):
+                q = space.segment_query_first((xa, ya), (xb, yb), 0.0, flt)
+                hit(q.alpha if q is not None else inf)
+    if len(alphas) != n:
+        raise ValueError(f"filters: runs cover {len(alphas)} segments, expected {n}")
+    return np.array(alphas, dtype=float)
 
 
 def sensor_angles(n_rays: int, fov_rad: float = TWO_PI) -> tuple[float, float]:

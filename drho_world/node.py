@@ -270,6 +270,10 @@ class Progress:
         self._last: tuple[float, float] | None = None  # (wall, sim)
         self.wrote = False
 
+    def ready(self) -> bool:
+        """Whether ``maybe`` would do anything now (so callers can skip building its inputs)."""
+        return self._last is None or self._clock() - self._last[0] >= self.interval_s
+
     def maybe(self, sim_t_s: float, reached: int, n: int, dropped: int, extra: str = "") -> None:
         now = self._clock()
         if self._last is None:
@@ -376,6 +380,11 @@ class WorldNode:
         self._truth_stamp: float | None = None
         self._alive_prefix = keys.prefix + "/alive/"
         self._robot_prefix = keys.prefix + "/robot/"
+        # Key strings of the streams published every few steps, built once.
+        self._key_clock, self._key_truth = keys.clock(), keys.truth()
+        self._key_events, self._key_map = keys.events(), keys.world_map()
+        self._key_odom: dict[str, str] = {}
+        self._key_scan: dict[str, str] = {}
 
     # -- setup -----------------------------------------------------------------------------
     def open(self) -> None:
@@ -481,8 +490,28 @@ class WorldNode:
             self._map_bytes = data
 
     def _put(self, key: str, msg) -> None:
-        self._pubs[key].put(protocol.encode(msg))
+        self._put_bytes(key, protocol.encode(msg))
+
+    def _put_bytes(self, key: str, data: bytes) -> None:
+        self._pubs[key].put(data)
         self.published[key] = self.published.get(key, 0) + 1
+
+    def _odom_key(self, name: str) -> str:
+        key = self._key_odom.get(name)
+        if key is None:
+            key = self._key_odom[name] = self.keys.odom(name)
+        return key
+
+    def _scan_key(self, name: str) -> str:
+        key = self._key_scan.get(name)
+        if key is None:
+            key = self._key_scan[name] = self.keys.scan(name)
+        return key
+
+    def _publish_map(self) -> None:
+        data = protocol.encode(self.sim.map_message())  # encoded once: queryable and stream
+        self._set_map(data)
+        self._put_bytes(self._key_map, data)
 
     def _apply_inbound(self) -> None:
         box = self.mailbox.drain()
@@ -507,31 +536,29 @@ class WorldNode:
 
     def _publish_odom(self, names) -> None:
         for n in names:
-            self._put(self.keys.odom(n), self.sim.odom(n))
+            self._put(self._odom_key(n), self.sim.odom(n))
 
     def _publish_truth(self) -> None:
         truth = self.sim.truth()
         self._reached = int(sum(int(r) for r in truth.reached))
         self._truth_stamp = self.sim.t
-        self._put(self.keys.truth(), truth)
+        self._put(self._key_truth, truth)
 
     def _publish(self, sched: dict[str, Periodic], boundary: bool) -> None:
         t = self.sim.t
         if sched["clock"].due(t) | boundary:
-            self._put(self.keys.clock(), protocol.Clock(stamp=t))
+            self._put(self._key_clock, protocol.Clock(stamp=t))
         if sched["odom"].due(t) | boundary:
             self._publish_odom(self.robots)
         for name, scan in self.sim.pop_scans():
             if name in self._robot_set:
-                self._put(self.keys.scan(name), scan)
+                self._put(self._scan_key(name), scan)
         for ev in self.sim.pop_events():
-            self._put(self.keys.events(), ev)
+            self._put(self._key_events, ev)
         if sched["truth"].due(t):
             self._publish_truth()
         if sched["map"].due(t):
-            m = self.sim.map_message()
-            self._set_map(protocol.encode(m))
-            self._put(self.keys.world_map(), m)
+            self._publish_map()
 
     def _log(self, msg: str) -> None:
         # Rare lines (agents up/gone, lockstep timeouts): printed even with --quiet.
@@ -559,12 +586,10 @@ class WorldNode:
             t_rel = now - wall0
             t = self.sim.t
             if sched_wall["odom"].due(t_rel):
-                self._put(self.keys.clock(), protocol.Clock(stamp=t))
+                self._put(self._key_clock, protocol.Clock(stamp=t))
                 self._publish_odom(self.robots)
             if sched_wall["map"].due(t_rel):
-                m = self.sim.map_message()
-                self._set_map(protocol.encode(m))
-                self._put(self.keys.world_map(), m)
+                self._publish_map()
             self.mailbox.wait(min(0.05, max(0.0, deadline - now)))
 
     def _lockstep_wait(self, t_p: float) -> None:
@@ -587,7 +612,7 @@ class WorldNode:
                 return
             if now >= next_republish:
                 # The boundary odom may have reached an agent before its subscriber did.
-                self._put(self.keys.clock(), protocol.Clock(stamp=self.sim.t))
+                self._put(self._key_clock, protocol.Clock(stamp=self.sim.t))
                 self._publish_odom(missing)
                 next_republish = now + self.opts.republish_wall_s
             self.mailbox.wait(min(next_republish, deadline) - now)
@@ -645,7 +670,7 @@ class WorldNode:
             while delay > 0 and not self._stopping:
                 self._sleep(min(delay, 0.1))
                 delay = pacer.delay_s(t, self._now())
-            if progress is not None:
+            if progress is not None and progress.ready():
                 progress.maybe(t, self._reached, len(self.robots), self.drops.total,
                                f"lockstep_timeouts={self.gate.timeouts}" if o.lockstep else "")
         if progress is not None:

@@ -18,6 +18,22 @@ import pymunk
 
 from protocol import Obstacle
 
+try:  # pymunk 7.x: the cffi module its wrappers use (the same calls, minus the wrappers' cost)
+    from pymunk._chipmunk import ffi as _ffi
+    from pymunk._chipmunk import lib as _lib
+
+    _LOW_LEVEL = all(hasattr(_lib, f) for f in (
+        "cpBodyGetPosition", "cpBodyGetVelocity", "cpBodyGetAngle", "cpBodyGetMass",
+        "cpBodySetForce", "cpBodySetAngularVelocity")) and hasattr(pymunk.Body(1.0, 1.0), "_body")
+    if _LOW_LEVEL:
+        _get_position, _get_velocity = _lib.cpBodyGetPosition, _lib.cpBodyGetVelocity
+        _get_angle, _get_mass = _lib.cpBodyGetAngle, _lib.cpBodyGetMass
+        _set_force, _set_angular_velocity = _lib.cpBodySetForce, _lib.cpBodySetAngularVelocity
+    _LOW_LEVEL_ARBITER = all(hasattr(_lib, f) for f in (
+        "cpArbiterGetContactPointSet", "cpArbiterGetShapes"))
+except ImportError:  # pragma: no cover
+    _LOW_LEVEL = _LOW_LEVEL_ARBITER = False
+
 ROBOT_TYPE = 1
 OBSTACLE_TYPE = 2
 
@@ -108,6 +124,35 @@ class RobotBody:
         """A filter that sees everything but this robot's own shape."""
         return pymunk.ShapeFilter(group=self.group)
 
+    def __post_init__(self) -> None:
+        self._cbody = self.body._body if _LOW_LEVEL else None
+
+    def state(self) -> tuple[float, float, float, float, float]:
+        """``(x, y, yaw, vx, vy)`` of the body: m, rad, m/s (the same numbers as
+        ``body.position``, ``body.angle`` and ``body.velocity``, read in one go)."""
+        b = self._cbody
+        if b is not None:
+            p = _get_position(b)
+            v = _get_velocity(b)
+            return p.x, p.y, _get_angle(b), v.x, v.y
+        body = self.body  # pragma: no cover
+        (x, y), (vx, vy) = body.position, body.velocity  # pragma: no cover
+        return x, y, body.angle, vx, vy  # pragma: no cover
+
+    def command(self, vx_cmd: float, vy_cmd: float, yaw_rate_rps: float, dt_s: float,
+                vx: float, vy: float) -> None:
+        """``drive`` for a body whose current velocity ``(vx, vy)`` the caller has just read."""
+        b = self._cbody
+        if b is not None:
+            m = _get_mass(b)
+            _set_force(b, (m * (vx_cmd - vx) / dt_s, m * (vy_cmd - vy) / dt_s))
+            _set_angular_velocity(b, yaw_rate_rps)
+            return
+        body = self.body  # pragma: no cover
+        m = body.mass  # pragma: no cover
+        body.force = (m * (vx_cmd - vx) / dt_s, m * (vy_cmd - vy) / dt_s)  # pragma: no cover
+        body.angular_velocity = yaw_rate_rps  # pragma: no cover
+
 
 def add_robot(space: pymunk.Space, name: str, radius_m: float, mass_kg: float,
               xy: Sequence[float], yaw_rad: float, group: int) -> RobotBody:
@@ -135,11 +180,8 @@ def drive(rb: RobotBody, v_xy: Sequence[float], yaw_rate_rps: float, dt_s: float
     velocity integration hit ``v_cmd`` exactly, and the contact solver then corrects it, so the
     body moves with the commanded velocity except where something pushes back.
     """
-    body = rb.body
-    vx, vy = body.velocity
-    m = body.mass
-    body.force = (m * (float(v_xy[0]) - vx) / dt_s, m * (float(v_xy[1]) - vy) / dt_s)
-    body.angular_velocity = float(yaw_rate_rps)
+    vx, vy = rb.body.velocity
+    rb.command(float(v_xy[0]), float(v_xy[1]), float(yaw_rate_rps), dt_s, vx, vy)
 
 
 @dataclass
@@ -167,14 +209,15 @@ class ContactTracker:
     ended: list = field(default_factory=list)
 
     def install(self, space: pymunk.Space) -> None:
+        if _LOW_LEVEL_ARBITER:  # out-parameters for cpArbiterGetShapes, allocated once
+            self._shape_a, self._shape_b = _ffi.new("cpShape *[1]"), _ffi.new("cpShape *[1]")
         for other in (ROBOT_TYPE, OBSTACLE_TYPE):
             space.on_collision(ROBOT_TYPE, other, begin=self._begin,
                                pre_solve=self._pre_solve, separate=self._separate)
 
-    @staticmethod
-    def _parties(arbiter: pymunk.Arbiter) -> tuple[str, str, tuple[int, int]]:
+    def _parties(self, arbiter: pymunk.Arbiter) -> tuple[str, str, tuple[int, int]]:
         s1, s2 = arbiter.shapes
-        key = (id(s1), id(s2)) if id(s1) < id(s2) else (id(s2), id(s1))
+        key = self._key(arbiter)
         n1 = getattr(s1, "robot_name", None)
         n2 = getattr(s2, "robot_name", None)
         if n1 is not None and n2 is not None:
@@ -185,10 +228,29 @@ class ContactTracker:
             a, b = n2, f"obstacle:{s1.obstacle_index}"
         return a, b, key
 
+    def _key(self, arbiter: pymunk.Arbiter) -> tuple[int, int]:
+        """The touching pair's identity, whichever order the arbiter names the shapes in (the
+        shapes' Chipmunk addresses: no Python objects looked up, this runs every step)."""
+        if _LOW_LEVEL_ARBITER:
+            sa, sb = self._shape_a, self._shape_b
+            _lib.cpArbiterGetShapes(arbiter._arbiter, sa, sb)
+            a, b = int(_ffi.cast("uintptr_t", sa[0])), int(_ffi.cast("uintptr_t", sb[0]))
+        else:  # pragma: no cover
+            s1, s2 = arbiter.shapes
+            a, b = id(s1), id(s2)
+        return (a, b) if a < b else (b, a)
+
     @staticmethod
     def _depth(arbiter: pymunk.Arbiter) -> float:
-        pts = arbiter.contact_point_set.points
-        return max([0.0] + [-p.distance for p in pts])
+        """The largest penetration (m) among the arbiter's contact points, at least 0."""
+        if _LOW_LEVEL_ARBITER:  # pymunk's contact_point_set builds Python objects per point
+            cps = _lib.cpArbiterGetContactPointSet(arbiter._arbiter)
+            depth = 0.0
+            for i in range(cps.count):
+                depth = max(depth, -cps.points[i].distance)
+            return depth
+        pts = arbiter.contact_point_set.points  # pragma: no cover
+        return max([0.0] + [-p.distance for p in pts])  # pragma: no cover
 
     def _begin(self, arbiter: pymunk.Arbiter, space: pymunk.Space, data) -> None:
         a, b, key = self._parties(arbiter)
@@ -197,12 +259,13 @@ class ContactTracker:
         self.began.append(ep)
 
     def _pre_solve(self, arbiter: pymunk.Arbiter, space: pymunk.Space, data) -> None:
-        ep = self.active.get(self._parties(arbiter)[2])
+        # Every step of every touching pair: only the key, not the names.
+        ep = self.active.get(self._key(arbiter))
         if ep is not None:
             ep.depth_m = max(ep.depth_m, self._depth(arbiter))
 
     def _separate(self, arbiter: pymunk.Arbiter, space: pymunk.Space, data) -> None:
-        ep = self.active.pop(self._parties(arbiter)[2], None)
+        ep = self.active.pop(self._key(arbiter), None)
         if ep is not None:
             self.ended.append(ep)
 

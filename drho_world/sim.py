@@ -11,21 +11,20 @@ Time is ``t = k * physics_dt_s`` (an integer step count, so it never drifts).
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 
 from drho_world import lidar as lidar_mod
 from drho_world.control import (
-    AerialState,
-    DiffState,
     PlanReference,
-    track_aerial,
-    track_diff,
-    track_holonomic,
+    aerial_step,
+    diff_step,
+    holonomic_step,
+    hypot2,
     wrap_angle,
 )
-from drho_world.physics import ContactTracker, RobotBody, add_obstacles, add_robot, drive, new_space
+from drho_world.physics import ContactTracker, RobotBody, add_obstacles, add_robot, new_space
 from drho_world.scenario import RobotSpec, Scenario
 from protocol import Event, Goal, Map, Odom, RobotInfo, Scan, Trajectory, Truth
 
@@ -42,25 +41,47 @@ class SimError(ValueError):
 
 
 @dataclass
+class _Lidar:
+    """One robot's scanner, precomputed: per-ray time and angle offsets within a revolution."""
+
+    n: int
+    ray_dt: float
+    angle_min: float
+    angle_inc: float
+    range_min: float
+    range_max: float
+    off: np.ndarray  # (n, 2): i * ray_dt (s), i * angle_inc (rad)
+    flt: object  # lidar_mod.ray_filter of the robot's own-shape-blind filter
+
+
+@dataclass
 class _Robot:
     spec: RobotSpec
     rb: RobotBody
-    ctrl: object  # DiffState | AerialState | None
+    kind: str
     waypoints: tuple
     goal: np.ndarray
+    lid: _Lidar
     goal_armed: bool = True
     traj: Trajectory | None = None
     plan: PlanReference | None = None
     stopped_reported: bool = True  # nothing to report before the first trajectory
-    prev_p: np.ndarray = field(default_factory=lambda: np.zeros(2))
-    prev_yaw: float = 0.0
-    prev_v: np.ndarray = field(default_factory=lambda: np.zeros(2))
-    acc: np.ndarray = field(default_factory=lambda: np.zeros(2))
+    # controller state: diff (speed, yaw rate, reference heading); aerial (achieved accel.)
+    ctrl_v: float = 0.0
+    ctrl_w: float = 0.0
+    ctrl_ref_yaw: float = 0.0
+    ctrl_ax: float = 0.0
+    ctrl_ay: float = 0.0
+    # body state before the step being taken: x, y, yaw, vx, vy
+    prev: tuple = (0.0, 0.0, 0.0, 0.0, 0.0)
+    acc_x: float = 0.0
+    acc_y: float = 0.0
+    goal_x: float = 0.0
+    goal_y: float = 0.0
     # LiDAR revolution in progress
     scan_stamp: float = 0.0
     scan_next: int = 0
     scan_ranges: np.ndarray | None = None
-    scan_angles: tuple[float, float] = (0.0, 0.0)  # (angle_min, angle_inc), rad
 
 
 class SimWorld:
@@ -83,20 +104,22 @@ class SimWorld:
         for i, spec in enumerate(scenario.robots):
             rb = add_robot(self.space, spec.name, spec.model.radius_m, spec.model.mass_kg,
                            spec.start_xy, spec.start_yaw_rad, group=i + 1)
-            kind = spec.model.kind
-            ctrl = (DiffState(ref_yaw_rad=spec.start_yaw_rad) if kind == "diff"
-                    else AerialState() if kind == "aerial" else None)
-            r = _Robot(spec=spec, rb=rb, ctrl=ctrl, waypoints=tuple(spec.waypoints),
-                       goal=spec.final_goal)
-            r.prev_p = np.array(spec.start_xy, float)
-            r.prev_yaw = float(spec.start_yaw_rad)
-            r.scan_ranges = np.full(spec.model.lidar.n_rays, np.inf)
+            ls = spec.model.lidar
+            angle_min, angle_inc = lidar_mod.sensor_angles(ls.n_rays, ls.fov_rad)
+            idx = np.arange(ls.n_rays)
+            lid = _Lidar(n=ls.n_rays, ray_dt=ls.ray_dt_s, angle_min=angle_min,
+                         angle_inc=angle_inc, range_min=ls.range_min_m, range_max=ls.range_max_m,
+                         off=np.stack([idx * ls.ray_dt_s, idx * angle_inc], axis=1),
+                         flt=lidar_mod.ray_filter(rb.lidar_filter))
+            r = _Robot(spec=spec, rb=rb, kind=spec.model.kind, waypoints=tuple(spec.waypoints),
+                       goal=spec.final_goal, lid=lid, ctrl_ref_yaw=float(spec.start_yaw_rad))
+            r.goal_x, r.goal_y = float(r.goal[0]), float(r.goal[1])
+            r.scan_ranges = np.full(ls.n_rays, np.inf)
             # Real scanners are not synchronised: stagger the first revolution by the robot's
             # index, so the fleet's scans (and the agents' perception work) spread over time.
-            r.scan_stamp = (i / len(scenario.robots)) / spec.model.lidar.rate_hz
-            r.scan_angles = lidar_mod.sensor_angles(spec.model.lidar.n_rays,
-                                                    spec.model.lidar.fov_rad)
+            r.scan_stamp = (i / len(scenario.robots)) / ls.rate_hz
             self._robots[spec.name] = r
+        self._robot_list: list[_Robot] = list(self._robots.values())
         self.robot_names: list[str] = list(self._robots)
         self._scans: list[tuple[str, Scan]] = []
         self._events: list[Event] = []
@@ -112,11 +135,10 @@ class SimWorld:
         """One physics step: controllers, physics, contact events, goals, odometry, LiDAR rays."""
         dt = self.physics_dt_s
         t_now = self.t
-        for r in self._robots.values():
-            self._control(r, t_now, dt)
-            r.prev_p = np.array(r.rb.body.position)
-            r.prev_yaw = float(r.rb.body.angle)
-            r.prev_v = np.array(r.rb.body.velocity)
+        for r in self._robot_list:
+            state = r.rb.state()  # controls change force and spin, not position or velocity
+            self._control(r, t_now, dt, state)
+            r.prev = state
         self.contacts.now_s = t_now + dt
         self.space.step(dt)
         self.steps += 1
@@ -129,98 +151,117 @@ class SimWorld:
             self._events.append(Event(stamp=t_new, kind="collision_end", a=ep.a, b=ep.b,
                                       depth=ep.depth_m))
         alpha = 1.0 - math.exp(-dt / ODOM_ACC_TAU_S)
-        for r in self._robots.values():
-            v = np.array(r.rb.body.velocity)
-            r.acc += alpha * ((v - r.prev_v) / dt - r.acc)
-            self._check_goal(r, t_new)
-            if not r.stopped_reported and r.plan is None and float(np.hypot(*v)) < 1e-3:
+        rays: list[tuple] = []
+        for r in self._robot_list:
+            x, y, yaw, vx, vy = state = r.rb.state()
+            pvx, pvy = r.prev[3], r.prev[4]
+            r.acc_x += alpha * ((vx - pvx) / dt - r.acc_x)
+            r.acc_y += alpha * ((vy - pvy) / dt - r.acc_y)
+            if r.goal_armed and math.hypot(x - r.goal_x, y - r.goal_y) <= r.spec.goal_tol_m:
+                r.goal_armed = False
+                self._events.append(Event(stamp=t_new, kind="goal_reached", a=r.spec.name))
+            if not r.stopped_reported and r.plan is None and hypot2(vx, vy) < 1e-3:
                 r.stopped_reported = True
                 self._events.append(Event(stamp=t_new, kind="robot_stopped", a=r.spec.name))
             if self.lidar_enabled:
-                self._lidar(r, t_new)
+                self._lidar(r, t_new, state, rays)
+        if rays:
+            self._cast(rays, t_new)
 
-    def _control(self, r: _Robot, t_s: float, dt_s: float) -> None:
+    def _control(self, r: _Robot, t_s: float, dt_s: float, state: tuple) -> None:
         if r.plan is not None and t_s - r.traj.stamp > STALE_AFTER_S:
             r.plan = None  # stale: brake and hold (reported once stopped)
-        ref = r.plan.at(t_s) if r.plan is not None else None
-        body = r.rb.body
+        ref = r.plan.at_xy(t_s) if r.plan is not None else None
+        x, y, yaw, vx, vy = state
         model = r.spec.model
-        if model.kind == "diff":
-            r.ctrl, cmd = track_diff(model, r.ctrl, np.array(body.position), body.angle, ref,
-                                     dt_s)
+        if r.kind == "diff":
+            v, w, r.ctrl_ref_yaw = diff_step(model, r.ctrl_v, r.ctrl_w, r.ctrl_ref_yaw, x, y,
+                                             yaw, ref, dt_s)
+            r.ctrl_v, r.ctrl_w = v, w
             # pymunk moves the body with this velocity during the *next* step, while the heading
             # turns at the commanded rate: aim along the heading at the middle of that step.
-            yaw = body.angle + 1.5 * cmd.yaw_rate_rps * dt_s
-            v_xy = (cmd.speed_mps * math.cos(yaw), cmd.speed_mps * math.sin(yaw))
-            drive(r.rb, v_xy, cmd.yaw_rate_rps, dt_s)
-        elif model.kind == "aerial":
-            r.ctrl, cmd = track_aerial(model, r.ctrl, np.array(body.position),
-                                       np.array(body.velocity), ref, dt_s)
-            drive(r.rb, cmd.v_xy, 0.0, dt_s)
+            aim = yaw + 1.5 * w * dt_s
+            r.rb.command(v * math.cos(aim), v * math.sin(aim), w, dt_s, vx, vy)
+        elif r.kind == "aerial":
+            r.ctrl_ax, r.ctrl_ay, cvx, cvy = aerial_step(model, r.ctrl_ax, r.ctrl_ay, x, y, vx,
+                                                         vy, ref, dt_s)
+            r.rb.command(cvx, cvy, 0.0, dt_s, vx, vy)
         else:
-            cmd = track_holonomic(model, np.array(body.position), np.array(body.velocity), ref,
-                                  dt_s)
-            drive(r.rb, cmd.v_xy, 0.0, dt_s)
-
-    def _check_goal(self, r: _Robot, t_s: float) -> None:
-        if r.goal_armed and self._dist_to_goal(r) <= r.spec.goal_tol_m:
-            r.goal_armed = False
-            self._events.append(Event(stamp=t_s, kind="goal_reached", a=r.spec.name))
+            cvx, cvy = holonomic_step(model, x, y, vx, vy, ref, dt_s)
+            r.rb.command(cvx, cvy, 0.0, dt_s, vx, vy)
 
     @staticmethod
     def _dist_to_goal(r: _Robot) -> float:
-        x, y = r.rb.body.position
-        return math.hypot(x - r.goal[0], y - r.goal[1])
+        x, y = r.rb.state()[:2]
+        return math.hypot(x - r.goal_x, y - r.goal_y)
 
-    def _lidar(self, r: _Robot, t_s: float) -> None:
-        """Cast the rays of the current revolution whose times fall in (t - dt, t]."""
-        spec = r.spec.model.lidar
-        n = spec.n_rays
-        ray_dt = spec.ray_dt_s
+    def _lidar(self, r: _Robot, t_s: float, state: tuple, rays: list) -> None:
+        """Queue the rays of the current revolution whose times fall in (t - dt, t] (cast by
+        ``_cast`` for all robots at once); a completed revolution is queued as a Scan whose
+        ranges ``_cast`` fills in before the step returns."""
+        lid = r.lid
+        n, ray_dt = lid.n, lid.ray_dt
         while True:
             # Rays i with stamp + i*ray_dt <= t (a tiny slack absorbs float rounding).
             due = min(n, int(math.floor((t_s - r.scan_stamp) / ray_dt + 1e-9)) + 1)
             if due > r.scan_next:
-                self._cast(r, r.scan_next, due, t_s)
+                rays.append((r, r.scan_next, due, r.scan_stamp, r.scan_ranges, state))
                 r.scan_next = due
             if r.scan_next < n:
                 return
             self._finish_scan(r)
 
-    def _cast(self, r: _Robot, i0: int, i1: int, t_s: float) -> None:
-        spec = r.spec.model.lidar
+    def _cast(self, rays: list, t_s: float) -> None:
+        """Cast the queued rays ``(robot, i0, i1, revolution stamp, ranges, state after the step)``
+        of every robot in one batch (the arithmetic is ``cast_rays``' and the original per-robot
+        interpolation's, ray by ray, so the ranges do not depend on the batching)."""
         dt = self.physics_dt_s
-        idx = np.arange(i0, i1)
-        t_ray = r.scan_stamp + idx * spec.ray_dt_s
+        offs, par, filters = [], [], []
+        for r, i0, i1, stamp, _, (x1, y1, yaw1, _, _) in rays:
+            lid = r.lid
+            x0, y0, yaw0 = r.prev[:3]
+            offs.append(lid.off[i0:i1])
+            # x0, y0, x1 - x0, y1 - y0 first: the columns the origins are computed from.
+            par.append((x0, y0, x1 - x0, y1 - y0, stamp, yaw0, yaw1 - yaw0, lid.angle_min,
+                        lid.range_max, lid.range_min))
+            filters.append((lid.flt, i1 - i0))
+        counts = [c for _, c in filters]
+        off = np.concatenate(offs)  # (m, 2): i * ray_dt, i * angle_inc
+        par = np.repeat(np.array(par), counts, axis=0)
+        stamp, yaw0, dyaw, angle_min, rmax, rmin = par[:, 4:].T
         # The body moved linearly from prev to now during the step (pymunk's integrator), so the
         # pose at each ray's own time is an exact interpolation.
-        f = np.clip((t_ray - (t_s - dt)) / dt, 0.0, 1.0)
-        p1 = np.array(r.rb.body.position)
-        yaw1 = float(r.rb.body.angle)
-        origins = r.prev_p[None, :] + f[:, None] * (p1 - r.prev_p)[None, :]
-        yaws = r.prev_yaw + f * (yaw1 - r.prev_yaw)
-        angle_min, angle_inc = r.scan_angles
-        ranges = lidar_mod.cast_rays(self.space, origins, yaws + angle_min + idx * angle_inc,
-                                     spec.range_max_m, spec.range_min_m, r.rb.lidar_filter)
+        f = np.minimum(np.maximum(((stamp + off[:, 0]) - (t_s - dt)) / dt, 0.0), 1.0)
+        seg = np.empty((len(f), 4))  # x0, y0, x1, y1 of each ray
+        seg[:, :2] = par[:, :2] + f[:, None] * par[:, 2:4]
+        ang = (yaw0 + f * dyaw) + angle_min + off[:, 1]
+        seg[:, 2] = seg[:, 0] + rmax * np.cos(ang)
+        seg[:, 3] = seg[:, 1] + rmax * np.sin(ang)
+        ranges = lidar_mod.cast_segments(self.space, seg, filters)
+        ranges *= rmax
+        ranges[ranges < rmin] = np.inf
         sigma = self.scenario.lidar_noise_m
         if sigma > 0:
             hit = np.isfinite(ranges)
             ranges[hit] += self.rng.normal(0.0, sigma, int(hit.sum()))
-            ranges[hit & (ranges > spec.range_max_m)] = np.inf
-            ranges[hit] = np.maximum(ranges[hit], spec.range_min_m)
-        r.scan_ranges[i0:i1] = ranges
+            ranges[hit & (ranges > rmax)] = np.inf
+            ranges[hit] = np.maximum(ranges[hit], rmin[hit])
+        k = 0
+        for (_, i0, i1, _, buf, _), c in zip(rays, counts, strict=True):
+            buf[i0:i1] = ranges[k: k + c]
+            k += c
 
     def _finish_scan(self, r: _Robot) -> None:
-        spec = r.spec.model.lidar
-        angle_min, angle_inc = r.scan_angles
+        lid = r.lid
+        # The ranges array is handed over (a fresh one takes its place): rays of it still queued
+        # in this step are written into it by ``_cast``.
         self._scans.append((r.spec.name, Scan(
-            stamp=r.scan_stamp, dt=spec.ray_dt_s, angle_min=angle_min, angle_inc=angle_inc,
-            range_min=spec.range_min_m, range_max=spec.range_max_m,
-            ranges=r.scan_ranges.copy())))
+            stamp=r.scan_stamp, dt=lid.ray_dt, angle_min=lid.angle_min, angle_inc=lid.angle_inc,
+            range_min=lid.range_min, range_max=lid.range_max, ranges=r.scan_ranges)))
         # The next revolution starts exactly one period later (no drift from float sums).
-        r.scan_stamp = r.scan_stamp + spec.n_rays * spec.ray_dt_s
+        r.scan_stamp = r.scan_stamp + lid.n * lid.ray_dt
         r.scan_next = 0
-        r.scan_ranges = np.full(spec.n_rays, np.inf)
+        r.scan_ranges = np.full(lid.n, np.inf)
 
     # -- inputs --------------------------------------------------------------------------------
 
@@ -253,6 +294,7 @@ class SimWorld:
             raise SimError("goal: waypoint positions must be finite")
         r.waypoints = tuple(goal.waypoints)
         r.goal = last.copy()
+        r.goal_x, r.goal_y = float(last[0]), float(last[1])
         r.goal_armed = True
 
     # -- outputs -------------------------------------------------------------------------------
@@ -260,13 +302,13 @@ class SimWorld:
     def odom(self, name: str) -> Odom:
         """The robot's own state estimate (position noise per the scenario's ``odom_noise_m``)."""
         r = self._robot(name)
-        body = r.rb.body
-        p = np.array(body.position)
+        x, y, yaw, vx, vy = r.rb.state()
+        p = np.array((x, y))
         sigma = self.scenario.odom_noise_m
         if sigma > 0:
             p = p + self.rng.normal(0.0, sigma, 2)
-        return Odom(stamp=self.t, p=p, v=np.array(body.velocity), a=r.acc.copy(),
-                    yaw=wrap_angle(float(body.angle)), yaw_rate=float(body.angular_velocity))
+        return Odom(stamp=self.t, p=p, v=np.array((vx, vy)), a=np.array((r.acc_x, r.acc_y)),
+                    yaw=wrap_angle(yaw), yaw_rate=float(r.rb.body.angular_velocity))
 
     def pop_scans(self) -> list[tuple[str, Scan]]:
         """LiDAR revolutions completed since the last call, as (robot name, scan)."""
@@ -278,15 +320,17 @@ class SimWorld:
         return out
 
     def truth(self) -> Truth:
-        rs = list(self._robots.values())
+        rs = self._robot_list
+        st = [r.rb.state() for r in rs]
         return Truth(
             stamp=self.t,
             names=tuple(self.robot_names),
-            p=np.array([r.rb.body.position for r in rs], float).reshape(-1, 2),
-            v=np.array([r.rb.body.velocity for r in rs], float).reshape(-1, 2),
-            yaw=np.array([wrap_angle(r.rb.body.angle) for r in rs], float),
+            p=np.array([s[:2] for s in st], float).reshape(-1, 2),
+            v=np.array([s[3:] for s in st], float).reshape(-1, 2),
+            yaw=np.array([wrap_angle(s[2]) for s in st], float),
             goal=np.array([r.goal for r in rs], float).reshape(-1, 2),
-            reached=np.array([self._dist_to_goal(r) <= r.spec.goal_tol_m for r in rs], np.uint8),
+            reached=np.array([math.hypot(s[0] - r.goal_x, s[1] - r.goal_y) <= r.spec.goal_tol_m
+                              for r, s in zip(rs, st, strict=True)], np.uint8),
         )
 
     def map_message(self) -> Map:
@@ -301,7 +345,7 @@ class SimWorld:
 
     def all_reached(self) -> bool:
         """Every robot within its tolerance of its final goal right now."""
-        return all(self._dist_to_goal(r) <= r.spec.goal_tol_m for r in self._robots.values())
+        return all(self._dist_to_goal(r) <= r.spec.goal_tol_m for r in self._robot_list)
 
     def final_goal(self, name: str) -> np.ndarray:
         return self._robot(name).goal.copy()
@@ -329,7 +373,7 @@ def check_trajectory(traj: Trajectory) -> None:
     if ctrl.ndim != 2 or ctrl.shape[1] != 2 or ctrl.shape[0] < degree + 1:
         raise SimError(f"trajectory.ctrl: expected at least {degree + 1} x 2 control points, "
                        f"got shape {ctrl.shape}")
-    if not np.all(np.isfinite(ctrl)) or np.max(np.abs(ctrl)) > MAX_COORD_M:
+    if not np.abs(ctrl).max() <= MAX_COORD_M:  # also false for NaN or inf (max propagates NaN)
         raise SimError(f"trajectory.ctrl: expected finite points within {MAX_COORD_M:g} m")
     if not (math.isfinite(t0) and math.isfinite(stamp) and math.isfinite(dt) and dt > 0):
         raise SimError("trajectory: t0, stamp and dt_knot must be finite, dt_knot > 0")
