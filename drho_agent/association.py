@@ -24,12 +24,20 @@ the planner over its horizon. Times s, lengths m.
 
 from __future__ import annotations
 
+import heapq
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
 from scipy.optimize import linear_sum_assignment
 
-from drho_agent.prediction import PredictionConfig, Predictor, evaluate_many, fit_windows
+from drho_agent.prediction import (
+    PredictionConfig,
+    Predictor,
+    _fit_padded,
+    _set_many,
+    evaluate_many,
+)
 from drho_agent.robot_size import Footprint, RobotSizeError, footprint, radius
 
 
@@ -61,6 +69,7 @@ class Track:
     def __init__(self, state, cfg: TrackerConfig) -> None:
         self.cfg = cfg
         self.size = np.asarray(state.size, float).reshape(-1).copy()
+        self._size_pad = _pad_size(self.size)  # for _sizes_match
         self.footprint: Footprint = footprint(self.size)
         self.radius_m: float = radius(self.size)
         # Window rows [t, px, py, vx, vy, ax, ay], sorted by t; rows 0..n-1 in use.
@@ -146,6 +155,9 @@ class Tracker:
         self.cfg = cfg or TrackerConfig()
         self._tracks: list[Track] = []
         self._seen: dict[bytes, float] = {}
+        # (stamp, key) of every key in _seen with a comparable stamp, to expire them in order;
+        # keys stamped NaN are dropped at the end of the update that added them.
+        self._seen_heap: list[tuple[float, bytes]] = []
         self.counts = {"duplicate": 0, "stale": 0, "future": 0, "bad_size": 0, "too_many": 0,
                        "rejected": 0, "created": 0, "expired": 0}
 
@@ -157,6 +169,7 @@ class Tracker:
         """Associate a batch of ``protocol.State`` (any order) and expire old tracks."""
         cfg = self.cfg
         fresh = []
+        nan_keys = []
         for s in states:
             if float(s.stamp) < now_s - cfg.timeout_s:
                 self.counts["stale"] += 1
@@ -168,7 +181,12 @@ class Tracker:
             if key in self._seen:
                 self.counts["duplicate"] += 1
                 continue
-            self._seen[key] = float(s.stamp)
+            stamp = float(s.stamp)
+            self._seen[key] = stamp
+            if stamp == stamp:
+                heapq.heappush(self._seen_heap, (stamp, key))
+            else:
+                nan_keys.append(key)
             fresh.append(s)
         fresh.sort(key=lambda s: float(s.stamp))
         i = 0
@@ -182,17 +200,27 @@ class Tracker:
         before = len(self._tracks)
         self._tracks = [t for t in self._tracks if t.newest_s >= horizon]
         self.counts["expired"] += before - len(self._tracks)
-        self._seen = {k: t for k, t in self._seen.items() if t >= horizon - cfg.window_s}
+        # Forget keys stamped before horizon - window_s (as {k: t for ... if t >= that}).
+        heap, seen, oldest = self._seen_heap, self._seen, horizon - cfg.window_s
+        while heap and not heap[0][0] >= oldest:
+            del seen[heapq.heappop(heap)[1]]
+        for key in nan_keys:
+            seen.pop(key, None)
 
     def _assign(self, group: list) -> None:
         cfg = self.cfg
         unmatched = list(range(len(group)))
         if self._tracks:
             cost = self._cost(group)
-            rows, cols = linear_sum_assignment(np.where(np.isfinite(cost), cost, 1e9))
+            pair = _single_match(cost) if len(group) == 1 else None
+            if pair is not None:
+                rows, cols = pair
+            else:
+                rows, cols = linear_sum_assignment(np.where(np.isfinite(cost), cost, 1e9))
+                rows, cols = rows.tolist(), cols.tolist()
             matched = set()
             for r, c in zip(rows, cols, strict=True):
-                if np.isfinite(cost[r, c]):
+                if math.isfinite(cost[r, c]):
                     if not self._tracks[c].add(group[r]):
                         self.counts["rejected"] += 1
                     matched.add(r)
@@ -213,34 +241,58 @@ class Tracker:
         t = np.array([float(s.stamp) for s in group])
         p = np.array([np.asarray(s.p, float) for s in group])
         v = np.array([np.asarray(s.v, float) for s in group])
-        newest = [tr.newest_state() for tr in self._tracks]
-        t0 = np.array([n[0] for n in newest])
-        p0 = np.array([n[1] for n in newest])
-        v0 = np.array([n[2] for n in newest])
-        a0 = np.array([n[3] for n in newest])
+        newest = np.array([tr._buf[tr._n - 1] for tr in self._tracks])  # [t, p, v, a] rows
+        t0 = newest[:, 0]
+        p0, v0, a0 = newest[:, 1:3], newest[:, 3:5], newest[:, 5:7]
         dt = t[:, None] - t0[None, :]  # states x tracks
         dtc = np.clip(dt, -0.5, 0.5)[..., None]
         p_hat = p0 + v0 * dt[..., None] + 0.5 * a0 * dtc * dtc
         v_hat = v0 + a0 * dtc
-        e_p = np.linalg.norm(p[:, None, :] - p_hat, axis=-1)
-        e_v = np.linalg.norm(v[:, None, :] - v_hat, axis=-1)
+        e_p = _norm(p[:, None, :] - p_hat)
+        e_v = _norm(v[:, None, :] - v_hat)
         g_p = cfg.gate_pos_m + 0.5 * cfg.gate_acc_mps2 * dt * dt
         g_v = cfg.gate_vel_mps + cfg.gate_acc_mps2 * np.abs(dt)
         cost = (e_p / g_p) ** 2 + (e_v / g_v) ** 2
-        sizes_ok = _sizes_match([s.size for s in group], [tr.size for tr in self._tracks])
+        sizes_ok = _sizes_match_padded(np.array([_pad_size(s.size) for s in group]),
+                                       np.array([tr._size_pad for tr in self._tracks]))
         ok = (e_p <= g_p) & (e_v <= g_v) & sizes_ok
         return np.where(ok, cost, np.inf)
 
 
+def _norm(x: np.ndarray) -> np.ndarray:
+    """``np.linalg.norm(x, axis=-1)`` for a last axis of 2 (the same arithmetic)."""
+    return np.sqrt(np.einsum("...i,...i->...", x, x))
+
+
+def _single_match(cost: np.ndarray):
+    """The assignment of a one-state group: its cheapest track if that is the only one at the
+    minimum (what the linear assignment returns then); None for the general solver (ties)."""
+    row = cost[0]
+    fin = np.isfinite(row)
+    if not fin.any():
+        return [], []  # nothing inside the gate: the state is unmatched either way
+    best = row[fin].min()
+    cols = np.flatnonzero(row == best)
+    if len(cols) != 1:
+        return None
+    return [0], [int(cols[0])]
+
+
+def _pad_size(size) -> np.ndarray:
+    """The first three size numbers, NaN-padded (3,)."""
+    pad = np.full(3, np.nan)
+    sz = np.asarray(size, float).reshape(-1)[:3]
+    pad[: sz.size] = sz
+    return pad
+
+
 def _sizes_match(state_sizes: list, track_sizes: list) -> np.ndarray:
     """(states x tracks) whether the size numbers agree (a robot's size does not change)."""
-    pad = np.full((len(state_sizes), 3), np.nan)
-    for i, sz in enumerate(state_sizes):
-        sz = np.asarray(sz, float).reshape(-1)[:3]
-        pad[i, : sz.size] = sz
-    tpad = np.full((len(track_sizes), 3), np.nan)
-    for j, sz in enumerate(track_sizes):
-        tpad[j, : sz.size] = sz
+    return _sizes_match_padded(np.array([_pad_size(sz) for sz in state_sizes]).reshape(-1, 3),
+                               np.array([_pad_size(sz) for sz in track_sizes]).reshape(-1, 3))
+
+
+def _sizes_match_padded(pad: np.ndarray, tpad: np.ndarray) -> np.ndarray:
     same = np.abs(pad[:, None, :] - tpad[None, :, :]) <= 1e-6
     both_nan = np.isnan(pad)[:, None, :] & np.isnan(tpad)[None, :, :]
     return np.all(same | both_nan, axis=-1)
@@ -269,10 +321,35 @@ def predict_centres(tracks, t_s: np.ndarray) -> np.ndarray:
     if ours:
         dirty = [tracks[i] for i in ours if tracks[i]._dirty]
         if dirty:
-            windows = [tr.window() for tr in dirty]
-            fits = fit_windows(windows, dirty[0].cfg.prediction)
-            for tr, w, fit in zip(dirty, windows, fits, strict=True):
-                tr._predictor.refit(*w, fit=fit)
-                tr._dirty = False
+            _refit(dirty)
         out[ours] = evaluate_many([tracks[i]._predictor for i in ours], t)
     return out
+
+
+def _refit(tracks: list) -> None:
+    """Refit several tracks together, straight from their window buffers (sorted by stamp): one
+    batched solve (``prediction.fit_windows``) and the newest state and top speed of all windows
+    in a few array operations."""
+    cfg = tracks[0].cfg.prediction
+    counts = [tr._n for tr in tracks]
+    n_max = max(counts)
+    W = np.zeros((len(tracks), n_max, 7))
+    for r, tr in enumerate(tracks):
+        W[r, : tr._n] = tr._buf[: tr._n]
+    # Stamps are sorted and distinct (``Track.add``): the newest is the last row, and a window's
+    # span is last - first.
+    last = np.array(counts) - 1
+    rows = np.arange(len(tracks))
+    newest = W[rows, last]
+    span = newest[:, 0] - W[:, 0, 0]
+    v_seen = np.sqrt(W[..., 3] * W[..., 3] + W[..., 4] * W[..., 4]).max(axis=1)
+    use = [r for r in range(len(tracks))
+           if counts[r] >= cfg.min_states and span[r] >= cfg.min_span_s]
+    fits = [None] * len(tracks)
+    if use:
+        n_use = max(counts[r] for r in use)
+        fits = _fit_padded(lambda r: tracks[r].window(), len(tracks), use, W[use, :n_use],
+                           np.array([counts[r] for r in use]), cfg)
+    _set_many([tr._predictor for tr in tracks], newest, v_seen.tolist(), fits)
+    for tr in tracks:
+        tr._dirty = False

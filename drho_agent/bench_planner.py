@@ -9,7 +9,8 @@ the planner meets in motion. Phases, in wall ms:
 
 - preparation: static regions along the last plan (``planner.prepare_regions``);
 - feedback: association + prediction + contraction + QP build + PIQP solve (the latency that
-  matters: between a new state and the trajectory planned from it);
+  matters: between a new state and the trajectory planned from it); also as process CPU time
+  (``feedback_cpu_ms``), which, unlike wall time, does not count waiting for a busy machine;
 - each phase separately, and the same QPs solved by a second solver (daqp, a dual active-set
   method) for comparison, with the time ratio.
 
@@ -126,8 +127,8 @@ def run_row(n_neighbours: int, n_obstacles: int, order: int, safety: str, cycles
     queue = WaypointQueue([Waypoint(p=pb.goal)], tol_m=0.1)
     p, v, a = pb.start.copy(), np.zeros(2), np.zeros(2)
     t = 0.0
-    phases = {k: [] for k in ("preparation", "feedback", "association", "prediction",
-                              "contraction", "build", "solve", "other_solve")}
+    phases = {k: [] for k in ("preparation", "feedback", "feedback_cpu", "association",
+                              "prediction", "contraction", "build", "solve", "other_solve")}
     sizes, iters, fallbacks, other_status = [], [], {}, []
     n_vars = 0
     for _ in range(cycles):
@@ -144,6 +145,7 @@ def run_row(n_neighbours: int, n_obstacles: int, order: int, safety: str, cycles
         phases["preparation"].append((time.perf_counter() - t_p) * 1e3)
         # Feedback: states of the neighbours at this time, then plan.
         t_f = time.perf_counter()
+        c_f = time.process_time()
         states = [State(stamp=t, p=s + vel * t, v=vel, a=np.zeros(2),
                         size=np.asarray(sz, float))
                   for s, vel, sz in zip(pb.nb_start, pb.nb_vel, pb.nb_size, strict=True)]
@@ -151,6 +153,7 @@ def run_row(n_neighbours: int, n_obstacles: int, order: int, safety: str, cycles
         t_a = time.perf_counter()
         res = planner.plan(t, p, v, a, queue, regions, tracker.tracks, static_times=times)
         t_end = time.perf_counter()
+        phases["feedback_cpu"].append((time.process_time() - c_f) * 1e3)
         phases["feedback"].append((t_end - t_f) * 1e3)
         phases["association"].append((t_a - t_f) * 1e3)
         for k in ("prediction", "contraction", "build", "solve"):
@@ -172,6 +175,7 @@ def run_row(n_neighbours: int, n_obstacles: int, order: int, safety: str, cycles
         "iterations": int(np.median(iters)) if iters else 0,
         "iterations_max": int(max(iters)) if iters else 0,
         "feedback_ms": _stats(phases["feedback"]),
+        "feedback_cpu_ms": _stats(phases["feedback_cpu"]),
         "preparation_ms": _stats(phases["preparation"]),
         "solve_ms": _stats(phases["solve"]),
         "association_ms": _stats(phases["association"]),
@@ -202,7 +206,8 @@ def run_bench(cycles: int = 25, seed: int = 0, grid=None, other: bool = True,
 
 def format_table(result: dict) -> str:
     head = (f"{'nb':>3} {'obs':>3} {'n':>2} {'safety':>7} {'vars':>4} {'rows':>4} {'it':>3} "
-            f"{'feedback p50/p95/max':>22} {'prep p50/p95':>13} {'pred':>5} {'contr':>5} "
+            f"{'feedback p50/p95/max':>22} {'cpu50':>5} {'prep p50/p95':>13} {'pred':>5} "
+            f"{'contr':>5} "
             f"{'build':>5} {'solve p50/p95':>13} {'daqp p50':>8} {'ratio':>5}  fallbacks")
     lines = [head, "-" * len(head)]
     for r in result["rows"]:
@@ -212,6 +217,7 @@ def format_table(result: dict) -> str:
             f"{r['neighbours']:>3} {r['obstacles']:>3} {r['order']:>2} {r['safety']:>7} "
             f"{r['variables']:>4} {r['constraints']:>4} {r['iterations']:>3} "
             f"{f['p50']:>6.2f}/{f['p95']:>6.2f}/{f['max']:>6.2f}  "
+            f"{r['feedback_cpu_ms']['p50']:>5.2f} "
             f"{pr['p50']:>5.2f}/{pr['p95']:>6.2f} {r['prediction_ms']['p50']:>5.2f} "
             f"{r['contraction_ms']['p50']:>5.2f} {r['build_ms']['p50']:>5.2f} "
             f"{s['p50']:>5.2f}/{s['p95']:>6.2f} "

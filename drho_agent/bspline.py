@@ -131,4 +131,4 @@ def ctrl_segments(spec: SplineSpec, i: int) -> range:
 def segment_of(spec: SplineSpec, t_rel_s: np.ndarray) -> np.ndarray:
     """Segment index of each time (s after t0), clamped into ``0..n_seg-1``."""
     s = np.floor(np.asarray(t_rel_s, float) / spec.dt_s).astype(int)
-    return np.clip(s, 0, spec.n_seg - 1)
+    return np.minimum(np.maximum(s, 0), spec.n_seg - 1)  # np.clip, without its wrapper

@@ -131,33 +131,48 @@ def fit_window(
 
 
 def _power_stack(s: np.ndarray, degree: int) -> np.ndarray:
-    """``s^j`` for j = 0..degree along a new last axis (cumulative products, no ``pow``)."""
-    pw = np.ones(s.shape + (degree + 1,))
-    pw[..., 1:] = s[..., None]
-    return np.cumprod(pw, axis=-1)
+    """``s^j`` for j = 0..degree along a new last axis: ``s^j = s^(j-1) * s``, the products of
+    ``np.cumprod`` over ``[1, s, s, ...]``, each power as one contiguous block."""
+    pw = np.empty((degree + 1,) + s.shape)
+    pw[0] = 1.0
+    if degree >= 1:
+        pw[1] = s
+    for j in range(2, degree + 1):
+        np.multiply(pw[j - 1], s, out=pw[j])
+    return np.moveaxis(pw, 0, -1)
 
 
 def fit_windows(windows, cfg: PredictionConfig) -> list[PolyFit | None]:
     """``fit_window`` for several windows ``(t, p, v, a)`` at once: one batched 6x6 solve."""
-    out: list[PolyFit | None] = [None] * len(windows)
     use = [i for i, w in enumerate(windows) if len(w[0]) >= cfg.min_states
            and float(np.max(w[0]) - np.min(w[0])) >= cfg.min_span_s]
     if not use:
-        return out
-    d = cfg.degree
+        return [None] * len(windows)
     n_max = max(len(windows[i][0]) for i in use)
-    n_w = len(use)
-    T = np.zeros((n_w, n_max))
-    mask = np.zeros((n_w, n_max))
-    Y = np.zeros((3, n_w, n_max, 2))
+    W = np.zeros((len(use), n_max, 7))
     for r, i in enumerate(use):
         t, p, v, a = windows[i]
         k = len(t)
-        T[r, :k], mask[r, :k] = t, 1.0
-        Y[0, r, :k], Y[1, r, :k], Y[2, r, :k] = p, v, a
-    t_ref = np.max(np.where(mask > 0, T, -np.inf), axis=1)
-    span = t_ref - np.min(np.where(mask > 0, T, np.inf), axis=1)
-    s = np.where(mask > 0, (T - t_ref[:, None]) / span[:, None], 0.0)
+        W[r, :k, 0], W[r, :k, 1:3], W[r, :k, 3:5], W[r, :k, 5:7] = t, p, v, a
+    return _fit_padded(windows.__getitem__, len(windows), use, W,
+                       np.array([len(windows[i][0]) for i in use]), cfg)
+
+
+def _fit_padded(window, n_all: int, use: list, W: np.ndarray, counts: np.ndarray,
+                cfg: PredictionConfig) -> list[PolyFit | None]:
+    """The batched fit of ``fit_windows`` for windows ``0..n_all-1``: those in ``use`` (the
+    ones long enough) stacked in ``W`` (rows [t, p, v, a], zero-padded to the longest of them,
+    ``counts`` rows each). ``window(i)`` gives window i as ``(t, p, v, a)``; it is only called
+    when the batch has to be done one by one."""
+    out: list[PolyFit | None] = [None] * n_all
+    d = cfg.degree
+    n_w, n_max = W.shape[:2]
+    inside = np.arange(n_max)[None, :] < counts[:, None]
+    mask = inside.astype(float)
+    T = W[..., 0]
+    t_ref = np.max(np.where(inside, T, -np.inf), axis=1)
+    span = t_ref - np.min(np.where(inside, T, np.inf), axis=1)
+    s = np.where(inside, (T - t_ref[:, None]) / span[:, None], 0.0)
     j = np.arange(d + 1)
     m0 = _power_stack(s, d) * mask[..., None]
     m1 = np.zeros_like(m0)
@@ -168,26 +183,27 @@ def fit_windows(windows, cfg: PredictionConfig) -> list[PolyFit | None]:
     mat = np.concatenate([m0 / cfg.sigma_p_m,
                           m1 / (span * cfg.sigma_v_mps)[:, None, None],
                           m2 / (span**2 * cfg.sigma_a_mps2)[:, None, None]], axis=1)
-    ys = np.concatenate([Y[0] / cfg.sigma_p_m, Y[1] / cfg.sigma_v_mps,
-                         Y[2] / cfg.sigma_a_mps2], axis=1)
+    ys = np.concatenate([W[..., 1:3] / cfg.sigma_p_m, W[..., 3:5] / cfg.sigma_v_mps,
+                         W[..., 5:7] / cfg.sigma_a_mps2], axis=1)
     mat_t = mat.transpose(0, 2, 1)
     lam = 1.0 / (cfg.jerk_sigma_mps3**2 * span)
     jerk = _JERK_GRAM[d] if d in _JERK_GRAM else _jerk_gram(d, -1.0, 0.0)
     normal = mat_t @ mat + (lam * span**-5)[:, None, None] * jerk
     rhs = mat_t @ ys
-    if not np.all(np.isfinite(normal)):
-        return [fit_window(*w, cfg) for w in windows]
+    if not np.isfinite(normal).all():
+        return [fit_window(*window(i), cfg) for i in range(n_all)]
     try:
         chol = np.linalg.cholesky(normal)
     except np.linalg.LinAlgError:  # one of them is singular: do them one by one
-        return [fit_window(*w, cfg) for w in windows]
+        return [fit_window(*window(i), cfg) for i in range(n_all)]
     diag = np.abs(np.diagonal(chol, axis1=1, axis2=2))
-    ok = (diag.min(axis=1) > 0) & ((diag.max(axis=1) / np.maximum(diag.min(axis=1), 1e-300))
-                                    ** 2 <= cfg.max_cond)
+    dmin = diag.min(axis=1)
+    ok = (dmin > 0) & ((diag.max(axis=1) / np.maximum(dmin, 1e-300)) ** 2 <= cfg.max_cond)
     coef = np.linalg.solve(normal, rhs)
-    for r, i in enumerate(use):
-        if ok[r] and np.all(np.isfinite(coef[r])):
-            out[i] = PolyFit(coef=coef[r], t_ref_s=float(t_ref[r]), scale_s=float(span[r]))
+    ok &= np.isfinite(coef).all(axis=(1, 2))
+    t_ref_l, span_l = t_ref.tolist(), span.tolist()
+    for r in np.flatnonzero(ok).tolist():
+        out[use[r]] = PolyFit(coef=coef[r], t_ref_s=t_ref_l[r], scale_s=span_l[r])
     return out
 
 
@@ -222,10 +238,7 @@ def predict_const_accel(
     """Positions and velocities (n x 2 each) at ``t_s`` from one state (see module docstring)."""
     p, v, a = (np.asarray(x, float).reshape(2) for x in (p, v, a))
     t = np.asarray(t_s, float).reshape(-1)
-    hold = cfg.accel_hold_s
-    av = float(a @ v)
-    if av < 0.0:  # braking: stop, do not reverse
-        hold = min(hold, -float(v @ v) / av)
+    hold = _accel_hold(v, a, cfg)
     dt = t - stamp_s
     dta = np.clip(dt, -hold, hold)[:, None]
     rest = (dt[:, None] - dta)
@@ -235,23 +248,48 @@ def predict_const_accel(
     return _cap_speed(t, pos, vel, stamp_s, p, cap)
 
 
+def _accel_hold(v: np.ndarray, a: np.ndarray, cfg: PredictionConfig) -> float:
+    """How long constant acceleration is held: braking (``a . v < 0``) stops, not reverses."""
+    hold = cfg.accel_hold_s
+    av = float(a @ v)
+    if av < 0.0:
+        hold = min(hold, -float(v @ v) / av)
+    return hold
+
+
 class Predictor:
-    """Prediction from a window of states; refits lazily when the window changes."""
+    """Prediction from a window of states; refits lazily when the window changes.
+
+    On each refit the numbers ``evaluate_many`` needs are laid out in one row, so that a batch
+    only stacks rows: ``_model = (True, [stamp, t_ref, scale, t_hold, cap, M])`` for a
+    polynomial fit, with ``M`` ((d+1) x 6, flattened) = ``[coef | dcoef/scale | dcoef]``
+    (``dcoef``: the derivative's coefficients, padded with a zero row), else
+    ``(False, [stamp, hold, cap, p, v, a])`` of the constant-acceleration model. One attribute,
+    replaced whole: a reader in another thread (perception predicts tracks too) sees the old
+    model or the new one, never a mix.
+    """
 
     def __init__(self, cfg: PredictionConfig = PredictionConfig()) -> None:
         self.cfg = cfg
         self._fit: PolyFit | None = None
         self._newest: tuple | None = None
         self._v_seen = 0.0
+        self._model: tuple[bool, np.ndarray] | None = None
 
     def refit(self, t_s: np.ndarray, p: np.ndarray, v: np.ndarray, a: np.ndarray,
               fit: PolyFit | None | bool = False) -> None:
         """Window arrays (n, n x 2 each), any order. ``fit``: an already computed fit of this
         window (``fit_windows``), or False to compute it here."""
         i = int(np.argmax(t_s))
-        self._newest = (float(t_s[i]), p[i].copy(), v[i].copy(), a[i].copy())
-        self._v_seen = float(np.max(np.linalg.norm(v, axis=1)))
-        self._fit = fit_window(t_s, p, v, a, self.cfg) if fit is False else fit
+        self._set(float(t_s[i]), p[i].copy(), v[i].copy(), a[i].copy(),
+                  float(np.max(np.linalg.norm(v, axis=1))),
+                  fit_window(t_s, p, v, a, self.cfg) if fit is False else fit)
+
+    def _set(self, stamp: float, p: np.ndarray, v: np.ndarray, a: np.ndarray, v_seen: float,
+             fit: PolyFit | None) -> None:
+        """Newest state (p, v, a: (2,) each), top speed seen in the window, and the window's fit
+        (None: constant acceleration)."""
+        _set_many([self], np.concatenate([[stamp], p, v, a])[None], [v_seen], [fit])
 
     @property
     def uses_polynomial(self) -> bool:
@@ -282,33 +320,167 @@ class Predictor:
         return _cap_speed(t, pos, vel, stamp, coef[0], cap)
 
 
+def _set_many(predictors, newest: np.ndarray, v_seen: list, fits: list) -> None:
+    """Refit several predictors at once: newest states (rows ``[t, p, v, a]``, N x 7), top
+    speeds seen in their windows and their fits (None: constant acceleration). Lays out the
+    rows ``evaluate_many`` stacks (see ``Predictor``) for all of them in a few array operations,
+    with the arithmetic of the one-by-one formulas (``predict_const_accel``, ``evaluate``)."""
+    cfg = predictors[0].cfg
+    if any(pr.cfg is not cfg for pr in predictors):
+        for r, pr in enumerate(predictors):
+            _set_many([pr], newest[r:r + 1], v_seen[r:r + 1], fits[r:r + 1])
+        return
+    models: list = [None] * len(predictors)
+    ca = [r for r, fit in enumerate(fits) if fit is None]
+    if ca:
+        rows = np.empty((len(ca), 9))
+        rows[:, 0] = newest[ca, 0]
+        rows[:, 3:9] = newest[ca, 1:7]
+        v, a = rows[:, 5:7], rows[:, 7:9]
+        # _accel_hold: braking (a . v < 0) stops, not reverses (Python's min: np.fmin).
+        av = np.einsum("ij,ij->i", a, v)
+        hold = np.full(len(ca), float(cfg.accel_hold_s))
+        brake = av < 0.0
+        if brake.any():
+            hold[brake] = np.fmin(hold[brake],
+                                  -np.einsum("ij,ij->i", v[brake], v[brake]) / av[brake])
+        rows[:, 1] = hold
+        rows[:, 2] = np.fmin(cfg.v_cap_mps, 1.5 * np.hypot(v[:, 0], v[:, 1]) + 0.3)
+        for r, row in zip(ca, rows, strict=True):
+            models[r] = (False, row)
+    poly = [r for r, fit in enumerate(fits) if fit is not None]
+    if poly:
+        for r, row in zip(poly, _poly_rows(newest, v_seen, fits, poly, cfg), strict=True):
+            models[r] = (True, row)
+    stamps = newest[:, 0].tolist()
+    for pr, t, nw, vs, fit, model in zip(predictors, stamps, newest, v_seen, fits, models,
+                                         strict=True):
+        pr._newest = (t, nw[1:3], nw[3:5], nw[5:7])
+        pr._v_seen = vs
+        pr._fit = fit
+        pr._model = model
+
+
+def _poly_rows(newest: np.ndarray, v_seen: list, fits: list, poly: list,
+               cfg: PredictionConfig) -> np.ndarray:
+    """The ``_model`` rows of the polynomial predictors ``poly`` (see ``Predictor``)."""
+    coef = np.stack([np.asarray(fits[r].coef, float) for r in poly])  # R x (d+1) x 2
+    deg = coef.shape[1] - 1
+    scale = np.array([fits[r].scale_s for r in poly], float)
+    rows = np.zeros((len(poly), 5 + 6 * (deg + 1)))
+    stamp = newest[poly, 0]
+    rows[:, 0] = stamp
+    rows[:, 1] = [fits[r].t_ref_s for r in poly]
+    rows[:, 2] = scale
+    rows[:, 3] = stamp + cfg.poly_hold_s
+    rows[:, 4] = np.fmin(cfg.v_cap_mps, 1.5 * np.array([v_seen[r] for r in poly]) + 0.3)
+    mats = rows[:, 5:].reshape(len(poly), deg + 1, 6)
+    dcoef = coef[:, 1:] * np.arange(1, deg + 1)[None, :, None]
+    mats[..., :2] = coef
+    mats[:, :-1, 2:4] = dcoef / scale[:, None, None]
+    mats[:, :-1, 4:6] = dcoef
+    return rows
+
+
+def _speed(x: np.ndarray) -> np.ndarray:
+    """``np.linalg.norm(x, axis=-1)`` for a last axis of 2: the same arithmetic, fewer calls."""
+    return np.sqrt(np.einsum("...i,...i->...", x, x))
+
+
+def _cap_speed_rows(t: np.ndarray, pos: np.ndarray, t_ref: np.ndarray, p_ref: np.ndarray,
+                    cap: np.ndarray) -> np.ndarray:
+    """The positions of ``_cap_speed`` for R rows at once (pos: R x K x 2; t_ref, cap: R;
+    p_ref: R x 2), the same arithmetic, for non-decreasing ``t``: the times after ``t_ref`` are
+    then a suffix of ``t`` in order (no sort). Before that suffix, each row's reference point and
+    time stand in for its samples: their increments are zero, and they are left as they were."""
+    R, K = pos.shape[:2]
+    tt = np.empty((R, K + 1))
+    tt[:, 0] = t_ref
+    pp = np.empty((R, K + 1, 2))
+    pp[:, 0] = p_ref
+    partial = not t[0] > t_ref.max()  # some samples at or before their row's reference time
+    if partial:
+        before = ~(t[None, :] > t_ref[:, None])
+        tt[:, 1:] = np.where(before, t_ref[:, None], t[None, :])
+        pp[:, 1:] = np.where(before[..., None], p_ref[:, None, :], pos)
+    else:
+        tt[:, 1:] = t
+        pp[:, 1:] = pos
+    step = pp[:, 1:] - pp[:, :-1]
+    if partial:
+        step[before] = 0.0
+    allowed = cap[:, None] * (tt[:, 1:] - tt[:, :-1])
+    step *= np.minimum(1.0, allowed / np.maximum(_speed(step), 1e-12))[..., None]
+    out = p_ref[:, None, :] + np.cumsum(step, axis=1)
+    if partial:
+        out = np.where(before[..., None], pos, out)
+    return out
+
+
 def evaluate_many(predictors, t_s: np.ndarray) -> np.ndarray:
-    """Positions (N x K x 2) of several predictors at the same times, polynomial ones batched."""
+    """Positions (N x K x 2) of several predictors at the same times, all of them batched.
+
+    Polynomial predictors are evaluated together (one product gives positions, velocities and
+    the unscaled velocity coefficients' product); rows whose speed exceeds their cap get the
+    arithmetic of ``Predictor.evaluate`` and are capped together, and so are the
+    constant-acceleration predictors. Unsorted times: those rows one by one."""
     t = np.asarray(t_s, float).reshape(-1)
-    out = np.empty((len(predictors), t.size, 2))
-    poly = [i for i, pr in enumerate(predictors) if pr._fit is not None]
-    for i, pr in enumerate(predictors):
-        if pr._fit is None:
-            out[i] = pr.evaluate(t)[0]
+    predictors = list(predictors)
+    n, K = len(predictors), t.size
+    out = np.empty((n, K, 2))
+    if n == 0 or K == 0:
+        return out
+    models = [pr._model for pr in predictors]  # read once (see Predictor)
+    if any(m is None for m in models):
+        raise ValueError("Predictor.evaluate before any state")
+    sorted_t = K < 2 or bool((t[1:] >= t[:-1]).all())
+    poly = [i for i, m in enumerate(models) if m[0]]
+    if len(poly) < n:
+        rest = [i for i, m in enumerate(models) if not m[0]]
+        acc = np.stack([models[i][1] for i in rest])
+        stamp, hold, cap = acc[:, 0], acc[:, 1], acc[:, 2]
+        p, v, a = acc[:, None, 3:5], acc[:, None, 5:7], acc[:, None, 7:9]
+        dt = t[None, :] - stamp[:, None]
+        dta = np.clip(dt, -hold[:, None], hold[:, None])[..., None]
+        vel = v + a * dta
+        pos = p + v * dta + 0.5 * a * dta**2 + vel * (dt[..., None] - dta)
+        capped = ~(_speed(vel).max(axis=1) <= cap)
+        if capped.any():
+            c = np.flatnonzero(capped)
+            if sorted_t:
+                pos[c] = _cap_speed_rows(t, pos[c], stamp[c], acc[c, 3:5], cap[c])
+            else:
+                for r in c.tolist():
+                    pos[r] = predictors[rest[r]].evaluate(t)[0]
+        out[rest] = pos
     if not poly:
         return out
-    prs = [predictors[i] for i in poly]
-    cfg = prs[0].cfg
-    stamp = np.array([pr._newest[0] for pr in prs])
-    t_ref = np.array([pr._fit.t_ref_s for pr in prs])
-    span = np.array([pr._fit.scale_s for pr in prs])
-    coef = np.stack([pr._fit.coef for pr in prs])  # N x (d+1) x 2
-    deg = coef.shape[1] - 1
-    t_hold = stamp + cfg.poly_hold_s
+    par = np.stack([models[i][1] for i in poly])
+    t_ref, span, t_hold, cap = par[:, 1], par[:, 2], par[:, 3], par[:, 4]
+    mats = par[:, 5:].reshape(len(poly), -1, 6)  # (d+1) x [coef | dcoef / scale | dcoef]
+    deg = mats.shape[1] - 1
     tc = np.minimum(t[None, :], t_hold[:, None])
-    powers = _power_stack((tc - t_ref[:, None]) / span[:, None], deg)
-    pos = powers @ coef
-    dcoef = coef[:, 1:] * np.arange(1, deg + 1)[None, :, None] / span[:, None, None]
-    vel = powers[..., :-1] @ dcoef
-    extra = np.maximum(t[None, :] - t_hold[:, None], 0.0)
-    pos = pos + vel * extra[..., None]
-    cap = np.minimum(cfg.v_cap_mps, 1.5 * np.array([pr._v_seen for pr in prs]) + 0.3)
-    fast = np.max(np.linalg.norm(vel, axis=-1), axis=1) <= cap
-    for r, i in enumerate(poly):
-        out[i] = pos[r] if fast[r] else prs[r].evaluate(t)[0]
+    res = _power_stack((tc - t_ref[:, None]) / span[:, None], deg) @ mats
+    extra = np.maximum(t[None, :] - t_hold[:, None], 0.0)[..., None]
+    pos = res[..., :2] + res[..., 2:4] * extra
+    slow = ~(_speed(res[..., 2:4]).max(axis=1) <= cap)
+    if slow.any():
+        # As Predictor.evaluate: velocity scaled after the product, then the cap.
+        s = np.flatnonzero(slow)
+        v_s = res[s, :, 4:6] / span[s, None, None]
+        p_s = res[s, :, :2]
+        ex = extra[s]
+        p_s = np.where(ex > 0.0, p_s + v_s * ex, p_s)  # beyond the hold: constant velocity
+        capped = ~(_speed(v_s).max(axis=1) <= cap[s])
+        if capped.any():
+            c = s[capped]
+            if sorted_t:
+                p_s[capped] = _cap_speed_rows(t, p_s[capped], par[c, 0], mats[c, 0, :2], cap[c])
+            else:
+                for j in np.flatnonzero(capped).tolist():
+                    p_s[j] = predictors[poly[s[j]]].evaluate(t)[0]
+        pos[s] = p_s
+    if len(poly) == n:
+        return pos
+    out[poly] = pos
     return out

@@ -147,18 +147,42 @@ def _cost_base(spec: SplineSpec, order: int, w_lower: float, w_upper: float) -> 
     return h
 
 
-@lru_cache(maxsize=512)
-def _rows_at(spec: SplineSpec, t_ns: tuple, r: int) -> np.ndarray:
-    out = sample_matrix(spec, np.array(t_ns, float) * 1e-9, r)
+@lru_cache(maxsize=32)
+def _cost_both(spec: SplineSpec, order: int, w_lower: float, w_upper: float) -> np.ndarray:
+    """``_cost_base`` on both axes: the block-diagonal ``2m x 2m`` start of ``P``."""
+    m = spec.n_ctrl
+    base = _cost_base(spec, order, w_lower, w_upper)
+    out = np.zeros((2 * m, 2 * m))
+    out[:m, :m] = base
+    out[m:, m:] = base
     out.setflags(write=False)
     return out
+
+
+@lru_cache(maxsize=512)
+def _rows_at(spec: SplineSpec, t_ns: bytes, r: int) -> np.ndarray:
+    out = sample_matrix(spec, np.frombuffer(t_ns, np.int64).astype(float) * 1e-9, r)
+    out.setflags(write=False)
+    return out
+
+
+def _ns_key(t_rel_s) -> bytes:
+    """Cache key of a set of relative times: the ns-rounded times (int64 bytes)."""
+    return np.round(np.asarray(t_rel_s, float) * 1e9).astype(np.int64).tobytes()
 
 
 def _samples(spec: SplineSpec, t_rel_s: np.ndarray, r: int = 0) -> np.ndarray:
     """``sample_matrix`` cached on the (ns-rounded) times: the grid's offset from t0 takes only a
     few values (cycle period vs tau), so the same matrices come back cycle after cycle."""
-    key = tuple(np.round(np.asarray(t_rel_s, float) * 1e9).astype(np.int64).tolist())
-    return _rows_at(spec, key, r)
+    return _rows_at(spec, _ns_key(t_rel_s), r)
+
+
+@lru_cache(maxsize=64)
+def _exact_row(spec: SplineSpec, t_rel_s: float, r: int) -> np.ndarray:
+    """``sample_matrix(spec, [t], r)[0]`` for a time that recurs exactly (the horizon end)."""
+    out = sample_matrix(spec, [t_rel_s], r)[0]
+    out.setflags(write=False)
+    return out
 
 
 @lru_cache(maxsize=16)
@@ -171,7 +195,36 @@ def _initial_rows(spec: SplineSpec, n_init: int) -> np.ndarray:
 
 def _two_axis_rows(a: np.ndarray, rows: np.ndarray) -> np.ndarray:
     """Rows ``[a_x * B, a_y * B]`` (r x 2m) for directions ``a`` (r x 2) and maps ``rows``."""
-    return np.hstack([a[:, :1] * rows, a[:, 1:2] * rows])
+    m = rows.shape[1]
+    out = np.empty((rows.shape[0], 2 * m))
+    np.multiply(a[:, :1], rows, out=out[:, :m])
+    np.multiply(a[:, 1:2], rows, out=out[:, m:])
+    return out
+
+
+@lru_cache(maxsize=512)
+def _dyn_rows(spec: SplineSpec, t_ns: bytes | None, r: int, limit_dirs: int) -> np.ndarray:
+    """The limit rows of derivative r along every direction (direction-major): at the sample
+    times ``t_ns`` (ns, as ``_samples``), or on the derivative's control points (None, hull)."""
+    dirs = _dirs(limit_dirs)[0]
+    B = diff_matrix(spec, r) if t_ns is None else _rows_at(spec, t_ns, r)
+    out = np.vstack([_two_axis_rows(np.repeat(dirs[None, i], B.shape[0], 0), B)
+                     for i in range(len(dirs))])
+    out.setflags(write=False)
+    return out
+
+
+def _with_end(t: np.ndarray, end: float) -> np.ndarray:
+    """``np.unique(np.append(t, end))``; for strictly increasing ``t`` (the sample grid) by
+    inserting ``end`` in place."""
+    if len(t) > 1 and not (t[1:] > t[:-1]).all():
+        return np.unique(np.append(t, end))
+    i = int(np.searchsorted(t, end))
+    if i < len(t) and t[i] == end:
+        return t.copy()
+    if end != end:  # NaN sorts last in np.unique
+        i = len(t)
+    return np.concatenate([t[:i], [end], t[i:]])
 
 
 def build_qp(pb: PlanProblem) -> QP:
@@ -184,7 +237,7 @@ def build_qp(pb: PlanProblem) -> QP:
         raise QPBuildError("init: need at least the position")
     if init.shape[0] > spec.degree:
         raise QPBuildError(f"init: {init.shape[0]} orders for a degree-{spec.degree} spline")
-    if not np.all(np.isfinite(init)):
+    if not np.isfinite(init).all():
         raise QPBuildError("init: non-finite state")
     origin = init[0].copy()
     v0 = init[1] if init.shape[0] > 1 else np.zeros(2)
@@ -193,10 +246,7 @@ def build_qp(pb: PlanProblem) -> QP:
     meta: dict = {}
 
     # ---- cost -------------------------------------------------------------------------------
-    base = _cost_base(spec, pb.order, float(pb.w_lower), float(pb.w_upper))
-    Pm = np.zeros((nv, nv))
-    Pm[:m, :m] = base
-    Pm[m:, m:] = base
+    Pm = _cost_both(spec, pb.order, float(pb.w_lower), float(pb.w_upper)).copy()
     c = np.zeros(nv)
     for t_g, g, w in pb.goals:
         row = sample_matrix(spec, [t_g - t0], 0)[0]
@@ -208,7 +258,7 @@ def build_qp(pb: PlanProblem) -> QP:
         c[m:] -= 2.0 * w * gg[1] * row
     if pb.end_velocity is not None:
         v_end, w = pb.end_velocity
-        row = sample_matrix(spec, [H], 1)[0]
+        row = _exact_row(spec, H, 1)
         blk = 2.0 * w * np.outer(row, row)
         Pm[:m, :m] += blk
         Pm[m:, m:] += blk
@@ -244,7 +294,7 @@ def build_qp(pb: PlanProblem) -> QP:
     if pb.ridge:
         Pm[np.diag_indices(nv)] += pb.ridge
 
-    # ---- equalities -------------------------------------------------------------------------
+    # ---- equalities (rows; the matrix is laid out below, with the slack columns) -----------
     rows_1 = [_initial_rows(spec, init.shape[0])]  # per-axis rows; both axes stacked below
     rhs_1 = [init - np.vstack([origin, np.zeros((init.shape[0] - 1, 2))])]
     for t_w, p_w, v_w in pb.waypoints:
@@ -256,12 +306,8 @@ def build_qp(pb: PlanProblem) -> QP:
         if v_w is not None:
             rows_1.append(sample_matrix(spec, [tr], 1))
             rhs_1.append(np.asarray(v_w, float).reshape(1, 2))
-    per_axis = np.vstack(rows_1)
-    rhs = np.vstack(rhs_1)
-    A = np.zeros((2 * len(per_axis), nv))
-    A[0::2, :m] = per_axis
-    A[1::2, m:] = per_axis
-    b = rhs.reshape(-1)
+    per_axis = np.vstack(rows_1) if len(rows_1) > 1 else rows_1[0]
+    b = (np.vstack(rhs_1) if len(rhs_1) > 1 else rhs_1[0]).reshape(-1)
 
     # ---- inequalities -----------------------------------------------------------------------
     dirs, fac = _dirs(pb.limit_dirs)
@@ -277,14 +323,14 @@ def build_qp(pb: PlanProblem) -> QP:
     # could not meet late in the first second loosened every neighbour row of that second
     # (measured on circle-8: plans 0.2 m inside neighbour rows at 0.5 s, then a contact).
     nb_group = np.where(seg_k == 0, np.arange(len(seg_k)), len(seg_k) + seg_k)
-    nb_rows = map_rows = np.zeros((0, 2), int)  # (row index in G, slack group)
+    nb_rows = map_rows = (np.zeros(0, int), np.zeros(0, int))  # (rows of G, slack groups)
     if len(regs) and pb.region_mode == "samples":
         G_r, h_r, kept = _sample_region_rows(pb, B0, dt_k, k_of, ra, rs, v0, init, v_reach)
         nb_rows, map_rows = _slack_rows(0, rsrc[kept] == SRC_NEIGHBOUR, k_of[kept], seg_k,
                                         nb_group)
         g_parts.append(G_r)
         hi_parts.append(h_r)
-        lo_parts.append(np.full(len(h_r), -np.inf))
+        lo_parts.append(-np.inf)
         meta["rows_region"] = len(h_r)
     elif len(regs) and pb.region_mode == "hull":
         # Map rows on the Bezier points of every segment but the first; neighbour rows at their
@@ -297,15 +343,16 @@ def build_qp(pb: PlanProblem) -> QP:
         # chord error of a tau^2/8, ~3 mm at 2.5 m/s^2).
         nb = rsrc == SRC_NEIGHBOUR
         at_samples = nb | (seg_k[k_of] == 0)
-        G_r, h_r = _hull_region_rows(pb, dt_k, k_of[~at_samples], ra[~at_samples],
-                                        rs[~at_samples], v_reach)
-        G_n, h_n, kept = _sample_region_rows(pb, B0, dt_k, k_of[at_samples], ra[at_samples],
+        off = ~at_samples
+        G_r, h_r = _hull_region_rows(pb, dt_k, k_of[off], ra[off], rs[off], v_reach)
+        k_s = k_of[at_samples]
+        G_n, h_n, kept = _sample_region_rows(pb, B0, dt_k, k_s, ra[at_samples],
                                              rs[at_samples], v0, init, v_reach)
-        nb_rows, map_rows = _slack_rows(len(h_r), nb[at_samples][kept],
-                                        k_of[at_samples][kept], seg_k, nb_group)
+        nb_rows, map_rows = _slack_rows(len(h_r), nb[at_samples][kept], k_s[kept], seg_k,
+                                        nb_group)
         g_parts += [G_r, G_n]
         hi_parts += [h_r, h_n]
-        lo_parts += [np.full(len(h_r), -np.inf), np.full(len(h_n), -np.inf)]
+        lo_parts += [-np.inf, -np.inf]
         meta["rows_region"] = len(h_r) + len(h_n)
     else:
         meta["rows_region"] = 0
@@ -318,28 +365,26 @@ def build_qp(pb: PlanProblem) -> QP:
         s_r = init[r] if r < init.shape[0] else None
         rate = lims[r] if r < len(lims) and lims[r] is not None else None
         if pb.dyn_mode == "hull":
-            D = diff_matrix(spec, r)
-            cp_count = D.shape[0]
+            rows = _dyn_rows(spec, None, r, pb.limit_dirs)
+            cp_count = m - r
             bound = np.full((cp_count, len(dirs)), lim * fac)
             if s_r is not None:
                 first = np.abs(dirs @ s_r) * (1 + 1e-6) + 1e-9
                 seg0 = min(cp_count, spec.degree - r + 1)
                 bound[:seg0] = np.maximum(bound[:seg0], first[None, :])
-            rows = np.vstack([_two_axis_rows(np.repeat(dirs[None, i], cp_count, 0), D)
-                              for i in range(len(dirs))])
             bnd = bound.T.reshape(-1)
         else:
             if pb.dyn_mode == "knots":
                 tr = spec.knot_times()
             else:
                 tr = dt_k[dt_k >= -1e-9][:: max(1, int(pb.dyn_stride))]
-                tr = np.unique(np.r_[tr, H]) if len(tr) else spec.knot_times()
+                tr = _with_end(tr, H) if len(tr) else spec.knot_times()
             tr = tr[(tr >= 0.0) & (tr <= H + 1e-9)]
             if s_r is not None:
                 tr = tr[tr > 1e-9]  # the state fixes this order at t0
             if len(tr) == 0:
                 continue
-            Br = _samples(spec, tr, r)
+            rows = _dyn_rows(spec, _ns_key(tr), r, pb.limit_dirs)
             bound = np.full((len(tr), len(dirs)), lim * fac)
             if s_r is not None:
                 # The state may exceed the limit (disturbance): allow it to come down at the
@@ -347,32 +392,83 @@ def build_qp(pb: PlanProblem) -> QP:
                 decay = 0.5 * (rate if rate is not None else lim) * fac
                 first = np.abs(dirs @ s_r)[None, :] - decay * tr[:, None]
                 bound = np.maximum(bound, first + 1e-9)
-            rows = np.vstack([_two_axis_rows(np.repeat(dirs[None, i], len(tr), 0), Br)
-                              for i in range(len(dirs))])
             bnd = bound.T.reshape(-1)
         g_parts.append(rows)
         hi_parts.append(bnd)
         lo_parts.append(-bnd)
         n_dyn += len(bnd)
     meta["rows_dyn"] = n_dyn
+    meta["rows_eq"] = 2 * len(per_axis)
 
-    if g_parts:
-        G = np.vstack(g_parts)
-        h_l = np.concatenate(lo_parts)
-        h_u = np.concatenate(hi_parts)
-    else:
-        G = np.zeros((0, nv))
-        h_l = h_u = np.zeros(0)
-    meta["rows_eq"] = len(b)
+    # ---- slack variables and layout ---------------------------------------------------------
+    # Soft region rows (see _soften_rows): one slack column per used group after the control
+    # points, its bounds as rows after the others. Everything is written into its final place.
     groups = [(w, rows, cap) for w, rows, cap in (
         (pb.nb_slack_weight, nb_rows, 10.0),
-        (pb.map_slack_weight, map_rows, pb.map_slack_max_m)) if w > 0 and len(rows)]
-    n_plain = len(c)
-    if groups:
-        Pm, c, A, G, h_l, h_u = _soften_rows(groups, Pm, c, A, G, h_l, h_u)
-    meta["slack_vars"] = len(c) - n_plain
+        (pb.map_slack_weight, map_rows, pb.map_slack_max_m)) if w > 0 and len(rows[0])]
+    r_i, c_i, w_s, caps = _slack_layout(groups, nv)
+    n_new = len(w_s)
+    n_x = nv + n_new
+    n_g = sum(len(h) for h in hi_parts)
+    G = np.zeros((n_g + n_new, n_x))
+    h_l = np.empty(n_g + n_new)
+    h_u = np.empty(n_g + n_new)
+    at = 0
+    for part, lo, hi in zip(g_parts, lo_parts, hi_parts, strict=True):
+        k = len(hi)
+        G[at:at + k, :nv] = part
+        h_l[at:at + k] = lo
+        h_u[at:at + k] = hi
+        at += k
+    A = np.zeros((2 * len(per_axis), n_x))
+    A[0::2, :m] = per_axis
+    A[1::2, m:nv] = per_axis
+    if n_new:
+        P2 = np.zeros((n_x, n_x))
+        P2[:nv, :nv] = Pm
+        idx = nv + np.arange(n_new)
+        P2[idx, idx] = 2.0 * w_s
+        Pm = P2
+        c = np.concatenate([c, 10.0 * w_s])  # linear part: 10 w per m of intrusion
+        G[r_i, c_i] = -1.0
+        G[n_g + np.arange(n_new), idx] = 1.0  # the bounds as rows (keep PIQP well scaled)
+        h_l[n_g:] = 0.0
+        h_u[n_g:] = caps
+    meta["slack_vars"] = n_new
     return QP(P=Pm, c=c, A=A, b=b, G=G, h_l=h_l, h_u=h_u, x_l=None, x_u=None, spec=spec,
               t0_s=t0, origin=origin, meta=meta)
+
+
+def _slack_layout(groups, nv: int):
+    """Slack columns of the soft rows: (rows of G, their columns, weight and cap per column).
+
+    ``groups``: (weight, (rows of G, slack groups), cap in m); one column per group id that has
+    rows, in id order, after the ``nv`` plain variables (see ``_soften_rows``)."""
+    if not groups:
+        z = np.zeros(0)
+        return np.zeros(0, int), np.zeros(0, int), z, z
+    r_i, c_i, w, caps = [], [], [], []
+    n_used = 0
+    for wt, (rows, g), cap in groups:
+        # np.unique(g, return_inverse=True) for small non-negative ids: the sorted ids, and each
+        # row's index among them.
+        top = int(g.max())
+        if top == 0:
+            used, col_of = 1, np.zeros(len(g), int)
+        else:
+            present = np.zeros(top + 1, bool)
+            present[g] = True
+            rank = np.cumsum(present)
+            used = int(rank[-1])
+            col_of = rank[g] - 1
+        r_i.append(rows)
+        c_i.append(nv + n_used + col_of)
+        w.append(np.full(used, float(wt)))
+        caps.append(np.full(used, float(cap)))
+        n_used += used
+    if len(groups) == 1:
+        return r_i[0], c_i[0], w[0], caps[0]
+    return tuple(np.concatenate(x) for x in (r_i, c_i, w, caps))
 
 
 def _soften_rows(groups, Pm, c, A, G, h_l, h_u):
@@ -390,22 +486,18 @@ def _soften_rows(groups, Pm, c, A, G, h_l, h_u):
     unique minimiser) the soft QP returns the hard solution whenever that exists, and otherwise
     the plan that intrudes least, still obeying the dynamics and the initial state.
 
-    ``groups``: (weight, [(row of G, slack group)], cap in m); one slack per group that has
+    ``groups``: (weight, (rows of G, slack groups), cap in m); one slack per group that has
     rows (neighbours: per sample on the first segment, per segment after; map: per segment).
     Map rows are soft only on the first segment and by at most ``map_slack_max_m``: that is all
     the state can force, and a plan that needs more (a timed waypoint behind a wall) must stay
     infeasible, not cut the wall.
     Their weight is higher than the neighbours': a wall does not move out of the way.
+
+    ``build_qp`` lays the slack columns out in place (``_slack_layout``); this applies the same
+    transformation to finished matrices.
     """
     nv = Pm.shape[0]
-    r_i, c_i, w, caps = [], [], [], []
-    for wt, rows, cap in groups:
-        groups_used, col_of = np.unique(rows[:, 1], return_inverse=True)
-        r_i.append(rows[:, 0])
-        c_i.append(nv + sum(len(x) for x in w) + col_of)
-        w.append(np.full(len(groups_used), float(wt)))
-        caps.append(np.full(len(groups_used), float(cap)))
-    r_i, c_i, w, caps = (np.concatenate(x) for x in (r_i, c_i, w, caps))
+    r_i, c_i, w, caps = _slack_layout(groups, nv)
     n_new = len(w)
     P2 = np.zeros((nv + n_new, nv + n_new))
     P2[:nv, :nv] = Pm
@@ -420,14 +512,14 @@ def _soften_rows(groups, Pm, c, A, G, h_l, h_u):
 
 
 def _slack_rows(first: int, is_nb: np.ndarray, k: np.ndarray, seg_k: np.ndarray,
-                nb_group: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Slack assignments ``(row of G, group)`` (n x 2) of region rows ``first, first + 1, ...``
+                nb_group: np.ndarray) -> tuple[tuple, tuple]:
+    """Slack assignments ``(rows of G, groups)`` of region rows ``first, first + 1, ...``
     (``is_nb``: a neighbour row; ``k``: its sample): every neighbour row, in ``nb_group``; the map
     rows of the first segment only (group 0, see ``_soften_rows``)."""
     i = first + np.arange(len(k))
     on_map = ~is_nb & (seg_k[k] == 0)
-    return (np.c_[i[is_nb], nb_group[k[is_nb]]],
-            np.c_[i[on_map], np.zeros(int(on_map.sum()), int)])
+    return ((i[is_nb], nb_group[k[is_nb]]),
+            (i[on_map], np.zeros(int(on_map.sum()), int)))
 
 
 def _sample_region_rows(pb, B0, dt_k, k_of, ra, rs, v0, init, v_reach):
@@ -450,10 +542,11 @@ def _sample_region_rows(pb, B0, dt_k, k_of, ra, rs, v0, init, v_reach):
     # neighbour row hit at speed was re-relaxed every cycle.) Braking reach along -a over dt:
     # order 2 (free initial acceleration) a_max dt^2/2, order >= 3 (acceleration given, jerk
     # limited) j_max dt^3/6; half of it, since the spline cannot brake bang-bang.
-    hu = rs[ok].copy()
-    early = dt_row[ok] < pb.guard_s
-    if np.any(early):
-        dt_e = dt_row[ok][early]
+    ra_ok, dt_ok = ra[ok], dt_row[ok]
+    hu = rs[ok]  # a copy (boolean index)
+    early = dt_ok < pb.guard_s
+    if early.any():
+        dt_e = dt_ok[early]
         a0 = init[2] if init.shape[0] > 2 else np.zeros(2)
         coast = v0[None, :] * dt_e[:, None] + 0.5 * a0[None, :] * dt_e[:, None] ** 2
         lims = pb.limits
@@ -463,9 +556,9 @@ def _sample_region_rows(pb, B0, dt_k, k_of, ra, rs, v0, init, v_reach):
         else:
             a_lim = lims[1] if len(lims) > 1 and lims[1] is not None else 0.0
             brake = 0.5 * a_lim * dt_e**2 / 2.0
-        floor = np.einsum("ij,ij->i", ra[ok][early], coast) - brake + 1e-6
+        floor = np.einsum("ij,ij->i", ra_ok[early], coast) - brake + 1e-6
         hu[early] = np.maximum(hu[early], floor)
-    G = _two_axis_rows(ra[ok], B0[k_of[ok]])
+    G = _two_axis_rows(ra_ok, B0[k_of[ok]])
     return G, hu, ok
 
 
@@ -498,8 +591,9 @@ def _hull_region_rows(pb, dt_k, k_of, ra, rs, v_reach):
     spread = np.where(i_all <= d, np.maximum(i_all, d - i_all), i_all)
     rho_b = spread * spec.dt_s * (v_reach if v_reach is not None else np.inf)
     g_rows, h = [], []
+    abs_c = _abs_bezier(d)
     for j in range(spec.n_seg):
-        rho_q = np.abs(C) @ rho_b[j : j + d + 1] + pb.reach_margin_m  # per Bezier point
+        rho_q = abs_c @ rho_b[j : j + d + 1] + pb.reach_margin_m  # per Bezier point
         in_seg = seg_row == j
         if pb.hull_samples > 0:
             ks = np.flatnonzero(seg_k == j)
@@ -524,6 +618,13 @@ def _hull_region_rows(pb, dt_k, k_of, ra, rs, v_reach):
     return np.vstack(g_rows), np.concatenate(h)
 
 
+@lru_cache(maxsize=16)
+def _abs_bezier(degree: int) -> np.ndarray:
+    out = np.abs(bezier_matrix(degree))
+    out.setflags(write=False)
+    return out
+
+
 def _irredundant(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Drop rows of ``{x : a x <= b}`` (relative coordinates) implied by the others.
 
@@ -540,13 +641,19 @@ def _irredundant(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         return a, b
     dual = a[pos] / b[pos, None]
     try:
-        hull = ConvexHull(np.vstack([dual, np.zeros((1, 2))]))
+        vertices = _hull_vertices_2d(np.vstack([dual, np.zeros((1, 2))]))
     except Exception:  # collinear or degenerate dual set: keep everything
         return a, b
-    verts = hull.vertices[hull.vertices < n_pos]
+    verts = vertices[vertices < n_pos]
     keep = ~pos
     keep[np.flatnonzero(pos)[verts]] = True
     return a[keep], b[keep]
+
+
+def _hull_vertices_2d(points: np.ndarray) -> np.ndarray:
+    """``ConvexHull(points).vertices`` (2D). scipy's private ``_Qhull`` skips the arrays the
+    public class derives, but a private layout can change with any scipy release."""
+    return ConvexHull(points).vertices
 
 
 def _add_obstacle_cost(pb, Pm, c, B0, k_of, ra, rb, rsrc, rp) -> None:

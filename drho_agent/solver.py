@@ -58,11 +58,11 @@ def check_qp(P, c, A, b, G, h_l, h_u) -> str:
     if G.ndim != 2 or G.shape[1] != n or h_l.shape != (G.shape[0],) or h_u.shape != h_l.shape:
         return f"G/h: expected (r, {n}), (r,), (r,), got {G.shape}, {h_l.shape}, {h_u.shape}"
     for name, arr in (("P", P), ("c", c), ("A", A), ("b", b), ("G", G)):
-        if not np.all(np.isfinite(arr)):
+        if not np.isfinite(arr).all():
             return f"{name}: non-finite entries"
-    if np.any(np.isnan(h_l)) or np.any(np.isnan(h_u)):
+    if np.isnan(h_l).any() or np.isnan(h_u).any():
         return "h: NaN bounds"
-    if np.any(h_l > h_u):
+    if (h_l > h_u).any():
         return "h: lower bound above upper bound"
     return ""
 
@@ -115,7 +115,7 @@ class QPSolver:
             return SolveResult(None, STATUS_INVALID, 0, _ms(t_start), why)
         # Rows free on both sides would make PIQP print a warning each call: make them inactive.
         free = np.isinf(h_l) & np.isinf(h_u)
-        if np.any(free):
+        if free.any():
             G = G.copy()
             h_l, h_u = h_l.copy(), h_u.copy()
             G[free] = 0.0
@@ -159,7 +159,7 @@ class QPSolver:
         res = self._solver.result
         code = int(getattr(status, "value", status))
         x = np.array(res.x, dtype=float) if code == STATUS_SOLVED else None
-        if x is not None and not np.all(np.isfinite(x)):
+        if x is not None and not np.isfinite(x).all():
             x, code = None, STATUS_INVALID
         return SolveResult(x, code, int(res.info.iter), _ms(t_start))
 

@@ -43,12 +43,49 @@ def basis_matrix(degree: int) -> np.ndarray:
     return m
 
 
+@lru_cache(maxsize=64)
+def _power_coefs(degree: int, derivative: int) -> np.ndarray:
+    """``i!/(i-r)!`` for the powers ``i = r..d`` that survive the r-th derivative."""
+    out = np.array([factorial(i) / factorial(i - derivative)
+                    for i in range(derivative, degree + 1)], float)
+    out.setflags(write=False)
+    return out
+
+
+@lru_cache(maxsize=16)
+def _high_exponents(n: int) -> np.ndarray:
+    out = np.arange(3.0, n)
+    out.setflags(write=False)
+    return out
+
+
 def _power_row(u: np.ndarray, degree: int, derivative: int) -> np.ndarray:
-    """Rows ``d^r/du^r [1, u, ..., u^d]`` for each ``u`` (shape len(u) x (d+1))."""
+    """Rows ``d^r/du^r [1, u, ..., u^d]`` for each ``u`` (shape len(u) x (d+1)).
+
+    Entry ``i`` is ``i!/(i-r)! * u**(i-r)`` with numpy's arithmetic for ``u ** k``: 1, ``u``,
+    ``u*u`` (its square fast path) for k = 0, 1, 2 and ``pow`` from k = 3 on, all columns at once.
+    """
     out = np.zeros((u.size, degree + 1))
-    for i in range(derivative, degree + 1):
-        coef = factorial(i) / factorial(i - derivative)
-        out[:, i] = coef * u ** (i - derivative)
+    n = degree + 1 - derivative
+    if n <= 0:
+        return out
+    pw = np.empty((u.size, n))
+    pw[:, 0] = 1.0
+    if n > 1:
+        pw[:, 1] = u
+    if n > 2:
+        np.multiply(u, u, out=pw[:, 2])
+    if n > 3:
+        np.power(u[:, None], _high_exponents(n), out=pw[:, 3:])
+    np.multiply(pw, _power_coefs(degree, derivative), out=out[:, derivative:])
+    return out
+
+
+@lru_cache(maxsize=64)
+def _band(degree: int) -> np.ndarray:
+    """Column offsets ``0..d`` of a segment's control points."""
+    out = np.arange(degree + 1)
+    out.setflags(write=False)
     return out
 
 
@@ -64,7 +101,7 @@ def segment_and_u(
             "ctrl",
         )
     s = (np.asarray(t_s, dtype=float) - t0_s) / dt_knot_s
-    s = np.clip(s, 0.0, float(n_seg))
+    s = np.minimum(np.maximum(s, 0.0), float(n_seg))  # np.clip, without its wrapper
     j = np.minimum(np.floor(s).astype(int), n_seg - 1)
     return j, s - j
 
@@ -81,13 +118,13 @@ def collocation(
 
     Units: times in s; the result maps m to m/s^derivative.
     """
-    t = np.atleast_1d(np.asarray(t_s, dtype=float))
+    t = np.asarray(t_s, dtype=float).reshape(-1)
     j, u = segment_and_u(t, t0_s, dt_knot_s, n_ctrl, degree)
     rows = _power_row(u, degree, derivative) @ basis_matrix(degree)
-    rows /= dt_knot_s**derivative
+    if derivative:
+        rows /= dt_knot_s**derivative
     out = np.zeros((t.size, n_ctrl))
-    idx = j[:, None] + np.arange(degree + 1)[None, :]
-    np.put_along_axis(out, idx, rows, axis=1)
+    out[np.arange(t.size)[:, None], j[:, None] + _band(degree)] = rows
     return out
 
 

@@ -153,3 +153,37 @@ def test_a_flood_of_strangers_is_bounded():
     tracker.update(states, 0.0)
     assert len(tracker.tracks) == 10
     assert tracker.counts["too_many"] == 40
+
+
+def test_seen_keys_expire_like_the_window():
+    """Duplicate detection forgets a key once it is older than timeout + window (the heap keeps
+    exactly the keys the plain filter would)."""
+    cfg = TrackerConfig()
+    tr = Tracker(cfg)
+    t = 0.0
+    for _ in range(150):
+        p, v = robot_a(t)
+        tr.update([State(stamp=t, p=p, v=v, a=np.zeros(2), size=np.array([0.2]))], t)
+        oldest = t - cfg.timeout_s - cfg.window_s
+        assert all(s >= oldest for s in tr._seen.values())
+        assert sorted(s for s, _ in tr._seen_heap) == sorted(tr._seen.values())
+        t += PERIOD
+    assert 0 < len(tr._seen) <= (cfg.timeout_s + cfg.window_s) / PERIOD + 2
+
+
+def test_single_state_match_is_the_linear_assignment():
+    from scipy.optimize import linear_sum_assignment
+
+    from drho_agent.association import _single_match
+
+    rng = np.random.default_rng(0)
+    for _ in range(200):
+        cost = rng.uniform(0, 2, (1, int(rng.integers(1, 8))))
+        cost[rng.random(cost.shape) < 0.4] = np.inf
+        pair = _single_match(cost)
+        if not np.isfinite(cost).any():
+            assert pair == ([], [])
+            continue
+        rows, cols = linear_sum_assignment(np.where(np.isfinite(cost), cost, 1e9))
+        assert pair == (rows.tolist(), cols.tolist())
+    assert _single_match(np.array([[0.5, 0.5, np.inf]])) is None  # a tie: the general solver

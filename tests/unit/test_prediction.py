@@ -145,3 +145,69 @@ def test_batched_fit_and_evaluation_match_one_by_one():
     batched = evaluate_many(preds, times)
     for pr, row in zip(preds, batched, strict=True):
         assert np.allclose(row, pr.evaluate(times)[0], atol=1e-9)
+
+
+def _mixed_predictors(rng, cfg):
+    """Polynomial tracks (straight, and stationary-noisy ones whose fit leaves the speed cap),
+    first sightings (constant acceleration) and a braking one."""
+    preds = []
+    t = np.arange(0.0, 1.0, 0.04)
+    n = len(t)
+    windows = [
+        (t, np.c_[0.5 * t, 0.2 * t], np.tile([0.5, 0.2], (n, 1)), np.zeros((n, 2))),
+        (t, rng.normal(0, 0.01, (n, 2)), rng.normal(0, 0.05, (n, 2)), rng.normal(0, 1, (n, 2))),
+        (t, quintic(t), quintic(t, 1), quintic(t, 2)),
+        (t[-1:], np.array([[1.0, 2.0]]), np.array([[0.5, 0.0]]), np.array([[0.0, 3.0]])),
+        (t[-2:], np.zeros((2, 2)), np.tile([1.0, 0.0], (2, 1)), np.tile([-2.0, 0.0], (2, 1))),
+        (t, rng.normal(0, 0.02, (n, 2)) + 3.0, rng.normal(0, 0.1, (n, 2)),
+         rng.normal(0, 2, (n, 2))),
+    ]
+    for w in windows:
+        pr = Predictor(cfg)
+        pr.refit(*w)
+        preds.append(pr)
+    return preds
+
+
+@pytest.mark.parametrize("shift", [0.0, 0.02, -0.3])
+def test_evaluate_many_matches_one_by_one_on_every_path(shift):
+    """Batched evaluation (polynomial, capped, constant acceleration; times partly before the
+    newest stamp) agrees with Predictor.evaluate row by row."""
+    from drho_agent.prediction import evaluate_many
+
+    cfg = PredictionConfig()
+    preds = _mixed_predictors(np.random.default_rng(2), cfg)
+    assert sum(pr.uses_polynomial for pr in preds) == 4
+    times = 0.96 + shift + 0.1 * np.arange(41)
+    for t in (times, np.random.default_rng(3).permutation(times)):
+        batched = evaluate_many(preds, t)
+        for pr, row in zip(preds, batched, strict=True):
+            assert np.allclose(row, pr.evaluate(t)[0], rtol=0, atol=1e-12)
+
+
+def test_batched_speed_cap_is_the_one_by_one_cap():
+    from drho_agent.prediction import _cap_speed, _cap_speed_rows
+
+    rng = np.random.default_rng(4)
+    t = np.sort(rng.uniform(0.0, 3.0, 30))
+    t[5] = t[6]  # a repeated time
+    pos = np.cumsum(rng.normal(0, 0.5, (5, 30, 2)), axis=1)
+    t_ref = np.array([-1.0, 0.5, t[10], 2.9, 3.5])  # all, some, none of the samples ahead
+    p_ref = rng.normal(size=(5, 2))
+    cap = np.array([0.3, 1.0, 0.01, 2.0, 0.5])
+    out = _cap_speed_rows(t, pos, t_ref, p_ref, cap)
+    for r in range(5):
+        vel = np.ones((30, 2)) * 10.0  # over every cap: always capped
+        ref = _cap_speed(t, pos[r], vel, float(t_ref[r]), p_ref[r], float(cap[r]))[0]
+        assert np.array_equal(out[r], ref)
+
+
+def test_refit_replaces_the_model_whole():
+    """A constant-acceleration predictor that gets a fit switches model in one attribute."""
+    cfg = PredictionConfig()
+    pr = Predictor(cfg)
+    t = np.arange(0.0, 1.0, 0.04)
+    pr.refit(t[:1], quintic(t[:1]), quintic(t[:1], 1), quintic(t[:1], 2))
+    assert pr._model[0] is False and not pr.uses_polynomial
+    pr.refit(t, quintic(t), quintic(t, 1), quintic(t, 2))
+    assert pr._model[0] is True and pr.uses_polynomial

@@ -55,3 +55,25 @@ def test_basis_rows_are_a_partition_of_unity(degree):
 def test_collocation_rejects_too_few_control_points():
     with pytest.raises(P.ProtocolError):
         collocation([0.0], 0.0, 1.0, 3, 3)
+
+
+@pytest.mark.parametrize("degree", [1, 3, 5, 6])
+def test_collocation_powers_are_the_plain_formula(degree):
+    """Each row is i!/(i-r)! u^(i-r) @ M, placed at the segment's control points, bit for bit."""
+    from math import factorial
+
+    rng = np.random.default_rng(degree)
+    m, dt, t0 = degree + 4, 0.7, 1.5
+    t = t0 + rng.uniform(-0.5, (m - degree) * dt + 0.5, 50)
+    for r in range(degree + 2):
+        s = np.clip((t - t0) / dt, 0.0, m - degree)
+        j = np.minimum(np.floor(s).astype(int), m - degree - 1)
+        u = s - j
+        pw = np.zeros((t.size, degree + 1))
+        for i in range(r, degree + 1):
+            pw[:, i] = factorial(i) / factorial(i - r) * u ** (i - r)
+        rows = pw @ basis_matrix(degree) / dt**r
+        ref = np.zeros((t.size, m))
+        for k in range(t.size):
+            ref[k, j[k]: j[k] + degree + 1] = rows[k]
+        assert np.array_equal(collocation(t, t0, dt, m, degree, r), ref)

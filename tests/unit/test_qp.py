@@ -259,3 +259,71 @@ def test_an_impossible_neighbour_row_does_not_loosen_the_others_of_the_first_sec
     x3, x8 = evaluate(traj, pb.sample_t_s[3]), evaluate(traj, pb.sample_t_s[8])
     assert x8[0] > -1.0 + 0.3  # the impossible row is intruded ...
     assert x3[1] <= -0.01 + 1e-4  # ... and buys no leeway for the possible one
+
+
+@pytest.mark.parametrize("modes", [("samples", "samples"), ("hull", "hull"), ("samples", "knots")])
+def test_cached_blocks_do_not_leak_into_the_qp(modes):
+    """build_qp returns fresh arrays: changing one QP in place changes neither the caches nor the
+    next build of the same problem."""
+    pb, _ = problem(4, *modes, nb_slack_weight=1000.0, map_slack_weight=1e4,
+                    end_velocity=(np.zeros(2), 2.0))
+    first = build_qp(pb)
+    assert first.meta["slack_vars"] > 0
+    ref = {k: getattr(first, k).copy() for k in ("P", "c", "A", "b", "G", "h_l", "h_u")}
+    for k in ref:
+        getattr(first, k)[...] = 7.0
+    again = build_qp(pb)
+    for k, v in ref.items():
+        assert np.array_equal(getattr(again, k), v)
+
+
+def test_end_time_insertion_is_numpys_unique():
+    from drho_agent.qp import _with_end
+
+    rng = np.random.default_rng(0)
+    for _ in range(200):
+        t = np.sort(rng.choice(np.arange(0.0, 4.4, 0.1), int(rng.integers(1, 30)), replace=False))
+        for end in (4.0, float(t[-1]), float(t[0]) - 0.05, 0.05 + float(t[len(t) // 2])):
+            assert np.array_equal(_with_end(t, end), np.unique(np.append(t, end)))
+    t = np.array([0.3, 0.1, 0.1, 0.2])  # not increasing: numpy's own
+    assert np.array_equal(_with_end(t, 0.2), np.unique(np.append(t, 0.2)))
+
+
+def test_slack_layout_numbers_groups_like_unique():
+    from drho_agent.qp import _slack_layout
+
+    rng = np.random.default_rng(1)
+    for _ in range(100):
+        g1 = rng.integers(0, 12, int(rng.integers(1, 20)))
+        g2 = np.zeros(int(rng.integers(1, 5)), int)
+        groups = [(1000.0, (np.arange(len(g1)), g1), 10.0),
+                  (1e4, (100 + np.arange(len(g2)), g2), 0.1)]
+        r_i, c_i, w, caps = _slack_layout(groups, 20)
+        u1, inv1 = np.unique(g1, return_inverse=True)
+        assert np.array_equal(c_i[: len(g1)], 20 + inv1)
+        assert np.array_equal(c_i[len(g1):], np.full(len(g2), 20 + len(u1)))
+        assert np.array_equal(w, np.r_[np.full(len(u1), 1000.0), 1e4])
+        assert np.array_equal(caps, np.r_[np.full(len(u1), 10.0), 0.1])
+        assert np.array_equal(r_i, np.r_[np.arange(len(g1)), 100 + np.arange(len(g2))])
+
+
+def test_hull_vertices_are_convexhulls():
+    from scipy.spatial import ConvexHull
+
+    from drho_agent.qp import _hull_vertices_2d
+
+    rng = np.random.default_rng(2)
+    for k in range(300):
+        pts = rng.normal(size=(int(rng.integers(3, 30)), 2))
+        if k % 3 == 1:
+            pts = np.repeat(pts[: max(1, len(pts) // 3)], 3, axis=0)  # duplicates
+        if k % 3 == 2:
+            pts = rng.integers(-2, 3, pts.shape).astype(float)  # collinear points
+        pts = np.vstack([pts, np.zeros((1, 2))])
+        try:
+            ref = ConvexHull(pts).vertices
+        except Exception as exc:  # degenerate: the same qhull error
+            with pytest.raises(type(exc)):
+                _hull_vertices_2d(pts)
+            continue
+        assert np.array_equal(_hull_vertices_2d(pts), ref)
