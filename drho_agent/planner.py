@@ -71,6 +71,11 @@ class PlannerConfig:
     tau_s: float = 0.1
     safety: str = "samples"  # "samples" (the paper) | "hull" (continuous-time safe)
     hull_samples: int = 1  # hull mode: map regions of this many samples per segment (0 = all)
+    # Hull mode's dynamic limits: at the samples (every dyn_stride-th), or "hull" (on the
+    # derivative control points: limits everywhere, but with 1 s knot spans a jerk-limited robot
+    # then cannot brake within a second: measured, a firefly at 1.36 m/s ran its plan into a
+    # robot standing 1.4 m ahead; with the limits at the samples it slowed to 0.6 m/s).
+    hull_dyn: str = "samples"
     # Static regions: "corridor" (seeded by the last plan over each segment in hull mode, over
     # each sample and the next two in samples mode) or "point" (the paper: around each sample).
     regions: str = "corridor"
@@ -117,6 +122,8 @@ class PlannerConfig:
             raise ValueError(f"safety: expected 'samples' or 'hull', got {self.safety!r}")
         if self.regions not in ("corridor", "point"):
             raise ValueError(f"regions: expected 'corridor' or 'point', got {self.regions!r}")
+        if self.hull_dyn not in ("samples", "hull"):
+            raise ValueError(f"hull_dyn: expected 'samples' or 'hull', got {self.hull_dyn!r}")
         if self.limit_dirs not in (2, 4):
             raise ValueError(f"limit_dirs: expected 2 or 4, got {self.limit_dirs}")
         n_seg = self.horizon_s / self.segment_s
@@ -611,7 +618,7 @@ class Planner:
         ref_speed = (np.linalg.norm(evaluate(prev, times, 1), axis=1) if prev is not None
                      else np.zeros(len(times)))
         if cfg.safety == "hull":
-            attempts = [("none", self.solver, "hull", "hull"),
+            attempts = [("none", self.solver, "hull", cfg.hull_dyn),
                         ("samples", self.samples_solver, "samples", "samples")]
         else:
             attempts = [("none", self.solver, "samples", "samples")]

@@ -283,7 +283,7 @@ def build_qp(pb: PlanProblem) -> QP:
         rsrc = rset.src[k_of, slot]
         rp = rset.p - origin
     else:
-        k_of = np.zeros(0, int)
+        k_of = slot = np.zeros(0, int)
         ra = np.zeros((0, 2))
         rb = rs = np.zeros(0)
         rsrc = np.zeros(0, np.uint8)
@@ -327,7 +327,7 @@ def build_qp(pb: PlanProblem) -> QP:
     if len(regs) and pb.region_mode == "samples":
         G_r, h_r, kept = _sample_region_rows(pb, B0, dt_k, k_of, ra, rs, v0, init, v_reach)
         nb_rows, map_rows = _slack_rows(0, rsrc[kept] == SRC_NEIGHBOUR, k_of[kept], seg_k,
-                                        nb_group)
+                                        nb_group, slot[kept])
         g_parts.append(G_r)
         hi_parts.append(h_r)
         lo_parts.append(-np.inf)
@@ -349,7 +349,7 @@ def build_qp(pb: PlanProblem) -> QP:
         G_n, h_n, kept = _sample_region_rows(pb, B0, dt_k, k_s, ra[at_samples],
                                              rs[at_samples], v0, init, v_reach)
         nb_rows, map_rows = _slack_rows(len(h_r), nb[at_samples][kept], k_s[kept], seg_k,
-                                        nb_group)
+                                        nb_group, slot[at_samples][kept])
         g_parts += [G_r, G_n]
         hi_parts += [h_r, h_n]
         lo_parts += [-np.inf, -np.inf]
@@ -512,13 +512,22 @@ def _soften_rows(groups, Pm, c, A, G, h_l, h_u):
 
 
 def _slack_rows(first: int, is_nb: np.ndarray, k: np.ndarray, seg_k: np.ndarray,
-                nb_group: np.ndarray) -> tuple[tuple, tuple]:
+                nb_group: np.ndarray, col: np.ndarray) -> tuple[tuple, tuple]:
     """Slack assignments ``(rows of G, groups)`` of region rows ``first, first + 1, ...``
-    (``is_nb``: a neighbour row; ``k``: its sample): every neighbour row, in ``nb_group``; the map
-    rows of the first segment only (group 0, see ``_soften_rows``)."""
+    (``is_nb``: a neighbour row; ``k``: its sample; ``col``: its column, one per neighbour as
+    ``contract`` lays them out): every neighbour row, in its time group ``nb_group`` *and* its
+    neighbour's own group; the map rows of the first segment only (group 0, see
+    ``_soften_rows``).
+
+    One slack per neighbour: with one per time group for all neighbours, a crowd whose rows could
+    not all be met (a firefly with 12 neighbours around it) loosened every row of that time by the
+    same amount, including the one toward the robot straight ahead, which the plan then ran into
+    at full speed (measured in intersection-aerial-13: plans 0.3-0.5 m inside a neighbour's row
+    for a second before a contact)."""
     i = first + np.arange(len(k))
     on_map = ~is_nb & (seg_k[k] == 0)
-    return ((i[is_nb], nb_group[k[is_nb]]),
+    n_col = int(col.max()) + 1 if len(col) else 1
+    return ((i[is_nb], nb_group[k[is_nb]] * n_col + col[is_nb]),
             (i[on_map], np.zeros(int(on_map.sum()), int)))
 
 

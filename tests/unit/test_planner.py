@@ -318,3 +318,41 @@ def test_jerk_limited_robots_keep_more_margin_the_faster_they_go():
     m = neighbour_margin([0.6, 0.8], CFG4)  # 1 m/s, a_max 2.5, j_max 8
     assert m == pytest.approx(CFG4.neighbour_margin_m + CFG4.jerk_margin_factor * 2.5 / 8.0)
     assert CFG4.jerk_margin_factor == pytest.approx(1.0)  # the default (see neighbour_margin)
+
+
+class _Standing:
+    """A neighbour standing at ``p`` (the predict / newest_state protocol of a track)."""
+
+    def __init__(self, p, radius_m: float, t_s: float = 0.0) -> None:
+        self.p, self.radius_m, self.t_s = np.asarray(p, float), radius_m, t_s
+
+    def predict(self, ts):
+        return np.tile(self.p, (len(np.atleast_1d(ts)), 1))
+
+    def newest_state(self):
+        return self.t_s, self.p, np.zeros(2), np.zeros(2)
+
+
+@pytest.mark.parametrize("hull_dyn,brakes", [("samples", True), ("hull", False)])
+def test_a_jerk_limited_robot_at_speed_brakes_for_a_robot_standing_ahead(hull_dyn, brakes):
+    # A firefly-like robot (order 4, hull mode) at 1.36 m/s, 1.4 m short of a standing 0.3 m
+    # robot. With the dynamic limits on the spline's control points (hull) the plan cannot brake
+    # within its 1 s knot spans and runs into it at full speed (measured: min plan separation
+    # 0.22 m for 0.6 m of radii); with the limits at the samples it slows to ~0.6 m/s and keeps
+    # clear.
+    cfg = PlannerConfig.from_model(None, order=4, radius_m=0.3, v_max_mps=1.5, a_max_mps2=2.5,
+                                   j_max_mps3=8.0, sensing_range_m=5.0, safety="hull",
+                                   hull_dyn=hull_dyn)
+    planner = Planner(cfg)
+    p, v, a = np.zeros(2), np.array([1.36, 0.0]), np.zeros(2)
+    wps = [Waypoint(p=np.array([6.0, 0.0]))]
+    nb = _Standing([1.4, 0.05], 0.3)
+    planner.plan(0.0, p, v, a, wps, None, [])  # the last plan: straight on, fast
+    for _ in range(3):
+        res = planner.plan(0.0, p, v, a, wps, None, [nb])
+    t = np.linspace(0.0, 2.0, 41)
+    sep = np.linalg.norm(evaluate(res.traj, t) - nb.p, axis=1)
+    speed = np.linalg.norm(evaluate(res.traj, t, 1), axis=1)
+    assert res.fallback == "none"
+    assert (sep.min() > 0.6) == brakes, sep.min()
+    assert (speed.min() < 0.8) == brakes, speed.min()

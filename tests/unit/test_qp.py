@@ -8,7 +8,7 @@ import pytest
 from drho_agent.bspline import SplineSpec, segment_of
 from drho_agent.obstacles import Box, Circle, Triangle
 from drho_agent.qp import QP, PlanProblem, build_qp
-from drho_agent.regions import SRC_NEIGHBOUR, build_static_regions, contract
+from drho_agent.regions import SRC_NEIGHBOUR, RegionSet, build_static_regions, contract
 from drho_agent.robot_size import footprint
 from drho_agent.solver import STATUS_INVALID, STATUS_SOLVED, QPSolver
 from protocol import Trajectory, evaluate
@@ -327,3 +327,24 @@ def test_hull_vertices_are_convexhulls():
                 _hull_vertices_2d(pts)
             continue
         assert np.array_equal(_hull_vertices_2d(pts), ref)
+
+
+def test_an_impossible_row_toward_one_neighbour_does_not_loosen_another_neighbours_rows():
+    # Second segment (samples 10-19): neighbour column A asks for x <= -5 m at sample 12, out of
+    # reach (the plan backs off as far as it can, ending near y = -0.2 m); neighbour column B asks
+    # for y >= 0.1 m at sample 14, which the plan can meet while backing off. Slacks are per
+    # neighbour, so A's intrusion does not pay for B's (with one slack for every neighbour row of
+    # the segment, B's row came for free: y = -0.22 m at sample 14).
+    pb, _ = problem(2, nb_slack_weight=1000.0)
+    base = RegionSet.from_regions(pb.regions)
+    n_k, n_r = base.b.shape
+    pad = lambda x, fill: np.concatenate([x, np.full((n_k, 2) + x.shape[2:], fill, x.dtype)], 1)
+    A, b = pad(base.A, 0.0), pad(base.b, 0.0)
+    src, valid, shrink = pad(base.src, SRC_NEIGHBOUR), pad(base.valid, False), pad(base.shrink, 0.0)
+    A[12, n_r], b[12, n_r], valid[12, n_r] = [1.0, 0.0], -5.0, True
+    A[14, n_r + 1], b[14, n_r + 1], valid[14, n_r + 1] = [0.0, -1.0], -0.1, True
+    pb.regions = RegionSet(base.t, base.p, A, b, src, valid, shrink)
+    traj, qp = solve(pb)
+    x12, x14 = evaluate(traj, pb.sample_t_s[12]), evaluate(traj, pb.sample_t_s[14])
+    assert x12[0] > -5.0 + 1.0  # the impossible row is intruded ...
+    assert x14[1] >= 0.1 - 1e-4  # ... and the other neighbour's still holds
