@@ -338,7 +338,10 @@ def test_an_impossible_row_toward_one_neighbour_does_not_loosen_another_neighbou
     pb, _ = problem(2, nb_slack_weight=1000.0)
     base = RegionSet.from_regions(pb.regions)
     n_k, n_r = base.b.shape
-    pad = lambda x, fill: np.concatenate([x, np.full((n_k, 2) + x.shape[2:], fill, x.dtype)], 1)
+
+    def pad(x, fill):  # two more row slots per region
+        return np.concatenate([x, np.full((n_k, 2) + x.shape[2:], fill, x.dtype)], 1)
+
     A, b = pad(base.A, 0.0), pad(base.b, 0.0)
     src, valid, shrink = pad(base.src, SRC_NEIGHBOUR), pad(base.valid, False), pad(base.shrink, 0.0)
     A[12, n_r], b[12, n_r], valid[12, n_r] = [1.0, 0.0], -5.0, True
