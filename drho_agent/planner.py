@@ -5,7 +5,9 @@ phase along the last plan) with this cycle's sample times, predict every neighbo
 contract the regions, turn the waypoints into equalities and goal terms, build the QP and solve it
 with PIQP. It always returns a trajectory:
 
-1. the QP solved -> ``fallback="none"``;
+1. the QP solved -> ``fallback="none"``; if its plan still goes more than ``yield_intrusion_m``
+   inside the neighbour rows within ``yield_horizon_s``, the same QP aiming to come to rest
+   instead of at the goal -> ``"yield"`` (not a fallback: the QP is the same);
 2. hull mode only: else the paper's form (regions and limits at the samples) -> ``"samples"``;
    the hull rows of consecutive segments can be jointly infeasible for a fast robot on a bend
    while the sampled problem is not, and the sampled plan keeps the limits where the relaxed one
@@ -45,6 +47,7 @@ from drho_agent.association import predict_centres
 from drho_agent.bspline import SplineSpec, gram, sample_matrix
 from drho_agent.qp import PlanProblem, QPBuildError, build_qp
 from drho_agent.regions import (
+    SRC_NEIGHBOUR,
     Region,
     RegionSet,
     build_corridor_regions,
@@ -102,6 +105,11 @@ class PlannerConfig:
     neighbour_slack_w: float = 1000.0  # > 0: neighbour rows soft with this weight (see qp.py)
     share_by_speed: bool = True  # split the gap by closing speed (see gap_shares), else evenly
     map_slack_w: float = 10000.0  # > 0: map rows soft too, weighing more (see qp._soften_rows)
+    # A plan more than yield_intrusion_m inside its neighbour rows within yield_horizon_s (it
+    # cannot keep its share of some gap) is re-planned to come to rest instead of pressing on
+    # to the goal (see Planner.plan); 0: off.
+    yield_intrusion_m: float = 0.05
+    yield_horizon_s: float = 1.0
     goal_tol_m: float = 0.1
     # Aim at a guide point around mapped obstacles instead of the next waypoint while the straight
     # line to it is blocked (drho_agent.guide; the runtime's preparation thread computes it).
@@ -372,7 +380,7 @@ class PlanResult:
     traj: Trajectory
     status: int
     iterations: int
-    fallback: str  # "none" | "samples" | "knots" | "previous" | "brake"
+    fallback: str  # "none" | "samples" | "knots" | "previous" | "brake" | "yield"
     timings_ms: dict
     regions: list  # contracted regions (b before the radius shrink), for Diag
     region_times: np.ndarray
@@ -448,6 +456,20 @@ def _previous_ok(prev: Trajectory | None, t_now: float, p, v, cfg: PlannerConfig
         if np.any(viol):
             return False
     return True
+
+
+def neighbour_intrusion(traj: Trajectory, regions: RegionSet, until_s: float) -> float:
+    """How far (m) ``traj`` goes inside its neighbour rows at the samples up to ``until_s``
+    (0 when it keeps out of them)."""
+    rs = RegionSet.from_regions(regions)
+    early = rs.t <= until_s + 1e-9
+    if not np.any(early):
+        return 0.0
+    x = evaluate(traj, rs.t[early])
+    lhs = np.einsum("krj,kj->kr", rs.A[early], x)
+    nb = rs.valid[early] & (rs.src[early] == SRC_NEIGHBOUR)
+    viol = np.where(nb, lhs - rs.b_safe[early], 0.0)
+    return float(max(0.0, viol.max())) if viol.size else 0.0
 
 
 def _footprint_of(track, margin_m: float = 0.0) -> Footprint:
@@ -546,6 +568,7 @@ class Planner:
         self.solver = QPSolver(pad_to=cfg.pad_to, preconditioner_iter=cfg.precond_iter)
         self.relaxed_solver = QPSolver(pad_to=cfg.pad_to, preconditioner_iter=cfg.precond_iter)
         self.samples_solver = QPSolver(pad_to=cfg.pad_to, preconditioner_iter=cfg.precond_iter)
+        self.yield_solver = QPSolver(pad_to=cfg.pad_to, preconditioner_iter=cfg.precond_iter)
         self.last: Trajectory | None = None
         self.last_qp = None
 
@@ -642,6 +665,31 @@ class Planner:
             if res.solved:
                 traj = Trajectory(stamp=t_now, t0=t_now, dt_knot=cfg.segment_s,
                                   degree=cfg.order + 1, ctrl=qp.ctrl(res.x))
+                if (cfg.yield_intrusion_m > 0 and terms.goals
+                        and neighbour_intrusion(traj, regions, t_now + cfg.yield_horizon_s)
+                        > cfg.yield_intrusion_m):
+                    # The plan cannot keep its share of some gap. Pressing on to the goal then
+                    # picks any point between opposing rows (their penalties tie), and fast
+                    # robots flew on into the robots around them (a firefly wedged between two
+                    # turtlebots, at 1.3 m/s). Coming to rest, with the same soft rows, moves it
+                    # out of the overlaps as far as its dynamics allow; the others' rows do
+                    # the rest. The goal comes back once the intrusion is gone.
+                    rest = goal_terms(t_now, p, v, (), cfg)
+                    tb = time.perf_counter()
+                    try:
+                        qp_y = build_qp(self.problem(t_now, p, v, a, rest, times, regions,
+                                                     reg_mode, dyn_mode, ref_speed))
+                    except QPBuildError:
+                        qp_y = None
+                    timings["build"] += (time.perf_counter() - tb) * 1e3
+                    res_y = self.yield_solver.solve(qp_y) if qp_y is not None else None
+                    if res_y is not None:
+                        timings["solve"] += res_y.solve_ms
+                        if res_y.solved:
+                            qp = qp_y
+                            traj = Trajectory(stamp=t_now, t0=t_now, dt_knot=cfg.segment_s,
+                                              degree=cfg.order + 1, ctrl=qp.ctrl(res_y.x))
+                            label = "yield"
                 self.last, self.last_qp = traj, qp
                 return PlanResult(traj, status, iters, label, timings, regions, times, rows,
                                   nvars)

@@ -137,6 +137,7 @@ class _DiagSeries:
     latency_ms: array = field(default_factory=lambda: array("d"))
     infeasible: int = 0
     fallbacks: int = 0
+    yields: int = 0  # cycles whose plan came to rest instead of pressing on (not a fallback)
 
 
 class RunMetrics:
@@ -230,7 +231,8 @@ class RunMetrics:
         s.solve_ms.append(d.solve_ms)
         s.latency_ms.append(d.latency_ms)
         s.infeasible += d.qp_status != 1
-        s.fallbacks += d.fallback != "none"
+        s.fallbacks += d.fallback not in ("none", "yield")
+        s.yields += d.fallback == "yield"
 
     # -- truth blocks ---------------------------------------------------------------------
 
@@ -429,6 +431,7 @@ class RunMetrics:
             "solve_ms": percentiles(sv),
             "infeasible": sum(s.infeasible for s in series) if series else None,
             "fallbacks": sum(s.fallbacks for s in series) if series else None,
+            "yields": sum(s.yields for s in series) if series else None,
         }
 
     def _latency(self) -> dict:
@@ -501,6 +504,7 @@ def format_summary(m: dict) -> str:
                      f"max {_f(sv['max'])}"),
         ("latency ms", f"p50 {_f(lat['p50'])}  p95 {_f(lat['p95'])}  max {_f(lat['max'])}"),
         ("infeasible / fallbacks", f"{_f(plan['infeasible'])} / {_f(plan['fallbacks'])}"),
+        ("yields", _f(plan.get("yields"))),
         ("malformed dropped", _f(m["malformed_dropped"])),
     ]
     w = max(len(k) for k, _ in rows)

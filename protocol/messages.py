@@ -193,7 +193,7 @@ class Diag:
         "latency_ms": Float(min=0.0, doc="new odom received -> trajectory published, ms wall"),
         "qp_status": Int(doc="solver status (PIQP: 1 solved)"),
         "iterations": Int(min=0),
-        "fallback": Str(choices=("none", "samples", "previous", "knots", "brake"),
+        "fallback": Str(choices=("none", "samples", "previous", "knots", "brake", "yield"),
                         doc="fallback used"),
         "tracks": Int(min=0, doc="neighbour tracks"),
         "obstacles": Int(min=0, doc="obstacles in the local map"),

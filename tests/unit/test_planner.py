@@ -353,6 +353,30 @@ def test_a_jerk_limited_robot_at_speed_brakes_for_a_robot_standing_ahead(hull_dy
     t = np.linspace(0.0, 2.0, 41)
     sep = np.linalg.norm(evaluate(res.traj, t) - nb.p, axis=1)
     speed = np.linalg.norm(evaluate(res.traj, t, 1), axis=1)
-    assert res.fallback == "none"
+    assert res.fallback in ("none", "yield")
     assert (sep.min() > 0.6) == brakes, sep.min()
     assert (speed.min() < 0.8) == brakes, speed.min()
+
+
+@pytest.mark.parametrize("yield_m", [0.05, 0.0])
+def test_a_plan_that_cannot_keep_its_share_of_a_gap_stops_pressing_on(yield_m):
+    # Two robots stand 0.6 m apart, 0.6 m ahead across the last plan, which runs between them: a
+    # 0.4 m disc cannot keep its share of either gap. Pressing on, the opposing rows' penalties
+    # tie and the plan heads for the goal at speed; yielding, it keeps the same soft rows and
+    # aims to come to rest instead.
+    cfg = PlannerConfig(order=2, radius_m=0.2, v_max_mps=1.0, a_max_mps2=2.0,
+                        sensing_range_m=5.0, yield_intrusion_m=yield_m)
+    planner = Planner(cfg)
+    p, v, a = np.zeros(2), np.array([0.8, 0.0]), np.zeros(2)
+    wps = [Waypoint(p=np.array([6.0, 0.0]))]
+    planner.plan(0.0, p, v, a, wps, None, [])  # the last plan: straight on
+    pair = [_Standing([0.6, 0.3], 0.2), _Standing([0.6, -0.3], 0.2)]
+    for _ in range(3):
+        res = planner.plan(0.0, p, v, a, wps, None, pair)
+    x_end = float(evaluate(res.traj, 4.0)[0])  # measured: 1.14 m yielding, 3.52 m pressing on
+    if yield_m:
+        assert res.fallback == "yield"
+        assert x_end < 1.8
+    else:
+        assert res.fallback == "none"
+        assert x_end > 2.5
