@@ -676,8 +676,18 @@ class Planner:
                     # the rest. The goal comes back once the intrusion is gone.
                     rest = goal_terms(t_now, p, v, (), cfg)
                     tb = time.perf_counter()
+                    # Rows around the current position, not the last plan: along the last plan
+                    # a neighbour crossing ahead gets rows that ask to pass in front of it (the
+                    # plan's side of it at those times), and the least-intruding plan sped up to
+                    # beat it across (measured: a firefly 0.65 -> 1.4 m/s into a disc). From
+                    # where the robot is, every row points at the neighbour's predicted place,
+                    # and holding back meets them all; the map region is the one it is in now.
+                    hold = static.take(np.zeros(len(times), int), times)
+                    hold.p = np.tile(p, (len(times), 1))
+                    regions_y = contract(hold, centres, fps, cfg.radius_m,
+                                         cfg.neighbour_tilt_rad, shares, cfg.map_margin_m)
                     try:
-                        qp_y = build_qp(self.problem(t_now, p, v, a, rest, times, regions,
+                        qp_y = build_qp(self.problem(t_now, p, v, a, rest, times, regions_y,
                                                      reg_mode, dyn_mode, ref_speed))
                     except QPBuildError:
                         qp_y = None
@@ -686,7 +696,7 @@ class Planner:
                     if res_y is not None:
                         timings["solve"] += res_y.solve_ms
                         if res_y.solved:
-                            qp = qp_y
+                            qp, regions = qp_y, regions_y
                             traj = Trajectory(stamp=t_now, t0=t_now, dt_knot=cfg.segment_s,
                                               degree=cfg.order + 1, ctrl=qp.ctrl(res_y.x))
                             label = "yield"

@@ -342,7 +342,7 @@ def test_a_jerk_limited_robot_at_speed_brakes_for_a_robot_standing_ahead(hull_dy
     # clear.
     cfg = PlannerConfig.from_model(None, order=4, radius_m=0.3, v_max_mps=1.5, a_max_mps2=2.5,
                                    j_max_mps3=8.0, sensing_range_m=5.0, safety="hull",
-                                   hull_dyn=hull_dyn)
+                                   hull_dyn=hull_dyn, yield_intrusion_m=0.0)
     planner = Planner(cfg)
     p, v, a = np.zeros(2), np.array([1.36, 0.0]), np.zeros(2)
     wps = [Waypoint(p=np.array([6.0, 0.0]))]
@@ -362,8 +362,8 @@ def test_a_jerk_limited_robot_at_speed_brakes_for_a_robot_standing_ahead(hull_dy
 def test_a_plan_that_cannot_keep_its_share_of_a_gap_stops_pressing_on(yield_m):
     # Two robots stand 0.6 m apart, 0.6 m ahead across the last plan, which runs between them: a
     # 0.4 m disc cannot keep its share of either gap. Pressing on, the opposing rows' penalties
-    # tie and the plan heads for the goal at speed; yielding, it keeps the same soft rows and
-    # aims to come to rest instead.
+    # tie and the plan heads for the goal at speed; yielding, with rows around where it is and a
+    # rest goal, it stops short of them.
     cfg = PlannerConfig(order=2, radius_m=0.2, v_max_mps=1.0, a_max_mps2=2.0,
                         sensing_range_m=5.0, yield_intrusion_m=yield_m)
     planner = Planner(cfg)
@@ -371,12 +371,16 @@ def test_a_plan_that_cannot_keep_its_share_of_a_gap_stops_pressing_on(yield_m):
     wps = [Waypoint(p=np.array([6.0, 0.0]))]
     planner.plan(0.0, p, v, a, wps, None, [])  # the last plan: straight on
     pair = [_Standing([0.6, 0.3], 0.2), _Standing([0.6, -0.3], 0.2)]
+    seen = set()
     for _ in range(3):
         res = planner.plan(0.0, p, v, a, wps, None, pair)
-    x_end = float(evaluate(res.traj, 4.0)[0])  # measured: 1.14 m yielding, 3.52 m pressing on
+        seen.add(res.fallback)
+    # Once it has yielded, the last plan stops short, the rows along it agree, and the next
+    # cycles plan the stop without yielding.
+    x_end = float(evaluate(res.traj, 4.0)[0])  # measured: 0.38 m yielding, 3.52 m pressing on
     if yield_m:
-        assert res.fallback == "yield"
-        assert x_end < 1.8
+        assert "yield" in seen
+        assert x_end < 0.6 - 0.2  # short of the pair
     else:
-        assert res.fallback == "none"
+        assert seen == {"none"}
         assert x_end > 2.5
