@@ -6,8 +6,9 @@ contract the regions, turn the waypoints into equalities and goal terms, build t
 with PIQP. It always returns a trajectory:
 
 1. the QP solved -> ``fallback="none"``; if its plan still goes more than ``yield_intrusion_m``
-   inside the neighbour rows within ``yield_horizon_s``, the same QP aiming to come to rest
-   instead of at the goal -> ``"yield"`` (not a fallback: the QP is the same);
+   inside the neighbour rows within ``yield_horizon_s`` (it cannot keep its share of some gap),
+   a QP of the same kind that aims to come to rest, with the neighbour rows around the current
+   position (``Planner._yield``) -> ``"yield"``;
 2. hull mode only: else the paper's form (regions and limits at the samples) -> ``"samples"``;
    the hull rows of consecutive segments can be jointly infeasible for a fast robot on a bend
    while the sampled problem is not, and the sampled plan keeps the limits where the relaxed one
@@ -595,6 +596,40 @@ class Planner:
             nb_slack_weight=cfg.neighbour_slack_w, map_slack_weight=cfg.map_slack_w,
         )
 
+    def _yield(self, t_now, p, v, a, times, static: RegionSet, neighbours: tuple, modes: tuple,
+               ref_speed, timings: dict):
+        """The plan's yield (see the module docstring): ``(traj, qp, regions)``, or None if that
+        QP fails too. The plan could not keep its share of some gap; pressing on to the goal, the
+        penalties of opposing rows tie and the plan may end anywhere between them (measured: a
+        firefly wedged between two turtlebots flew on at 1.3 m/s). This one aims to come to rest
+        where braking would stop it, with the neighbour rows rebuilt around where the robot is,
+        not along the last plan: there, a neighbour crossing ahead gets rows that ask to pass in
+        front of it, and the least-intruding plan sped up to beat it across (a firefly, 0.65 ->
+        1.4 m/s into a disc). From here every row points at a neighbour's predicted place and
+        holding back meets them all; the map region is the one the robot is in now."""
+        cfg = self.cfg
+        centres, fps, shares = neighbours
+        tb = time.perf_counter()
+        hold = static.take(np.zeros(len(times), int), times)
+        hold.p = np.tile(p, (len(times), 1))
+        regions = contract(hold, centres, fps, cfg.radius_m, cfg.neighbour_tilt_rad, shares,
+                           cfg.map_margin_m)
+        try:
+            qp = build_qp(self.problem(t_now, p, v, a, goal_terms(t_now, p, v, (), cfg), times,
+                                       regions, modes[0], modes[1], ref_speed))
+        except QPBuildError:
+            qp = None
+        timings["build"] += (time.perf_counter() - tb) * 1e3
+        if qp is None:
+            return None
+        res = self.yield_solver.solve(qp)
+        timings["solve"] += res.solve_ms
+        if not res.solved:
+            return None
+        traj = Trajectory(stamp=t_now, t0=t_now, dt_knot=cfg.segment_s, degree=cfg.order + 1,
+                          ctrl=qp.ctrl(res.x))
+        return traj, qp, regions
+
     def plan(self, t_now: float, p, v, a, waypoints, regions_static: Sequence[Region] | None,
              tracks: Sequence = (), static_times: np.ndarray | None = None,
              previous: Trajectory | None = None) -> PlanResult:
@@ -668,38 +703,11 @@ class Planner:
                 if (cfg.yield_intrusion_m > 0 and terms.goals
                         and neighbour_intrusion(traj, regions, t_now + cfg.yield_horizon_s)
                         > cfg.yield_intrusion_m):
-                    # The plan cannot keep its share of some gap. Pressing on to the goal then
-                    # picks any point between opposing rows (their penalties tie), and fast
-                    # robots flew on into the robots around them (a firefly wedged between two
-                    # turtlebots, at 1.3 m/s). Coming to rest, with the same soft rows, moves it
-                    # out of the overlaps as far as its dynamics allow; the others' rows do
-                    # the rest. The goal comes back once the intrusion is gone.
-                    rest = goal_terms(t_now, p, v, (), cfg)
-                    tb = time.perf_counter()
-                    # Rows around the current position, not the last plan: along the last plan
-                    # a neighbour crossing ahead gets rows that ask to pass in front of it (the
-                    # plan's side of it at those times), and the least-intruding plan sped up to
-                    # beat it across (measured: a firefly 0.65 -> 1.4 m/s into a disc). From
-                    # where the robot is, every row points at the neighbour's predicted place,
-                    # and holding back meets them all; the map region is the one it is in now.
-                    hold = static.take(np.zeros(len(times), int), times)
-                    hold.p = np.tile(p, (len(times), 1))
-                    regions_y = contract(hold, centres, fps, cfg.radius_m,
-                                         cfg.neighbour_tilt_rad, shares, cfg.map_margin_m)
-                    try:
-                        qp_y = build_qp(self.problem(t_now, p, v, a, rest, times, regions_y,
-                                                     reg_mode, dyn_mode, ref_speed))
-                    except QPBuildError:
-                        qp_y = None
-                    timings["build"] += (time.perf_counter() - tb) * 1e3
-                    res_y = self.yield_solver.solve(qp_y) if qp_y is not None else None
-                    if res_y is not None:
-                        timings["solve"] += res_y.solve_ms
-                        if res_y.solved:
-                            qp, regions = qp_y, regions_y
-                            traj = Trajectory(stamp=t_now, t0=t_now, dt_knot=cfg.segment_s,
-                                              degree=cfg.order + 1, ctrl=qp.ctrl(res_y.x))
-                            label = "yield"
+                    yielded = self._yield(t_now, p, v, a, times, static, (centres, fps, shares),
+                                          (reg_mode, dyn_mode), ref_speed, timings)
+                    if yielded is not None:
+                        traj, qp, regions = yielded
+                        label = "yield"
                 self.last, self.last_qp = traj, qp
                 return PlanResult(traj, status, iters, label, timings, regions, times, rows,
                                   nvars)
