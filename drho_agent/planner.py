@@ -105,7 +105,7 @@ class PlannerConfig:
     neighbour_share: float = 0.5  # fraction of the free gap to a neighbour this robot may close
     neighbour_slack_w: float = 1000.0  # > 0: neighbour rows soft with this weight (see qp.py)
     share_by_speed: bool = True  # split the gap by closing speed (see gap_shares), else evenly
-    map_slack_w: float = 10000.0  # > 0: map rows soft too, weighing more (see qp._soften_rows)
+    map_slack_w: float = 10000.0  # > 0: map rows soft too, weighing more (see qp._slack_layout)
     # A plan more than yield_intrusion_m inside its neighbour rows within yield_horizon_s (it
     # cannot keep its share of some gap) is re-planned to come to rest instead of pressing on
     # to the goal (see Planner.plan); 0: off.

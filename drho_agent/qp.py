@@ -23,7 +23,7 @@ waypoints inside the horizon (position, and velocity where given); ``x(t_k)`` in
 (``region_mode="samples"``, the paper) or each segment's control points inside the regions of its
 samples (``"hull"``: each segment's Bezier control points, so by the convex-hull property the
 continuous curve is safe; the first segment, which the robot flies only until the next plan, at
-its samples); soft rows (exact penalty, ``_soften_rows``) for neighbours and, on the first
+its samples); soft rows (exact penalty, ``_slack_layout``) for neighbours and, on the first
 segment and by at most ``map_slack_max_m``, for the map; derivative limits
 at sample times (``dyn_mode="samples"``), at the knots only (``"knots"``, the paper's relaxed
 re-solve), or on the derivative control points (``"hull"``: limits hold everywhere).
@@ -91,7 +91,7 @@ class PlanProblem:
     guard_s: float = 0.25  # region rows this close to t0 are relaxed to the coasting point
     hull_samples: int = 1  # hull mode: regions of this many samples per segment (0 = all)
     nb_slack_weight: float = 0.0  # > 0: neighbour rows soft (per-segment slack), see build_qp
-    map_slack_weight: float = 0.0  # > 0: first-segment map rows soft, see _soften_rows
+    map_slack_weight: float = 0.0  # > 0: first-segment map rows soft, see _slack_layout
     map_slack_max_m: float = 0.1  # how far (m) a soft map row may be intruded
     ridge: float = 1e-9
 
@@ -401,7 +401,7 @@ def build_qp(pb: PlanProblem) -> QP:
     meta["rows_eq"] = 2 * len(per_axis)
 
     # ---- slack variables and layout ---------------------------------------------------------
-    # Soft region rows (see _soften_rows): one slack column per used group after the control
+    # Soft region rows (see _slack_layout): one slack column per used group after the control
     # points, its bounds as rows after the others. Everything is written into its final place.
     groups = [(w, rows, cap) for w, rows, cap in (
         (pb.nb_slack_weight, nb_rows, 10.0),
@@ -442,8 +442,24 @@ def build_qp(pb: PlanProblem) -> QP:
 def _slack_layout(groups, nv: int):
     """Slack columns of the soft rows: (rows of G, their columns, weight and cap per column).
 
+    Soft rows are ``a . x <= b + s_j`` with one slack ``0 <= s_j <= cap`` per group; ``build_qp``
+    writes the columns, an exact penalty (``10 w`` per m plus ``w s^2`` for a unique minimiser)
+    and the bounds (as rows) into place. Why: a neighbour row can be impossible to meet (the
+    other robot came closer than its prediction said, or both are already too close to brake
+    apart within the limits), and so can a map row of the first segment (in hull mode its Bezier
+    points are nearly fixed by the state, and a region rebuilt around a new plan can leave one
+    outside). Hard rows then make the whole QP infeasible and the planner falls back to plans
+    that ignore constraints the soft QP still weighs (measured: a firefly whose hull QP went
+    infeasible beside an obstacle flew 0.7 s of relaxed fallback plans into a waffle). With a
+    weight far above any multiplier of the feasible problem the soft QP returns the hard solution
+    whenever that exists, and otherwise the plan that intrudes least. Neighbour groups: per
+    neighbour and sample on the first segment, per neighbour and segment after (``_slack_rows``);
+    map rows are soft only on the first segment and by at most ``map_slack_max_m`` (a plan that
+    needs more, a timed waypoint behind a wall, must stay infeasible), with a higher weight: a
+    wall does not move out of the way.
+
     ``groups``: (weight, (rows of G, slack groups), cap in m); one column per group id that has
-    rows, in id order, after the ``nv`` plain variables (see ``_soften_rows``)."""
+    rows, in id order, after the ``nv`` plain variables."""
     if not groups:
         z = np.zeros(0)
         return np.zeros(0, int), np.zeros(0, int), z, z
@@ -471,53 +487,13 @@ def _slack_layout(groups, nv: int):
     return tuple(np.concatenate(x) for x in (r_i, c_i, w, caps))
 
 
-def _soften_rows(groups, Pm, c, A, G, h_l, h_u):
-    """Region rows become ``a . x <= b + s_j`` with one slack ``0 <= s_j <= cap`` per segment.
-
-    A neighbour row can be impossible to meet: the other robot came closer than its prediction
-    said, or both are already too close to brake apart within the limits. A map row of the first
-    segment can be too: in hull mode that segment's Bezier points are nearly fixed by the state,
-    and a region rebuilt around a new plan (or a robot pushed off its plan) can leave one of them
-    outside; fast aerial robots hit this beside obstacles. Hard rows then make the whole QP
-    infeasible and the planner falls back to a relaxed plan, an old plan or a brake, which ignore
-    constraints the soft QP still weighs (measured: a firefly whose hull QP went infeasible beside
-    an obstacle flew 0.7 s of relaxed fallback plans into a waffle). With an exact penalty (a
-    linear weight far above any multiplier of the feasible problem, plus a quadratic term for a
-    unique minimiser) the soft QP returns the hard solution whenever that exists, and otherwise
-    the plan that intrudes least, still obeying the dynamics and the initial state.
-
-    ``groups``: (weight, (rows of G, slack groups), cap in m); one slack per group that has
-    rows (neighbours: per sample on the first segment, per segment after; map: per segment).
-    Map rows are soft only on the first segment and by at most ``map_slack_max_m``: that is all
-    the state can force, and a plan that needs more (a timed waypoint behind a wall) must stay
-    infeasible, not cut the wall.
-    Their weight is higher than the neighbours': a wall does not move out of the way.
-
-    ``build_qp`` lays the slack columns out in place (``_slack_layout``); this applies the same
-    transformation to finished matrices.
-    """
-    nv = Pm.shape[0]
-    r_i, c_i, w, caps = _slack_layout(groups, nv)
-    n_new = len(w)
-    P2 = np.zeros((nv + n_new, nv + n_new))
-    P2[:nv, :nv] = Pm
-    P2[nv + np.arange(n_new), nv + np.arange(n_new)] = 2.0 * w
-    c2 = np.r_[c, 10.0 * w]  # linear part: 10 w per m of intrusion
-    G2 = np.hstack([G, np.zeros((G.shape[0], n_new))])
-    G2[r_i, c_i] = -1.0
-    A2 = np.hstack([A, np.zeros((A.shape[0], n_new))])
-    # The bounds as rows (finite bounds keep PIQP well scaled).
-    S = np.hstack([np.zeros((n_new, nv)), np.eye(n_new)])
-    return (P2, c2, A2, np.vstack([G2, S]), np.r_[h_l, np.zeros(n_new)], np.r_[h_u, caps])
-
-
 def _slack_rows(first: int, is_nb: np.ndarray, k: np.ndarray, seg_k: np.ndarray,
                 nb_group: np.ndarray, col: np.ndarray) -> tuple[tuple, tuple]:
     """Slack assignments ``(rows of G, groups)`` of region rows ``first, first + 1, ...``
     (``is_nb``: a neighbour row; ``k``: its sample; ``col``: its column, one per neighbour as
     ``contract`` lays them out): every neighbour row, in its time group ``nb_group`` *and* its
     neighbour's own group; the map rows of the first segment only (group 0, see
-    ``_soften_rows``).
+    ``_slack_layout``).
 
     One slack per neighbour: with one per time group for all neighbours, a crowd whose rows could
     not all be met (a firefly with 12 neighbours around it) loosened every row of that time by the
