@@ -451,26 +451,33 @@ def _previous_ok(prev: Trajectory | None, t_now: float, p, v, cfg: PlannerConfig
         return False
     if regions is not None and len(regions):
         late = regions.t >= t_now + cfg.guard_s
-        x = evaluate(prev, regions.t[late])
-        lhs = np.einsum("krj,kj->kr", regions.A[late], x)
-        viol = regions.valid[late] & (lhs > regions.b_safe[late] + 1e-3)
-        if np.any(viol):
+        if np.any(row_excess(prev, regions, late) > 1e-3):
             return False
     return True
+
+
+def row_excess(traj: Trajectory, regions: RegionSet, keep: np.ndarray,
+               src: int | None = None) -> np.ndarray:
+    """How far (m) ``traj`` goes past each valid row (of source ``src``, or any) of the regions
+    selected by the mask ``keep``, at their times: (kept regions x rows), -inf where no row."""
+    rs = RegionSet.from_regions(regions)
+    rows = rs.valid[keep] if src is None else rs.valid[keep] & (rs.src[keep] == src)
+    lhs = np.einsum("krj,kj->kr", rs.A[keep], evaluate(traj, rs.t[keep]))
+    return np.where(rows, lhs - rs.b_safe[keep], -np.inf)
 
 
 def neighbour_intrusion(traj: Trajectory, regions: RegionSet, until_s: float) -> float:
     """How far (m) ``traj`` goes inside its neighbour rows at the samples up to ``until_s``
     (0 when it keeps out of them)."""
-    rs = RegionSet.from_regions(regions)
-    early = rs.t <= until_s + 1e-9
-    if not np.any(early):
-        return 0.0
-    x = evaluate(traj, rs.t[early])
-    lhs = np.einsum("krj,kj->kr", rs.A[early], x)
-    nb = rs.valid[early] & (rs.src[early] == SRC_NEIGHBOUR)
-    viol = np.where(nb, lhs - rs.b_safe[early], 0.0)
-    return float(max(0.0, viol.max())) if viol.size else 0.0
+    early = RegionSet.from_regions(regions).t <= until_s + 1e-9
+    excess = row_excess(traj, regions, early, SRC_NEIGHBOUR)
+    return float(max(0.0, excess.max())) if excess.size else 0.0
+
+
+def _plan_of(qp, x: np.ndarray, t_now: float, cfg: PlannerConfig) -> Trajectory:
+    """The trajectory of a solved plan QP's solution ``x``, starting at ``t_now``."""
+    return Trajectory(stamp=t_now, t0=t_now, dt_knot=cfg.segment_s, degree=cfg.order + 1,
+                      ctrl=qp.ctrl(x))
 
 
 def _footprint_of(track, margin_m: float = 0.0) -> Footprint:
@@ -626,9 +633,7 @@ class Planner:
         timings["solve"] += res.solve_ms
         if not res.solved:
             return None
-        traj = Trajectory(stamp=t_now, t0=t_now, dt_knot=cfg.segment_s, degree=cfg.order + 1,
-                          ctrl=qp.ctrl(res.x))
-        return traj, qp, regions
+        return _plan_of(qp, res.x, t_now, cfg), qp, regions
 
     def plan(self, t_now: float, p, v, a, waypoints, regions_static: Sequence[Region] | None,
              tracks: Sequence = (), static_times: np.ndarray | None = None,
@@ -698,8 +703,7 @@ class Planner:
                 status, iters = res.status, res.iterations
                 rows, nvars = qp.G.shape[0] + qp.A.shape[0], qp.n
             if res.solved:
-                traj = Trajectory(stamp=t_now, t0=t_now, dt_knot=cfg.segment_s,
-                                  degree=cfg.order + 1, ctrl=qp.ctrl(res.x))
+                traj = _plan_of(qp, res.x, t_now, cfg)
                 if (cfg.yield_intrusion_m > 0 and terms.goals
                         and neighbour_intrusion(traj, regions, t_now + cfg.yield_horizon_s)
                         > cfg.yield_intrusion_m):
