@@ -238,23 +238,30 @@ def predict_const_accel(
     """Positions and velocities (n x 2 each) at ``t_s`` from one state (see module docstring)."""
     p, v, a = (np.asarray(x, float).reshape(2) for x in (p, v, a))
     t = np.asarray(t_s, float).reshape(-1)
-    hold = _accel_hold(v, a, cfg)
+    hold = float(_accel_holds(v[None], a[None], cfg)[0])
     dt = t - stamp_s
     dta = np.clip(dt, -hold, hold)[:, None]
     rest = (dt[:, None] - dta)
     pos = p + v * dta + 0.5 * a * dta**2 + (v + a * dta) * rest
     vel = np.broadcast_to(v + a * dta, pos.shape).copy()
-    cap = min(cfg.v_cap_mps, 1.5 * float(np.hypot(*v)) + 0.3)
+    cap = float(_speed_caps(np.hypot(*v), cfg))
     return _cap_speed(t, pos, vel, stamp_s, p, cap)
 
 
-def _accel_hold(v: np.ndarray, a: np.ndarray, cfg: PredictionConfig) -> float:
-    """How long constant acceleration is held: braking (``a . v < 0``) stops, not reverses."""
-    hold = cfg.accel_hold_s
-    av = float(a @ v)
-    if av < 0.0:
-        hold = min(hold, -float(v @ v) / av)
+def _accel_holds(v: np.ndarray, a: np.ndarray, cfg: PredictionConfig) -> np.ndarray:
+    """How long constant acceleration is held, per row of ``v``, ``a`` (N x 2 each): braking
+    (``a . v < 0``) stops, not reverses."""
+    av = np.einsum("ij,ij->i", a, v)
+    hold = np.full(len(av), float(cfg.accel_hold_s))
+    brake = av < 0.0
+    if brake.any():
+        hold[brake] = np.fmin(hold[brake], -np.einsum("ij,ij->i", v[brake], v[brake]) / av[brake])
     return hold
+
+
+def _speed_caps(v_seen_mps, cfg: PredictionConfig) -> np.ndarray:
+    """Predicted-speed caps for top speeds seen in the window (m/s, array or scalar)."""
+    return np.fmin(cfg.v_cap_mps, 1.5 * np.asarray(v_seen_mps, float) + 0.3)
 
 
 class Predictor:
@@ -315,7 +322,7 @@ class Predictor:
         beyond = t > t_hold
         if np.any(beyond):
             pos[beyond] += vel[beyond] * (t[beyond] - t_hold)[:, None]
-        cap = min(self.cfg.v_cap_mps, 1.5 * self._v_seen + 0.3)
+        cap = float(_speed_caps(self._v_seen, self.cfg))
         # t_ref_s is the newest stamp, so the fit's value there is coef[0].
         return _cap_speed(t, pos, vel, stamp, coef[0], cap)
 
@@ -337,15 +344,8 @@ def _set_many(predictors, newest: np.ndarray, v_seen: list, fits: list) -> None:
         rows[:, 0] = newest[ca, 0]
         rows[:, 3:9] = newest[ca, 1:7]
         v, a = rows[:, 5:7], rows[:, 7:9]
-        # _accel_hold: braking (a . v < 0) stops, not reverses (Python's min: np.fmin).
-        av = np.einsum("ij,ij->i", a, v)
-        hold = np.full(len(ca), float(cfg.accel_hold_s))
-        brake = av < 0.0
-        if brake.any():
-            hold[brake] = np.fmin(hold[brake],
-                                  -np.einsum("ij,ij->i", v[brake], v[brake]) / av[brake])
-        rows[:, 1] = hold
-        rows[:, 2] = np.fmin(cfg.v_cap_mps, 1.5 * np.hypot(v[:, 0], v[:, 1]) + 0.3)
+        rows[:, 1] = _accel_holds(v, a, cfg)
+        rows[:, 2] = _speed_caps(np.hypot(v[:, 0], v[:, 1]), cfg)
         for r, row in zip(ca, rows, strict=True):
             models[r] = (False, row)
     poly = [r for r, fit in enumerate(fits) if fit is not None]
@@ -373,7 +373,7 @@ def _poly_rows(newest: np.ndarray, v_seen: list, fits: list, poly: list,
     rows[:, 1] = [fits[r].t_ref_s for r in poly]
     rows[:, 2] = scale
     rows[:, 3] = stamp + cfg.poly_hold_s
-    rows[:, 4] = np.fmin(cfg.v_cap_mps, 1.5 * np.array([v_seen[r] for r in poly]) + 0.3)
+    rows[:, 4] = _speed_caps([v_seen[r] for r in poly], cfg)
     mats = rows[:, 5:].reshape(len(poly), deg + 1, 6)
     dcoef = coef[:, 1:] * np.arange(1, deg + 1)[None, :, None]
     mats[..., :2] = coef
