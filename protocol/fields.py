@@ -8,7 +8,9 @@ so the three can never disagree.
 from __future__ import annotations
 
 import math
+import struct
 from dataclasses import dataclass
+from functools import cached_property
 from typing import Any
 
 import numpy as np
@@ -135,6 +137,10 @@ class Str(Kind):
         return s
 
 
+_SMALL = 16  # float arrays up to this many values are checked without numpy
+_STRUCT_CHAR = {2: "e", 4: "f", 8: "d"}
+
+
 @dataclass(frozen=True)
 class Array(Kind):
     """A numeric array packed as little-endian bytes.
@@ -155,43 +161,66 @@ class Array(Kind):
         arr = np.ascontiguousarray(np.asarray(value, dtype=self.dtype))
         return arr.tobytes()
 
+    @cached_property
+    def _layout(self) -> tuple:
+        """(wire dtype, native dtype, item bytes, values per row or in all, has a free dimension,
+        struct format prefix for floats or None): computed once per field kind, not per message
+        (per-call overhead dominated decoding)."""
+        dt = np.dtype(self.dtype)
+        fixed = math.prod(d for d in self.shape if d is not None)
+        fmt = (dt.str[0], _STRUCT_CHAR[dt.itemsize]) if dt.kind == "f" else None
+        return dt, dt.newbyteorder("="), dt.itemsize, fixed, None in self.shape, fmt
+
     def unpack(self, raw: Any, field: str) -> np.ndarray:
         if not isinstance(raw, (bytes, bytearray, memoryview)):
             raise ProtocolError(
                 f"{field}: expected packed {self.dtype} bytes, got {type(raw).__name__}", field
             )
-        dt = np.dtype(self.dtype)
+        dt, native, itemsize, fixed, free, fmt = self._layout
         raw = bytes(raw)
-        if len(raw) % dt.itemsize:
+        n_bytes = len(raw)
+        if n_bytes % itemsize:
             raise ProtocolError(
-                f"{field}: {len(raw)} bytes is not a whole number of {self.dtype} items", field
+                f"{field}: {n_bytes} bytes is not a whole number of {self.dtype} items", field
             )
-        flat = np.frombuffer(raw, dtype=dt)
-        fixed = math.prod(d for d in self.shape if d is not None)
-        if None in self.shape:
-            if flat.size % fixed:
+        size = n_bytes // itemsize
+        if free:
+            if size % fixed:
                 raise ProtocolError(
-                    f"{field}: {flat.size} values do not fill rows of shape {self.shape}", field
+                    f"{field}: {size} values do not fill rows of shape {self.shape}", field
                 )
-            rows = flat.size // fixed
+            rows = size // fixed
             if not self.min_rows <= rows <= self.max_rows:
                 raise ProtocolError(
                     f"{field}: expected {self.min_rows}..{self.max_rows} rows, got {rows}", field
                 )
             shape = tuple(rows if d is None else d for d in self.shape)
         else:
-            if flat.size != fixed:
+            if size != fixed:
                 raise ProtocolError(
-                    f"{field}: expected {fixed} values (shape {self.shape}), got {flat.size}", field
+                    f"{field}: expected {fixed} values (shape {self.shape}), got {size}", field
                 )
             shape = self.shape
-        arr = flat.reshape(shape).astype(dt.newbyteorder("="), copy=True)
-        if dt.kind == "f":
-            if np.isnan(arr).any():
-                raise ProtocolError(f"{field}: NaN is not allowed", field)
-            if not self.allow_inf and not np.isfinite(arr).all():
-                raise ProtocolError(f"{field}: expected finite values", field)
+        if fmt is None:
+            return np.frombuffer(raw, dtype=dt).astype(native).reshape(shape)
+        if size <= _SMALL:
+            # States, odometry, waypoints: a handful of floats, checked as Python floats (a
+            # fifth of the time of numpy's per-call overhead on 2-vectors).
+            vals = struct.unpack(f"{fmt[0]}{size}{fmt[1]}", raw)
+            if not all(map(math.isfinite, vals)):
+                self._reject_nonfinite(any(map(math.isnan, vals)), field)
+            return np.array(vals, dtype=native).reshape(shape)
+        arr = np.frombuffer(raw, dtype=dt).astype(native).reshape(shape)
+        # One finiteness pass in the common case; NaN vs inf is told apart only on a defect.
+        if not np.isfinite(arr).all():
+            self._reject_nonfinite(bool(np.isnan(arr).any()), field)
         return arr
+
+    def _reject_nonfinite(self, has_nan: bool, field: str) -> None:
+        if has_nan:
+            raise ProtocolError(f"{field}: NaN is not allowed", field)
+        if not self.allow_inf:
+            raise ProtocolError(f"{field}: expected finite values", field)
 
     def schema(self) -> dict:
         return {

@@ -131,6 +131,36 @@ def test_rejects_non_finite():
     _reject(P.Trajectory, raw, "ctrl")
 
 
+# 4 and 16 values are checked as Python floats, 18 and 80 with numpy
+@pytest.mark.parametrize("rows", [2, 8, 9, 40])
+@pytest.mark.parametrize("bad", [math.nan, math.inf, -math.inf])
+def test_rejects_non_finite_in_small_and_large_arrays(rows, bad):
+    raw = _raw(samples()[4])
+    ctrl = np.arange(2.0 * rows).reshape(rows, 2)
+    ctrl[rows - 1, 1] = bad
+    raw["ctrl"] = ctrl.tobytes()
+    _reject(P.Trajectory, raw, "ctrl")
+    ctrl[rows - 1, 1] = 0.5
+    raw["ctrl"] = ctrl.tobytes()
+    out = P.decode(P.Trajectory, msgpack.packb(raw, use_bin_type=True))
+    assert out.ctrl.shape == (rows, 2) and out.ctrl.dtype == np.float64
+    np.testing.assert_array_equal(out.ctrl, ctrl)
+    out.ctrl[0, 0] = 7.0  # a writable copy, not a view of the payload
+
+
+@pytest.mark.parametrize("n", [4, 360])
+def test_scan_allows_inf_in_short_and_long_scans(n):
+    raw = _raw(samples()[3])
+    r = np.full(n, 2.0, np.float32)
+    r[1] = np.inf
+    raw["ranges"] = r.tobytes()
+    out = P.decode(P.Scan, msgpack.packb(raw, use_bin_type=True))
+    assert out.ranges.dtype == np.float32 and np.isinf(out.ranges[1]) and out.ranges[0] == 2.0
+    r[2] = np.nan
+    raw["ranges"] = r.tobytes()
+    _reject(P.Scan, raw, "ranges")
+
+
 def test_scan_allows_inf_but_not_nan():
     raw = _raw(samples()[3])
     P.decode(P.Scan, msgpack.packb(raw, use_bin_type=True))  # +inf ranges are "no return"
