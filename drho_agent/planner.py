@@ -96,10 +96,18 @@ class PlannerConfig:
     max_region_obstacles: int = 16
     map_margin_m: float = 0.05  # kept from map obstacles beyond the radius (perception error)
     # Neighbour contraction (measured on circle-8/16, cross-8, empty-swap-2 in lockstep; the
-    # paper's settings 0 / 0.05 / 1.0 / hard collided in all three crossing scenes): a right-hand
-    # tilt breaks head-on symmetry, a 0.1 m margin covers prediction error, each robot closes
-    # half the free gap (reciprocal, BVC-style) and neighbour rows are soft (exact penalty).
-    neighbour_tilt_rad: float = 0.2
+    # paper's settings 0 / 0.05 / 1.0 / hard collided in all three crossing scenes): a tilt of
+    # every row breaks head-on symmetry (both robots veer left), a 0.1 m margin covers prediction
+    # error, each robot closes half the free gap (reciprocal, BVC-style) and neighbour rows are
+    # soft (exact penalty). Rows only within neighbour_horizon_s: the paper contracts every region
+    # of the horizon by the predicted neighbours, but a polynomial fitted to a neighbour's past
+    # states and extrapolated 2-4 s is wrong in a crowd where everyone reacts, and its rows block
+    # ways that will be free (headless circle-16, ideal tracking: makespan 30.3 s with rows over
+    # all 4 s and tilt 0.2; 26.8 s with 1.5 s; 17.9 s with 2 s and tilt 0.5). 2 s is over twice
+    # the longest stop of any model (firefly: v/a + a/j = 0.9 s), so a plan within its rows for
+    # 2 s can always still stop short of what the next cycle's rows show.
+    neighbour_tilt_rad: float = 0.5
+    neighbour_horizon_s: float = 2.0  # <= 0: rows over the whole horizon (the paper)
     neighbour_margin_m: float = 0.1  # added to each neighbour's footprint: prediction error
     jerk_margin_factor: float = 1.0  # jerk-limited robots add this x |v| a_max / j_max (m)
     neighbour_share: float = 0.5  # fraction of the free gap to a neighbour this robot may close
@@ -588,6 +596,11 @@ class Planner:
             return times, np.zeros((0, 2))
         return times, evaluate(self.last, times)
 
+    def _neighbour_until(self, t_now: float) -> float:
+        """The last sample time (s) that gets neighbour rows (see ``neighbour_horizon_s``)."""
+        h = self.cfg.neighbour_horizon_s
+        return t_now + h + 1e-9 if h > 0 else math.inf
+
     def problem(self, t_now, p, v, a, terms: GoalTerms, times, regions, safety: str,
                 dyn_mode: str, ref_speed=None) -> PlanProblem:
         cfg = self.cfg
@@ -619,6 +632,8 @@ class Planner:
         tb = time.perf_counter()
         hold = static.take(np.zeros(len(times), int), times)
         hold.p = np.tile(p, (len(times), 1))
+        # Rows over the whole horizon here (not only neighbour_horizon_s): the place to rest
+        # must stay clear of the neighbours' predicted places after 2 s too.
         regions = contract(hold, centres, fps, cfg.radius_m, cfg.neighbour_tilt_rad, shares,
                            cfg.map_margin_m)
         try:
@@ -672,7 +687,7 @@ class Planner:
                 shares = shares[ok]
         t1 = time.perf_counter()
         regions = contract(static, centres, fps, cfg.radius_m, cfg.neighbour_tilt_rad,
-                           shares, cfg.map_margin_m)
+                           shares, cfg.map_margin_m, self._neighbour_until(t_now))
         t2 = time.perf_counter()
         timings["prediction"] = (t1 - t0) * 1e3
         timings["contraction"] = (t2 - t1) * 1e3

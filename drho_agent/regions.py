@@ -44,6 +44,7 @@ All lengths m, times s.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 
@@ -446,6 +447,7 @@ def contract(
     tilt_rad: float = 0.0,
     share: float | np.ndarray = 1.0,
     map_margin_m: float = 0.0,
+    until_s: float = math.inf,
 ) -> RegionSet:
     """Feedback phase: add neighbour rows, then shrink every row by ``own_radius_m`` (map obstacle
     rows by ``map_margin_m`` more: shapes fitted to LiDAR points end up to a ray spacing short at
@@ -456,13 +458,15 @@ def contract(
     reference point ``p`` and time ``t_s``. ``centres`` (N x K x 2, m): each neighbour's predicted
     centre at each region's time; ``footprints``: their rotation-free shapes. ``tilt_rad`` turns
     each neighbour row's normal clockwise (a fleet-wide convention that breaks head-on symmetry:
-    both robots lean to their right); 0 is the paper's plain supporting hyperplane. ``share``: the
+    the row gives way on the robot's left, so both veer left and pass each other on their right);
+    0 is the paper's plain supporting hyperplane. ``share``: the
     fraction of the free gap between this robot (at ``p``) and the inflated neighbour that this
     robot may close, one for all or one per neighbour. 1 is the paper (the supporting hyperplane of
     the neighbour itself); 0.5 splits the gap as buffered Voronoi cells do, which is reciprocally
     safe when both robots predict each other well: two robots that both close the whole gap at
-    once can meet in the middle, two that each close complementary shares cannot. Returns a new
-    ``RegionSet``; the input is not modified.
+    once can meet in the middle, two that each close complementary shares cannot. ``until_s``:
+    neighbour rows only in the regions of times up to this (s); later ones keep their static rows
+    alone. Returns a new ``RegionSet``; the input is not modified.
     """
     rs = RegionSet.from_regions(regions)
     n_k = len(rs)
@@ -519,11 +523,12 @@ def contract(
         free = gap - r_own
         nb_b = np.einsum("kjd,kd->kj", a, pts) + np.where(
             frozen, gap, r_own + np.where(free < 0.0, 0.5, share) * free)
-        # Enters the (unshrunk) static region: no static row separates it.
+        # Enters the (unshrunk) static region: no static row separates it; and within the
+        # neighbour horizon (a region without a time, NaN, counts as within).
         dots = np.einsum("krd,kjd->krj", sa, C)
         l1 = (np.abs(sa[..., 0]) + np.abs(sa[..., 1]))[..., None]
         sup = dots - half * np.where(square, l1, 1.0)
-        enters = ~np.any(sup >= sb[..., None] - 1e-9, axis=1)
+        enters = ~np.any(sup >= sb[..., None] - 1e-9, axis=1) & ~(rs.t > until_s)[:, None]
         # Row of neighbour i against the footprint of neighbour j.
         dots_nb = np.einsum("kid,kjd->kij", nb_a, C)
         l1_nb = (np.abs(nb_a[..., 0]) + np.abs(nb_a[..., 1]))[..., None]

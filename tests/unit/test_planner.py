@@ -18,7 +18,7 @@ from drho_agent.planner import (
     goal_terms,
     sample_times,
 )
-from drho_agent.regions import build_static_regions
+from drho_agent.regions import SRC_NEIGHBOUR, build_static_regions
 from drho_agent.solver import SolveResult
 from protocol import Trajectory, Waypoint, evaluate
 
@@ -376,11 +376,34 @@ def test_a_plan_that_cannot_keep_its_share_of_a_gap_stops_pressing_on(yield_m):
         res = planner.plan(0.0, p, v, a, wps, None, pair)
         seen.add(res.fallback)
     # Once it has yielded, the last plan stops short, the rows along it agree, and the next
-    # cycles plan the stop without yielding.
-    x_end = float(evaluate(res.traj, 4.0)[0])  # measured: 0.38 m yielding, 3.52 m pressing on
+    # cycles plan the stop without yielding. Neighbour rows reach neighbour_horizon_s ahead:
+    # the plan waits that long (past it, the plan is a hope the next cycles' rows revise).
+    t_rows = cfg.neighbour_horizon_s
+    x_rows = evaluate(res.traj, np.linspace(0.0, t_rows, 21))[:, 0]
+    x_end = float(evaluate(res.traj, 4.0)[0])  # measured: 0.44 m yielding, 3.13 m pressing on
     if yield_m:
         assert "yield" in seen
-        assert x_end < 0.6 - 0.2  # short of the pair
+        assert x_rows.max() < 0.6 - 0.2  # short of the pair
     else:
         assert seen == {"none"}
-        assert x_end > 2.5
+        assert x_rows.max() > 1.5 and x_end > 2.5
+
+
+@pytest.mark.parametrize("horizon_s", [2.0, 0.0])
+def test_neighbour_rows_reach_only_the_neighbour_horizon(horizon_s):
+    # A robot standing 1.5 m ahead: its rows are in the regions of the first 2 s only (or of
+    # the whole 4 s with the paper's setting, 0), and the plan stays clear of it while they hold.
+    cfg = PlannerConfig(order=2, radius_m=0.2, v_max_mps=1.0, a_max_mps2=2.0,
+                        sensing_range_m=5.0, neighbour_horizon_s=horizon_s)
+    planner = Planner(cfg)
+    p, v, a = np.zeros(2), np.zeros(2), np.zeros(2)
+    wps = [Waypoint(p=np.array([6.0, 0.0]))]
+    nb = _Standing([1.5, 0.0], 0.2)
+    for _ in range(3):
+        res = planner.plan(0.0, p, v, a, wps, None, [nb])
+    has_row = np.any(res.regions.valid & (res.regions.src == SRC_NEIGHBOUR), axis=1)
+    lead = res.regions.t - 0.0
+    last = cfg.horizon_s if horizon_s <= 0 else horizon_s
+    assert np.all(has_row[lead <= last + 1e-9]) and not np.any(has_row[lead > last + 1e-9])
+    t = np.linspace(0.0, last, 41)
+    assert np.linalg.norm(evaluate(res.traj, t) - nb.p, axis=1).min() > 0.4

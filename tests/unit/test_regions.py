@@ -232,6 +232,24 @@ def test_tilt_turns_the_neighbour_row_clockwise():
         >= 0.2 - 1e-6
 
 
+def test_neighbour_rows_only_up_to_the_neighbour_horizon():
+    # Ten samples 0.1 s apart, a neighbour 1 m ahead at every one: with until_s = 0.45 s only
+    # the first five regions get its row; the later ones keep their static rows alone.
+    times = 0.1 * np.arange(10)
+    static = build_static_regions(np.zeros((10, 2)), [[]] * 10, RANGE, times_s=times)
+    ahead = np.tile([1.0, 0.0], (1, 10, 1))
+    regs = contract(static, ahead, [footprint([0.2])], 0.2, until_s=0.45)
+    counts = [int(np.sum(reg.src == SRC_NEIGHBOUR)) for reg in regs]
+    assert counts == [1] * 5 + [0] * 5
+    assert all(np.sum(reg.src != SRC_NEIGHBOUR) == np.sum(st.src != SRC_NEIGHBOUR)
+               for reg, st in zip(regs, static, strict=True))
+    # Regions without a time (NaN) count as within the horizon.
+    untimed = build_static_regions(np.zeros((2, 2)), [[]] * 2, RANGE)
+    assert np.all(np.isnan(RegionSet.from_regions(untimed).t))
+    regs = contract(untimed, np.tile([1.0, 0.0], (1, 2, 1)), [footprint([0.2])], 0.2, until_s=0.0)
+    assert [int(np.sum(reg.src == SRC_NEIGHBOUR)) for reg in regs] == [1, 1]
+
+
 def test_region_set_behaves_like_a_list_of_regions():
     obstacles = [Circle([1.5, 0.0], 0.3)]
     pts = np.array([[0.0, 0.0], [0.5, 0.0], [1.0, 1.0]])
