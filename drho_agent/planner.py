@@ -107,6 +107,11 @@ class PlannerConfig:
     # the longest stop of any model (firefly: v/a + a/j = 0.9 s), so a plan within its rows for
     # 2 s can always still stop short of what the next cycle's rows show.
     neighbour_tilt_rad: float = 0.5
+    # The tilt only toward neighbours closing in faster than this (head-on and crossing, where
+    # symmetry needs breaking): tilted rows against a slow robot crossing ahead kept a firefly
+    # beside it, at its speed, for ~20 s in 3 of 3 default runs (arrival 43-59 s); gated, 22-27 s
+    # in 2 of 2, and fleet circle-16 took 20.9 s (19.4-21.8 ungated; headless 21.9 vs 17.9).
+    tilt_min_closing_mps: float = 0.1
     neighbour_horizon_s: float = 2.0  # <= 0: rows over the whole horizon (the paper)
     neighbour_margin_m: float = 0.1  # added to each neighbour's footprint: prediction error
     jerk_margin_factor: float = 1.0  # jerk-limited robots add this x |v| a_max / j_max (m)
@@ -537,6 +542,21 @@ def gap_shares(p, v, neighbour_states, base: float = 0.5, floor_mps: float = 0.1
     return out
 
 
+def closing_speeds(p, v, neighbour_states) -> np.ndarray:
+    """How fast (m/s) each neighbour and this robot close in on each other along the line
+    between them (negative: moving apart), from this robot's ``p, v`` and each neighbour's newest
+    ``(t, p, v, a)``."""
+    p = np.asarray(p, float).reshape(2)
+    v = np.asarray(v, float).reshape(2)
+    out = np.zeros(len(neighbour_states))
+    for j, (_, pj, vj, _) in enumerate(neighbour_states):
+        n = np.asarray(pj, float) - p
+        d = float(np.hypot(*n))
+        if d > 1e-9:
+            out[j] = float((v - np.asarray(vj, float)) @ n) / d
+    return out
+
+
 def _clamp_norm(x: np.ndarray, limit: float) -> np.ndarray:
     """``x`` scaled down to norm ``limit`` if longer. Used on the measured acceleration (an initial
     condition from order 3 on): a contact impulse shows up in odometry as 10+ m/s^2, from which no
@@ -677,7 +697,8 @@ class Planner:
         tracks = list(tracks or ())
         centres = predict_centres(tracks, times)
         fps = [_footprint_of(tr, neighbour_margin(v, cfg)) for tr in tracks]
-        shares = (gap_shares(p, v, [tr.newest_state() for tr in tracks], cfg.neighbour_share)
+        states = [tr.newest_state() for tr in tracks]
+        shares = (gap_shares(p, v, states, cfg.neighbour_share)
                   if cfg.share_by_speed else np.full(len(tracks), cfg.neighbour_share))
         if len(fps):
             ok = np.all(np.isfinite(centres), axis=(1, 2))  # a broken prediction is skipped
@@ -685,8 +706,11 @@ class Planner:
                 centres = centres[ok]
                 fps = [f for f, keep in zip(fps, ok, strict=True) if keep]
                 shares = shares[ok]
+                states = [st for st, keep in zip(states, ok, strict=True) if keep]
         t1 = time.perf_counter()
-        regions = contract(static, centres, fps, cfg.radius_m, cfg.neighbour_tilt_rad,
+        tilts = np.where(closing_speeds(p, v, states) > cfg.tilt_min_closing_mps,
+                         cfg.neighbour_tilt_rad, 0.0)
+        regions = contract(static, centres, fps, cfg.radius_m, tilts,
                            shares, cfg.map_margin_m, self._neighbour_until(t_now))
         t2 = time.perf_counter()
         timings["prediction"] = (t1 - t0) * 1e3

@@ -444,7 +444,7 @@ def contract(
     centres: np.ndarray,
     footprints: Sequence[Footprint],
     own_radius_m: float,
-    tilt_rad: float = 0.0,
+    tilt_rad: float | np.ndarray = 0.0,
     share: float | np.ndarray = 1.0,
     map_margin_m: float = 0.0,
     until_s: float = math.inf,
@@ -458,8 +458,8 @@ def contract(
     reference point ``p`` and time ``t_s``. ``centres`` (N x K x 2, m): each neighbour's predicted
     centre at each region's time; ``footprints``: their rotation-free shapes. ``tilt_rad`` turns
     each neighbour row's normal clockwise (a fleet-wide convention that breaks head-on symmetry:
-    the row gives way on the robot's left, so both veer left and pass each other on their right);
-    0 is the paper's plain supporting hyperplane. ``share``: the
+    the row gives way on the robot's left, so both veer left and pass each other on their right),
+    one for all or one per neighbour; 0 is the paper's plain supporting hyperplane. ``share``: the
     fraction of the free gap between this robot (at ``p``) and the inflated neighbour that this
     robot may close, one for all or one per neighbour. 1 is the paper (the supporting hyperplane of
     the neighbour itself); 0.5 splits the gap as buffered Voronoi cells do, which is reciprocally
@@ -493,9 +493,10 @@ def contract(
         q = np.where(square[None, :, None], q_square, q_circle)
         inside = np.linalg.norm(q - P, axis=-1) < 1e-9
         a = _unit_rows(np.where(inside[..., None], C - P, q - P))
-        if tilt_rad:
-            c, s = np.cos(tilt_rad), np.sin(tilt_rad)
-            a = a @ np.array([[c, s], [-s, c]]).T  # clockwise by tilt_rad
+        tilt = np.broadcast_to(np.asarray(tilt_rad, float), (n_nb,))
+        if np.any(tilt):
+            c, s = np.cos(tilt), np.sin(tilt)  # clockwise by each neighbour's tilt
+            a = np.stack([c * a[..., 0] + s * a[..., 1], -s * a[..., 0] + c * a[..., 1]], -1)
         # The reference points come from the previous plan, which may pass *through* the
         # neighbour (it was planned before the neighbour was known, or its prediction moved). A
         # normal that flips between consecutive samples would then ask the robot to be on the

@@ -407,3 +407,41 @@ def test_neighbour_rows_reach_only_the_neighbour_horizon(horizon_s):
     assert np.all(has_row[lead <= last + 1e-9]) and not np.any(has_row[lead > last + 1e-9])
     t = np.linspace(0.0, last, 41)
     assert np.linalg.norm(evaluate(res.traj, t) - nb.p, axis=1).min() > 0.4
+
+
+def test_closing_speeds_are_signed_along_the_line_between_the_robots():
+    from drho_agent.planner import closing_speeds
+
+    st = lambda p, v: (0.0, np.asarray(p, float), np.asarray(v, float), np.zeros(2))  # noqa: E731
+    out = closing_speeds([0.0, 0.0], [1.0, 0.0],
+                         [st([2.0, 0.0], [-0.5, 0.0]), st([2.0, 0.0], [2.0, 0.0]),
+                          st([0.0, 3.0], [1.0, 0.0]), st([0.0, 0.0], [0.0, 0.0])])
+    assert out == pytest.approx([1.5, -1.0, 0.0, 0.0])
+
+
+def test_rows_are_tilted_only_toward_neighbours_closing_in():
+    # One neighbour comes head-on (its row tilted), one drives away ahead (its row plain).
+    cfg = PlannerConfig(order=2, radius_m=0.2, v_max_mps=1.0, a_max_mps2=2.0,
+                        sensing_range_m=5.0, yield_intrusion_m=0.0)
+
+    class _Moving(_Standing):
+        def __init__(self, p, v):
+            super().__init__(p, 0.2)
+            self.v = np.asarray(v, float)
+
+        def predict(self, ts):
+            return self.p + np.outer(np.atleast_1d(ts), self.v)
+
+        def newest_state(self):
+            return 0.0, self.p, self.v, np.zeros(2)
+
+    planner = Planner(cfg)
+    p, v = np.zeros(2), np.array([0.5, 0.0])
+    wps = [Waypoint(p=np.array([6.0, 0.0]))]
+    for nb, tilted in ((_Moving([1.5, 0.0], [-0.5, 0.0]), True),
+                       (_Moving([1.0, 0.0], [1.0, 0.0]), False)):
+        res = planner.plan(0.0, p, v, np.zeros(2), wps, None, [nb])
+        k0 = res.regions.src[0] == SRC_NEIGHBOUR
+        a = res.regions.A[0][k0 & res.regions.valid[0]][0]
+        angle = float(np.arctan2(a[1], a[0]))
+        assert angle == pytest.approx(-cfg.neighbour_tilt_rad if tilted else 0.0, abs=1e-6)

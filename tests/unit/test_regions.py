@@ -250,6 +250,17 @@ def test_neighbour_rows_only_up_to_the_neighbour_horizon():
     assert [int(np.sum(reg.src == SRC_NEIGHBOUR)) for reg in regs] == [1, 1]
 
 
+def test_tilt_per_neighbour_turns_only_that_neighbours_row():
+    static = build_static_regions(np.zeros((1, 2)), [[]], RANGE)
+    centres = np.array([[[1.0, 0.0]], [[-1.0, 0.0]]])
+    (reg,) = contract(static, centres, [footprint([0.2]), footprint([0.2])], 0.2,
+                      np.array([0.3, 0.0]))
+    rows = reg.A[reg.src == SRC_NEIGHBOUR]
+    assert len(rows) == 2
+    angles = sorted(np.arctan2(rows[:, 1], rows[:, 0]))
+    assert np.allclose(angles, [-0.3, np.pi]) or np.allclose(angles, [-np.pi, -0.3])
+
+
 def test_region_set_behaves_like_a_list_of_regions():
     obstacles = [Circle([1.5, 0.0], 0.3)]
     pts = np.array([[0.0, 0.0], [0.5, 0.0], [1.0, 1.0]])
