@@ -527,34 +527,38 @@ def gap_shares(p, v, neighbour_states, base: float = 0.5, floor_mps: float = 0.1
     seeing the same two velocities, takes the complement, so the two shares still add up to the
     whole gap; equal speeds (head-on swaps, the circle) keep the even split. ``neighbour_states``:
     ``(t, p, v, a)`` per neighbour (its newest state)."""
+    u = approach_speeds(p, v, neighbour_states)
+    out = np.full(len(neighbour_states), float(base))
+    for j, (u_i, u_j) in enumerate(u):
+        if np.isnan(u_i):
+            continue  # coincident: no line between them
+        u_i, u_j = max(0.0, u_i), max(0.0, u_j)
+        out[j] = np.clip(2.0 * base * (u_i + floor_mps) / (u_i + u_j + 2.0 * floor_mps), lo, hi)
+    return out
+
+
+def approach_speeds(p, v, neighbour_states) -> np.ndarray:
+    """Per neighbour (rows), this robot's speed toward it and its speed toward this robot along
+    the line between them (m/s, negative: away), from this robot's ``p, v`` and each neighbour's
+    newest ``(t, p, v, a)``; NaN for a neighbour at the same point."""
     p = np.asarray(p, float).reshape(2)
     v = np.asarray(v, float).reshape(2)
-    out = np.full(len(neighbour_states), float(base))
+    out = np.full((len(neighbour_states), 2), np.nan)
     for j, (_, pj, vj, _) in enumerate(neighbour_states):
         n = np.asarray(pj, float) - p
         d = float(np.hypot(*n))
         if d < 1e-9:
             continue
         n /= d
-        u_i = max(0.0, float(v @ n))
-        u_j = max(0.0, -float(np.asarray(vj, float) @ n))
-        out[j] = np.clip(2.0 * base * (u_i + floor_mps) / (u_i + u_j + 2.0 * floor_mps), lo, hi)
+        out[j] = float(v @ n), -float(np.asarray(vj, float) @ n)
     return out
 
 
 def closing_speeds(p, v, neighbour_states) -> np.ndarray:
-    """How fast (m/s) each neighbour and this robot close in on each other along the line
-    between them (negative: moving apart), from this robot's ``p, v`` and each neighbour's newest
-    ``(t, p, v, a)``."""
-    p = np.asarray(p, float).reshape(2)
-    v = np.asarray(v, float).reshape(2)
-    out = np.zeros(len(neighbour_states))
-    for j, (_, pj, vj, _) in enumerate(neighbour_states):
-        n = np.asarray(pj, float) - p
-        d = float(np.hypot(*n))
-        if d > 1e-9:
-            out[j] = float((v - np.asarray(vj, float)) @ n) / d
-    return out
+    """How fast (m/s) this robot and each neighbour close in on each other (negative: moving
+    apart; 0 for a neighbour at the same point)."""
+    u = approach_speeds(p, v, neighbour_states).reshape(-1, 2)
+    return np.nan_to_num(u[:, 0] + u[:, 1], nan=0.0)
 
 
 def _clamp_norm(x: np.ndarray, limit: float) -> np.ndarray:
