@@ -110,7 +110,7 @@ class PlannerConfig:
     # The tilt only toward neighbours closing in faster than this (head-on and crossing, where
     # symmetry needs breaking): tilted rows against a slow robot crossing ahead kept a firefly
     # beside it, at its speed, for ~20 s in 3 of 3 default runs (arrival 43-59 s); gated, 22-27 s
-    # in 2 of 2, and fleet circle-16 took 20.9 s (19.4-21.8 ungated; headless 21.9 vs 17.9).
+    # in 3 of 3, and fleet circle-16 took 20.9 s (19.4-21.8 ungated; headless 21.9 vs 17.9).
     tilt_min_closing_mps: float = 0.1
     neighbour_horizon_s: float = 2.0  # <= 0: rows over the whole horizon (the paper)
     neighbour_margin_m: float = 0.1  # added to each neighbour's footprint: prediction error
@@ -657,7 +657,8 @@ class Planner:
         hold = static.take(np.zeros(len(times), int), times)
         hold.p = np.tile(p, (len(times), 1))
         # Rows over the whole horizon here (not only neighbour_horizon_s): the place to rest
-        # must stay clear of the neighbours' predicted places after 2 s too.
+        # must stay clear of the neighbours' predicted places after 2 s too. The tilt is not
+        # gated by closing speed here (measured that way; resting, the tilt only picks a side).
         regions = contract(hold, centres, fps, cfg.radius_m, cfg.neighbour_tilt_rad, shares,
                            cfg.map_margin_m)
         try:
