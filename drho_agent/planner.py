@@ -110,7 +110,8 @@ class PlannerConfig:
     # The tilt only toward neighbours closing in faster than this (head-on and crossing, where
     # symmetry needs breaking): tilted rows against a slow robot crossing ahead kept a firefly
     # beside it, at its speed, for ~20 s in 3 of 3 default runs (arrival 43-59 s); gated, 22-27 s
-    # in 3 of 3, and fleet circle-16 took 20.9 s (19.4-21.8 ungated; headless 21.9 vs 17.9).
+    # in 3 of 4 and 43 s once, and fleet circle-16 took 20.9 s (19.4-21.8 ungated; headless
+    # 21.9 vs 17.9).
     tilt_min_closing_mps: float = 0.1
     neighbour_horizon_s: float = 2.0  # <= 0: rows over the whole horizon (the paper)
     neighbour_margin_m: float = 0.1  # added to each neighbour's footprint: prediction error
