@@ -107,13 +107,13 @@ class PlannerConfig:
     # the longest stop of any model (firefly: v/a + a/j = 0.9 s), so a plan within its rows for
     # 2 s can always still stop short of what the next cycle's rows show.
     neighbour_tilt_rad: float = 0.5
+    neighbour_horizon_s: float = 2.0  # <= 0: rows over the whole horizon (the paper)
     # The tilt only toward neighbours closing in faster than this (head-on and crossing, where
     # symmetry needs breaking): tilted rows against a slow robot crossing ahead kept a firefly
     # beside it, at its speed, for ~20 s in 3 of 3 default runs (arrival 43-59 s); gated, 22-27 s
     # in 3 of 4 and 43 s once, and fleet circle-16 took 20.9 s (19.4-21.8 ungated; headless
     # 21.9 vs 17.9).
     tilt_min_closing_mps: float = 0.1
-    neighbour_horizon_s: float = 2.0  # <= 0: rows over the whole horizon (the paper)
     neighbour_margin_m: float = 0.1  # added to each neighbour's footprint: prediction error
     jerk_margin_factor: float = 1.0  # jerk-limited robots add this x |v| a_max / j_max (m)
     neighbour_share: float = 0.5  # fraction of the free gap to a neighbour this robot may close
@@ -528,38 +528,42 @@ def gap_shares(p, v, neighbour_states, base: float = 0.5, floor_mps: float = 0.1
     seeing the same two velocities, takes the complement, so the two shares still add up to the
     whole gap; equal speeds (head-on swaps, the circle) keep the even split. ``neighbour_states``:
     ``(t, p, v, a)`` per neighbour (its newest state)."""
-    u = approach_speeds(p, v, neighbour_states)
-    out = np.full(len(neighbour_states), float(base))
-    for j, (u_i, u_j) in enumerate(u):
-        if np.isnan(u_i):
-            continue  # coincident: no line between them
-        u_i, u_j = max(0.0, u_i), max(0.0, u_j)
-        out[j] = np.clip(2.0 * base * (u_i + floor_mps) / (u_i + u_j + 2.0 * floor_mps), lo, hi)
+    return _shares(approach_speeds(p, v, neighbour_states), base, floor_mps, lo, hi)
+
+
+def _shares(speeds: np.ndarray, base: float = 0.5, floor_mps: float = 0.1, lo: float = 0.2,
+            hi: float = 0.8) -> np.ndarray:
+    """``gap_shares`` from ``approach_speeds`` (the planner computes those once per cycle)."""
+    out = np.full(len(speeds), float(base))
+    ok = ~np.isnan(speeds[:, 0])  # a neighbour at the same point keeps the even split
+    u_i, u_j = np.maximum(0.0, speeds[ok, 0]), np.maximum(0.0, speeds[ok, 1])
+    out[ok] = np.clip(2.0 * base * (u_i + floor_mps) / (u_i + u_j + 2.0 * floor_mps), lo, hi)
     return out
 
 
 def approach_speeds(p, v, neighbour_states) -> np.ndarray:
-    """Per neighbour (rows), this robot's speed toward it and its speed toward this robot along
-    the line between them (m/s, negative: away), from this robot's ``p, v`` and each neighbour's
-    newest ``(t, p, v, a)``; NaN for a neighbour at the same point."""
+    """Per neighbour (N x 2, m/s, negative: away): this robot's speed toward it and its speed
+    toward this robot, along the line between them, from this robot's ``p, v`` and each
+    neighbour's newest ``(t, p, v, a)``; NaN for a neighbour at the same point."""
     p = np.asarray(p, float).reshape(2)
     v = np.asarray(v, float).reshape(2)
     out = np.full((len(neighbour_states), 2), np.nan)
-    for j, (_, pj, vj, _) in enumerate(neighbour_states):
-        n = np.asarray(pj, float) - p
-        d = float(np.hypot(*n))
-        if d < 1e-9:
-            continue
-        n /= d
-        out[j] = float(v @ n), -float(np.asarray(vj, float) @ n)
+    if not len(neighbour_states):
+        return out
+    n = np.array([st[1] for st in neighbour_states], float).reshape(-1, 2) - p
+    vj = np.array([st[2] for st in neighbour_states], float).reshape(-1, 2)
+    d = np.hypot(n[:, 0], n[:, 1])
+    ok = d >= 1e-9
+    unit = n[ok] / d[ok, None]
+    out[ok, 0] = unit @ v
+    out[ok, 1] = -np.einsum("ij,ij->i", unit, vj[ok])
     return out
 
 
-def closing_speeds(p, v, neighbour_states) -> np.ndarray:
-    """How fast (m/s) this robot and each neighbour close in on each other (negative: moving
-    apart; 0 for a neighbour at the same point)."""
-    u = approach_speeds(p, v, neighbour_states).reshape(-1, 2)
-    return np.nan_to_num(u[:, 0] + u[:, 1], nan=0.0)
+def closing_speeds(speeds: np.ndarray) -> np.ndarray:
+    """How fast (m/s) this robot and each neighbour close in on each other, from
+    ``approach_speeds`` (negative: moving apart; 0 for a neighbour at the same point)."""
+    return np.nan_to_num(speeds[:, 0] + speeds[:, 1], nan=0.0)
 
 
 def _clamp_norm(x: np.ndarray, limit: float) -> np.ndarray:
@@ -703,8 +707,8 @@ class Planner:
         tracks = list(tracks or ())
         centres = predict_centres(tracks, times)
         fps = [_footprint_of(tr, neighbour_margin(v, cfg)) for tr in tracks]
-        states = [tr.newest_state() for tr in tracks]
-        shares = (gap_shares(p, v, states, cfg.neighbour_share)
+        speeds = approach_speeds(p, v, [tr.newest_state() for tr in tracks])
+        shares = (_shares(speeds, cfg.neighbour_share)
                   if cfg.share_by_speed else np.full(len(tracks), cfg.neighbour_share))
         if len(fps):
             ok = np.all(np.isfinite(centres), axis=(1, 2))  # a broken prediction is skipped
@@ -712,9 +716,9 @@ class Planner:
                 centres = centres[ok]
                 fps = [f for f, keep in zip(fps, ok, strict=True) if keep]
                 shares = shares[ok]
-                states = [st for st, keep in zip(states, ok, strict=True) if keep]
+                speeds = speeds[ok]
         t1 = time.perf_counter()
-        tilts = np.where(closing_speeds(p, v, states) > cfg.tilt_min_closing_mps,
+        tilts = np.where(closing_speeds(speeds) > cfg.tilt_min_closing_mps,
                          cfg.neighbour_tilt_rad, 0.0)
         regions = contract(static, centres, fps, cfg.radius_m, tilts,
                            shares, cfg.map_margin_m, self._neighbour_until(t_now))

@@ -410,12 +410,13 @@ def test_neighbour_rows_reach_only_the_neighbour_horizon(horizon_s):
 
 
 def test_closing_speeds_are_signed_along_the_line_between_the_robots():
-    from drho_agent.planner import closing_speeds
+    from drho_agent.planner import approach_speeds, closing_speeds
 
     st = lambda p, v: (0.0, np.asarray(p, float), np.asarray(v, float), np.zeros(2))  # noqa: E731
-    out = closing_speeds([0.0, 0.0], [1.0, 0.0],
-                         [st([2.0, 0.0], [-0.5, 0.0]), st([2.0, 0.0], [2.0, 0.0]),
-                          st([0.0, 3.0], [1.0, 0.0]), st([0.0, 0.0], [0.0, 0.0])])
+    out = closing_speeds(approach_speeds(
+        [0.0, 0.0], [1.0, 0.0],
+        [st([2.0, 0.0], [-0.5, 0.0]), st([2.0, 0.0], [2.0, 0.0]),
+         st([0.0, 3.0], [1.0, 0.0]), st([0.0, 0.0], [0.0, 0.0])]))
     assert out == pytest.approx([1.5, -1.0, 0.0, 0.0])
 
 
