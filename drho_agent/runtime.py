@@ -109,6 +109,9 @@ class AgentRuntime:
         self._token = None
         self.cycles = 0
         self.errors = 0
+        # CPU s each of the two threads used (time.thread_time at its loop's end), for the stop
+        # report: what the rest of the process (Zenoh's threads, decoding) costs is the remainder.
+        self.thread_cpu_s: dict[str, float] = {}
 
     # -- Zenoh ------------------------------------------------------------------------------
     def _subscribe(self, key: str, cls, on_msg, remote_only: bool = False) -> None:
@@ -187,6 +190,12 @@ class AgentRuntime:
     def _guard(self, loop) -> None:
         """Run a thread's loop; an unexpected exception is logged and the loop restarted, so one
         bad cycle never silently kills planning."""
+        try:
+            self._guarded(loop)
+        finally:
+            self.thread_cpu_s[threading.current_thread().name] = time.thread_time()
+
+    def _guarded(self, loop) -> None:
         while not self._stop.is_set():
             try:
                 loop()

@@ -5,6 +5,7 @@ from __future__ import annotations
 import signal
 import sys
 import threading
+import time
 
 from drho_agent.transport import add_transport_args
 
@@ -89,4 +90,15 @@ def run(args) -> int:
           f"{sum(dropped.values())} malformed messages"
           + (f" {({f'{k}: {r}': n for (k, r), n in dropped.items()})}" if dropped else ""),
           file=sys.stderr, flush=True)
+    print(f"{prog}: {robot.name} CPU s: {cpu_report(agent.thread_cpu_s)}", file=sys.stderr,
+          flush=True)
     return 0
+
+
+def cpu_report(thread_cpu_s: dict[str, float]) -> str:
+    """The process's CPU seconds split by thread: the feedback and preparation threads, and the
+    rest (startup, Zenoh's own threads, the decoding callbacks that run on them)."""
+    total = time.process_time()
+    parts = {name: thread_cpu_s.get(name, 0.0) for name in ("feedback", "preparation")}
+    parts["rest"] = max(0.0, total - sum(parts.values()))
+    return f"total {total:.2f}, " + ", ".join(f"{k} {v:.2f}" for k, v in parts.items())
