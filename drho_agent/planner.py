@@ -125,6 +125,16 @@ class PlannerConfig:
     # to the goal (see Planner.plan); 0: off.
     yield_intrusion_m: float = 0.05
     yield_horizon_s: float = 1.0
+    # Parked (see Planner.plan): at rest on the final waypoint, its last plan a hold there, and
+    # no neighbour predicted within park_clearance_m over the horizon: the plan is that hold
+    # again, without a QP. The QP's own plan there is the hold (nothing pulls elsewhere and every
+    # row leaves the point inside), so the result differs by at most the tolerances; a parked
+    # robot's cycle then costs its prediction alone. In the default scene robots stand at their
+    # goals for ~40 % of the run. False: the QP every cycle (the paper).
+    park: bool = True
+    park_tol_m: float = 0.01
+    park_speed_mps: float = 0.01
+    park_clearance_m: float = 0.2
     goal_tol_m: float = 0.1
     # Aim at a guide point around mapped obstacles instead of the next waypoint while the straight
     # line to it is blocked (drho_agent.guide; the runtime's preparation thread computes it).
@@ -395,7 +405,8 @@ class PlanResult:
     traj: Trajectory
     status: int
     iterations: int
-    fallback: str  # "none" | "samples" | "knots" | "previous" | "brake" | "yield"
+    # "none" | "samples" | "knots" | "previous" | "brake" | "yield" | "hold" (parked, no QP)
+    fallback: str
     timings_ms: dict
     regions: list  # contracted regions (b before the radius shrink), for Diag
     region_times: np.ndarray
@@ -492,6 +503,13 @@ def _plan_of(qp, x: np.ndarray, t_now: float, cfg: PlannerConfig) -> Trajectory:
     """The trajectory of a solved plan QP's solution ``x``, starting at ``t_now``."""
     return Trajectory(stamp=t_now, t0=t_now, dt_knot=cfg.segment_s, degree=cfg.order + 1,
                       ctrl=qp.ctrl(x))
+
+
+def hold_trajectory(t_now: float, p, cfg: PlannerConfig) -> Trajectory:
+    """Rest at ``p`` over the whole horizon: every control point there."""
+    n_ctrl = cfg.spec.n_ctrl
+    return Trajectory(stamp=t_now, t0=t_now, dt_knot=cfg.segment_s, degree=cfg.order + 1,
+                      ctrl=np.tile(np.asarray(p, float).reshape(1, 2), (n_ctrl, 1)))
 
 
 def _footprint_of(track, margin_m: float = 0.0) -> Footprint:
@@ -645,6 +663,28 @@ class Planner:
             nb_slack_weight=cfg.neighbour_slack_w, map_slack_weight=cfg.map_slack_w,
         )
 
+    def _parked(self, p, v, a, wps, prev, centres, fps) -> bool:
+        """At rest on the final waypoint (an end velocity of zero), the last plan a hold within
+        ``park_tol_m`` of here, and every neighbour's predicted footprint over the whole horizon
+        more than ``park_clearance_m`` away (see ``PlannerConfig.park``)."""
+        cfg = self.cfg
+        if len(wps) != 1 or prev is None:
+            return False
+        wp = wps[0]
+        if wp.v is not None and float(np.hypot(*np.asarray(wp.v, float))) > 0.0:
+            return False
+        if (np.hypot(*(np.asarray(wp.p, float) - p)) > cfg.park_tol_m
+                or np.hypot(*v) > cfg.park_speed_mps or np.hypot(*a) > cfg.a_max_mps2 * 0.05):
+            return False
+        if float(np.max(np.abs(np.asarray(prev.ctrl, float) - p))) > cfg.park_tol_m:
+            return False
+        if len(fps):
+            reach = np.array([fp.radius_m for fp in fps]) + cfg.radius_m + cfg.park_clearance_m
+            dist = np.sqrt(np.min(np.sum((centres - p) ** 2, axis=-1), axis=1))
+            if np.any(dist <= reach):
+                return False
+        return True
+
     def _yield(self, t_now, p, v, a, times, static: RegionSet, neighbours: tuple, modes: tuple,
                ref_speed, timings: dict):
         """The plan's yield (see the module docstring): ``(traj, qp, regions)``, or None if that
@@ -717,6 +757,11 @@ class Planner:
                 fps = [f for f, keep in zip(fps, ok, strict=True) if keep]
                 shares = shares[ok]
                 speeds = speeds[ok]
+        if cfg.park and self._parked(p, v, a, wps, prev, centres, fps):
+            traj = hold_trajectory(t_now, p, cfg)
+            self.last = traj
+            timings["prediction"] = (time.perf_counter() - t0) * 1e3
+            return PlanResult(traj, 0, 0, "hold", timings, static, times)
         t1 = time.perf_counter()
         tilts = np.where(closing_speeds(speeds) > cfg.tilt_min_closing_mps,
                          cfg.neighbour_tilt_rad, 0.0)

@@ -138,6 +138,7 @@ class _DiagSeries:
     infeasible: int = 0
     fallbacks: int = 0
     yields: int = 0  # cycles whose plan came to rest instead of pressing on (not a fallback)
+    holds: int = 0  # cycles parked at the goal, planned without a QP (not a fallback)
 
 
 class RunMetrics:
@@ -230,9 +231,11 @@ class RunMetrics:
         s.feedback_ms.append(d.feedback_ms)
         s.solve_ms.append(d.solve_ms)
         s.latency_ms.append(d.latency_ms)
-        s.infeasible += d.qp_status != 1
-        s.fallbacks += d.fallback not in ("none", "yield")
+        # A parked cycle ("hold") ran no QP: neither infeasible nor a fallback.
+        s.infeasible += d.qp_status != 1 and d.fallback != "hold"
+        s.fallbacks += d.fallback not in ("none", "yield", "hold")
         s.yields += d.fallback == "yield"
+        s.holds += d.fallback == "hold"
 
     # -- truth blocks ---------------------------------------------------------------------
 
@@ -432,6 +435,7 @@ class RunMetrics:
             "infeasible": sum(s.infeasible for s in series) if series else None,
             "fallbacks": sum(s.fallbacks for s in series) if series else None,
             "yields": sum(s.yields for s in series) if series else None,
+            "holds": sum(s.holds for s in series) if series else None,
         }
 
     def _latency(self) -> dict:
@@ -505,6 +509,7 @@ def format_summary(m: dict) -> str:
         ("latency ms", f"p50 {_f(lat['p50'])}  p95 {_f(lat['p95'])}  max {_f(lat['max'])}"),
         ("infeasible / fallbacks", f"{_f(plan['infeasible'])} / {_f(plan['fallbacks'])}"),
         ("yields", _f(plan.get("yields"))),
+        ("parked (hold, no QP)", _f(plan.get("holds"))),
         ("malformed dropped", _f(m["malformed_dropped"])),
     ]
     w = max(len(k) for k, _ in rows)

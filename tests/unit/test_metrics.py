@@ -279,8 +279,9 @@ def test_plan_figures_from_diag():
     for name, hz in rate.items():
         for k in range(101):
             fb, sv, lat = rng.uniform(0.5, 5.0, 3)
-            status = -2 if k % 25 == 0 else 1
-            fallback = "brake" if k % 50 == 0 else "yield" if k % 10 == 5 else "none"
+            status = -2 if k % 25 == 0 else 0 if k % 10 == 7 else 1
+            fallback = ("brake" if k % 50 == 0 else "yield" if k % 10 == 5
+                        else "hold" if k % 10 == 7 else "none")
             items.append((f"robot/{name}/diag", diag(k / hz, fb, sv, lat, status, fallback)))
             fb_all.append(fb)
             solve_all.append(sv)
@@ -292,6 +293,7 @@ def test_plan_figures_from_diag():
     assert plan["infeasible"] == 2 * 5
     assert plan["fallbacks"] == 2 * 3  # yields are not fallbacks: counted on their own
     assert plan["yields"] == 2 * 10
+    assert plan["holds"] == 2 * 10  # parked cycles ran no QP (status 0): not infeasible either
     assert plan["feedback_ms"]["p95"] == pytest.approx(np.percentile(fb_all, 95), abs=1e-6)
     assert plan["solve_ms"]["max"] == pytest.approx(max(solve_all), abs=1e-6)
     assert out["latency_ms"]["p50"] == pytest.approx(np.median(lat_all), abs=1e-6)

@@ -446,3 +446,66 @@ def test_rows_are_tilted_only_toward_neighbours_closing_in():
         a = res.regions.A[0][k0 & res.regions.valid[0]][0]
         angle = float(np.arctan2(a[1], a[0]))
         assert angle == pytest.approx(-cfg.neighbour_tilt_rad if tilted else 0.0, abs=1e-6)
+
+
+@pytest.mark.parametrize("cfg", [CFG2, CFG4])
+def test_a_robot_parked_on_its_goal_holds_without_a_qp_and_the_qp_agrees(cfg):
+    # At rest on the final waypoint, its last plan a hold there, a wall nearby and a neighbour
+    # standing well clear: the cycle returns the hold without a QP, and the QP's own plan for
+    # the same cycle (parking off) stays within the park tolerance of it over the horizon.
+    goal = np.array([1.0, 0.5])
+    wps = [Waypoint(p=goal)]
+    t = 8.0
+    times = sample_times(t, cfg)
+    regions = build_static_regions(np.tile(goal, (len(times), 1)),
+                                   [[Box([2.5, 0.5], [0.2, 1.0])]] * len(times),
+                                   cfg.sensing_range_m, cfg, times_s=times)
+    nb = _Standing([3.0, -1.5], 0.2)
+    from drho_agent.planner import hold_trajectory
+
+    prev = hold_trajectory(t - 0.04, goal, cfg)
+    zero = np.zeros(2)
+    parked = Planner(cfg).plan(t, goal, zero, zero, wps, regions, [nb], static_times=times,
+                               previous=prev)
+    assert parked.fallback == "hold" and parked.status == 0
+    assert parked.traj.stamp == t and np.allclose(parked.traj.ctrl, goal)
+    assert len(parked.regions) == len(times)  # the static regions, for Diag
+    off = cfg.__class__(**{**cfg.__dict__, "park": False})
+    qp = Planner(off).plan(t, goal, zero, zero, wps, regions, [nb], static_times=times,
+                           previous=prev)
+    assert qp.fallback == "none" and qp.status == 1
+    tt = np.linspace(t, t + cfg.horizon_s, 201)
+    assert np.abs(evaluate(qp.traj, tt) - goal).max() < cfg.park_tol_m
+
+
+@pytest.mark.parametrize("case", ["moving", "off_goal", "neighbour_near", "old_plan_moves",
+                                  "timed_end_velocity", "not_final"])
+def test_a_robot_is_parked_only_at_rest_on_its_goal_with_no_neighbour_near(case):
+    from drho_agent.planner import hold_trajectory
+
+    cfg = CFG2
+    goal = np.array([0.0, 0.0])
+    p, v = goal.copy(), np.zeros(2)
+    wps = [Waypoint(p=goal)]
+    prev = hold_trajectory(4.96, goal, cfg)
+    tracks = [_Standing([1.0, 0.0], 0.2)]  # 0.6 m of free gap: clear
+    if case == "moving":
+        v = np.array([0.05, 0.0])
+    elif case == "off_goal":
+        p = goal + [0.03, 0.0]
+        prev = hold_trajectory(4.96, p, cfg)
+    elif case == "neighbour_near":
+        tracks = [_Standing([0.55, 0.0], 0.2)]  # 0.15 m of free gap, inside the clearance
+    elif case == "old_plan_moves":
+        prev = Trajectory(stamp=4.96, t0=4.96, dt_knot=prev.dt_knot, degree=prev.degree,
+                          ctrl=prev.ctrl + np.linspace(0.0, 0.5, len(prev.ctrl))[:, None])
+    elif case == "timed_end_velocity":
+        wps = [Waypoint(p=goal, v=np.array([0.5, 0.0]))]
+    elif case == "not_final":
+        wps = [Waypoint(p=goal), Waypoint(p=np.array([3.0, 0.0]))]
+    hold = Planner(cfg).plan(5.0, goal, np.zeros(2), np.zeros(2), [Waypoint(p=goal)], None,
+                             [_Standing([1.0, 0.0], 0.2)],
+                             previous=hold_trajectory(4.96, goal, cfg))
+    assert hold.fallback == "hold"  # the reference case parks
+    res = Planner(cfg).plan(5.0, p, v, np.zeros(2), wps, None, tracks, previous=prev)
+    assert res.fallback != "hold"
