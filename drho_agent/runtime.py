@@ -105,6 +105,7 @@ class AgentRuntime:
         self.stall = StallTrigger(0.1 * planner_cfg.v_max_mps, self.opts.guide_after_s)
         self._threads: list[threading.Thread] = []
         self._subs: list = []
+        self._clock_sub = None  # declared only while odometry is overdue (see _watch_clock)
         self._pubs: dict = {}
         self._token = None
         self.cycles = 0
@@ -114,7 +115,7 @@ class AgentRuntime:
         self.thread_cpu_s: dict[str, float] = {}
 
     # -- Zenoh ------------------------------------------------------------------------------
-    def _subscribe(self, key: str, cls, on_msg, remote_only: bool = False) -> None:
+    def _subscribe(self, key: str, cls, on_msg, remote_only: bool = False):
         import zenoh
 
         def cb(sample) -> None:
@@ -129,7 +130,23 @@ class AgentRuntime:
             on_msg(msg)
 
         kwargs = {"allowed_origin": zenoh.Locality.REMOTE} if remote_only else {}
-        self._subs.append(self.session.declare_subscriber(key, cb, **kwargs))
+        sub = self.session.declare_subscriber(key, cb, **kwargs)
+        self._subs.append(sub)
+        return sub
+
+    def _watch_clock(self, on: bool) -> None:
+        """Hear the clock only while odometry is overdue (feedback thread only). The clock tells
+        a pausing world (lockstep waits for a slow agent: the clock goes on, odometry stops)
+        from a lost one, which is all it is needed for; heard all the time, its 100 Hz were a
+        third of the messages an agent received (each ~75 us of CPU in Zenoh and Python)."""
+        if on and self._clock_sub is None:
+            self.inbox.take("clock")  # a clock from an earlier watch says nothing about now
+            self._clock_sub = self._subscribe(
+                self.keys.clock(), Clock, lambda m: self.inbox.put("clock", m, wake=False))
+        elif not on and self._clock_sub is not None:
+            sub, self._clock_sub = self._clock_sub, None
+            self._subs.remove(sub)
+            _quietly(sub.undeclare)
 
     def _on_odom(self, msg: Odom) -> None:
         with self.poses_lock:
@@ -150,8 +167,7 @@ class AgentRuntime:
                 k.diag(self.name), congestion_control=zenoh.CongestionControl.BLOCK),
         }
         # Only odometry wakes the feedback thread (it waits for the odometry that crosses a cycle
-        # boundary); clock, scan and goal are read when it runs.
-        self._subscribe(k.clock(), Clock, lambda m: self.inbox.put("clock", m, wake=False))
+        # boundary); scan and goal are read when it runs, the clock only while odometry is late.
         self._subscribe(k.odom(self.name), Odom, self._on_odom)
         self._subscribe(k.scan(self.name), Scan, self._on_scan)
         self._subscribe(k.goal(self.name), Goal, lambda m: self.inbox.put("goal", m, wake=False))
@@ -287,10 +303,13 @@ class AgentRuntime:
             if self._stop.is_set():
                 return
             if not got:
+                late = self._odom_age_s() > 0.5 * self.opts.lost_timeout_s
+                self._watch_clock(late)
                 if not braking and self._lost():
                     braking = True
                     self._publish_brake()
                 continue
+            self._watch_clock(False)
             odom = self.inbox.get("odom")
             last_odom_seq = odom.seq
             braking = False
@@ -302,6 +321,11 @@ class AgentRuntime:
         """A new odometry message at or past the next cycle boundary (called under the lock)."""
         o = self.inbox.peek_locked("odom")
         return o is not None and o.seq != seen_seq and (due is None or o.msg.stamp >= due - 1e-9)
+
+    def _odom_age_s(self) -> float:
+        """Wall seconds since the newest odometry arrived (0 before any: nothing is late)."""
+        odom = self.inbox.get("odom")
+        return 0.0 if odom is None else time.perf_counter() - odom.wall_s
 
     def _lost(self) -> bool:
         """No odometry for ``lost_timeout_s`` wall, and the world is not just pausing (lockstep
