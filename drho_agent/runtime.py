@@ -151,7 +151,12 @@ class AgentRuntime:
     def _on_odom(self, msg: Odom) -> None:
         with self.poses_lock:
             self.poses.add(msg.stamp, msg.p, msg.yaw)
-        self.inbox.put("odom", msg)
+        # Wake the feedback thread only for the odometry that starts a cycle (half of it at 50
+        # Hz odometry and 25 Hz plans). The boundary read here only grows, and only after the
+        # feedback thread took the odometry that was due: a stale read wakes it for nothing,
+        # never misses a cycle.
+        due = self._next_cycle_s
+        self.inbox.put("odom", msg, wake=due is None or msg.stamp >= due - 1e-9)
 
     def start(self) -> None:
         import zenoh
