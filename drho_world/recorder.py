@@ -212,23 +212,26 @@ class Recorder:
 
     def _run(self) -> None:
         w = self._writer
-        wait_s = max(0.01, min(0.25, self.flush_interval_s / 4))
+        # Polled, not woken per message: a writer blocked in get() was woken by every one of the
+        # ~1100 messages a second of a 7-robot fleet, a thread switch and a GIL hand-over each.
+        poll_s = max(0.005, min(0.02, self.flush_interval_s / 4))
         while True:
             try:
-                item = self._q.get(timeout=wait_s)
+                item = self._q.get_nowait()
             except queue.Empty:
                 item = None
             if item is _STOP:
                 return
-            if self.error is not None:
-                continue  # keep draining so the Zenoh side never blocks
-            try:
-                if item is not None:
-                    w.write(*item)
-                w.tick()
-            except Exception as exc:  # disk full, closed file...: keep the process alive
-                self.error = f"{type(exc).__name__}: {exc}"
-                log.error("recorder: writing %s failed: %s", self.path, self.error)
+            if self.error is None:  # after an error: keep draining so Zenoh never blocks
+                try:
+                    if item is not None:
+                        w.write(*item)
+                    w.tick()
+                except Exception as exc:  # disk full, closed file...: keep the process alive
+                    self.error = f"{type(exc).__name__}: {exc}"
+                    log.error("recorder: writing %s failed: %s", self.path, self.error)
+            if item is None:
+                time.sleep(poll_s)
 
     def close(self) -> None:
         """Stop listening, write what is queued, finish the file (idempotent)."""
