@@ -616,7 +616,9 @@ def align_regions(regions: Sequence[Region], region_times: np.ndarray | None,
     preparation ran for a cycle boundary that may differ from this one by a grid step)."""
     rs = RegionSet.from_regions(regions)
     rt = rs.t if region_times is None else np.asarray(region_times, float).reshape(-1)
-    if len(rt) == len(times) and (np.all(np.isnan(rt)) or np.allclose(rt, times, atol=1e-6)):
+    # (np.allclose's test, |rt - times| <= 1e-6 + 1e-5 |times|, without its ~30 us of overhead)
+    if len(rt) == len(times) and (np.isnan(rt).all() or bool(
+            (np.abs(rt - times) <= 1e-6 + 1e-5 * np.abs(times)).all())):
         return rs.take(np.arange(len(times)), times)
     rt = np.nan_to_num(rt, nan=np.inf)
     idx = np.abs(rt[None, :] - times[:, None]).argmin(axis=1)

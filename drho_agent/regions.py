@@ -494,7 +494,7 @@ def contract(
         inside = np.linalg.norm(q - P, axis=-1) < 1e-9
         a = _unit_rows(np.where(inside[..., None], C - P, q - P))
         tilt = np.broadcast_to(np.asarray(tilt_rad, float), (n_nb,))
-        if np.any(tilt):
+        if tilt.any():
             c, s = np.cos(tilt), np.sin(tilt)  # clockwise by each neighbour's tilt
             a = np.stack([c * a[..., 0] + s * a[..., 1], -s * a[..., 0] + c * a[..., 1]], -1)
         # The reference points come from the previous plan, which may pass *through* the
@@ -504,7 +504,7 @@ def contract(
         # stay on its side). Normals that turn gradually (passing beside) follow.
         frozen = np.zeros((n_k, n_nb), bool)
         flip = np.einsum("kjd,kjd->kj", a[1:], a[:-1]) < 0.0
-        for j in np.flatnonzero(np.any(flip, axis=0)):  # rare: walk from the first flip on
+        for j in np.flatnonzero(flip.any(axis=0)):  # rare: walk from the first flip on
             for k in range(int(np.argmax(flip[:, j])) + 1, n_k):
                 if a[k, j] @ a[k - 1, j] < 0.0:
                     a[k, j] = a[k - 1, j]
@@ -529,7 +529,7 @@ def contract(
         dots = np.einsum("krd,kjd->krj", sa, C)
         l1 = (np.abs(sa[..., 0]) + np.abs(sa[..., 1]))[..., None]
         sup = dots - half * np.where(square, l1, 1.0)
-        enters = ~np.any(sup >= sb[..., None] - 1e-9, axis=1) & ~(rs.t > until_s)[:, None]
+        enters = ~(sup >= sb[..., None] - 1e-9).any(axis=1) & ~(rs.t > until_s)[:, None]
         # Row of neighbour i against the footprint of neighbour j.
         dots_nb = np.einsum("kid,kjd->kij", nb_a, C)
         l1_nb = (np.abs(nb_a[..., 0]) + np.abs(nb_a[..., 1]))[..., None]
@@ -540,11 +540,11 @@ def contract(
         for r in range(n_nb):
             j = order[:, r]
             ok = enters[ar, j]
-            if not np.any(ok):
+            if not ok.any():
                 break
-            covered = np.any(take & sep[ar, :, j], axis=1)
+            covered = (take & sep[ar, :, j]).any(axis=1)
             take[ar, j] |= ok & ~covered
-        keep = np.any(take, axis=0)  # drop neighbour columns no region uses
+        keep = take.any(axis=0)  # drop neighbour columns no region uses
         nb_a, nb_b, take = nb_a[:, keep], nb_b[:, keep], take[:, keep]
     A = np.concatenate([sa, nb_a], axis=1)
     b = np.concatenate([rs.b, nb_b], axis=1)
@@ -557,7 +557,7 @@ def contract(
     want = np.where(src == SRC_OBSTACLE, r_own + float(map_margin_m), r_own)
     shrink = np.where(static, np.clip(slack, 0.0, want), r_own)
     out = RegionSet(rs.t, pts, A, b, src, valid, shrink)
-    conflict = np.flatnonzero(np.any(valid & ~static & (slack < r_own), axis=1))
+    conflict = np.flatnonzero((valid & ~static & (slack < r_own)).any(axis=1))
     if conflict.size:
         empty = conflict[~_has_point(A[conflict], (b - shrink)[conflict], valid[conflict],
                                      pts[conflict])]
@@ -579,11 +579,11 @@ def _has_point(A: np.ndarray, b: np.ndarray, valid: np.ndarray, start: np.ndarra
         viol = np.einsum("krj,kj->kr", A, x) - b
         worst = np.argmax(viol, axis=1)
         w = viol[np.arange(len(x)), worst]
-        if np.all(w <= 1e-9):
+        if (w <= 1e-9).all():
             break
         step = np.maximum(w, 0.0) + 1e-6
         x -= (step * (w > 1e-9))[:, None] * A[np.arange(len(x)), worst]
-    return np.all(np.einsum("krj,kj->kr", A, x) <= b + 1e-7, axis=1)
+    return (np.einsum("krj,kj->kr", A, x) <= b + 1e-7).all(axis=1)
 
 
 def polygon(A: np.ndarray, b: np.ndarray, centre: np.ndarray, big_m: float = 1e3) -> np.ndarray:
