@@ -85,6 +85,14 @@ class PlannerConfig:
     regions: str = "corridor"
     sensing_range_m: float = 3.5
     limit_dirs: int = 4  # 2: per-axis box limits (paper); 4: octagon inside the norm limit
+    # Turn the octagon each cycle so that one of its vertices (where it touches the norm limit)
+    # points at the plan's next target: a fixed octagon lets a robot heading along one of its
+    # face normals (0, 45, 90, 135 deg) reach only cos(22.5 deg) = 92 % of v_max and a_max. Off:
+    # in crowds it gained nothing measurable (headless, random-swap-10 seeds 0-5: mean makespan
+    # 12.65 s vs 12.91, mean arrival 9.59 vs 9.41; circle-8 16.9 vs 19.4 s; circle-16 left 2 of
+    # 16 short in the scenario's time, against 21.6 s), and near a vertex any sideways speed
+    # costs forward speed faster than on a face.
+    limit_align: bool = False
     dyn_stride: int = 2  # dynamic limits at every 2nd sample (0.2 s): half the rows
     w_lower: float = 0.05  # Q_{n-1}
     w_upper: float = 0.5  # Q_n
@@ -657,13 +665,34 @@ class Planner:
         return PlanProblem(
             spec=cfg.spec, t0_s=t_now, init=init, limits=cfg.limits, sample_t_s=times,
             regions=regions, region_mode=safety, dyn_mode=dyn_mode, dyn_stride=cfg.dyn_stride,
-            limit_dirs=cfg.limit_dirs, waypoints=terms.equalities, goals=terms.goals,
+            limit_dirs=cfg.limit_dirs, limit_yaw_rad=self._limit_yaw(p, v, terms),
+            waypoints=terms.equalities, goals=terms.goals,
             end_velocity=terms.end_velocity, w_lower=cfg.w_lower, w_upper=cfg.w_upper,
             order=cfg.order, own_radius_m=cfg.radius_m, obs_weight=cfg.w_obs,
             obs_kp=cfg.obs_kp, obs_rho_m=cfg.obs_rho_m, tau_s=cfg.tau_s, guard_s=cfg.guard_s,
             ref_speed_mps=ref_speed, hull_samples=cfg.hull_samples,
             nb_slack_weight=cfg.neighbour_slack_w, map_slack_weight=cfg.map_slack_w,
         )
+
+    def _limit_yaw(self, p, v, terms: GoalTerms) -> float:
+        """The turn (rad, counter-clockwise) that puts a vertex of the limit octagon on the
+        heading to the plan's earliest target (a timed waypoint or goal point), or along the
+        velocity when that target is here; 0 with ``limit_align`` off or per-axis limits."""
+        cfg = self.cfg
+        if not cfg.limit_align or cfg.limit_dirs != 4:
+            return 0.0
+        targets = [(t, q) for t, q, _ in terms.equalities] + [(t, q) for t, q, _ in terms.goals]
+        heading = None
+        if targets:
+            d = np.asarray(min(targets, key=lambda tq: tq[0])[1], float) - p
+            if np.hypot(*d) > 0.05:
+                heading = d
+        if heading is None:
+            if np.hypot(*v) <= 0.05:
+                return 0.0
+            heading = v
+        # Face normals at 0, 45, 90, 135 deg: vertices at 22.5 deg + k 45 deg.
+        return (math.atan2(heading[1], heading[0]) - math.pi / 8) % (math.pi / 4)
 
     def _parked(self, p, v, a, wps, prev, centres, fps) -> bool:
         """At rest on the final waypoint (an end velocity of zero), the last plan a hold within

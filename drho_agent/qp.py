@@ -38,6 +38,7 @@ Units: m, s; limits in m/s^r for derivative r.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from functools import lru_cache
@@ -74,6 +75,7 @@ class PlanProblem:
     dyn_mode: str = "samples"  # "samples" | "knots" | "hull"
     dyn_stride: int = 1  # dynamic limits at every dyn_stride-th sample (samples mode)
     limit_dirs: int = 4  # 2: per-axis box (paper); 4: octagon inscribed in the norm ball
+    limit_yaw_rad: float = 0.0  # the limit polygon turned counter-clockwise by this
     waypoints: Sequence = ()  # (t_s, p (2,), v (2,) | None) equalities
     goals: Sequence = ()  # (t_s, p (2,), weight) soft position terms
     end_velocity: tuple | None = None  # (v (2,), weight) at the horizon end
@@ -132,6 +134,12 @@ def _dirs(n: int) -> tuple[np.ndarray, float]:
         s = np.sqrt(0.5)
         return np.array([[1.0, 0.0], [0.0, 1.0], [s, s], [s, -s]]), float(np.cos(np.pi / 8))
     raise QPBuildError(f"limit_dirs: expected 2 or 4, got {n}")
+
+
+def _turned(dirs: np.ndarray, yaw_rad: float) -> np.ndarray:
+    """Direction rows turned counter-clockwise by ``yaw_rad``."""
+    c, s = math.cos(yaw_rad), math.sin(yaw_rad)
+    return dirs @ np.array([[c, s], [-s, c]])
 
 
 def _speed_bound(limit: float, n_dirs: int) -> float:
@@ -206,12 +214,16 @@ def _two_axis_rows(a: np.ndarray, rows: np.ndarray) -> np.ndarray:
 def _dyn_rows(spec: SplineSpec, t_ns: bytes | None, r: int, limit_dirs: int) -> np.ndarray:
     """The limit rows of derivative r along every direction (direction-major): at the sample
     times ``t_ns`` (ns, as ``_samples``), or on the derivative's control points (None, hull)."""
-    dirs = _dirs(limit_dirs)[0]
-    B = diff_matrix(spec, r) if t_ns is None else _rows_at(spec, t_ns, r)
-    out = np.vstack([_two_axis_rows(np.repeat(dirs[None, i], B.shape[0], 0), B)
-                     for i in range(len(dirs))])
+    out = _dyn_rows_along(spec, t_ns, r, _dirs(limit_dirs)[0])
     out.setflags(write=False)
     return out
+
+
+def _dyn_rows_along(spec: SplineSpec, t_ns: bytes | None, r: int, dirs: np.ndarray) -> np.ndarray:
+    """``_dyn_rows`` for any direction rows ``dirs`` (uncached: a turned polygon)."""
+    B = diff_matrix(spec, r) if t_ns is None else _rows_at(spec, t_ns, r)
+    return np.vstack([_two_axis_rows(np.repeat(dirs[None, i], B.shape[0], 0), B)
+                      for i in range(len(dirs))])
 
 
 def _with_end(t: np.ndarray, end: float) -> np.ndarray:
@@ -311,6 +323,13 @@ def build_qp(pb: PlanProblem) -> QP:
 
     # ---- inequalities -----------------------------------------------------------------------
     dirs, fac = _dirs(pb.limit_dirs)
+    yaw = float(pb.limit_yaw_rad)
+    if yaw:
+        dirs = _turned(dirs, yaw)
+
+    def dyn_rows(t_ns: bytes | None, r: int) -> np.ndarray:
+        return (_dyn_rows_along(spec, t_ns, r, dirs) if yaw
+                else _dyn_rows(spec, t_ns, r, pb.limit_dirs))
     lims = [None if lim is None else float(lim) for lim in pb.limits]
     v_lim = lims[0] if lims else None
     v_reach = max(_speed_bound(v_lim, pb.limit_dirs), float(np.hypot(*v0))) if v_lim else None
@@ -365,7 +384,7 @@ def build_qp(pb: PlanProblem) -> QP:
         s_r = init[r] if r < init.shape[0] else None
         rate = lims[r] if r < len(lims) and lims[r] is not None else None
         if pb.dyn_mode == "hull":
-            rows = _dyn_rows(spec, None, r, pb.limit_dirs)
+            rows = dyn_rows(None, r)
             cp_count = m - r
             bound = np.full((cp_count, len(dirs)), lim * fac)
             if s_r is not None:
@@ -384,7 +403,7 @@ def build_qp(pb: PlanProblem) -> QP:
                 tr = tr[tr > 1e-9]  # the state fixes this order at t0
             if len(tr) == 0:
                 continue
-            rows = _dyn_rows(spec, _ns_key(tr), r, pb.limit_dirs)
+            rows = dyn_rows(_ns_key(tr), r)
             bound = np.full((len(tr), len(dirs)), lim * fac)
             if s_r is not None:
                 # The state may exceed the limit (disturbance): allow it to come down at the
