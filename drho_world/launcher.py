@@ -278,6 +278,7 @@ class Launcher:
         session = open_session(TransportOptions("peer", ["tcp/127.0.0.1:0"], [self.hub]))
         monitor = Monitor(session, keys)
         wall0 = time.monotonic()
+        run_wall = [None, None]  # wall times the fleet started running (all agents up) and ended
         status = EXIT_OK
         crashed: Child | None = None
         try:
@@ -292,8 +293,9 @@ class Launcher:
                 crashed = self._crashed()
                 missing = sorted(set(names) - monitor.alive)
                 raise LaunchError(f"agents never came up: {', '.join(missing)}")
+            run_wall[0] = time.monotonic()
             self._say(f"launch: all {len(names)} agents up after "
-                      f"{time.monotonic() - wall0:.1f} s; running")
+                      f"{run_wall[0] - wall0:.1f} s; running")
             last_progress = 0.0
             while world.proc.poll() is None and not self._stop.is_set():
                 crashed = self._crashed()
@@ -305,8 +307,9 @@ class Launcher:
                 now = time.monotonic()
                 if not o.quiet and now - last_progress >= 1.0:
                     last_progress = now
-                    self._progress(monitor, now - wall0, len(names))
+                    self._progress(monitor, now - run_wall[0], len(names))
                 time.sleep(0.1)
+            run_wall[1] = time.monotonic()
             if world.proc.returncode not in (0, None):
                 crashed = world
                 raise LaunchError(f"the world exited with status {world.proc.returncode}")
@@ -331,7 +334,8 @@ class Launcher:
             session.close()
             self.stop_all()
         wall = time.monotonic() - wall0
-        return self._summarize(status, wall, monitor.sim_t)
+        running = (run_wall[1] - run_wall[0]) if None not in run_wall else None
+        return self._summarize(status, wall, monitor.sim_t, running)
 
     def _wait(self, pred, timeout_s: float) -> bool:
         deadline = time.monotonic() + timeout_s
@@ -351,7 +355,12 @@ class Launcher:
         end = "\r" if self.out.isatty() else "\n"
         print(line, end=end, file=self.out, flush=True)
 
-    def _summarize(self, status: int, wall_s: float, sim_s: float) -> int:
+    def _summarize(self, status: int, wall_s: float, sim_s: float,
+                   running_s: float | None = None) -> int:
+        """Inspect the recording and print its summary and the process table. ``running_s``:
+        the wall time from all agents up to the world's exit (the real-time factor is taken over
+        it: the start-up before it, ~4 s of nine Python processes importing on 2 cores, is no
+        simulation)."""
         from drho_world.commands.inspect import inspect_file
         from drho_world.metrics import format_summary
 
@@ -374,17 +383,25 @@ class Launcher:
             for c in self.children
         }
         report["wall_s"] = round(wall_s, 2)
+        report["running_wall_s"] = round(running_s, 2) if running_s else None
+        report["rtf"] = round(sim_s / running_s, 3) if running_s and sim_s else None
         print(format_summary(report), flush=True)
-        print(format_processes(report["processes"], sim_s, wall_s), flush=True)
+        print(format_processes(report["processes"], sim_s, wall_s, running_s), flush=True)
         self.report = report
         if status != EXIT_OK:
             return status
         return EXIT_OK if report.get("success") else EXIT_FAILED
 
 
-def format_processes(procs: dict, sim_s: float, wall_s: float) -> str:
-    """The resource table: CPU seconds per simulated second and peak memory per process."""
-    lines = [f"processes (sim {sim_s:.1f} s in {wall_s:.1f} s wall):",
+def format_processes(procs: dict, sim_s: float, wall_s: float,
+                     running_s: float | None = None) -> str:
+    """The resource table: CPU seconds per simulated second and peak memory per process; with
+    ``running_s`` (wall s from all agents up to the end), the real-time factor over it."""
+    head = f"processes (sim {sim_s:.1f} s in {wall_s:.1f} s wall"
+    if running_s and running_s > 0:
+        head += (f": {running_s:.1f} s running at {sim_s / running_s:.2f} x real time, "
+                 f"{wall_s - running_s:.1f} s starting and stopping")
+    lines = [head + "):",
              f"  {'name':<16}{'role':<10}{'cpu s':>8}{'cpu/sim s':>11}{'peak MB':>9}"]
     for name, p in procs.items():
         per = "-" if p["cpu_s_per_sim_s"] is None else f"{p['cpu_s_per_sim_s']:.3f}"

@@ -330,12 +330,17 @@ class RunSummary:
     dropped: int
     lockstep_timeouts: int
     published: dict[str, int]
+    hold_s: float = 0.0  # wall s of wall_s spent holding sim time at 0 for the agents
 
     def line(self) -> str:
         rtf = self.sim_s / self.wall_s if self.wall_s > 0 else float("inf")
+        run_s = self.wall_s - self.hold_s
+        after = (f"; {self.sim_s / run_s:.2f} after {self.hold_s:.1f} s waiting for agents"
+                 if self.hold_s > 0.05 and run_s > 0 else "")
         drops = "; ".join(f"{k} x{n}" for k, n in self.drops.items())
         return (f"drho-world run: sim {self.sim_s:.2f} s, wall {self.wall_s:.2f} s "
-                f"(rtf {rtf:.2f}), ended by {self.ended_by}, reached {self.reached}/{self.robots}"
+                f"(rtf {rtf:.2f}{after}), ended by {self.ended_by}, reached {self.reached}/"
+                f"{self.robots}"
                 f", lockstep timeouts {self.lockstep_timeouts}, dropped {self.dropped}"
                 + (f" ({drops})" if drops else ""))
 
@@ -633,6 +638,7 @@ class WorldNode:
 
         if o.wait_agents_s > 0:
             self._hold_for_agents({"odom": Periodic(0.1), "map": Periodic(1.0)})
+        hold_s = self._now() - wall0
         self._publish(sched, boundary=o.lockstep and plan.due(self.sim.t))
         if o.lockstep:
             self._lockstep_wait(self.sim.t)
@@ -682,4 +688,5 @@ class WorldNode:
             reached=self._reached, robots=len(self.robots), drops=self.drops.by_reason(),
             dropped=self.drops.total, lockstep_timeouts=self.gate.timeouts,
             published={self.keys.relative(k): n for k, n in sorted(self.published.items())},
+            hold_s=hold_s,
         )

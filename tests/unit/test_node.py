@@ -526,3 +526,24 @@ def test_start_hold_gives_up_after_wait_agents():
     summary = node.run()
     assert summary.ended_by == "duration"
     assert any("--wait-agents 0.1 s passed; missing: a, b" in e for e in errs)
+
+
+def test_run_summary_gives_the_real_time_factor_after_the_wait_for_agents_too():
+    from drho_world.node import RunSummary
+
+    base = dict(sim_s=30.0, wall_s=34.0, ended_by="reached", reached=2, robots=2, drops={},
+                dropped=0, lockstep_timeouts=0, published={})
+    assert "(rtf 0.88; 1.00 after 4.0 s waiting for agents)" in RunSummary(
+        **base, hold_s=4.0).line()
+    assert "(rtf 0.88)" in RunSummary(**base).line()
+
+
+def test_the_process_table_gives_the_real_time_factor_over_the_running_time():
+    from drho_world.launcher import format_processes
+
+    procs = {"world": {"role": "world", "cpu_s": 6.0, "cpu_s_per_sim_s": 0.2, "peak_rss_mb": 57.0}}
+    head = format_processes(procs, 30.0, 36.0, 31.0).splitlines()[0]
+    assert head == ("processes (sim 30.0 s in 36.0 s wall: 31.0 s running at 0.97 x real time, "
+                    "5.0 s starting and stopping):")
+    assert format_processes(procs, 30.0, 36.0).splitlines()[0] == \
+        "processes (sim 30.0 s in 36.0 s wall):"
