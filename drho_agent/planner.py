@@ -695,9 +695,11 @@ class Planner:
         return (math.atan2(heading[1], heading[0]) - math.pi / 8) % (math.pi / 4)
 
     def _parked(self, p, v, a, wps, prev, centres, fps) -> bool:
-        """At rest on the final waypoint (an end velocity of zero), the last plan a hold within
-        ``park_tol_m`` of here, and every neighbour's predicted footprint over the whole horizon
-        more than ``park_clearance_m`` away (see ``PlannerConfig.park``)."""
+        """At rest on the final waypoint (an end velocity of zero; speed within ``park_speed_mps``,
+        acceleration within 5 % of the limit), the last plan a hold within ``park_tol_m`` of here,
+        and every neighbour's predicted footprint over the whole horizon more than
+        ``park_clearance_m`` away (see ``PlannerConfig.park``). Cheap tests first: on the 25 Hz
+        path a moving robot leaves after a few scalar tests."""
         cfg = self.cfg
         if len(wps) != 1 or prev is None:
             return False

@@ -278,7 +278,7 @@ class Launcher:
         session = open_session(TransportOptions("peer", ["tcp/127.0.0.1:0"], [self.hub]))
         monitor = Monitor(session, keys)
         wall0 = time.monotonic()
-        run_wall = [None, None]  # wall times the fleet started running (all agents up) and ended
+        run_t0 = run_t1 = None  # wall times the fleet started running (all agents up) and ended
         status = EXIT_OK
         crashed: Child | None = None
         try:
@@ -293,9 +293,9 @@ class Launcher:
                 crashed = self._crashed()
                 missing = sorted(set(names) - monitor.alive)
                 raise LaunchError(f"agents never came up: {', '.join(missing)}")
-            run_wall[0] = time.monotonic()
+            run_t0 = time.monotonic()
             self._say(f"launch: all {len(names)} agents up after "
-                      f"{run_wall[0] - wall0:.1f} s; running")
+                      f"{run_t0 - wall0:.1f} s; running")
             last_progress = 0.0
             while world.proc.poll() is None and not self._stop.is_set():
                 crashed = self._crashed()
@@ -307,9 +307,9 @@ class Launcher:
                 now = time.monotonic()
                 if not o.quiet and now - last_progress >= 1.0:
                     last_progress = now
-                    self._progress(monitor, now - run_wall[0], len(names))
+                    self._progress(monitor, now - run_t0, len(names))
                 time.sleep(0.1)
-            run_wall[1] = time.monotonic()
+            run_t1 = time.monotonic()
             if world.proc.returncode not in (0, None):
                 crashed = world
                 raise LaunchError(f"the world exited with status {world.proc.returncode}")
@@ -334,7 +334,7 @@ class Launcher:
             session.close()
             self.stop_all()
         wall = time.monotonic() - wall0
-        running = (run_wall[1] - run_wall[0]) if None not in run_wall else None
+        running = run_t1 - run_t0 if run_t0 is not None and run_t1 is not None else None
         return self._summarize(status, wall, monitor.sim_t, running)
 
     def _wait(self, pred, timeout_s: float) -> bool:
