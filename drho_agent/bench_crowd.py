@@ -1,10 +1,16 @@
-"""Headless crowd: every robot of an obstacle-free scenario plans in one process, in lockstep.
+"""Headless crowd: every robot of a scenario plans in one process, in lockstep.
 
 Each robot has its own ``Planner`` and ``Tracker`` and knows the others only through the
 anonymous ``State``s they would broadcast; it is where its plan says (an ideal integrator: no
 world, no tracking error, no LiDAR, no network). So a fleet's planner behaviour (makespan,
 separation, yields) is measured in a fraction of a fleet run's time and deterministically: the
 quick loop for tuning the neighbour contraction, before a fleet run confirms it.
+
+Obstacles are known exactly (the scenario's shapes, as if the local map were perfect and
+complete): each cycle builds the static regions along the robot's last plan from the shapes within
+reach, as the runtime's preparation thread does from its map, and a robot standing still off its
+goal aims at the guide point around them, as the runtime does. What a fleet run adds is the
+LiDAR's view (occlusion, shape fitting) and tracking error.
 """
 
 from __future__ import annotations
@@ -18,19 +24,59 @@ import numpy as np
 
 from drho_agent.association import Tracker
 from drho_agent.config import planner_config_for
-from drho_agent.planner import Planner, PlannerConfig, WaypointQueue
-from protocol import State, evaluate
+from drho_agent.guide import GuideConfig, StallTrigger, guide_point
+from drho_agent.local_map import signed_distance
+from drho_agent.obstacles import from_message
+from drho_agent.planner import Planner, PlannerConfig, WaypointQueue, prepare_regions, sample_times
+from protocol import State, Waypoint, evaluate
+
+# As the runtime: the guide after 1 s below a tenth of v_max off the goal (RuntimeOptions).
+GUIDE_AFTER_S = 1.0
+
+
+class _KnownMap:
+    """The scenario's obstacles as the planner's shapes, queried like ``LocalMap.query``."""
+
+    def __init__(self, obstacles) -> None:
+        self.shapes = [from_message(o) for o in obstacles]
+        self._c = np.array([s.centre for s in self.shapes], float).reshape(-1, 2)
+        self._br = np.array([s.bounding_radius for s in self.shapes], float)
+
+    def query(self, p, radius_m: float) -> list:
+        """Shapes within ``radius_m`` of ``p`` (signed distance)."""
+        if not self.shapes:
+            return []
+        near = np.hypot(*(self._c - p).T) - self._br <= radius_m
+        return [self.shapes[i] for i in np.flatnonzero(near)
+                if signed_distance(self.shapes[i], p) <= radius_m]
+
+    def clearance(self, pts, radii_m) -> float:
+        """Smallest distance (m) from the circles at ``pts`` (n x 2) of ``radii_m`` to a shape."""
+        return float(min((s.signed_distance_many(pts) - radii_m).min() for s in self.shapes))
+
+    def static_regions(self, planner: Planner, t_s: float, p) -> tuple:
+        """``(times, regions)`` for a cycle at ``t_s``: built along the last plan (at ``p``
+        before the first), from the shapes within its reach plus the sensing range."""
+        cfg = planner.cfg
+        times = sample_times(t_s, cfg)
+        pts = (evaluate(planner.last, times) if planner.last is not None
+               else np.tile(p, (len(times), 1)))
+        centre = pts.mean(axis=0)
+        reach = float(np.max(np.linalg.norm(pts - centre, axis=1)))
+        cands = self.query(centre, reach + cfg.sensing_range_m)
+        return times, prepare_regions(times, pts, cands, t_s, cfg)
 
 
 class CrowdError(ValueError):
-    """A scenario the headless crowd cannot run (it has obstacles, or no robots)."""
+    """A scenario the headless crowd cannot run (no robots, or a config per robot missing)."""
 
 
 @dataclass
 class CrowdResult:
     """Times in sim s, distances in m. ``min_separation_m``: smallest surface-to-surface distance
     between two robots' footprints (as circles of the planner radius) over the run, checked at
-    four points per cycle; < 0 is an overlap."""
+    four points per cycle; < 0 is an overlap. ``min_obstacle_clearance_m``: the same between a
+    robot and an obstacle (inf without obstacles)."""
 
     scenario: str
     robots: int
@@ -38,6 +84,7 @@ class CrowdResult:
     makespan_s: float | None
     mean_arrival_s: float | None
     min_separation_m: float
+    min_obstacle_clearance_m: float
     sim_s: float
     cpu_s: float
     fallbacks: dict = field(default_factory=dict)
@@ -54,9 +101,6 @@ def run_crowd(scenario, configs: list[PlannerConfig] | None = None,
     final goal (within its tolerance, below 0.1 m/s) or ``duration_s`` (default: the scenario's).
     ``configs``: one ``PlannerConfig`` per robot (default: each model's, as ``drho-agent run``
     builds it). ``progress(t_s, reached)`` is called about once per simulated second."""
-    if scenario.obstacles:
-        raise CrowdError(f"{scenario.name}: has {len(scenario.obstacles)} obstacles; the headless "
-                         "crowd has no map (use `drho-world bench` for scenes with obstacles)")
     robots = scenario.robots
     if not robots:
         raise CrowdError(f"{scenario.name}: no robots")
@@ -67,6 +111,9 @@ def run_crowd(scenario, configs: list[PlannerConfig] | None = None,
     planners = [Planner(cfg) for cfg in configs]
     queues = [WaypointQueue(list(r.waypoints), tol_m=r.goal_tol_m) for r in robots]
     trackers = [Tracker() for _ in robots]
+    world = _KnownMap(scenario.obstacles)
+    stalls = [StallTrigger(0.1 * cfg.v_max_mps, GUIDE_AFTER_S) for cfg in configs]
+    guide_cfg = GuideConfig()
     n = len(robots)
     radius = np.array([pl.cfg.radius_m for pl in planners])
     size = [np.array([r]) for r in radius]
@@ -78,7 +125,7 @@ def run_crowd(scenario, configs: list[PlannerConfig] | None = None,
     end = float(duration_s if duration_s is not None else scenario.duration_s)
     arrival: list[float | None] = [None] * n
     fallbacks: Counter = Counter()
-    min_sep = np.inf
+    min_sep = min_obs = np.inf
     sum_r = radius[:, None] + radius[None, :]
     off_diag = ~np.eye(n, dtype=bool)
     cpu0 = time.process_time()
@@ -89,7 +136,12 @@ def run_crowd(scenario, configs: list[PlannerConfig] | None = None,
         trajs = []
         for i in range(n):
             trackers[i].update([s for j, s in enumerate(states) if j != i], t)
-            res = planners[i].plan(t, P[i], V[i], A[i], queues[i], None, trackers[i].tracks)
+            wps = _targets(queues[i], stalls[i], world, t, P[i], V[i], planners[i].cfg,
+                           guide_cfg)
+            times, static = (world.static_regions(planners[i], t, P[i]) if world.shapes
+                             else (None, None))
+            res = planners[i].plan(t, P[i], V[i], A[i], wps, static, trackers[i].tracks,
+                                   static_times=times)
             fallbacks[res.fallback] += 1
             trajs.append(res.traj)
         step += 1
@@ -99,6 +151,8 @@ def run_crowd(scenario, configs: list[PlannerConfig] | None = None,
         if n > 1:
             gap = np.linalg.norm(X[:, None] - X[None, :], axis=-1).min(axis=-1) - sum_r
             min_sep = min(min_sep, float(gap[off_diag].min()))
+        if world.shapes:
+            min_obs = min(min_obs, world.clearance(X.reshape(-1, 2), np.repeat(radius, 4)))
         t = t_next
         P = np.stack([evaluate(tr, t) for tr in trajs])
         V = np.stack([evaluate(tr, t, 1) for tr in trajs])
@@ -116,9 +170,29 @@ def run_crowd(scenario, configs: list[PlannerConfig] | None = None,
         makespan_s=max(done) if len(done) == n else None,
         mean_arrival_s=float(np.mean(done)) if done else None,
         min_separation_m=float(min_sep) if n > 1 else float("inf"),
+        min_obstacle_clearance_m=float(min_obs),
         sim_s=t, cpu_s=time.process_time() - cpu0, fallbacks=dict(fallbacks),
         arrivals_s={r.name: a for r, a in zip(robots, arrival, strict=True)},
     )
+
+
+def _targets(queue: WaypointQueue, stall: StallTrigger, world: _KnownMap, t_s: float, p, v,
+             cfg: PlannerConfig, guide_cfg: GuideConfig) -> list:
+    """The waypoints this cycle plans for: the queue's remaining ones, or, while the robot has
+    stood still off its goal (the runtime's stall trigger), the guide point around the obstacles
+    toward the next one, until the straight line is clear again."""
+    queue.advance(p, v)
+    wps = queue.remaining()
+    if not world.shapes or not wps:
+        return wps
+    if not stall.update(t_s, float(np.hypot(*v)), queue.at_final(p)):
+        return wps
+    via = guide_point(p, wps[0].p, world.query(p, guide_cfg.window_m * 1.5), cfg.radius_m,
+                      guide_cfg)
+    if via is None:
+        stall.release()
+        return wps
+    return [Waypoint(p=via)]
 
 
 def format_result(r: CrowdResult) -> str:
@@ -126,11 +200,12 @@ def format_result(r: CrowdResult) -> str:
         return "-" if x is None else f"{x:.2f} {unit}"
 
     lines = [
-        f"scenario          {r.scenario} (headless: ideal tracking, no map, lockstep)",
+        f"scenario          {r.scenario} (headless: ideal tracking, known map, lockstep)",
         f"robots reached    {r.reached} / {r.robots}",
         f"makespan          {f(r.makespan_s)}",
         f"mean arrival      {f(r.mean_arrival_s)}",
         f"min separation    {r.min_separation_m:.3f} m",
+        f"min obstacle gap  {r.min_obstacle_clearance_m:.3f} m",
         "fallbacks         " + ", ".join(f"{k} {v}" for k, v in sorted(r.fallbacks.items())),
         f"sim / cpu         {r.sim_s:.1f} s sim in {r.cpu_s:.1f} CPU s",
     ]

@@ -27,7 +27,7 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 
 from drho_agent.local_map import LocalMap, signed_distance_many
-from drho_agent.obstacles import Box, Circle, ConvexPolygon
+from drho_agent.obstacles import Circle, from_message
 from drho_agent.perception import PerceptionParams, update_map
 from drho_agent.pose_history import PoseHistory
 from drho_agent.shapes import DEFAULT_METHOD, METHODS
@@ -189,7 +189,7 @@ def record(scene: Scene, sensor: Sensor, noise_m: float, odom_noise_m: float = 0
     rng = np.random.default_rng(seed)
     drive = Drive(scene.path, sensor.speed_mps)
     space = static_space(scene.obstacles)
-    truth = [truth_shape(o) for o in scene.obstacles]
+    truth = [from_message(o) for o in scene.obstacles]
     angle_min, angle_inc = sensor_angles(sensor.n_rays)
     dt = ray_dt_s(sensor.n_rays, sensor.rate_hz)
     period = 1.0 / sensor.rate_hz
@@ -223,14 +223,6 @@ def record(scene: Scene, sensor: Sensor, noise_m: float, odom_noise_m: float = 0
         oxy = oxy + rng.normal(0.0, odom_noise_m, oxy.shape)
         oyaw = oyaw + rng.normal(0.0, odom_noise_m, oyaw.shape)  # ~1 cm at 1 m lever arm
     return Recording(scans, odom_t + 1.0, oxy, oyaw, seen, np.array(ends).reshape(-1, 2))
-
-
-def truth_shape(o: Obstacle):
-    if o.kind == "circle":
-        return Circle(o.c, o.r)
-    if o.kind == "box":
-        return Box(o.c, o.half, o.yaw or 0.0)
-    return ConvexPolygon(o.pts)
 
 
 # -- a run ------------------------------------------------------------------------------------
@@ -285,7 +277,7 @@ def run_map(rec: Recording, method: str, params: PerceptionParams,
 
 def score(scene: Scene, seen: np.ndarray, mapped: Sequence, grid_m: float = GRID_M) -> dict:
     """Coverage, excess, false and missed obstacles on a raster (module doc)."""
-    truth = [truth_shape(o) for o in scene.obstacles]
+    truth = [from_message(o) for o in scene.obstacles]
     boxes = [_bbox(s) for s in truth]
     lo = np.min([b[0] for b in boxes], axis=0) - 3.0
     hi = np.max([b[1] for b in boxes], axis=0) + 3.0

@@ -206,6 +206,15 @@ class Triangle(ConvexPolygon):
 Obstacle = Circle | Box | Triangle | ConvexPolygon
 
 
+def from_message(o) -> Obstacle:
+    """The model of a wire/scenario obstacle (``protocol.Obstacle``: circle, box or polygon)."""
+    if o.kind == "circle":
+        return Circle(o.c, o.r)
+    if o.kind == "box":
+        return Box(o.c, o.half, o.yaw or 0.0)
+    return ConvexPolygon(o.pts)
+
+
 def _signed_area(v: np.ndarray) -> float:
     x, y = v[:, 0], v[:, 1]
     return 0.5 * float(np.dot(x, np.roll(y, -1)) - np.dot(y, np.roll(x, -1)))

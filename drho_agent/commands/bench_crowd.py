@@ -1,4 +1,4 @@
-"""``drho-agent bench-crowd SCENARIO``: a whole obstacle-free fleet's planners in one process."""
+"""``drho-agent bench-crowd SCENARIO``: a whole fleet's planners in one process."""
 
 from __future__ import annotations
 
@@ -9,13 +9,15 @@ import sys
 def register(sub) -> None:
     p = sub.add_parser(
         "bench-crowd",
-        help="run every robot's planner of an obstacle-free scenario headless (ideal tracking)",
+        help="run every robot's planner of a scenario headless (ideal tracking, known map)",
         description=(
-            "Run every robot of an obstacle-free scenario (circle-16, random-swap-10, ...) in one "
+            "Run every robot of a scenario (circle-16, cross-8, intersection-aerial-13, ...) in one "
             "process, in lockstep at the plan period: each robot has its own planner and tracker "
             "and sees the others only through the anonymous states they broadcast, and is where "
-            "its plan says (no world, no tracking error, no LiDAR, no network). Prints robots "
-            "reached, makespan, mean arrival, minimum separation and fallback counts. "
+            "its plan says (no world, no tracking error, no LiDAR, no network). Obstacles are "
+            "known exactly: the scenario's shapes stand in for a perfect local map. Prints robots "
+            "reached, makespan, mean arrival, minimum separation between robots and to obstacles, "
+            "and fallback counts. "
             "Deterministic, and a fraction of a fleet run's time: the quick loop for tuning the "
             "neighbour contraction; confirm with `drho-world launch` or `drho-world bench`. "
             "Exit status: 0 when it ran, 2 on a bad scenario or planner config."

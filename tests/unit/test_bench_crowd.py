@@ -10,7 +10,8 @@ import pytest
 
 from drho_agent.bench_crowd import CrowdError, run_crowd
 from drho_agent.cli import main
-from drho_world.scenario import load_scenario
+from drho_agent.config import planner_config_for
+from drho_world.scenario import load_scenario, parse_scenario
 
 
 def test_two_robots_swap_without_touching_and_no_faster_than_physics():
@@ -31,9 +32,38 @@ def test_stops_at_the_duration_with_robots_short_of_their_goals():
     assert res.sim_s == pytest.approx(1.0)
 
 
-def test_scenarios_with_obstacles_are_refused():
-    with pytest.raises(CrowdError, match="obstacles"):
-        run_crowd(load_scenario("cross-8"))
+AROUND_A_BOX = """
+name = "around-a-box"
+duration_s = 20.0
+[[obstacles]]
+kind = "box"
+center = [0.0, 0.0]
+size = [1.0, 1.0]
+[[robots]]
+name = "a"
+model = "disc"
+start = [-2.5, 0.1]
+goal = [2.5, 0.1]
+"""
+
+
+def test_obstacles_are_known_and_kept_clear_of():
+    # The straight line runs through the box: only the map's regions keep the robot out of it.
+    res = run_crowd(parse_scenario(AROUND_A_BOX))
+    assert res.reached == 1
+    assert 0.0 < res.min_obstacle_clearance_m < 0.5  # it went round close by, not through
+    assert res.makespan_s > 5.0 / 1.0  # longer than the straight line at v_max
+
+
+def test_obstacle_free_scenes_report_no_obstacle_gap():
+    assert run_crowd(load_scenario("empty-swap-2"), duration_s=0.2).min_obstacle_clearance_m \
+        == math.inf
+
+
+def test_a_config_per_robot_is_required():
+    sc = load_scenario("empty-swap-2")
+    with pytest.raises(CrowdError, match="configs"):
+        run_crowd(sc, configs=[planner_config_for(sc.robots[0])])
 
 
 def test_cli_prints_json_and_rejects_bad_input(tmp_path, capsys):
@@ -46,6 +76,6 @@ def test_cli_prints_json_and_rejects_bad_input(tmp_path, capsys):
     assert main(["bench-crowd", "empty-swap-2", "--planner-config", str(bad)]) == 2
     err = capsys.readouterr().err
     assert "bad.toml" in err and "neighbour_tilt_radians" in err
-    assert main(["bench-crowd", "cross-8"]) == 2
-    assert "obstacles" in capsys.readouterr().err
+    assert main(["bench-crowd", "no-such-scenario"]) == 2
+    assert "no-such-scenario" in capsys.readouterr().err
     assert main(["bench-crowd", "empty-swap-2", "--duration", "0"]) == 2

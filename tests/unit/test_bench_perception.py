@@ -37,9 +37,9 @@ def test_smoke_run_on_one_scene():
 
 def test_score_of_the_truth_itself_is_perfect():
     scene = SCENES["clutter"]
-    from drho_agent.bench_perception import truth_shape
+    from drho_agent.obstacles import from_message
 
-    truth = [truth_shape(o) for o in scene.obstacles]
+    truth = [from_message(o) for o in scene.obstacles]
     seen = np.ones(len(truth), dtype=bool)
     s = score(scene, seen, truth)
     assert s["coverage"] == pytest.approx(1.0)
