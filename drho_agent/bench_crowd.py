@@ -30,8 +30,10 @@ from drho_agent.obstacles import from_message
 from drho_agent.planner import Planner, PlannerConfig, WaypointQueue, prepare_regions, sample_times
 from protocol import State, Waypoint, evaluate
 
-# As the runtime: the guide after 1 s below a tenth of v_max off the goal (RuntimeOptions).
+# As the runtime (RuntimeOptions): the guide after 1 s below a tenth of v_max off the goal, or
+# 2 s without coming closer to the next waypoint.
 GUIDE_AFTER_S = 1.0
+GUIDE_PROGRESS_S = 2.0
 
 
 class _KnownMap:
@@ -112,7 +114,7 @@ def run_crowd(scenario, configs: list[PlannerConfig] | None = None,
     queues = [WaypointQueue(list(r.waypoints), tol_m=r.goal_tol_m) for r in robots]
     trackers = [Tracker() for _ in robots]
     world = _KnownMap(scenario.obstacles)
-    stalls = [StallTrigger(0.1 * cfg.v_max_mps, GUIDE_AFTER_S) for cfg in configs]
+    stalls = [StallTrigger(0.1 * cfg.v_max_mps, GUIDE_AFTER_S, GUIDE_PROGRESS_S) for cfg in configs]
     guide_cfg = GuideConfig()
     n = len(robots)
     radius = np.array([pl.cfg.radius_m for pl in planners])
@@ -183,9 +185,11 @@ def _targets(queue: WaypointQueue, stall: StallTrigger, world: _KnownMap, t_s: f
     toward the next one, until the straight line is clear again."""
     queue.advance(p, v)
     wps = queue.remaining()
-    if not world.shapes or not wps:
+    if not world.shapes or not wps or not cfg.guide:
         return wps
-    if not stall.update(t_s, float(np.hypot(*v)), queue.at_final(p)):
+    target = np.asarray(wps[0].p, float)
+    if not stall.update(t_s, float(np.hypot(*v)), queue.at_final(p), target,
+                        float(np.hypot(*(target - p)))):
         return wps
     via = guide_point(p, wps[0].p, world.query(p, guide_cfg.window_m * 1.5), cfg.radius_m,
                       guide_cfg)

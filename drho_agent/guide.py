@@ -149,24 +149,35 @@ def guide_point(p, goal, obstacles: Sequence, radius_m: float,
 
 class StallTrigger:
     """When to use the guide: once the robot has moved slower than ``speed_mps`` for ``after_s``
-    (sim s) while not at its final goal, until ``release()`` (the runtime releases it when the
-    straight line is clear again).
+    (sim s), or has not come ``gain_m`` closer to its target for ``progress_after_s``, while not
+    at its final goal, until ``release()`` (the runtime releases it when the straight line is
+    clear again).
 
     Why not always: aiming at a guide point stops the plan at it (it is the plan's last waypoint,
     recomputed as the robot moves), and in a cluttered field that is slower and can dither between
     routes where the local planner alone flows (measured: a firefly along three waypoints through
     12 obstacles reached in 27 s without the guide and circled for 50 s with it always on). The
-    guide is for the case the local planner cannot get out of: standing still in front of a face.
+    guide is for the case the local planner cannot get out of: held in front of a face. Why
+    progress as well as speed: in a crowd the robot held there is not still; neighbours push it
+    about, and a firefly wandered in the wrong arm of intersection-aerial-13 at 0.3-0.7 m/s for
+    20 s, its goal behind the arm's wall, never slow for a whole second.
     """
 
-    def __init__(self, speed_mps: float, after_s: float = 1.0) -> None:
+    def __init__(self, speed_mps: float, after_s: float = 1.0,
+                 progress_after_s: float | None = None, gain_m: float = 0.25) -> None:
         self.speed_mps = float(speed_mps)
         self.after_s = float(after_s)
+        self.progress_after_s = None if progress_after_s is None else float(progress_after_s)
+        self.gain_m = float(gain_m)
         self.engaged = False
         self._slow_since: float | None = None
+        self._target: tuple | None = None
+        self._best: tuple[float, float] | None = None  # (distance m, since t s)
 
-    def update(self, t_s: float, speed_mps: float, at_goal: bool) -> bool:
-        """Feed one state; returns whether the guide is engaged."""
+    def update(self, t_s: float, speed_mps: float, at_goal: bool, target=None,
+               distance_m: float | None = None) -> bool:
+        """Feed one state (and, for the progress rule, the target point and the distance to
+        it); returns whether the guide is engaged."""
         if at_goal:
             self.release()
             return False
@@ -176,8 +187,17 @@ class StallTrigger:
             self._slow_since = t_s
         if self._slow_since is not None and t_s - self._slow_since >= self.after_s - 1e-9:
             self.engaged = True
+        if self.progress_after_s is not None and distance_m is not None:
+            key = None if target is None else tuple(float(x) for x in target)
+            if key != self._target or self._best is None:
+                self._target, self._best = key, (float(distance_m), t_s)
+            elif distance_m <= self._best[0] - self.gain_m:
+                self._best = (float(distance_m), t_s)
+            elif t_s - self._best[1] >= self.progress_after_s - 1e-9:
+                self.engaged = True
         return self.engaged
 
     def release(self) -> None:
         self.engaged = False
         self._slow_since = None
+        self._target = self._best = None

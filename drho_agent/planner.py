@@ -54,6 +54,7 @@ from drho_agent.regions import (
     build_corridor_regions,
     build_static_regions,
     contract,
+    hold_at_contact,
     range_regions,
 )
 from drho_agent.robot_size import Footprint
@@ -133,6 +134,10 @@ class PlannerConfig:
     # to the goal (see Planner.plan); 0: off.
     yield_intrusion_m: float = 0.05
     yield_horizon_s: float = 1.0
+    yield_rows_all: bool = True  # the yield's neighbour rows over the whole horizon (else as plan)
+    # Hold each neighbour's prediction where it would first touch this robot's reference point
+    # (regions.hold_at_contact) instead of extrapolating it through the robot.
+    hold_at_contact: bool = False
     # Parked (see Planner.plan): at rest on the final waypoint, its last plan a hold there, and
     # no neighbour predicted within park_clearance_m over the horizon: the plan is that hold
     # again, without a QP. The QP's own plan there is the hold (nothing pulls elsewhere and every
@@ -738,7 +743,8 @@ class Planner:
         # must stay clear of the neighbours' predicted places after 2 s too. The tilt is not
         # gated by closing speed here (measured that way; resting, the tilt only picks a side).
         regions = contract(hold, centres, fps, cfg.radius_m, cfg.neighbour_tilt_rad, shares,
-                           cfg.map_margin_m)
+                           cfg.map_margin_m,
+                           math.inf if cfg.yield_rows_all else self._neighbour_until(t_now))
         try:
             qp = build_qp(self.problem(t_now, p, v, a, goal_terms(t_now, p, v, (), cfg), times,
                                        regions, modes[0], modes[1], ref_speed))
@@ -796,6 +802,8 @@ class Planner:
             timings["prediction"] = (time.perf_counter() - t0) * 1e3
             return PlanResult(traj, 0, 0, "hold", timings, static, times)
         t1 = time.perf_counter()
+        if cfg.hold_at_contact and len(fps):
+            centres = hold_at_contact(centres, fps, static.p, cfg.radius_m)
         tilts = np.where(closing_speeds(speeds) > cfg.tilt_min_closing_mps,
                          cfg.neighbour_tilt_rad, 0.0)
         regions = contract(static, centres, fps, cfg.radius_m, tilts,

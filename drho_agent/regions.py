@@ -439,6 +439,25 @@ def _pad(rs: RegionSet, width: int) -> RegionSet:
                      np.pad(rs.src, rows), np.pad(rs.valid, rows), np.pad(rs.shrink, rows))
 
 
+def hold_at_contact(centres: np.ndarray, footprints: Sequence[Footprint], points: np.ndarray,
+                    own_radius_m: float) -> np.ndarray:
+    """Each neighbour's predicted centres (N x K x 2, m) held, from the first sample where its
+    footprint would overlap this robot's reference point (``points``, K x 2) on, at its centre
+    of the sample before: a neighbour that keeps its own share of the gap stops short of this
+    robot instead of running through it, as the extrapolation of its past states says it would.
+    Neighbours already overlapping at the first sample are left as predicted."""
+    C = np.array(centres, float, copy=True)
+    if not len(footprints) or C.shape[1] < 2:
+        return C
+    half = np.array([fp.half_m for fp in footprints])[:, None]
+    free = np.linalg.norm(C - points[None], axis=-1) - half - float(own_radius_m)
+    hit = free < 0.0
+    first = np.where(hit.any(axis=1), np.argmax(hit, axis=1), -1)
+    for j in np.flatnonzero(first > 0):
+        C[j, first[j]:] = C[j, first[j] - 1]
+    return C
+
+
 def contract(
     regions: Sequence[Region],
     centres: np.ndarray,

@@ -55,6 +55,7 @@ class RuntimeOptions:
     guide_max_age_s: float = 0.5  # sim s a guide point from the preparation thread stays in use
     regions_wait_s: float = 0.03  # wall s the feedback waits for a region rebuild it asked for
     guide_after_s: float = 1.0  # sim s of standing still (not at the goal) before the guide is used
+    guide_progress_s: float = 2.0  # ... or of coming no closer to the next waypoint (StallTrigger)
 
 
 class AgentRuntime:
@@ -102,7 +103,8 @@ class AgentRuntime:
         self._via: tuple = (-1e9, None)  # (sim time, guide point or None), from preparation
         self.guide_cfg = GuideConfig()
         # Stalled: slower than a tenth of the robot's top speed (0.022-0.15 m/s by model).
-        self.stall = StallTrigger(0.1 * planner_cfg.v_max_mps, self.opts.guide_after_s)
+        self.stall = StallTrigger(0.1 * planner_cfg.v_max_mps, self.opts.guide_after_s,
+                                  self.opts.guide_progress_s)
         self._threads: list[threading.Thread] = []
         self._subs: list = []
         self._clock_sub = None  # declared only while odometry is overdue (see _watch_clock)
@@ -371,8 +373,10 @@ class AgentRuntime:
             self.stall.release()
         self.waypoints.advance(o.p, o.v)
         wps = self.waypoints.remaining()
-        engaged = self.stall.update(o.stamp, float(np.hypot(*o.v)),
-                                    self.waypoints.at_final(o.p) or not wps)
+        target = wps[0].p if wps else None
+        engaged = self.stall.update(
+            o.stamp, float(np.hypot(*o.v)), self.waypoints.at_final(o.p) or not wps, target,
+            float(np.hypot(*(np.asarray(target) - o.p))) if wps else None)
         via = self._via
         if (engaged and wps and via[1] is not None
                 and o.stamp - via[0] <= self.opts.guide_max_age_s):

@@ -11,16 +11,16 @@ def register(sub) -> None:
         "bench-crowd",
         help="run every robot's planner of a scenario headless (ideal tracking, known map)",
         description=(
-            "Run every robot of a scenario (circle-16, cross-8, intersection-aerial-13, ...) in one "
-            "process, in lockstep at the plan period: each robot has its own planner and tracker "
-            "and sees the others only through the anonymous states they broadcast, and is where "
-            "its plan says (no world, no tracking error, no LiDAR, no network). Obstacles are "
-            "known exactly: the scenario's shapes stand in for a perfect local map. Prints robots "
-            "reached, makespan, mean arrival, minimum separation between robots and to obstacles, "
-            "and fallback counts. "
-            "Deterministic, and a fraction of a fleet run's time: the quick loop for tuning the "
-            "neighbour contraction; confirm with `drho-world launch` or `drho-world bench`. "
-            "Exit status: 0 when it ran, 2 on a bad scenario or planner config."
+            "Run every robot of a scenario (circle-16, cross-8, intersection-aerial-13, ...) in "
+            "one process, in lockstep at the plan period: each robot has its own planner and "
+            "tracker and sees the others only through the anonymous states they broadcast, and is "
+            "where its plan says (no world, no tracking error, no LiDAR, no network). Obstacles "
+            "are known exactly: the scenario's shapes stand in for a perfect local map. Prints "
+            "robots reached, makespan, mean arrival, minimum separation between robots and to "
+            "obstacles, and fallback counts. Deterministic, and a fraction of a fleet run's time: "
+            "the quick loop for tuning the neighbour contraction; confirm with `drho-world launch`"
+            " or `drho-world bench`. Exit status: 0 when it ran, 2 on a bad scenario or planner "
+            "config."
         ),
         formatter_class=argparse.ArgumentDefaultsHelpFormatter,
     )

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import pytest
 
@@ -131,3 +133,27 @@ def test_the_stall_trigger_never_engages_at_the_goal_or_when_moving():
     st2 = StallTrigger(speed_mps=0.1, after_s=1.0)
     for k in range(100):  # slow moments shorter than after_s, in between fast ones
         assert not st2.update(0.1 * k, 0.05 if k % 5 else 0.5, at_goal=False)
+
+
+def test_the_stall_trigger_engages_when_a_moving_robot_comes_no_closer():
+    # Pushed about in a crowd: never slow, but no nearer its waypoint for 2 s.
+    st = StallTrigger(speed_mps=0.1, after_s=1.0, progress_after_s=2.0, gain_m=0.25)
+    goal = (5.0, 0.0)
+    for k in range(20):  # 1.9 s of sideways wandering at 0.5 m/s, 5 m from the goal
+        assert not st.update(0.1 * k, 0.5, False, goal, 5.0 + 0.05 * math.sin(k))
+    assert st.update(2.0, 0.5, False, goal, 5.0)
+
+
+def test_the_stall_trigger_progress_rule_restarts_on_gains_and_new_targets():
+    st = StallTrigger(speed_mps=0.1, after_s=1.0, progress_after_s=2.0, gain_m=0.25)
+    for k in range(100):  # steady approach at 0.3 m/s: a 0.25 m gain every < 1 s
+        assert not st.update(0.1 * k, 0.3, False, (9.0, 0.0), 9.0 - 0.03 * k)
+    st2 = StallTrigger(speed_mps=0.1, after_s=1.0, progress_after_s=2.0, gain_m=0.25)
+    assert not st2.update(0.0, 0.5, False, (1.0, 0.0), 3.0)
+    assert not st2.update(1.9, 0.5, False, (1.0, 0.0), 3.0)
+    assert not st2.update(2.0, 0.5, False, (2.0, 0.0), 3.0)  # the next waypoint: a new start
+    assert not st2.update(3.9, 0.5, False, (2.0, 0.0), 3.0)
+    assert st2.update(4.0, 0.5, False, (2.0, 0.0), 3.0)
+    st2.release()
+    assert not st2.update(4.1, 0.5, False, (2.0, 0.0), 3.0)
+    assert not st2.update(5.0, 0.5, True, (2.0, 0.0), 3.0)  # at the goal: never

@@ -17,6 +17,7 @@ from drho_agent.regions import (
     build_corridor_regions,
     build_static_regions,
     contract,
+    hold_at_contact,
     polygon,
 )
 from drho_agent.robot_size import Footprint, footprint
@@ -404,3 +405,27 @@ def test_contract_takes_one_share_per_neighbour():
     b = {int(np.sign(a[0])): bb for a, bb in zip(reg.A[nb], reg.b[nb], strict=True)}
     assert b[1] == pytest.approx(0.2 + 0.8 * 1.5)
     assert b[-1] == pytest.approx(0.2 + 0.2 * 1.5)
+
+
+def test_a_neighbour_running_at_the_robot_is_held_where_it_would_first_touch():
+    # Robot standing at the origin; a neighbour (radius 0.2) driving at it along x at 1 m/s.
+    t = np.arange(11) * 0.2
+    pts = np.zeros((11, 2))
+    C = np.stack([np.c_[2.0 - t, np.zeros(11)]])  # 1 x 11 x 2
+    held = hold_at_contact(C, [Footprint("circle", 0.2)], pts, 0.2)
+    touch = int(np.argmax(2.0 - t < 0.4))  # first sample closer than the two radii
+    np.testing.assert_allclose(held[0, :touch], C[0, :touch])
+    np.testing.assert_allclose(held[0, touch:], np.tile(C[0, touch - 1], (11 - touch, 1)))
+    assert np.all(np.linalg.norm(held[0], axis=1) >= 0.4)  # never inside the robot
+    np.testing.assert_allclose(C[0, -1], [0.0, 0.0])  # the input is not modified
+
+
+def test_neighbours_passing_beside_or_already_overlapping_keep_their_prediction():
+    t = np.arange(11) * 0.2
+    pts = np.zeros((11, 2))
+    beside = np.c_[2.0 - 2.0 * t, np.full(11, 0.5)]  # passes 0.5 m off: never touches
+    overlapping = np.c_[0.3 - 0.1 * t, np.zeros(11)]  # inside from the first sample
+    C = np.stack([beside, overlapping])
+    held = hold_at_contact(C, [Footprint("circle", 0.2)] * 2, pts, 0.2)
+    np.testing.assert_allclose(held, C)
+    assert hold_at_contact(np.zeros((0, 11, 2)), [], pts, 0.2).shape == (0, 11, 2)
