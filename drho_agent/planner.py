@@ -1,9 +1,10 @@
 """One plan cycle, orchestrated (pure: no threads, no I/O; DESIGN.md §5 steps 4-8).
 
 ``Planner.plan`` runs the feedback phase: align the static regions (built by the preparation
-phase along the last plan) with this cycle's sample times, predict every neighbour track at them,
-contract the regions, turn the waypoints into equalities and goal terms, build the QP and solve it
-with PIQP. It always returns a trajectory:
+phase along the last plan) with this cycle's sample times, predict every neighbour track at them
+(held where it would first touch this robot: ``hold_at_contact``), contract the regions, turn
+the waypoints into equalities and goal terms, build the QP and solve it with PIQP. It always
+returns a trajectory:
 
 1. the QP solved -> ``fallback="none"``; if its plan still goes more than ``yield_intrusion_m``
    inside the neighbour rows within ``yield_horizon_s`` (it cannot keep its share of some gap),
@@ -134,10 +135,14 @@ class PlannerConfig:
     # to the goal (see Planner.plan); 0: off.
     yield_intrusion_m: float = 0.05
     yield_horizon_s: float = 1.0
-    yield_rows_all: bool = True  # the yield's neighbour rows over the whole horizon (else as plan)
     # Hold each neighbour's prediction where it would first touch this robot's reference point
-    # (regions.hold_at_contact) instead of extrapolating it through the robot.
-    hold_at_contact: bool = False
+    # (regions.hold_at_contact) instead of extrapolating it through the robot: the neighbour plans
+    # too, and keeps its share of the gap. Extrapolated through, a fast robot's prediction pushed
+    # slow ones ahead of it (in intersection-aerial-13 robots were driven down the wrong arms),
+    # and crowds circled: headless, circle-16 took 14.0 s instead of 21.6 (min separation 0.069 m
+    # against 0.094), circle-8 12.8 vs 19.4, cross-8 18.4 vs 23.8, random-swap-10 seeds 0-2
+    # 11.0-11.4 vs 11.9-13.5, intersection-aerial-13 9 of 13 reached vs 5. False: the paper.
+    hold_at_contact: bool = True
     # Parked (see Planner.plan): at rest on the final waypoint, its last plan a hold there, and
     # no neighbour predicted within park_clearance_m over the horizon: the plan is that hold
     # again, without a QP. The QP's own plan there is the hold (nothing pulls elsewhere and every
@@ -743,8 +748,7 @@ class Planner:
         # must stay clear of the neighbours' predicted places after 2 s too. The tilt is not
         # gated by closing speed here (measured that way; resting, the tilt only picks a side).
         regions = contract(hold, centres, fps, cfg.radius_m, cfg.neighbour_tilt_rad, shares,
-                           cfg.map_margin_m,
-                           math.inf if cfg.yield_rows_all else self._neighbour_until(t_now))
+                           cfg.map_margin_m)
         try:
             qp = build_qp(self.problem(t_now, p, v, a, goal_terms(t_now, p, v, (), cfg), times,
                                        regions, modes[0], modes[1], ref_speed))

@@ -16,6 +16,7 @@ from drho_agent.planner import (
     arrival_time,
     brake_trajectory,
     goal_terms,
+    hold_trajectory,
     sample_times,
 )
 from drho_agent.regions import SRC_NEIGHBOUR, build_static_regions
@@ -509,3 +510,35 @@ def test_a_robot_is_parked_only_at_rest_on_its_goal_with_no_neighbour_near(case)
     assert hold.fallback == "hold"  # the reference case parks
     res = Planner(cfg).plan(5.0, p, v, np.zeros(2), wps, None, tracks, previous=prev)
     assert res.fallback != "hold"
+
+
+class _Driving:
+    """A neighbour at ``p0`` at ``t0_s`` driving at constant ``v`` (the track protocol)."""
+
+    def __init__(self, p0, v, radius_m: float, t0_s: float = 0.0) -> None:
+        self.p0, self.v = np.asarray(p0, float), np.asarray(v, float)
+        self.radius_m, self.t0_s = radius_m, t0_s
+
+    def predict(self, ts):
+        return self.p0 + np.outer(np.atleast_1d(ts) - self.t0_s, self.v)
+
+    def newest_state(self):
+        return self.t0_s, self.p0, self.v, np.zeros(2)
+
+
+@pytest.mark.parametrize("hold", [True, False])
+def test_a_robot_at_its_goal_is_not_pushed_by_a_neighbour_predicted_through_it(hold):
+    # A robot resting on its goal; a neighbour 1.5 m off drives straight at it at 1 m/s. Its
+    # extrapolated path runs through the robot; held where it would first touch (the neighbour
+    # plans too and keeps its share of the gap), the robot stays put instead of backing away.
+    cfg = PlannerConfig(radius_m=0.2, hold_at_contact=hold, yield_intrusion_m=0.0)
+    t, p = 5.0, np.zeros(2)
+    nb = _Driving([1.5, 0.0], [-1.0, 0.0], 0.2, t)
+    res = Planner(cfg).plan(t, p, np.zeros(2), np.zeros(2), [Waypoint(p=p.copy())], None, [nb],
+                            previous=hold_trajectory(t - 0.04, p, cfg))
+    assert res.fallback == "none"  # no park: the neighbour is predicted within its clearance
+    moved = np.max(np.linalg.norm(evaluate(res.traj, t + np.linspace(0.0, 2.0, 21)) - p, axis=1))
+    if hold:
+        assert moved < 0.05
+    else:
+        assert moved > 0.2  # the paper's prediction pushes it away (why the hold exists)
