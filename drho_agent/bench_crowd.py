@@ -8,8 +8,9 @@ quick loop for tuning the neighbour contraction, before a fleet run confirms it.
 
 Obstacles are known exactly (the scenario's shapes, as if the local map were perfect and
 complete): each cycle builds the static regions along the robot's last plan from the shapes within
-reach, as the runtime's preparation thread does from its map, and a robot standing still off its
-goal aims at the guide point around them, as the runtime does. What a fleet run adds is the
+reach, as the runtime's preparation thread does from its map, and a robot stalled off its goal
+(standing still, or coming no closer to its waypoint) aims at the guide point around them, as the
+runtime does. What a fleet run adds is the
 LiDAR's view (occlusion, shape fitting) and tracking error.
 """
 
@@ -180,9 +181,10 @@ def run_crowd(scenario, configs: list[PlannerConfig] | None = None,
 
 def _targets(queue: WaypointQueue, stall: StallTrigger, world: _KnownMap, t_s: float, p, v,
              cfg: PlannerConfig, guide_cfg: GuideConfig) -> list:
-    """The waypoints this cycle plans for: the queue's remaining ones, or, while the robot has
-    stood still off its goal (the runtime's stall trigger), the guide point around the obstacles
-    toward the next one, until the straight line is clear again."""
+    """The waypoints this cycle plans for: the queue's remaining ones, or, once the robot has
+    stalled off its goal (the runtime's stall trigger: standing still, or coming no closer to its
+    waypoint), the guide point around the obstacles toward the next one, until the straight line
+    is clear again."""
     queue.advance(p, v)
     wps = queue.remaining()
     if not world.shapes or not wps or not cfg.guide:
