@@ -56,6 +56,12 @@ class RuntimeOptions:
     regions_wait_s: float = 0.03  # wall s the feedback waits for a region rebuild it asked for
     guide_after_s: float = 1.0  # sim s of standing still (not at the goal) before the guide is used
     guide_progress_s: float = 2.0  # ... or of coming no closer to the next waypoint (StallTrigger)
+    # Scans wait (the newest kept) until the feedback thread has run this many cycles: before,
+    # the neighbours' first states may not be in, and a neighbour the scan sees but the tracker
+    # does not know is mapped as an obstacle for good (measured: at 0.12 s into circle-16 one
+    # agent mapped 3 of its neighbours at their starts, replayed from the recording: 6 with no
+    # tracks at all, none with all 15).
+    map_after_cycles: int = 3
 
 
 class AgentRuntime:
@@ -238,6 +244,7 @@ class AgentRuntime:
         from drho_agent.planner import prepare_regions, sample_times
         from protocol import evaluate
 
+        early_scan = None
         while not self._stop.is_set():
             with self._prep_cond:
                 # (With an Event that was set and cleared, a request whose wake came between the
@@ -258,6 +265,10 @@ class AgentRuntime:
             t0 = time.perf_counter()
             robot_xy = odom.msg.p
             scan = self.inbox.take("scan")
+            if scan is None:
+                scan, early_scan = early_scan, None
+            if scan is not None and self.cycles < self.opts.map_after_cycles:
+                early_scan, scan = scan, None  # mapped once the neighbours are known
             if scan is not None:
                 with self.poses_lock:
                     poses = self.poses.copy()
