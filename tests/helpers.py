@@ -8,6 +8,7 @@ import signal
 import socket
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -20,6 +21,20 @@ def free_port() -> int:
     with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
         s.bind(("127.0.0.1", 0))
         return s.getsockname()[1]
+
+
+class Background:
+    """Runs ``fn(stop)`` in a daemon thread (``stop``: a ``threading.Event`` to watch) until
+    ``close()``: the fake worlds of the agent tests publish from one."""
+
+    def __init__(self, fn) -> None:
+        self.stop = threading.Event()
+        self._thread = threading.Thread(target=fn, args=(self.stop,), daemon=True)
+        self._thread.start()
+
+    def close(self, timeout_s: float = 2.0) -> None:
+        self.stop.set()
+        self._thread.join(timeout_s)
 
 
 class Procs:

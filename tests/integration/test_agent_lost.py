@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from protocol import Clock, Keys, Odom, Trajectory, decode, encode, evaluate
-from tests.helpers import wait_for
+from tests.helpers import Background, wait_for
 
 pytestmark = pytest.mark.integration
 
@@ -27,13 +27,11 @@ class _FakeWorld:
         self.t = 0.0
         self.frozen = False
         self.clock_on = self.odom_on = True
-        self._stop = threading.Event()
-        self._thread = threading.Thread(target=self._run, daemon=True)
-        self._thread.start()
+        self._loop = Background(self._run)
 
-    def _run(self) -> None:
+    def _run(self, stop: threading.Event) -> None:
         i = 0
-        while not self._stop.wait(0.01):
+        while not stop.wait(0.01):
             if not self.frozen:
                 self.t += 0.01
             if self.clock_on:
@@ -45,8 +43,7 @@ class _FakeWorld:
             i += 1
 
     def close(self) -> None:
-        self._stop.set()
-        self._thread.join(2.0)
+        self._loop.close()
 
 
 def test_agent_brakes_when_the_world_is_lost_but_not_when_it_pauses(procs, ns, port,

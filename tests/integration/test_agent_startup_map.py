@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from protocol import Clock, Diag, Keys, Odom, Scan, State, decode, encode
-from tests.helpers import wait_for
+from tests.helpers import Background, wait_for
 
 pytestmark = pytest.mark.integration
 
@@ -37,9 +37,9 @@ def _scan_of_disc(t_s: float, origin, centre, radius_m: float) -> Scan:
 class _FakeWorld:
     """Robot a at rest with a neighbour standing 1 m ahead. Until ``heard`` is set (the agent's
     first diag: it is subscribed and has planned once), only the clock and odometry at t = 0;
-    then the scan of t = 0, seeing the neighbour, and from there sim time runs: clock 100 Hz,
-    odometry 50 Hz, scans 10 Hz, and the neighbour's anonymous state at 25 Hz from 0.04 s on, as
-    a neighbour process that starts a moment later would send it."""
+    then the scan of t = 0, seeing the neighbour, and from there sim time runs at wall speed:
+    clock and odometry 50 Hz, scans 10 Hz, and the neighbour's anonymous state at 25 Hz from
+    0.04 s on, as a neighbour process that starts a moment later would send it."""
 
     def __init__(self, session, keys: Keys, start_p, neighbour_p) -> None:
         self.pubs = {k: session.declare_publisher(key) for k, key in (
@@ -47,9 +47,7 @@ class _FakeWorld:
             ("state", keys.fleet_state()))}
         self.p, self.nb = np.asarray(start_p, float), np.asarray(neighbour_p, float)
         self.heard = threading.Event()
-        self._stop = threading.Event()
-        self._thread = threading.Thread(target=self._run, daemon=True)
-        self._thread.start()
+        self._loop = Background(self._run)
 
     def _tick(self, t: float, scan: bool, state: bool) -> None:
         z = np.zeros(2)
@@ -61,19 +59,17 @@ class _FakeWorld:
             self.pubs["state"].put(encode(State(stamp=t, p=self.nb, v=z, a=z,
                                                 size=np.array([NEIGHBOUR_R_M]))))
 
-    def _run(self) -> None:
-        while not self.heard.is_set() and not self._stop.wait(0.01):
+    def _run(self, stop: threading.Event) -> None:
+        while not self.heard.is_set() and not stop.wait(0.01):
             self._tick(0.0, scan=False, state=False)
         self._tick(0.0, scan=True, state=False)
         i = 1
-        while not self._stop.wait(0.02):  # 50 Hz odometry; 10 ms of sim time per 10 ms wall
-            t = round(i * 0.02, 6)
-            self._tick(t, scan=i % 5 == 0, state=i % 2 == 0)
+        while not stop.wait(0.02):  # a tick of 20 ms sim per ~20 ms wall
+            self._tick(round(i * 0.02, 6), scan=i % 5 == 0, state=i % 2 == 0)
             i += 1
 
     def close(self) -> None:
-        self._stop.set()
-        self._thread.join(2.0)
+        self._loop.close()
 
 
 def test_a_neighbour_seen_before_its_first_state_is_not_mapped(procs, ns, port,
