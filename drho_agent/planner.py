@@ -47,7 +47,7 @@ import numpy as np
 
 from drho_agent.association import predict_centres
 from drho_agent.bspline import SplineSpec, gram, sample_matrix
-from drho_agent.qp import PlanProblem, QPBuildError, build_qp
+from drho_agent.qp import PlanProblem, QPBuildError, build_qp, limit_reach
 from drho_agent.regions import (
     SRC_NEIGHBOUR,
     Region,
@@ -86,7 +86,12 @@ class PlannerConfig:
     # each sample and the next two in samples mode) or "point" (the paper: around each sample).
     regions: str = "corridor"
     sensing_range_m: float = 3.5
-    limit_dirs: int = 4  # 2: per-axis box limits (paper); 4: octagon inside the norm limit
+    # 2: per-axis box limits (paper); 4: octagon inside the norm limit; 8: 16-gon (98 % of the
+    # limit along every direction instead of 92 %, twice the limit rows). Octagon: with the
+    # 16-gon, headless circle-16 took 18.6 s instead of 13.4 and two robots touched (every
+    # robot of it heads along a face normal of the 16-gon, so all arrive in the middle at once;
+    # the octagon's mix of faces and vertices staggers them).
+    limit_dirs: int = 4
     # Turn the octagon each cycle so that one of its vertices (where it touches the norm limit)
     # points at the plan's next target: a fixed octagon lets a robot heading along one of its
     # face normals (0, 45, 90, 135 deg) reach only cos(22.5 deg) = 92 % of v_max and a_max. Off:
@@ -157,7 +162,23 @@ class PlannerConfig:
     # Aim at a guide point around mapped obstacles instead of the next waypoint while the straight
     # line to it is blocked (drho_agent.guide; the runtime's preparation thread computes it).
     guide: bool = True
-    eta_slack: float = 1.25  # arrival-time estimate = trapezoid time * this
+    # Arrival-time estimate = trapezoid time * eta_slack. With the goal only at the estimated
+    # arrival and at the horizon end, an estimate the plan can just meet runs past the goal (a
+    # lone disc, 8 m: 0.11 m past its 0.1 m tolerance with 1.0); the goal again every
+    # goal_stay_step_s after the arrival makes staying there part of the cost, and then the
+    # estimate can be tighter. Headless, against 1.25 and the goal twice: 1.1 with 0.5 s gave
+    # makespan / mean arrival circle-16 13.0 / 12.0 s (13.4 / 12.5), at two rotations of it
+    # 16.0 / 13.4 (16.0 / 13.5) and 15.4 / 13.8 (15.8 / 14.0), circle-8 12.9 / 12.2 (13.2 /
+    # 12.7), cross-8 17.4 / 17.0 (17.8 / 17.4), random-swap-10 seeds 0-1 11.0 / 7.8 and
+    # 10.8 / 7.9 (11.3 / 8.2, 11.0 / 8.4), the same minimum separations; the lone disc stays
+    # inside its tolerance at 9.4 s (9.6). 1.0 was faster alone (8.8 s with w_final 100 and
+    # the 16-gon) but closed gaps to 0.03 m in circle-16 and took longer there.
+    eta_slack: float = 1.1
+    goal_stay_step_s: float = 0.5  # 0: the goal at the arrival and the horizon end only
+    # Estimates under the limit polygon along the way (qp.limit_reach: cos(22.5 deg) of the
+    # limits on an octagon face) instead of the norm limits. Off: it is the truer estimate and
+    # faster alone, but with eta_slack 1.0 it made circle-16 slower (15.3 s against 13.4).
+    eta_by_direction: bool = False
     min_lead_s: float = 0.3  # timed waypoints closer than this in time are treated as untimed
     prev_margin_s: float = 1.0
     prev_tol_m: float = 0.15
@@ -175,8 +196,8 @@ class PlannerConfig:
             raise ValueError(f"regions: expected 'corridor' or 'point', got {self.regions!r}")
         if self.hull_dyn not in ("samples", "hull"):
             raise ValueError(f"hull_dyn: expected 'samples' or 'hull', got {self.hull_dyn!r}")
-        if self.limit_dirs not in (2, 4):
-            raise ValueError(f"limit_dirs: expected 2 or 4, got {self.limit_dirs}")
+        if self.limit_dirs not in (2, 4, 8):
+            raise ValueError(f"limit_dirs: expected 2, 4 or 8, got {self.limit_dirs}")
         n_seg = self.horizon_s / self.segment_s
         if self.segment_s <= 0 or abs(n_seg - round(n_seg)) > 1e-9 or round(n_seg) < 1:
             raise ValueError("horizon_s must be a positive multiple of segment_s")
@@ -297,17 +318,18 @@ class WaypointQueue:
 
 
 def arrival_time(dist_m: float, v_toward_mps: float, cfg: PlannerConfig,
-                 v_final_mps: float = 0.0) -> float:
+                 v_final_mps: float = 0.0, reach: float = 1.0) -> float:
     """Time to cover ``dist_m`` and arrive at ``v_final_mps`` within the limits, s.
 
     The paper's Newton's-law estimate made consistent with the limits: a trapezoidal speed
     profile (accelerate at ``a_max`` to at most ``v_max``, cruise, brake), each change of
     acceleration taking ``a_max/j_max`` longer when jerk is limited (order >= 3). Already too fast
     to stop in time: the stop, plus coming back over the overshoot. Times ``eta_slack`` for what
-    the smoothness cost and the per-direction limits take away.
+    the smoothness cost takes away. ``reach``: the fraction of the limits the per-direction limit
+    rows leave along the way (``qp.limit_reach``).
     """
     d = max(0.0, float(dist_m))
-    vm, am = cfg.v_max_mps, cfg.a_max_mps2
+    vm, am = cfg.v_max_mps * reach, cfg.a_max_mps2 * reach
     u0 = min(max(0.0, float(v_toward_mps)), vm)
     vf = min(max(0.0, float(v_final_mps)), vm)
     jerk_t = am / cfg.j_max_mps3 if (cfg.order >= 3 and cfg.j_max_mps3) else 0.0
@@ -319,7 +341,7 @@ def arrival_time(dist_m: float, v_toward_mps: float, cfg: PlannerConfig,
         return 0.0
     stop_d = (u0**2 - vf**2) / (2 * am) if u0 > vf else 0.0
     if stop_d > d:  # overshoot: brake, then come back from rest over the excess
-        back = arrival_time(stop_d - d, 0.0, cfg, vf) / cfg.eta_slack
+        back = arrival_time(stop_d - d, 0.0, cfg, vf, reach) / cfg.eta_slack
         return (ramp(u0, 0.0) + back) * cfg.eta_slack
     d_acc = (vm**2 - u0**2) / (2 * am)
     d_dec = (vm**2 - vf**2) / (2 * am)
@@ -331,12 +353,14 @@ def arrival_time(dist_m: float, v_toward_mps: float, cfg: PlannerConfig,
     return t * cfg.eta_slack
 
 
-def reach_distance(time_s: float, v_toward_mps: float, cfg: PlannerConfig) -> float:
-    """Distance covered in ``time_s`` accelerating from ``v_toward`` to v_max (no braking), m.
+def reach_distance(time_s: float, v_toward_mps: float, cfg: PlannerConfig,
+                   reach: float = 1.0) -> float:
+    """Distance covered in ``time_s`` accelerating from ``v_toward`` to v_max (no braking), m;
+    ``reach`` as in ``arrival_time``.
 
     No slack here: a goal point the plan can barely reach makes it go as fast as the limits allow.
     """
-    vm, am = cfg.v_max_mps, cfg.a_max_mps2
+    vm, am = cfg.v_max_mps * reach, cfg.a_max_mps2 * reach
     u0 = min(max(0.0, v_toward_mps), vm)
     t_acc = (vm - u0) / am
     t = max(0.0, time_s)
@@ -395,14 +419,24 @@ def goal_terms(t_now: float, p, v, waypoints: Sequence, cfg: PlannerConfig) -> G
             return out
         u = (wp_p - cur_p) / d if d > 1e-9 else np.zeros(2)
         toward = float(cur_v @ u)
+        reach = limit_reach(cfg.limit_dirs, u) if cfg.eta_by_direction and d > 1e-9 else 1.0
         v_fin = 0.0 if last else cfg.v_max_mps
         if wp_v is not None:
             v_fin = float(np.hypot(*wp_v))
-        t_arr = cur_t + arrival_time(d, toward, cfg, v_fin)
+        t_arr = cur_t + arrival_time(d, toward, cfg, v_fin, reach)
         if t_arr <= t_end:
             out.goals.append((min(max(t_arr, last_eq_t + cfg.tau_s, t_now + cfg.tau_s), t_end),
                               wp_p, wf))
             if last:
+                # Stay there: the goal again every goal_stay_step_s after the arrival, and at the
+                # horizon end (step 0: the end alone).
+                t_g = min(max(t_arr, last_eq_t + cfg.tau_s, t_now + cfg.tau_s), t_end)
+                step = cfg.goal_stay_step_s
+                if step > 0:
+                    t_g += step
+                    while t_g < t_end - 1e-9:
+                        out.goals.append((t_g, wp_p, wf))
+                        t_g += step
                 if t_arr < t_end - 1e-9:
                     out.goals.append((t_end, wp_p, wf))
                 out.end_velocity = (wp_v if wp_v is not None else np.zeros(2), cfg.w_end_vel)
@@ -410,8 +444,8 @@ def goal_terms(t_now: float, p, v, waypoints: Sequence, cfg: PlannerConfig) -> G
             cur_t, cur_p = t_arr, wp_p
             cur_v = u * v_fin if wp_v is None else wp_v
             continue
-        reach = reach_distance(t_end - cur_t, toward, cfg)
-        out.goals.append((t_end, cur_p + u * min(d, reach), wf))
+        ahead = reach_distance(t_end - cur_t, toward, cfg, reach)
+        out.goals.append((t_end, cur_p + u * min(d, ahead), wf))
         return out
     return out
 

@@ -74,7 +74,7 @@ class PlanProblem:
     region_mode: str = "samples"  # "samples" | "hull" | "none"
     dyn_mode: str = "samples"  # "samples" | "knots" | "hull"
     dyn_stride: int = 1  # dynamic limits at every dyn_stride-th sample (samples mode)
-    limit_dirs: int = 4  # 2: per-axis box (paper); 4: octagon inscribed in the norm ball
+    limit_dirs: int = 4  # 2: per-axis box (paper); 4 or 8: 8- or 16-gon inside the norm ball
     limit_yaw_rad: float = 0.0  # the limit polygon turned counter-clockwise by this
     waypoints: Sequence = ()  # (t_s, p (2,), v (2,) | None) equalities
     goals: Sequence = ()  # (t_s, p (2,), weight) soft position terms
@@ -127,19 +127,31 @@ class QP:
 
 
 def _dirs(n: int) -> tuple[np.ndarray, float]:
-    """Limit directions and the factor on the limit (octagon inscribed in the norm ball)."""
+    """Limit directions and the factor on the limit: 2, the per-axis box (the paper); n >= 4,
+    the regular 2n-gon inscribed in the norm ball (faces normal to k pi/n, k = 0..n-1)."""
     if n == 2:
         return np.eye(2), 1.0
-    if n == 4:
-        s = np.sqrt(0.5)
-        return np.array([[1.0, 0.0], [0.0, 1.0], [s, s], [s, -s]]), float(np.cos(np.pi / 8))
-    raise QPBuildError(f"limit_dirs: expected 2 or 4, got {n}")
+    if n in (4, 8):
+        ang = np.arange(n) * (np.pi / n)
+        return np.c_[np.cos(ang), np.sin(ang)], float(np.cos(np.pi / (2 * n)))
+    raise QPBuildError(f"limit_dirs: expected 2, 4 or 8, got {n}")
 
 
 def _turned(dirs: np.ndarray, yaw_rad: float) -> np.ndarray:
     """Direction rows turned counter-clockwise by ``yaw_rad``."""
     c, s = math.cos(yaw_rad), math.sin(yaw_rad)
     return dirs @ np.array([[c, s], [-s, c]])
+
+
+def limit_reach(n_dirs: int, u, yaw_rad: float = 0.0) -> float:
+    """Fraction of a derivative's limit reachable along the unit direction ``u`` under the
+    per-direction limit rows (the polygon turned by ``yaw_rad``): 1 at a vertex of the inscribed
+    polygon, cos(pi/2n) on a face normal, sqrt(2) along a diagonal of the box."""
+    dirs, fac = _dirs(n_dirs)
+    if yaw_rad:
+        dirs = _turned(dirs, yaw_rad)
+    proj = float(np.max(np.abs(dirs @ np.asarray(u, float).reshape(2))))
+    return fac / proj if proj > 1e-12 else 1.0
 
 
 def _speed_bound(limit: float, n_dirs: int) -> float:

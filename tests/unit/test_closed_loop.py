@@ -94,3 +94,28 @@ def test_two_planners_swapping_head_on_do_not_collide(order, offset):
     assert closest >= 2 * cfg.radius_m - 1e-3, f"centres came within {closest:.3f} m"
     for r, g in zip(robots, goals, strict=True):
         assert np.hypot(*(r["p"] - g)) < 0.15, f"a robot did not get through: {r['p']}"
+
+
+@pytest.mark.parametrize("stay_step_s,overshoots", [(0.0, True), (0.5, False)])
+def test_holding_the_goal_after_the_arrival_keeps_a_fast_approach_from_overshooting(
+        stay_step_s, overshoots):
+    # A disc 8 m from rest to rest along the x axis with an unpadded arrival estimate
+    # (eta_slack 1): with the goal only at the estimated arrival and the horizon end it runs
+    # past the goal tolerance and comes back (measured: 0.11 m past a 0.1 m tolerance); with the
+    # goal again every 0.5 s after the arrival it stops on it.
+    cfg = PlannerConfig(eta_slack=1.0, goal_stay_step_s=stay_step_s, **MODELS[2])
+    planner = Planner(cfg)
+    goal = np.array([4.0, 0.0])
+    queue = WaypointQueue([Waypoint(p=goal)], tol_m=0.1)
+    p, v, a = np.array([-4.0, 0.0]), np.zeros(2), np.zeros(2)
+    t, furthest, arrived = 0.0, -np.inf, None
+    for _ in range(int(14.0 / PERIOD)):
+        res = planner.plan(t, p, v, a, queue, None, [])
+        t += PERIOD
+        p, v, a = (evaluate(res.traj, t, r) for r in range(3))
+        furthest = max(furthest, float(p[0]))
+        if arrived is None and np.hypot(*(p - goal)) < 0.1:
+            arrived = t
+    assert arrived is not None and arrived < 11.0
+    assert np.hypot(*(p - goal)) < 0.02 and np.hypot(*v) < 0.02
+    assert (furthest > goal[0] + 0.1) == overshoots, furthest

@@ -108,6 +108,46 @@ def test_arrival_time_follows_the_limits():
     assert arrival_time(3.0, 0.0, cfg4) > arrival_time(3.0, 0.0, CFG2)
 
 
+def test_arrival_estimates_can_follow_the_limit_polygon_along_the_way():
+    # The octagon limit (limit_dirs 4) leaves cos(22.5 deg) of v_max and a_max along a face
+    # normal (the x axis) and all of them at a vertex (22.5 deg): with eta_by_direction the
+    # estimate for 2 m along x is the trapezoid under those smaller limits, the one toward the
+    # vertex stays the plain estimate, and the far-goal pull point comes in by cos(22.5 deg).
+    cfg = PlannerConfig(**{**CFG2.__dict__, "eta_by_direction": True})
+    face = np.array([2.0, 0.0])
+    vertex = 2.0 * np.array([np.cos(np.pi / 8), np.sin(np.pi / 8)])
+    p, v = np.zeros(2), np.zeros(2)
+    t_of = {}
+    for name, c in (("plain", CFG2), ("dir", cfg)):
+        for where, g in (("face", face), ("vertex", vertex)):
+            (t_g, _, _), *_ = goal_terms(0.0, p, v, [Waypoint(p=g)], c).goals
+            t_of[name, where] = t_g
+    assert t_of["plain", "face"] == pytest.approx(t_of["plain", "vertex"])
+    assert t_of["dir", "vertex"] == pytest.approx(t_of["plain", "vertex"])
+    slower = arrival_time(2.0, 0.0, CFG2, reach=np.cos(np.pi / 8))
+    assert t_of["dir", "face"] == pytest.approx(slower) and slower > t_of["plain", "face"] + 0.1
+    far = [Waypoint(p=np.array([30.0, 0.0]))]
+    (_, g_plain, _), = goal_terms(0.0, p, v, far, CFG2).goals
+    (_, g_dir, _), = goal_terms(0.0, p, v, far, cfg).goals
+    assert g_dir[0] == pytest.approx(g_plain[0] * np.cos(np.pi / 8))
+
+
+def test_the_goal_is_held_every_stay_step_after_the_arrival():
+    goal = [Waypoint(p=np.array([0.5, 0.0]))]
+    p, v = np.zeros(2), np.zeros(2)
+    plain = goal_terms(10.0, p, v, goal, PlannerConfig(**{**CFG2.__dict__,
+                                                          "goal_stay_step_s": 0.0})).goals
+    held = goal_terms(10.0, p, v, goal, PlannerConfig(**{**CFG2.__dict__,
+                                                         "goal_stay_step_s": 0.5})).goals
+    assert len(plain) == 2 and plain[-1][0] == pytest.approx(14.0)
+    t_arr = plain[0][0]
+    times = [t for t, _, _ in held]
+    assert times[0] == t_arr and times[-1] == pytest.approx(14.0)
+    assert np.allclose(np.diff(times[:-1]), 0.5) and 14.0 - times[-2] <= 0.5 + 1e-9
+    assert len(times) == 2 + int((14.0 - t_arr - 1e-9) // 0.5)
+    assert all(np.allclose(g, [0.5, 0.0]) for _, g, _ in held)
+
+
 def test_goal_terms():
     p, v = np.zeros(2), np.zeros(2)
     # Timed, reachable, inside the horizon: an equality; then hold there.
@@ -127,7 +167,8 @@ def test_goal_terms():
     assert np.allclose(g / np.hypot(*g), [0.6, 0.8]) and np.hypot(*g) <= 4.0 + 1e-9
     # Untimed and near: at its arrival time and held to the end, at rest.
     gt = goal_terms(10.0, p, v, [Waypoint(p=np.array([0.5, 0.0]))], CFG2)
-    assert len(gt.goals) == 2 and 10.0 < gt.goals[0][0] < 14.0
+    assert 10.0 < gt.goals[0][0] < 14.0 and gt.goals[-1][0] == pytest.approx(14.0)
+    assert all(np.allclose(g, [0.5, 0.0]) for _, g, _ in gt.goals)
     assert np.allclose(gt.end_velocity[0], 0.0)
     # Nothing to do: come to rest where braking would stop.
     gt = goal_terms(10.0, p, np.array([1.0, 0.0]), [], CFG2)

@@ -377,3 +377,43 @@ def test_a_limit_octagon_turned_to_the_heading_lets_a_straight_run_reach_full_sp
         top[align] = float((vel @ u).max())
     assert top[False] < np.cos(np.pi / 8) + 1e-3 or heading_deg == 200.0
     assert top[True] > 0.99
+
+
+@pytest.mark.parametrize("n_dirs", [2, 4, 8])
+def test_limit_reach_is_the_polygon_of_the_limit_rows(n_dirs):
+    # Along every direction, the largest vector the limit rows let through (found by a line
+    # search against the rows themselves) has the length limit_reach says; the inscribed
+    # polygons touch the norm limit at their vertices and lose cos(pi / 2n) on their faces.
+    from drho_agent.qp import _dirs, limit_reach
+
+    dirs, fac = _dirs(n_dirs)
+    reach = []
+    for th in np.linspace(0.0, 2 * np.pi, 1441):  # every 0.25 deg: vertices and faces
+        u = np.array([np.cos(th), np.sin(th)])
+        longest = fac / np.abs(dirs @ u).max()
+        assert np.abs(dirs @ (u * longest)).max() == pytest.approx(fac)
+        assert limit_reach(n_dirs, u) == pytest.approx(longest)
+        reach.append(longest)
+    if n_dirs == 2:
+        assert max(reach) == pytest.approx(np.sqrt(2.0), abs=1e-3) and min(reach) == 1.0
+    else:
+        assert max(reach) == pytest.approx(1.0, abs=1e-3)
+        assert min(reach) == pytest.approx(np.cos(np.pi / (2 * n_dirs)))
+    turned = limit_reach(n_dirs, [1.0, 0.0], yaw_rad=np.pi / (2 * n_dirs))
+    assert turned == pytest.approx(1.0 if n_dirs > 2 else np.sqrt(2.0))
+
+
+def test_a_sixteen_gon_limit_lets_a_run_along_an_octagon_face_go_faster():
+    from drho_agent.planner import Planner, PlannerConfig
+    from protocol import Waypoint, evaluate
+
+    top = {}
+    for n_dirs in (4, 8):
+        cfg = PlannerConfig(order=2, radius_m=0.2, v_max_mps=1.0, a_max_mps2=2.0,
+                            sensing_range_m=5.0, limit_dirs=n_dirs)
+        res = Planner(cfg).plan(0.0, np.zeros(2), np.zeros(2), np.zeros(2),
+                                [Waypoint(p=np.array([6.0, 0.0]))], None, [])
+        speed = np.linalg.norm(evaluate(res.traj, np.linspace(0.0, 4.0, 801), 1), axis=1)
+        assert speed.max() <= 1.0 + 1e-6
+        top[n_dirs] = float(speed.max())
+    assert top[4] < np.cos(np.pi / 8) + 1e-3 < np.cos(np.pi / 16) - 0.03 < top[8]
