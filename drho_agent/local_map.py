@@ -25,6 +25,15 @@ growing cinder block, made safe for long walls and noisy views):
   it would thicken a box longer than ``block_max_m``: two walls across a corridor, or the two
   walls of a corner, stay separate.
 
+Clearing (free-space carving, :meth:`LocalMap.clear_crossed`): a shape that at least
+``min_rays`` rays of one scan pass completely through is not there (e.g. a neighbour robot
+mapped as an obstacle) and is removed. A ray passes through when it enters the shape ahead of
+the sensor (a shape the sensor stands in is never cleared by its own rays), leaves it by a
+margin before its return (or its no-return range), and crosses its core (the shape shrunk by
+``depth_m``) over more than a grazing chord: rays beside a real object only graze the rim a fit
+guesses. A shape that one of the scan's returns lies in is kept whatever crosses it: it is a
+real surface fitted too large, and removing it whole would lose what only earlier views saw.
+
 Eviction: obstacles entirely farther than ``evict_radius_m`` from the robot are removed.
 """
 
@@ -95,7 +104,7 @@ class LocalMap:
         self._max_br = 0.0
         self._max_br_dirty = False
         self._counts = {"inserted": 0, "merged": 0, "replaced": 0, "contained": 0,
-                        "evicted": 0}
+                        "evicted": 0, "cleared": 0}
         self.last_evicted: list[Obstacle] = []
 
     # -- basic access --------------------------------------------------------------------------
@@ -107,7 +116,8 @@ class LocalMap:
 
     def counters(self) -> dict[str, int]:
         """Running totals: inserted (new entries), merged, replaced (a rival of another type
-        won or lost), contained (the new shape was already covered), evicted."""
+        won or lost), contained (the new shape was already covered), evicted, cleared (seen
+        through by rays)."""
         return dict(self._counts)
 
     def clear(self) -> None:
@@ -291,6 +301,53 @@ class LocalMap:
         self.last_evicted = [self._remove(i).obstacle for i in gone]
         self._counts["evicted"] += len(gone)
         return len(gone)
+
+    def clear_crossed(self, origins, dirs, free_len, min_rays: int, margin_m: float,
+                      min_chord_m: float, depth_m: float = 0.0, returns=None,
+                      entry_m=None) -> int:
+        """Remove the shapes that at least ``min_rays`` rays pass completely through (see
+        :func:`ray_crossings`: ``margin_m``, ``min_chord_m``, core ``depth_m``) and, if the
+        scan's ``returns`` (m x 2, m) are given, none of them lies in (within ``inflate_m``;
+        see module doc). Returns how many were removed. Rays start at ``origins`` (n x 2, m),
+        run along unit ``dirs`` (n x 2) and are free for ``free_len`` (n,) m, from ``entry_m``
+        (n,) m on (default 0: from the sensor)."""
+        if int(min_rays) < 1:
+            raise LocalMapError(f"min_rays: expected >= 1; got {min_rays!r}")
+        o = np.asarray(origins, dtype=float).reshape(-1, 2)
+        free = np.asarray(free_len, dtype=float).reshape(-1)
+        if not self._entries or len(o) == 0:
+            return 0
+        # Only shapes some ray can reach: within the longest ray of the scan's centre, plus
+        # how far the sensor moved from there during the revolution.
+        mid = o.mean(axis=0)
+        x, y = float(mid[0]), float(mid[1])
+        reach = float(free.max()) + float(np.hypot(o[:, 0] - x, o[:, 1] - y).max())
+        ids = []
+        for i in self._near_ids(x, y, reach + self.max_bounding_radius):
+            e = self._entries[i]
+            if math.hypot(e.cx - x, e.cy - y) - e.br < reach:
+                ids.append(i)
+        near = [self._entries[i] for i in ids]
+        bounds = (np.array([(e.cx, e.cy) for e in near]).reshape(-1, 2),
+                  np.array([e.br for e in near]))
+        counts = crossing_counts([e.obstacle for e in near], o, dirs, free, margin_m,
+                                 min_chord_m, depth_m, bounds, entry_m)
+        gone = [i for i, c in zip(ids, counts.tolist(), strict=True) if c >= min_rays]
+        if returns is not None:
+            gone = [i for i in gone if not self._holds_any(self._entries[i], returns)]
+        for i in gone:
+            self._remove(i)
+        self._counts["cleared"] += len(gone)
+        return len(gone)
+
+    def _holds_any(self, e: _Entry, pts) -> bool:
+        """Some of the points (m x 2) lie in the entry's shape (within ``inflate_m``)."""
+        p = np.asarray(pts, dtype=float).reshape(-1, 2)
+        x0, y0, x1, y1 = e.aabb
+        tol = self.inflate_m
+        p = p[(p[:, 0] >= x0 - tol) & (p[:, 0] <= x1 + tol)
+              & (p[:, 1] >= y0 - tol) & (p[:, 1] <= y1 + tol)]
+        return bool(len(p)) and bool((signed_distance_many(e.obstacle, p) <= tol).any())
 
     def insert(self, obstacle: Obstacle, points: np.ndarray | None = None,
                viewpoint_xy=None) -> None:
@@ -508,6 +565,144 @@ def signed_distance(obstacle: Obstacle, p: np.ndarray) -> float:
     if isinstance(obstacle, Box):
         return float(signed_distance_many(obstacle, p)[0])
     return float(obstacle.signed_distance(p))
+
+
+def ray_crossings(obstacle: Obstacle, origins, dirs, free_len, margin_m: float,
+                  min_chord_m: float, depth_m: float = 0.0, entry_m=None) -> int:
+    """How many rays pass completely through ``obstacle``: rays from ``origins`` (n x 2, m)
+    along unit ``dirs`` (n x 2), seen free for ``free_len`` (n,) m (their range), that enter
+    it ahead of their origin (t_in > 0: a ray from inside proves nothing about the shape around
+    the sensor), leave it more than ``margin_m`` before their free length ends (the return lies
+    beyond the far side, not on it), and run inside its core (the shape shrunk by ``depth_m``)
+    over more than ``min_chord_m``. The core keeps rays that only graze the shape's rim from
+    counting: the rim is where a fit guesses (past the silhouette, a wall's ends, the grow
+    margin), a graze there can run long along an edge, and a real shape would be lost whole.
+    ``entry_m`` (n,) m: a ray proves the space free only from there on, so it must enter the
+    shape beyond it (a no-return ray may hide a hit under the sensor's minimum range).
+    """
+    return int(crossing_counts([obstacle], origins, dirs, free_len, margin_m, min_chord_m,
+                               depth_m, entry_m=entry_m)[0])
+
+
+def crossing_counts(obstacles: list[Obstacle], origins, dirs, free_len, margin_m: float,
+                    min_chord_m: float, depth_m: float = 0.0, bounds=None, entry_m=None
+                    ) -> np.ndarray:
+    """:func:`ray_crossings` of many obstacles (k,) in one vectorized pass: circles exactly
+    against every ray; polygons only against the rays that cross their bounding circle's core
+    and reach it. ``bounds``: the obstacles' bounding circles ``(centres (k x 2), radii (k,))``
+    if known (the map keeps them), else computed."""
+    o = np.asarray(origins, dtype=float).reshape(-1, 2)
+    d = np.asarray(dirs, dtype=float).reshape(-1, 2)
+    free = np.asarray(free_len, dtype=float).reshape(-1)
+    if not len(o) == len(d) == len(free):
+        raise LocalMapError(f"origins, dirs, free_len: expected one row per ray; got "
+                            f"{len(o)}, {len(d)}, {len(free)}")
+    k, n = len(obstacles), len(o)
+    out = np.zeros(k, dtype=int)
+    if k == 0 or n == 0:
+        return out
+    if bounds is None:
+        bounds = (np.array([ob.centre for ob in obstacles]),
+                  np.array([ob.bounding_radius for ob in obstacles]))
+    centres = np.asarray(bounds[0], dtype=float).reshape(k, 2)
+    radii = np.asarray(bounds[1], dtype=float).reshape(k)
+    reach = free - margin_m  # a shape must be left before this (m along each ray)
+    entry = (np.zeros(n) if entry_m is None
+             else np.broadcast_to(np.asarray(entry_m, dtype=float).reshape(-1), (n,)))
+    # Shapes x rays (k x n): numpy reduces fast along the long, contiguous ray axis.
+    along, off = _ray_frame(centres, o, d)
+    circle = np.array([isinstance(ob, Circle) for ob in obstacles])
+    ci, pi = np.flatnonzero(circle), np.flatnonzero(~circle)
+    if ci.size:
+        t_in, t_out, core = _circle_chords(along[ci], off[ci], radii[ci, None], depth_m)
+        out[ci] = _passes_through(t_in, t_out, core, reach, min_chord_m, entry).sum(axis=1)
+    if pi.size:
+        # Polygon and core lie in the bounding circle and its core: only rays whose line
+        # crosses that core and that reach the circle can pass the test.
+        r = radii[pi, None]
+        a = along[pi]
+        pairs = np.flatnonzero((np.abs(off[pi]) < r - depth_m) & (a + r > 0.0)
+                               & (a - r < reach))  # polygon index * n + ray
+        if pairs.size:
+            planes = _halfplanes([obstacles[j] for j in pi])
+            p_in, p_out = _polygon_chords(planes, pairs, o, d)
+            # Most pairs fail here (their rays end on the shape): the core only for the rest.
+            pairs = pairs[_passes_through(p_in, p_out, p_out - p_in, reach[pairs % n],
+                                          min_chord_m, entry[pairs % n])]
+            if pairs.size:
+                c_in, c_out = _polygon_chords(planes, pairs, o, d, depth_m)
+                ok = c_out - c_in > min_chord_m
+                out[pi] = np.bincount(pairs[ok] // n, minlength=pi.size)
+    return out
+
+
+def _passes_through(t_in, t_out, core_chord, reach, min_chord_m: float, entry
+                    ) -> np.ndarray:
+    """The clearing rule (see :func:`ray_crossings`) on a shape's chord ``[t_in, t_out]`` and
+    its core's chord length (m along the ray), for rays free from ``entry`` up to ``reach``
+    (the margin taken off)."""
+    return (t_in > entry) & (t_out < reach) & (core_chord > min_chord_m)
+
+
+def _ray_frame(centres: np.ndarray, origins: np.ndarray, dirs: np.ndarray
+               ) -> tuple[np.ndarray, np.ndarray]:
+    """Each point (k x 2) in the frame of each ray (n, unit directions): how far along the ray
+    its foot lies and how far off the line it is (left positive), both k x n, m."""
+    left = np.column_stack((-dirs[:, 1], dirs[:, 0]))
+    along = centres @ dirs.T - np.einsum("ij,ij->i", origins, dirs)
+    off = centres @ left.T - np.einsum("ij,ij->i", origins, left)
+    return along, off
+
+
+def _circle_chords(along: np.ndarray, off: np.ndarray, radii: np.ndarray, depth_m: float
+                   ) -> tuple[np.ndarray, ...]:
+    """Where rays enter and leave discs whose centres lie ``along``, ``off`` the rays (m, see
+    :func:`_ray_frame`): ``t_in, t_out`` (m along the ray; a line that misses gets the empty
+    chord at its closest approach), and the chord length through each disc shrunk by
+    ``depth_m``. ``radii`` broadcasts against ``off``."""
+    off2 = off * off
+    half = np.sqrt(np.maximum(radii * radii - off2, 0.0))
+    core = np.sqrt(np.maximum(np.maximum(radii - depth_m, 0.0) ** 2 - off2, 0.0))
+    return along - half, along + half, 2.0 * core
+
+
+def _halfplanes(polygons: list[ConvexPolygon]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The polygons' outward edge normals ``nx, ny`` and offsets ``b`` (each e x k; inside:
+    ``nx x + ny y <= b``), padded to the most edges by repeating a polygon's first edge (the
+    same half-plane twice changes nothing)."""
+    e = max(len(ob._offsets) for ob in polygons)
+    nx = np.empty((e, len(polygons)))
+    ny = np.empty((e, len(polygons)))
+    offsets = np.empty((e, len(polygons)))
+    for j, ob in enumerate(polygons):
+        m = len(ob._offsets)
+        nx[:m, j], ny[:m, j], offsets[:m, j] = ob._normals[:, 0], ob._normals[:, 1], ob._offsets
+        nx[m:, j], ny[m:, j], offsets[m:, j] = nx[0, j], ny[0, j], offsets[0, j]
+    return nx, ny, offsets
+
+
+def _polygon_chords(halfplanes: tuple[np.ndarray, np.ndarray, np.ndarray], pairs: np.ndarray,
+                    origins: np.ndarray, dirs: np.ndarray, shrink_m: float = 0.0
+                    ) -> tuple[np.ndarray, np.ndarray]:
+    """For each pair ``polygon * n + ray`` (p,) of a convex polygon (its half-planes from
+    :func:`_halfplanes`) and one of the n rays: where the ray enters and leaves the polygon
+    shrunk by ``shrink_m`` (every half-plane moved inwards), ``t_in, t_out`` (p,), m along the
+    unit direction, by clipping its line to every edge's half-plane (the slab method;
+    ``t_out <= t_in`` when it misses)."""
+    n = len(origins)
+    shape, ray = pairs // n, pairs % n
+    # Edges x pairs (e x p), C order (np.take; fancy indexing would return Fortran order):
+    # the reductions over the edges then run along contiguous rows, several times faster.
+    nx, ny, offsets = (np.take(a, shape, axis=1) for a in halfplanes)
+    # d(n . x)/dt: < 0 entering, > 0 leaving. (+ 0.0 turns -0.0 into +0.0, so that an edge
+    # parallel to the ray divides to t = +inf, no limit, inside it and -inf, empty, outside.)
+    rate = nx * dirs[ray, 0] + ny * dirs[ray, 1] + 0.0
+    room = offsets - shrink_m - (nx * origins[ray, 0] + ny * origins[ray, 1])  # b - n . o
+    entering = rate < 0.0
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t = room / rate
+    return (np.where(entering, t, -np.inf).max(axis=0),
+            np.where(entering, np.inf, t).min(axis=0))
 
 
 def fit_residual(obstacle: Obstacle, pts: np.ndarray) -> float:

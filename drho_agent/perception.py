@@ -15,8 +15,16 @@
   a wall seen at a grazing angle spreads its points out but stays one cluster, one face.
 - Points on tracked neighbour robots (predicted discs at the ray times) are dropped and treated
   like no-return rays, or robots would become phantom static obstacles.
-- :func:`update_map` skips clusters whose points all lie in map shapes already (the common case
-  while driving: most of a scan re-sees what is mapped), then fits shapes to the rest
+- Free-space clearing (ray carving): a ray that returned at range r, or saw nothing within
+  ``range_max``, proves the space along it free up to there. :func:`update_map` first removes
+  the map shapes that several rays of the scan pass completely through, deeper than their rim,
+  and return beyond (:meth:`LocalMap.clear_crossed`), unless a return of the scan lies in them:
+  phantoms such as a neighbour robot mapped while its predicted disc missed it. Rays ending on a
+  neighbour count too (the space in front of it is free); rays under ``range_min`` are no
+  evidence. It runs before anything is inserted, so a real shape that happened to be cleared is
+  refitted from this scan's own points at once.
+- :func:`update_map` then skips clusters whose points all lie in map shapes already (the common
+  case while driving: most of a scan re-sees what is mapped), fits shapes to the rest
   (:mod:`drho_agent.shapes`) and inserts them into the local map (:mod:`drho_agent.local_map`).
 
 Pure functions: no Zenoh, no threads. The runtime calls :func:`update_map` once per scan.
@@ -70,6 +78,18 @@ class PerceptionParams:
     skip_explained: bool = True
     explained_out_m: float = 0.01
     explained_depth_m: float = math.inf
+    # Free-space clearing (module doc): remove map shapes the scan's rays pass completely
+    # through (and that none of its returns lies in).
+    clear_free_space: bool = True
+    clear_min_rays: int = 2  # rays needed to clear a shape: one stray ray proves little
+    # A ray must leave the shape more than this before its return (m): range noise and the
+    # margin shapes are grown by, so a ray that ends on a shape never clears it.
+    clear_margin_m: float = 0.1
+    clear_min_chord_m: float = 0.02  # and run inside its core over more than this (m)
+    # The core: the shape shrunk by this (m). Its rim is what a fit guesses (past the
+    # silhouette, a wall's ends, corners of a misfit triangle): rays beside a real object
+    # graze it there, 1-9 cm deep in bench-perception, and would clear the object whole.
+    clear_depth_m: float = 0.1
     shape: ShapeParams = field(default_factory=ShapeParams)
 
     def __post_init__(self) -> None:
@@ -77,6 +97,21 @@ class PerceptionParams:
             raise PerceptionError(
                 f"compensation: expected one of {', '.join(COMPENSATION_MODES)}; "
                 f"got {self.compensation!r}")
+        self._check_clearing()
+
+    def _check_clearing(self) -> None:
+        if not isinstance(self.clear_free_space, bool | np.bool_):
+            raise PerceptionError(
+                f"clear_free_space: expected a bool; got {self.clear_free_space!r}")
+        rays = self.clear_min_rays
+        if isinstance(rays, bool) or not isinstance(rays, int | np.integer) or rays < 1:
+            raise PerceptionError(f"clear_min_rays: expected an integer >= 1; got {rays!r}")
+        for name in ("clear_margin_m", "clear_min_chord_m", "clear_depth_m"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not (isinstance(value, int | float | np.floating)
+                                               and math.isfinite(value) and value >= 0.0):
+                raise PerceptionError(f"{name}: expected a finite number >= 0 (m); "
+                                      f"got {value!r}")
 
 
 @dataclass
@@ -269,21 +304,69 @@ def _on_neighbours(r, ang, t, ray_xy, ray_yaw, valid, neighbours, prm) -> np.nda
     return hit
 
 
+def free_rays(scan: Scan, poses: PoseHistory, params: PerceptionParams | None = None
+              ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """What a scan saw free, per ray that is evidence: world-frame origins (n x 2, m), unit
+    directions (n x 2), free lengths (n,) m, and whether the ray returned there (n,) bool. A
+    return at r is free up to r (a return on a neighbour too); no return (``range_max`` or
+    more, inf, nan) up to ``range_max``; returns under ``range_min`` (nothing measured) are left
+    out (inf, which may hide a hit under ``range_min``, is kept: :func:`clear_free_space` takes
+    it as free only beyond that). Rays are placed with the pose at their own time, or in
+    ``"none"`` mode at the scan stamp, as :func:`extract_clusters` places points."""
+    prm = params or PerceptionParams()
+    r = np.asarray(scan.ranges, dtype=float)
+    rmax = float(scan.range_max)
+    hit = np.isfinite(r) & (r >= scan.range_min) & (r < rmax)
+    idx = np.flatnonzero(hit | np.isnan(r) | (r >= rmax))
+    if idx.size == 0:
+        return np.zeros((0, 2)), np.zeros((0, 2)), np.zeros(0), np.zeros(0, dtype=bool)
+    if prm.compensation == "none":
+        xy, yaw = poses.at(np.array([scan.stamp]))
+        xy, yaw = np.broadcast_to(xy, (idx.size, 2)), np.broadcast_to(yaw, (idx.size,))
+    else:
+        xy, yaw = poses.at(scan.stamp + idx * scan.dt)
+    th = yaw + scan.angle_min + idx * scan.angle_inc
+    returned = hit[idx]
+    return (xy, np.column_stack((np.cos(th), np.sin(th))), np.where(returned, r[idx], rmax),
+            returned)
+
+
+def clear_free_space(local_map, scan: Scan, poses: PoseHistory, params: PerceptionParams
+                     ) -> int:
+    """Remove the map shapes this scan saw through and did not hit (module doc); returns how
+    many."""
+    origins, dirs, free, returned = free_rays(scan, poses, params)
+    returns = origins[returned] + free[returned, None] * dirs[returned]
+    # "No return" also covers a hit under range_min (lidar.py, like real scanners): such a ray
+    # proves the space free only beyond range_min, and a shape the robot touches, entered
+    # before that, stays.
+    entry = np.where(returned, 0.0, float(scan.range_min) + params.clear_margin_m)
+    return local_map.clear_crossed(origins, dirs, free, params.clear_min_rays,
+                                   params.clear_margin_m, params.clear_min_chord_m,
+                                   params.clear_depth_m, returns, entry)
+
+
 def update_map(local_map, scan: Scan, poses: PoseHistory, neighbours: Sequence[Neighbour],
                robot_xy, params: PerceptionParams | None = None, method: str = DEFAULT_METHOD,
                ) -> dict:
-    """The preparation-side perception step: clusters -> shapes -> insert -> evict.
+    """The preparation-side perception step: clusters -> clear -> shapes -> insert -> evict.
 
-    Returns stats ``{clusters, explained, shapes, inserted, merged, replaced, evicted, ms}``
-    (ms wall; ``explained``: clusters skipped because their points already lie in map shapes).
+    Returns stats ``{clusters, cleared, explained, shapes, inserted, merged, replaced, evicted,
+    ms}`` (ms wall; ``cleared``: map shapes the scan's rays saw through and removed;
+    ``explained``: clusters skipped because their points already lie in map shapes).
     """
     t0 = time.perf_counter()
     prm = params or PerceptionParams()
     if len(poses) == 0:  # no odometry yet: nowhere to place the scan
-        return {"clusters": 0, "explained": 0, "shapes": 0, "inserted": 0, "merged": 0,
-                "replaced": 0, "evicted": 0, "ms": (time.perf_counter() - t0) * 1e3,
-                "skipped": "no pose"}
+        return {"clusters": 0, "cleared": 0, "explained": 0, "shapes": 0, "inserted": 0,
+                "merged": 0, "replaced": 0, "evicted": 0,
+                "ms": (time.perf_counter() - t0) * 1e3, "skipped": "no pose"}
     clusters = extract_clusters(scan, poses, neighbours, prm)
+    cleared = 0
+    if prm.clear_free_space:
+        # Before the explained test and the inserts: a shape cleared here must not explain
+        # this scan's points, which then refit whatever real surface it covered.
+        cleared = clear_free_space(local_map, scan, poses, prm)
     before = local_map.counters()
     n_shapes = explained = 0
     step = abs(scan.angle_inc) if scan.angle_inc != 0 else None
@@ -301,6 +384,6 @@ def update_map(local_map, scan: Scan, poses: PoseHistory, neighbours: Sequence[N
     evicted = local_map.evict(robot_xy)
     after = local_map.counters()
     stats = {k: after[k] - before[k] for k in ("inserted", "merged", "replaced")}
-    stats.update(clusters=len(clusters), explained=explained, shapes=n_shapes, evicted=evicted,
-                 ms=(time.perf_counter() - t0) * 1e3)
+    stats.update(clusters=len(clusters), cleared=cleared, explained=explained, shapes=n_shapes,
+                 evicted=evicted, ms=(time.perf_counter() - t0) * 1e3)
     return stats

@@ -1,21 +1,26 @@
-"""LocalMap: merge and replace rules, eviction, and queries equal to a brute-force search."""
+"""LocalMap: merge and replace rules, eviction, free-space clearing (ray chords through shapes),
+and queries equal to a brute-force search."""
 
 from __future__ import annotations
 
 import math
 
 import numpy as np
+import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from drho_agent.local_map import (
     LocalMap,
     LocalMapError,
+    convex_hull,
+    crossing_counts,
+    ray_crossings,
     refit_box,
     signed_distance,
     signed_distance_many,
 )
-from drho_agent.obstacles import Box, Circle
+from drho_agent.obstacles import Box, Circle, ConvexPolygon, Triangle
 
 
 def face_points(x0, x1, y, n=30, noise=0.0, seed=0):
@@ -186,6 +191,141 @@ def test_bad_construction():
         pass
     else:
         raise AssertionError("expected LocalMapError")
+
+
+# -- free-space clearing -------------------------------------------------------------------
+
+MARGIN, CHORD = 0.1, 0.02  # the perception defaults
+
+
+def crossings(shape, origin, direction, free_m, depth_m=0.0, chord_m=CHORD) -> int:
+    """ray_crossings of one ray (unit ``direction``) free for ``free_m``."""
+    d = np.asarray(direction, float)
+    return ray_crossings(shape, np.array([origin], float), np.array([d / np.hypot(*d)]),
+                         np.array([free_m]), MARGIN, chord_m, depth_m)
+
+
+def test_ray_crossings_box():
+    box = Box((3.0, 0.0), (0.5, 0.5), 0.0)  # x 2.5..3.5, y -0.5..0.5
+    east = (1.0, 0.0)
+    assert crossings(box, (0.0, 0.0), east, 6.0) == 1  # through the middle, back wall behind
+    assert crossings(box, (0.0, 0.0), east, 3.0) == 0  # stops inside it
+    assert crossings(box, (0.0, 0.0), east, 3.55) == 0  # ends on its far side (within margin)
+    assert crossings(box, (0.0, 0.0), east, 3.65) == 1  # ... and just past the margin
+    assert crossings(box, (0.0, 0.8), east, 6.0) == 0  # passes beside it
+    assert crossings(box, (0.0, 0.6), east, 6.0) == 0  # parallel to a face, just outside
+    assert crossings(box, (6.0, 0.0), (-1.0, 0.0), 6.0) == 1  # from the other side
+    assert crossings(box, (4.0, 0.0), east, 6.0) == 0  # behind the ray's origin
+    # Across the corner (2.5, 0.5) on y = x - 2.01: in at x = 2.5, out at x = 2.51 (1.4 cm).
+    assert crossings(box, (2.01, 0.0), (1.0, 1.0), 5.0) == 0
+    assert crossings(box, (2.01, 0.0), (1.0, 1.0), 5.0, chord_m=0.01) == 1
+    # Turned 45 degrees: a diamond whose corners along x lie 0.7071 m either side of 3.
+    diamond = Box((3.0, 0.0), (0.5, 0.5), math.pi / 4)
+    assert crossings(diamond, (0.0, 0.0), east, 3.8) == 0  # 3.7071 is not 0.1 before 3.8
+    assert crossings(diamond, (0.0, 0.0), east, 3.9) == 1
+
+
+def test_ray_crossings_only_count_rays_through_the_core():
+    # A ray along the box's right face, 5 cm inside it, the whole height: a long chord, but
+    # only through the rim a fit guesses (here the grow margin a real wall end is fitted with).
+    box = Box((3.0, 0.0), (0.5, 0.5), 0.0)
+    north = (0.0, 1.0)
+    assert crossings(box, (3.45, -2.0), north, 5.0) == 1
+    assert crossings(box, (3.45, -2.0), north, 5.0, depth_m=0.04) == 1
+    assert crossings(box, (3.45, -2.0), north, 5.0, depth_m=0.1) == 0
+    assert crossings(box, (3.0, -2.0), north, 5.0, depth_m=0.1) == 1  # through the middle
+    # A shape thinner than twice the depth has no core.
+    assert crossings(Box((3.0, 0.0), (0.5, 0.05), 0.0), (3.0, -2.0), north, 5.0,
+                     depth_m=0.1) == 0
+
+
+def test_ray_crossings_circle():
+    c = Circle((3.0, 0.0), 0.5)
+    east = (1.0, 0.0)
+    assert crossings(c, (0.0, 0.0), east, 6.0) == 1  # in at 2.5, out at 3.5
+    assert crossings(c, (0.0, 0.0), east, 3.0) == 0  # stops inside
+    assert crossings(c, (0.0, 0.0), east, 3.45) == 0  # ends within the margin past it
+    assert crossings(c, (0.0, 0.6), east, 6.0) == 0  # beside
+    assert crossings(c, (0.0, 0.4999), east, 6.0) == 0  # a 2 cm graze (chord 0.01999)
+    assert crossings(c, (0.0, 0.49), east, 6.0) == 1  # chord 0.199
+    assert crossings(c, (0.0, 0.45), east, 6.0, depth_m=0.1) == 0  # misses the 0.4 m core
+    assert crossings(c, (0.0, 0.35), east, 6.0, depth_m=0.1) == 1
+    assert crossings(c, (3.0, 0.0), east, 6.0) == 0  # from inside it
+    assert crossings(c, (3.4, 0.0), (-1.0, 0.0), 6.0) == 0  # from inside, across the centre
+
+
+def test_ray_crossings_polygon():
+    tri = Triangle(np.array([[2.0, -1.0], [4.0, 0.0], [2.0, 1.0]]))
+    east = (1.0, 0.0)
+    assert crossings(tri, (0.0, 0.0), east, 5.0) == 1  # in at x = 2, out at the apex x = 4
+    assert crossings(tri, (0.0, 0.0), east, 4.05) == 0  # ends just past the apex
+    assert crossings(tri, (0.0, 0.0), east, 3.0) == 0  # stops inside
+    assert crossings(tri, (0.0, 0.5), east, 3.2) == 1  # out through the slanted face at x = 3
+    assert crossings(tri, (0.0, 0.5), east, 3.05) == 0
+    assert crossings(tri, (0.0, 1.2), east, 5.0) == 0  # above it
+    assert crossings(tri, (3.0, 0.0), east, 5.0) == 0  # from inside
+
+
+def test_crossing_counts_of_many_shapes_equal_one_by_one():
+    # Mixed kinds and edge counts (padded together), rays from all sides including exactly
+    # axis-parallel ones (whose zero components have either sign).
+    rng = np.random.default_rng(3)
+    shapes = [Circle((1.0, 1.0), 0.4), Box((-1.0, 0.5), (0.6, 0.2), 0.3),
+              Box((0.0, -1.5), (1.0, 0.3), 0.0),
+              Triangle(np.array([[1.5, -1.0], [2.5, -0.8], [2.0, 0.0]])),
+              ConvexPolygon(convex_hull(rng.normal(0.0, 0.6, (12, 2)) + [-1.5, -1.0]))]
+    ang = rng.uniform(-math.pi, math.pi, 300)
+    dirs = np.column_stack((np.cos(ang), np.sin(ang)))
+    dirs[:40] = [[-1.0, -0.0], [0.0, -1.0], [1.0, 0.0], [-0.0, 1.0]] * 10
+    origins = rng.uniform(-4.0, 4.0, (300, 2))
+    free = rng.uniform(0.5, 8.0, 300)
+    for depth in (0.0, 0.1):
+        many = crossing_counts(shapes, origins, dirs, free, MARGIN, CHORD, depth)
+        one = [ray_crossings(s, origins, dirs, free, MARGIN, CHORD, depth) for s in shapes]
+        assert many.tolist() == one
+        assert min(one) > 0
+
+
+def test_clear_crossed_removes_what_rays_see_through():
+    lm = LocalMap()
+    phantom, big = Circle((2.0, 0.0), 0.25), Circle((0.0, 30.0), 2.0)
+    wall = Box((4.1, 0.0), (0.1, 2.0), 0.0)
+    for s in (phantom, big, wall):
+        lm.insert(s, None)
+    assert lm.max_bounding_radius > 2.0
+    ang = np.radians(np.arange(-10.0, 10.5, 1.0))
+    dirs = np.column_stack((np.cos(ang), np.sin(ang)))
+    origins = np.zeros((len(ang), 2))
+    free = 4.0 / np.cos(ang)  # every ray ends on the wall's face x = 4
+    args = (origins, dirs, free, 2, MARGIN, CHORD, 0.1)
+    assert lm.clear_crossed(*args) == 1
+    assert lm.obstacles() == [big, wall] and lm.counters()["cleared"] == 1
+    assert lm.query((2.0, 0.0), 0.1) == []
+    # Far things are untouched by rays that cannot reach them; a removal keeps the largest
+    # bounding radius right.
+    up = np.array([[0.0, 1.0]] * 3)
+    assert lm.clear_crossed(np.array([[0.0, 26.0], [0.1, 26.0], [-0.1, 26.0]]), up,
+                            np.full(3, 7.0), 2, MARGIN, CHORD, 0.1) == 1  # out at 6
+    assert lm.obstacles() == [wall] and lm.max_bounding_radius == wall.bounding_radius
+    assert lm.clear_crossed(*args) == 0
+
+
+def test_clear_crossed_keeps_a_shape_the_scan_also_hit():
+    # A real object fitted too large: rays cross its free part, but returns lie on it.
+    lm = LocalMap()
+    fat = Box((2.0, 0.3), (0.3, 0.6), 0.0)  # the object is only y < 0.3
+    lm.insert(fat, None)
+    origins = np.zeros((3, 2))
+    dirs = np.array([[math.cos(a), math.sin(a)] for a in (0.3, 0.32, 0.0)])
+    free = np.array([5.0, 5.0, 1.7])  # two rays pass above the object, one hits its face
+    returns = origins[2:] + free[2:, None] * dirs[2:]
+    assert lm.clear_crossed(origins, dirs, free, 2, MARGIN, CHORD, 0.1, returns) == 0
+    assert lm.obstacles() == [fat]
+    assert lm.clear_crossed(origins, dirs, free, 2, MARGIN, CHORD, 0.1) == 1
+    with pytest.raises(LocalMapError):
+        lm.clear_crossed(origins, dirs, free, 0, MARGIN, CHORD)
+    with pytest.raises(LocalMapError):
+        crossing_counts([fat], origins, dirs, free[:2], MARGIN, CHORD)
 
 
 # -- queries against brute force -----------------------------------------------------------
