@@ -196,6 +196,8 @@ class PlannerConfig:
             raise ValueError(f"regions: expected 'corridor' or 'point', got {self.regions!r}")
         if self.hull_dyn not in ("samples", "hull"):
             raise ValueError(f"hull_dyn: expected 'samples' or 'hull', got {self.hull_dyn!r}")
+        if not 0.0 <= self.goal_stay_step_s < math.inf:
+            raise ValueError(f"goal_stay_step_s: expected >= 0, got {self.goal_stay_step_s}")
         if self.limit_dirs not in (2, 4, 8):
             raise ValueError(f"limit_dirs: expected 2, 4 or 8, got {self.limit_dirs}")
         n_seg = self.horizon_s / self.segment_s
@@ -425,18 +427,16 @@ def goal_terms(t_now: float, p, v, waypoints: Sequence, cfg: PlannerConfig) -> G
             v_fin = float(np.hypot(*wp_v))
         t_arr = cur_t + arrival_time(d, toward, cfg, v_fin, reach)
         if t_arr <= t_end:
-            out.goals.append((min(max(t_arr, last_eq_t + cfg.tau_s, t_now + cfg.tau_s), t_end),
-                              wp_p, wf))
+            t_goal = min(max(t_arr, last_eq_t + cfg.tau_s, t_now + cfg.tau_s), t_end)
+            out.goals.append((t_goal, wp_p, wf))
             if last:
-                # Stay there: the goal again every goal_stay_step_s after the arrival, and at the
-                # horizon end (step 0: the end alone).
-                t_g = min(max(t_arr, last_eq_t + cfg.tau_s, t_now + cfg.tau_s), t_end)
+                # To stop there: the goal again every goal_stay_step_s after the arrival, and at
+                # the horizon end (a final waypoint to pass at speed: the end alone, as before).
                 step = cfg.goal_stay_step_s
-                if step > 0:
+                t_g = t_goal + step
+                while step > 0 and t_g < t_end - 1e-9 and (wp_v is None or not np.any(wp_v)):
+                    out.goals.append((t_g, wp_p, wf))
                     t_g += step
-                    while t_g < t_end - 1e-9:
-                        out.goals.append((t_g, wp_p, wf))
-                        t_g += step
                 if t_arr < t_end - 1e-9:
                     out.goals.append((t_end, wp_p, wf))
                 out.end_velocity = (wp_v if wp_v is not None else np.zeros(2), cfg.w_end_vel)

@@ -146,6 +146,11 @@ def test_the_goal_is_held_every_stay_step_after_the_arrival():
     assert np.allclose(np.diff(times[:-1]), 0.5) and 14.0 - times[-2] <= 0.5 + 1e-9
     assert len(times) == 2 + int((14.0 - t_arr - 1e-9) // 0.5)
     assert all(np.allclose(g, [0.5, 0.0]) for _, g, _ in held)
+    # A final waypoint to pass at speed is not held: the arrival and the horizon end, as before.
+    fly = [Waypoint(p=np.array([0.5, 0.0]), v=np.array([0.3, 0.0]))]
+    assert len(goal_terms(10.0, p, v, fly, CFG2).goals) == 2
+    with pytest.raises(ValueError, match="goal_stay_step_s"):
+        PlannerConfig(goal_stay_step_s=-0.5)
 
 
 def test_goal_terms():
