@@ -670,13 +670,14 @@ def _halfplanes(polygons: list[ConvexPolygon]) -> tuple[np.ndarray, np.ndarray, 
     """The polygons' outward edge normals ``nx, ny`` and offsets ``b`` (each e x k; inside:
     ``nx x + ny y <= b``), padded to the most edges by repeating a polygon's first edge (the
     same half-plane twice changes nothing)."""
-    e = max(len(ob._offsets) for ob in polygons)
+    planes = [ob.halfplanes for ob in polygons]
+    e = max(len(off) for _, off in planes)
     nx = np.empty((e, len(polygons)))
     ny = np.empty((e, len(polygons)))
     offsets = np.empty((e, len(polygons)))
-    for j, ob in enumerate(polygons):
-        m = len(ob._offsets)
-        nx[:m, j], ny[:m, j], offsets[:m, j] = ob._normals[:, 0], ob._normals[:, 1], ob._offsets
+    for j, (nrm, off) in enumerate(planes):
+        m = len(off)
+        nx[:m, j], ny[:m, j], offsets[:m, j] = nrm[:, 0], nrm[:, 1], off
         nx[m:, j], ny[m:, j], offsets[m:, j] = nx[0, j], ny[0, j], offsets[0, j]
     return nx, ny, offsets
 
@@ -725,8 +726,8 @@ def separation(a: Obstacle, b: Obstacle) -> float:
     # Separating-axis test over both polygons' edge normals.
     best = -math.inf
     for p, q in ((a, b), (b, a)):
-        n = p._normals
-        gap = (q.vertices @ n.T).min(axis=0) - p._offsets
+        n, off = p.halfplanes
+        gap = (q.vertices @ n.T).min(axis=0) - off
         best = max(best, float(gap.max()))
     return best
 

@@ -86,6 +86,12 @@ class ConvexPolygon:
         self._offsets = np.einsum("ij,ij->i", self._normals, v)
 
     @property
+    def halfplanes(self) -> tuple[np.ndarray, np.ndarray]:
+        """Outward unit edge normals (n x 2) and offsets (n,), m: inside is ``normals @ x <=
+        offsets``. Read-only views; the polygon owns them."""
+        return self._normals, self._offsets
+
+    @property
     def centre(self) -> np.ndarray:
         return self.vertices.mean(axis=0)
 

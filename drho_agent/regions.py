@@ -186,7 +186,7 @@ def _obstacle_rows(obs, pts: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.nda
         return a, b, sd
     if isinstance(obs, ConvexPolygon):
         v = obs.vertices
-        nrm, off = obs._normals, obs._offsets
+        nrm, off = obs.halfplanes
         seg = np.roll(v, -1, axis=0) - v
         ap = pts[:, None, :] - v[None]
         t = np.clip((ap * seg).sum(-1) / np.maximum((seg * seg).sum(-1), 1e-24), 0.0, 1.0)
