@@ -268,18 +268,24 @@ def sample_times(t_now_s: float, cfg: PlannerConfig) -> np.ndarray:
 
 class WaypointQueue:
     """The current waypoint list and which one is next. ``advance(p, v)`` moves past every
-    waypoint reached within ``tol_m``, and past an intermediate one the robot went by within
-    ``pass_radius_m`` and is now moving away from; the final waypoint stays (the robot holds it).
+    waypoint reached within ``tol_m``, past an intermediate one the robot went by within
+    ``pass_radius_m`` and is now moving away from, and past an intermediate one within
+    ``ahead_radius_m`` that the robot is already beyond along the leg to the next waypoint; the
+    final waypoint stays (the robot holds it).
 
-    Why the second rule: an untimed intermediate waypoint is a soft goal that the plan trades
+    Why the last two rules: an untimed intermediate waypoint is a soft goal that the plan trades
     against the next one, so at speed the robot cuts the corner by a few tenths of a metre; with
     only the tolerance it then turned back for the missed point and orbited it (measured: a firefly
-    circled 0.25-0.5 m off its second waypoint for 45 s)."""
+    circled 0.25-0.5 m off its second waypoint for 45 s). The pass radius alone did not hold when
+    the corner is sharp: the firefly of unstructured-firefly, turning ~100 deg at 1.3 m/s, cut
+    its second waypoint by 0.6 m and then orbited it 0.6-0.9 m off for 50 s, every point of the
+    orbit beyond the waypoint along the next leg."""
 
     def __init__(self, waypoints: Sequence = (), tol_m: float = 0.1,
-                 pass_radius_m: float | None = None) -> None:
+                 pass_radius_m: float | None = None, ahead_radius_m: float = 1.0) -> None:
         self.tol_m = float(tol_m)
         self.pass_radius_m = 3.0 * self.tol_m if pass_radius_m is None else float(pass_radius_m)
+        self.ahead_radius_m = float(ahead_radius_m)
         self._wps: list = list(waypoints)
         self.index = 0
 
@@ -295,6 +301,9 @@ class WaypointQueue:
             off = np.asarray(self._wps[self.index].p, float) - p
             dist = float(np.hypot(*off))
             passed = (v is not None and dist <= self.pass_radius_m and float(v @ off) < 0.0)
+            if not passed and dist <= self.ahead_radius_m:
+                leg = np.asarray(self._wps[self.index + 1].p, float) + off - p  # next - this
+                passed = float(leg @ off) < 0.0  # p - this has a positive part along the leg
             if dist <= self.tol_m or passed:
                 self.index += 1
             else:

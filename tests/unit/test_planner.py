@@ -79,13 +79,24 @@ def test_waypoint_queue_advances_and_holds_the_last():
     assert not WaypointQueue([], tol_m=0.1).at_final([0.0, 0.0])
 
 
+def test_waypoint_queue_moves_past_an_intermediate_waypoint_it_is_already_beyond():
+    # unstructured-firefly's sharp corner: cut by 0.6 m (past the 0.45 m pass radius of a
+    # 0.15 m tolerance), the robot is already beyond the waypoint along the leg to the next one.
+    wps = [Waypoint(p=np.array([4.5, -1.0])), Waypoint(p=np.array([4.8, 4.8]))]
+    assert WaypointQueue(wps, tol_m=0.15).advance([4.73, -0.44], [0.51, 0.14]) == 1
+    assert WaypointQueue(wps, tol_m=0.15, ahead_radius_m=0.0).advance(
+        [4.73, -0.44], [0.51, 0.14]) == 0  # the pass radius alone: orbits
+    assert WaypointQueue(wps, tol_m=0.15).advance([5.5, 0.5], [0.0, 1.0]) == 0  # 1.8 m off
+    assert WaypointQueue(wps, tol_m=0.15).advance([4.3, -1.4], [1.0, 1.0]) == 0  # before it
+
+
 def test_waypoint_queue_moves_past_an_intermediate_waypoint_it_went_by():
     wps = [Waypoint(p=np.array([1.0, 0.0])), Waypoint(p=np.array([1.0, 3.0]))]
     q = WaypointQueue(wps, tol_m=0.1)  # pass radius 0.3 m
     # Cutting the corner 0.2 m inside: still approaching, then moving away.
     assert q.advance([0.8, -0.1], [1.0, 0.5]) == 0
-    assert q.advance([0.85, 0.15], [1.0, 0.2]) == 0  # closest approach still ahead (v . off > 0)
-    assert q.advance([0.85, 0.25], [0.0, 1.0]) == 1  # going away within 0.3 m: passed
+    assert q.advance([0.85, -0.05], [1.0, 0.2]) == 0  # closest approach still ahead
+    assert q.advance([1.2, -0.1], [1.0, -0.5]) == 1  # going away within 0.3 m: passed
     # Going away from it farther than the pass radius: not passed (it must come back).
     q = WaypointQueue(wps, tol_m=0.1)
     assert q.advance([0.5, 0.0], [-1.0, 0.0]) == 0
