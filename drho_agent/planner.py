@@ -302,7 +302,7 @@ class WaypointQueue:
             dist = float(np.hypot(*off))
             passed = (v is not None and dist <= self.pass_radius_m and float(v @ off) < 0.0)
             if not passed and dist <= self.ahead_radius_m:
-                leg = np.asarray(self._wps[self.index + 1].p, float) + off - p  # next - this
+                leg = np.asarray(self._wps[self.index + 1].p, float) - p - off  # next - this
                 passed = float(leg @ off) < 0.0  # p - this has a positive part along the leg
             if dist <= self.tol_m or passed:
                 self.index += 1

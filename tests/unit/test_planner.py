@@ -69,7 +69,7 @@ def test_waypoint_queue_advances_and_holds_the_last():
     q = WaypointQueue(wps, tol_m=0.1)
     assert q.advance([0.0, 0.0]) == 0 and len(q) == 3
     assert q.advance([0.95, 0.0]) == 1
-    assert q.advance([3.0, 0.0]) == 1  # not at waypoint 1 yet
+    assert q.advance([3.2, 0.0]) == 1  # not at waypoint 1, and 1.2 m past it: too far to count
     assert q.advance([2.0, 0.05]) == 2 and q.reached_final
     assert not q.at_final([2.0, 0.05])  # the final one is current, but still 1 m away
     assert q.advance([3.0, 0.0]) == 2 and len(q.remaining()) == 1  # the final one stays
@@ -88,6 +88,10 @@ def test_waypoint_queue_moves_past_an_intermediate_waypoint_it_is_already_beyond
         [4.73, -0.44], [0.51, 0.14]) == 0  # the pass radius alone: orbits
     assert WaypointQueue(wps, tol_m=0.15).advance([5.5, 0.5], [0.0, 1.0]) == 0  # 1.8 m off
     assert WaypointQueue(wps, tol_m=0.15).advance([4.3, -1.4], [1.0, 1.0]) == 0  # before it
+    # Beside it and only just beyond along the leg (0.8 m to the side, 0.1 m on): passed.
+    up = [Waypoint(p=np.array([0.0, 0.0])), Waypoint(p=np.array([0.0, 10.0]))]
+    assert WaypointQueue(up, tol_m=0.15).advance([0.8, 0.1], [1.0, 0.0]) == 1
+    assert WaypointQueue(up, tol_m=0.15).advance([0.8, -0.1], [0.0, 1.0]) == 0
 
 
 def test_waypoint_queue_moves_past_an_intermediate_waypoint_it_went_by():
