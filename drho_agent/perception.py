@@ -145,11 +145,7 @@ def extract_clusters(scan: Scan, poses: PoseHistory, neighbours: Sequence[Neighb
         ray_xy, ray_yaw = poses.at(scan.stamp + idx * scan.dt)
     if neighbours:
         t = scan.stamp + idx * scan.dt
-        if mode == "none":
-            xy0, yaw0 = poses.at(np.array([scan.stamp]))
-            nb_xy, nb_yaw = np.broadcast_to(xy0, (n, 2)), np.broadcast_to(yaw0, (n,))
-        else:
-            nb_xy, nb_yaw = ray_xy, ray_yaw
+        nb_xy, nb_yaw = _stamp_pose(scan, poses, n) if mode == "none" else (ray_xy, ray_yaw)
         valid &= ~_on_neighbours(r, ang, t, nb_xy, nb_yaw, valid, neighbours, prm)
         if not valid.any():
             return []
@@ -304,6 +300,12 @@ def _on_neighbours(r, ang, t, ray_xy, ray_yaw, valid, neighbours, prm) -> np.nda
     return hit
 
 
+def _stamp_pose(scan: Scan, poses: PoseHistory, n: int) -> tuple[np.ndarray, np.ndarray]:
+    """The pose at the scan stamp for n rays (``"none"`` mode: no motion compensation)."""
+    xy, yaw = poses.at(np.array([scan.stamp]))
+    return np.broadcast_to(xy, (n, 2)), np.broadcast_to(yaw, (n,))
+
+
 def free_rays(scan: Scan, poses: PoseHistory, params: PerceptionParams | None = None
               ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """What a scan saw free, per ray that is evidence: world-frame origins (n x 2, m), unit
@@ -320,11 +322,8 @@ def free_rays(scan: Scan, poses: PoseHistory, params: PerceptionParams | None = 
     idx = np.flatnonzero(hit | np.isnan(r) | (r >= rmax))
     if idx.size == 0:
         return np.zeros((0, 2)), np.zeros((0, 2)), np.zeros(0), np.zeros(0, dtype=bool)
-    if prm.compensation == "none":
-        xy, yaw = poses.at(np.array([scan.stamp]))
-        xy, yaw = np.broadcast_to(xy, (idx.size, 2)), np.broadcast_to(yaw, (idx.size,))
-    else:
-        xy, yaw = poses.at(scan.stamp + idx * scan.dt)
+    xy, yaw = (_stamp_pose(scan, poses, idx.size) if prm.compensation == "none"
+               else poses.at(scan.stamp + idx * scan.dt))
     th = yaw + scan.angle_min + idx * scan.angle_inc
     returned = hit[idx]
     return (xy, np.column_stack((np.cos(th), np.sin(th))), np.where(returned, r[idx], rmax),

@@ -442,10 +442,11 @@ def goal_terms(t_now: float, p, v, waypoints: Sequence, cfg: PlannerConfig) -> G
                 # To stop there: the goal again every goal_stay_step_s after the arrival, and at
                 # the horizon end (a final waypoint to pass at speed: the end alone, as before).
                 step = cfg.goal_stay_step_s
-                t_g = t_goal + step
-                while step > 0 and t_g < t_end - 1e-9 and (wp_v is None or not np.any(wp_v)):
-                    out.goals.append((t_g, wp_p, wf))
-                    t_g += step
+                if step > 0 and (wp_v is None or not np.any(wp_v)):
+                    t_g = t_goal + step
+                    while t_g < t_end - 1e-9:
+                        out.goals.append((t_g, wp_p, wf))
+                        t_g += step
                 if t_arr < t_end - 1e-9:
                     out.goals.append((t_end, wp_p, wf))
                 out.end_velocity = (wp_v if wp_v is not None else np.zeros(2), cfg.w_end_vel)
