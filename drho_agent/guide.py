@@ -88,10 +88,17 @@ def guide_point(p, goal, obstacles: Sequence, radius_m: float,
     ax = (np.arange(n) - n_half) * h
     gx, gy = np.meshgrid(p[0] + ax, p[1] + ax, indexing="ij")
     centres = np.column_stack([gx.ravel(), gy.ravel()])
+    # Free: the full margin, or (for a robot standing inside it, beside a wall) no less
+    # clearance than the robot has now, as line_blocked judges. With the full margin alone
+    # every cell between such a robot and its way was blocked, and the farthest visible point
+    # of the path was one cell away: a firefly 0.38 m from an arm's wall (margin 0.4) aimed
+    # 0.14 m ahead for 15 s in an intersection-aerial-13 fleet.
     need = radius_m + cfg.clearance_m
+    here = float(_clearance(p[None, :], obstacles)[0])
+    need = max(min(need, here - 1e-6), radius_m)
     free = _clearance(centres, obstacles, need + h) >= need
     start = n_half * n + n_half
-    free[start] = True  # the robot's own cell, even when it stands inside the margin
+    free[start] = True  # the robot's own cell, even when it stands inside its radius
     free = free.reshape(n, n)
 
     # A small extra cost left of the line p -> goal, so that of two mirror-image ways around an

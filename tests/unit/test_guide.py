@@ -50,6 +50,21 @@ def test_a_robot_passing_along_a_wall_is_not_blocked_by_it():
     assert not line_blocked(np.zeros(2), np.array([5.0, 0.0]), [wall], R)
 
 
+def test_a_robot_standing_inside_the_margin_of_a_wall_still_gets_a_guide_point_ahead():
+    # intersection-aerial-13's north-east corner, a firefly (r 0.3) 0.38 m from the arm's wall
+    # face (inside radius + clearance, 0.4) with its goal in the east arm: its way goes down
+    # past the corner. Judged by the full margin, every cell between it and the way was blocked
+    # and the guide point came out one cell away (measured in a fleet: it stood there 15 s).
+    walls = [Box(np.array([4.75, 1.55]), np.array([3.25, 0.05])),  # y face 1.5, x from 1.5
+             Box(np.array([1.55, 4.8]), np.array([0.05, 3.2]))]  # x face 1.5, y from 1.6
+    r = 0.3
+    p, goal = np.array([1.12, 1.92]), np.array([4.6, 1.0])
+    q = guide_point(p, goal, walls, r)
+    assert q is not None and np.hypot(*(q - p)) > 0.5, q
+    assert q[1] < 1.5  # down out of the north arm, toward where the way east begins
+    assert min(w.signed_distance(q) for w in walls) >= r
+
+
 def test_an_enclosed_robot_gets_no_guide():
     walls = [Box(np.array([0.0, 1.0]), np.array([1.2, 0.1])),
              Box(np.array([0.0, -1.0]), np.array([1.2, 0.1])),
