@@ -40,6 +40,9 @@ class GuideConfig:
     clearance_m: float = 0.1  # kept from obstacles beyond the robot's radius
     look_m: float = 3.0  # how far along the straight line a blockage counts
     left_cost: float = 0.05  # extra relative cost of cells left of the line: a fixed tie-break
+    # The point is at least this far along the path (m) even where the path, hugging the margin
+    # round a corner, is visible only a cell or two ahead (see guide_point).
+    min_ahead_m: float = 1.0
 
 
 def _clearance(pts: np.ndarray, obstacles: Sequence, cap_m: float = np.inf) -> np.ndarray:
@@ -149,6 +152,14 @@ def guide_point(p, goal, obstacles: Sequence, radius_m: float,
     ij = np.clip(np.rint((seg - p) / h).astype(int) + n_half, 0, n - 1)
     visible = np.all(free[ij[..., 0], ij[..., 1]], axis=1)
     last = int(np.argmin(visible)) - 1 if not np.all(visible) else len(nodes) - 1
+    # A path round a corner runs along the margin's arc, and from a robot on that arc the
+    # straight segment to any node past the next cell or two cuts inside it: the farthest
+    # visible node was 0.1-0.3 m ahead, the plan came to rest there each cycle, and a neo crept
+    # round an arm's corner at 0.1-0.2 m/s for 4 s with no robot near (an
+    # intersection-aerial-13 fleet). A point min_ahead_m along the path cuts the corner; the
+    # map regions keep the plan off it, and the pull has a component along the free way.
+    along = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(nodes, axis=0).T))])
+    last = max(last, int(np.searchsorted(along, min(cfg.min_ahead_m, along[-1]))))
     if last <= 0:
         return None
     return nodes[last].copy()

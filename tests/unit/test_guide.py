@@ -65,6 +65,21 @@ def test_a_robot_standing_inside_the_margin_of_a_wall_still_gets_a_guide_point_a
     assert min(w.signed_distance(q) for w in walls) >= r
 
 
+def test_round_a_corner_the_guide_point_is_a_metre_along_the_way_not_a_cell_ahead():
+    # intersection-aerial-13's south-east corner, a neo (r 0.4) on the margin's arc round it,
+    # its goal up the east arm: the farthest node visible in a straight line was 0.14 m ahead.
+    walls = [Box(np.array([4.75, -1.55]), np.array([3.25, 0.05])),
+             Box(np.array([1.55, -4.8]), np.array([0.05, 3.2]))]
+    r = 0.4
+    p, goal = np.array([0.98, -1.23]), np.array([7.6, 0.0])
+    q = guide_point(p, goal, walls, r)
+    assert q is not None and np.hypot(*(q - p)) > 0.8, q
+    assert q[0] > 1.5  # past the corner, into the arm
+    assert min(w.signed_distance(q) for w in walls) >= r + GuideConfig().clearance_m - 0.05
+    near = guide_point(p, goal, walls, r, GuideConfig(min_ahead_m=0.0))
+    assert np.hypot(*(near - p)) < 0.5  # the visible node alone: what it was
+
+
 def test_an_enclosed_robot_gets_no_guide():
     walls = [Box(np.array([0.0, 1.0]), np.array([1.2, 0.1])),
              Box(np.array([0.0, -1.0]), np.array([1.2, 0.1])),
