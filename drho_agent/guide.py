@@ -10,8 +10,8 @@ EGO-Swarm (A*) steer by a guide path for this reason. Here: a shortest path on a
 over the local map, in a window around the robot, to the goal (or, when the goal lies outside the
 window, to the window edge cell with the least path length plus straight-line distance on), and the
 farthest point of that path the robot can see in a straight line, or the point ``min_ahead_m``
-along it when that is farther. The runtime's preparation
-thread recomputes it as the robot moves, and while the line is blocked the planner aims at it
+along it when that is farther. The runtime's preparation thread recomputes it as the robot
+moves, and while the line is blocked the planner aims at it
 *instead of* the waypoint: as an intermediate waypoint before the goal it still left the plan's
 end pulled toward the goal, and the regions of the late samples, seeded by that end, kept the
 plan's tail pinned to the face even after the robot had rounded the corner (measured in closed
