@@ -275,6 +275,9 @@ class Launcher:
         self._say(f"launch: scenario {scenario.name!r}, {len(names)} robots, hub {self.hub}, "
                   f"namespace {o.namespace!r}, logs in {self.log_dir}/"
                   + (", lockstep" if o.lockstep else f", rtf {o.rtf:g}"))
+        from drho_world.reachability import sealed_goals
+        for sealed in sealed_goals(scenario):  # the run then measures who arrives first
+            self._say(f"launch: warning: {sealed.describe()} (drho-world scenarios --check)")
         session = open_session(TransportOptions("peer", ["tcp/127.0.0.1:0"], [self.hub]))
         monitor = Monitor(session, keys)
         wall0 = time.monotonic()

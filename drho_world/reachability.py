@@ -40,6 +40,12 @@ class SealedGoal:
     robot: str
     blockers: tuple[str, ...]
 
+    def describe(self) -> str:
+        """One line for a person: whose goal, and which parked robots close the way."""
+        by = (f"; any one of {', '.join(self.blockers)} gone would open a way"
+              if self.blockers else "")
+        return f"{self.robot}'s goal is sealed off once the others stand at theirs{by}"
+
 
 def _inside(obs, pts: np.ndarray) -> np.ndarray:
     """Which of ``pts`` (n x 2) lie inside an obstacle (even-odd rule for polygons)."""

@@ -49,10 +49,7 @@ def _check(names: list[str]) -> int:
                 print(f"scenarios: {e}", file=sys.stderr)
                 return 2
             for s in sealed:
-                by = (f"; any one of {', '.join(s.blockers)} gone would open a way"
-                      if s.blockers else "")
-                print(f"{label}: {s.robot}'s goal is sealed off once the others stand at "
-                      f"theirs{by}")
+                print(f"{label}: {s.describe()}")
             bad += len(sealed)
             if not sealed:
                 print(f"{label}: every goal reachable")

@@ -70,6 +70,45 @@ def test_firefly_through_the_field_along_three_waypoints(procs, tmp_path, ns):
     assert rc == 0, f"launch exit {rc}\n{out[-2000:]}\n{err[-2000:]}"
 
 
+GATE = """duration_s = 1.0
+[[obstacles]]
+kind = "wall"
+from = [0.0, 0.85]
+to = [6.0, 0.85]
+[[obstacles]]
+kind = "wall"
+from = [0.0, -0.85]
+to = [6.0, -0.85]
+[[robots]]
+name = "left"
+model = "disc"
+start = [0.5, 0.4]
+goal = [3.0, 0.35]
+[[robots]]
+name = "right"
+model = "disc"
+start = [0.5, -0.4]
+goal = [3.0, -0.35]
+[[robots]]
+name = "late"
+model = "disc"
+start = [1.5, 0.0]
+goal = [5.0, 0.0]
+"""
+
+
+def test_launch_warns_of_a_goal_that_parked_robots_seal_off_and_still_runs(procs, tmp_path, ns):
+    # Two discs parked across a 1.6 m corridor leave no way through for the third.
+    scenario = tmp_path / "gate.toml"
+    scenario.write_text(GATE)
+    rc, out, err = finish(procs, launch(procs, tmp_path, ns, str(scenario)))
+    assert rc in (0, 1), f"launch exit {rc}\n{out[-2000:]}\n{err[-2000:]}"  # 1: not reached
+    warnings = [ln for ln in err.splitlines() if ln.startswith("launch: warning:")]
+    assert len(warnings) == 1 and "late's goal is sealed off" in warnings[0], err[-2000:]
+    assert "left, right" in warnings[0]
+    assert (tmp_path / "run.mcap").exists()
+
+
 def _connect(zsession_factory, port):
     return zsession_factory(connect_port=port)
 
