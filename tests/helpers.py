@@ -113,7 +113,10 @@ def wait_for(pred, timeout: float = 20.0, interval: float = 0.05, what: str = "c
 
 
 def clearances_needed(robot):
-    """A built-in scenario's start and final goal keep 0.5 m from obstacles beyond the robot's
-    radius (the paper's layouts); a route waypoint in between, which threads a gap, 0.3 m."""
+    """A built-in scenario's start keeps 0.5 m from obstacles beyond the robot's radius (the
+    paper's layouts), its final goal 0.2 m, a route waypoint in between, which threads a gap,
+    0.3 m. Goals 0.2 m: 0.5 m forced two Fireflies parked side by side across a 3 m arm to
+    +-0.7 m, sealing the way for a Neo bound beyond them (see drho_world.reachability)."""
     pts = [robot.start_xy] + [w.p for w in robot.waypoints]
-    return [(p, 0.5 if i in (0, len(pts) - 1) else 0.3) for i, p in enumerate(pts)]
+    return [(p, 0.5 if i == 0 else 0.2 if i == len(pts) - 1 else 0.3)
+            for i, p in enumerate(pts)]
