@@ -33,12 +33,17 @@ def run(args: argparse.Namespace) -> int:
 
 def _check(names: list[str]) -> int:
     from drho_world.reachability import sealed_goals
-    from drho_world.scenario import ScenarioError, is_random_scenario, load_scenario
+    from drho_world.scenario import (
+        ScenarioError,
+        is_random_scenario,
+        list_scenarios,
+        load_scenario,
+    )
     from drho_world.suites import SUITES
 
-    if not names:
-        names = list(SUITES["all"]) + ["default", "unstructured-firefly", "intersection-4",
-                                       "empty-swap-2"]
+    if not names:  # the suites and every built-in file (generators as the suites size them)
+        fixed = [n for n, _ in list_scenarios() if not n.endswith("-N")]
+        names = list(SUITES["all"]) + [n for n in fixed if n not in SUITES["all"]]
     bad = 0
     for name in names:
         for seed in range(3) if is_random_scenario(name) else (None,):
