@@ -12,7 +12,7 @@ import pytest
 from drho_world.commands.inspect import inspect_file
 from drho_world.mcap_io import RunFile
 from protocol import Clock, Goal, Keys, Waypoint, decode, encode
-from tests.helpers import wait_for
+from tests.helpers import gate_toml, wait_for
 
 pytestmark = pytest.mark.integration
 
@@ -70,37 +70,12 @@ def test_firefly_through_the_field_along_three_waypoints(procs, tmp_path, ns):
     assert rc == 0, f"launch exit {rc}\n{out[-2000:]}\n{err[-2000:]}"
 
 
-GATE = """duration_s = 1.0
-[[obstacles]]
-kind = "wall"
-from = [0.0, 0.85]
-to = [6.0, 0.85]
-[[obstacles]]
-kind = "wall"
-from = [0.0, -0.85]
-to = [6.0, -0.85]
-[[robots]]
-name = "left"
-model = "disc"
-start = [0.5, 0.4]
-goal = [3.0, 0.35]
-[[robots]]
-name = "right"
-model = "disc"
-start = [0.5, -0.4]
-goal = [3.0, -0.35]
-[[robots]]
-name = "late"
-model = "disc"
-start = [1.5, 0.0]
-goal = [5.0, 0.0]
-"""
-
-
 def test_launch_warns_of_a_goal_that_parked_robots_seal_off_and_still_runs(procs, tmp_path, ns):
     # Two discs parked across a 1.6 m corridor leave no way through for the third.
     scenario = tmp_path / "gate.toml"
-    scenario.write_text(GATE)
+    scenario.write_text(gate_toml(wall_y_m=0.85, length_m=6.0, parked="disc", late="disc",
+                                  start_y_m=0.4, gate_x_m=3.0, left_y_m=0.35,
+                                  right_goal=(3.0, -0.35), late_goal=(5.0, 0.0), duration_s=1.0))
     rc, out, err = finish(procs, launch(procs, tmp_path, ns, str(scenario)))
     assert rc in (0, 1), f"launch exit {rc}\n{out[-2000:]}\n{err[-2000:]}"  # 1: not reached
     warnings = [ln for ln in err.splitlines() if ln.startswith("launch: warning:")]

@@ -17,7 +17,7 @@ import pytest
 
 import protocol
 from protocol import Keys
-from tests.helpers import wait_for
+from tests.helpers import gate_toml, wait_for
 
 pytestmark = pytest.mark.integration
 
@@ -402,37 +402,13 @@ def test_scenarios_lists_the_built_ins(procs):
 
 def test_scenarios_check_names_a_sealed_goal_and_its_blockers_and_exits_1(procs, tmp_path):
     gate = tmp_path / "gate.toml"  # two fireflies parked across a 3 m corridor, a neo beyond
-    gate.write_text("""duration_s = 20.0
-[[obstacles]]
-kind = "wall"
-from = [0.0, 1.55]
-to = [8.0, 1.55]
-[[obstacles]]
-kind = "wall"
-from = [0.0, -1.55]
-to = [8.0, -1.55]
-[[robots]]
-name = "f0"
-model = "firefly"
-start = [0.5, 0.7]
-goal = [4.0, 0.7]
-[[robots]]
-name = "f1"
-model = "firefly"
-start = [0.5, -0.7]
-goal = [4.0, -0.7]
-[[robots]]
-name = "late"
-model = "neo"
-start = [1.5, 0.0]
-goal = [6.5, 0.0]
-""")
+    gate.write_text(gate_toml())
     p = procs.start("scenarios", "--check", str(gate), "circle-8", name="check")
     assert p.wait(60) == 1
     out, err = procs.output(p)
     assert "Traceback" not in err
     lines = out.splitlines()
-    assert any(ln.startswith(f"{gate}: late's goal is sealed") and "f0, f1" in ln
+    assert any(ln.startswith(f"{gate}: late's goal is sealed") and "left, right" in ln
                for ln in lines), out
     assert "circle-8: every goal reachable" in lines
     p = procs.start("scenarios", "--check", "circle-8", name="check-ok")

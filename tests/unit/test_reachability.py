@@ -7,55 +7,28 @@ import pytest
 from drho_world.reachability import sealed_goals
 from drho_world.scenario import is_random_scenario, list_scenarios, load_scenario, parse_scenario
 from drho_world.suites import SUITES
+from tests.helpers import gate_toml
 
-# A 3 m corridor (wall faces at y = +-1.5), two fireflies (r 0.3) parked across it at x = 4 and
-# a neo (r 0.4) whose goal lies beyond them.
-CORRIDOR = """
-name = "gate"
-duration_s = 20.0
-[[obstacles]]
-kind = "wall"
-from = [0.0, 1.55]
-to = [8.0, 1.55]
-[[obstacles]]
-kind = "wall"
-from = [0.0, -1.55]
-to = [8.0, -1.55]
-[[robots]]
-name = "left"
-model = "firefly"
-start = [0.5, 0.7]
-goal = [4.0, {y}]
-[[robots]]
-name = "right"
-model = "firefly"
-start = [0.5, -0.7]
-goal = [4.0, -{y}]
-[[robots]]
-name = "late"
-model = "neo"
-start = [1.5, 0.0]
-goal = [6.5, 0.0]
-"""
+# gate_toml's defaults: a 3 m corridor (wall faces at y = +-1.5), two fireflies (r 0.3) parked
+# across it at x = 4 and a neo (r 0.4) whose goal lies beyond them.
 
 
 def test_a_gate_narrower_than_the_late_robot_seals_its_goal_and_names_both_blockers():
     # Fireflies at +-0.7 m leave 1.4 - 0.6 = 0.8 m between them: the neo's width, no margin.
     # Either one gone would open a lane between the other and the wall.
-    sealed = sealed_goals(parse_scenario(CORRIDOR.format(y="0.70")))
+    sealed = sealed_goals(parse_scenario(gate_toml()))
     assert [(s.robot, s.blockers) for s in sealed] == [("late", ("left", "right"))]
 
 
 def test_a_gate_wide_enough_for_the_robot_and_its_margins_is_open():
     # +-1.0 m: 1.4 m between them, 0.8 m of neo and 0.1 m of margin each side to spare.
-    assert sealed_goals(parse_scenario(CORRIDOR.format(y="1.00"))) == []
+    assert sealed_goals(parse_scenario(gate_toml(left_y_m=1.0, right_goal=(4.0, -1.0)))) == []
 
 
 def test_one_robot_in_the_middle_of_a_narrower_corridor_is_named_alone():
     # Wall faces at +-1.0 m, "left" parked in the middle: 0.7 m each side, short of the neo's
     # 0.8 m. "right" parks well behind the neo's start and blocks nothing.
-    text = (CORRIDOR.format(y="0.00").replace("1.55]", "1.05]")
-            .replace("goal = [4.0, -0.00]", "goal = [0.5, -0.5]"))
+    text = gate_toml(wall_y_m=1.05, start_y_m=0.5, left_y_m=0.0, right_goal=(0.5, -0.5))
     sealed = sealed_goals(parse_scenario(text))
     assert [(s.robot, s.blockers) for s in sealed] == [("late", ("left",))]
 
@@ -63,7 +36,7 @@ def test_one_robot_in_the_middle_of_a_narrower_corridor_is_named_alone():
 def test_the_arena_edge_is_a_wall_so_no_way_leads_round_an_open_corridor_end():
     # Walls end at x = 8 and the goal (6.5) is beyond the gate; with the arena padded only by a
     # robot radius there is no room past the wall ends, so the gate still seals it.
-    text = CORRIDOR.format(y="0.70").replace("goal = [6.5, 0.0]", "goal = [7.6, 0.0]")
+    text = gate_toml(late_goal=(7.6, 0.0))
     assert [s.robot for s in sealed_goals(parse_scenario(text))] == ["late"]
 
 
