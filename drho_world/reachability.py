@@ -13,8 +13,8 @@ The arena is the scene's bounding box (padded by the largest robot's radius) and
 as a wall: open corridor ends do not lead round the outside of the walls. Other robots' goals
 that already cover a robot's start are left out for it (those cannot park before it has left).
 
-Pure: no I/O. Units: m. Connectivity by ``scipy.ndimage.label``, clearances by
-``scipy.ndimage.distance_transform_edt``.
+Pure: no I/O. Units: m. Connectivity by ``scipy.ndimage.label``, clearances by the metrics'
+signed distances.
 """
 
 from __future__ import annotations
@@ -24,6 +24,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy import ndimage
 
+from drho_world.metrics import obstacle_signed_distance
 from drho_world.scenario import Scenario, obstacle_polygon
 
 # The planner's own spacing: each neighbour's footprint grows by its 0.1 m margin, and map
@@ -45,19 +46,6 @@ class SealedGoal:
         by = (f"; any one of {', '.join(self.blockers)} gone would open a way"
               if self.blockers else "")
         return f"{self.robot}'s goal is sealed off once the others stand at theirs{by}"
-
-
-def _inside(obs, pts: np.ndarray) -> np.ndarray:
-    """Which of ``pts`` (n x 2) lie inside an obstacle (even-odd rule for polygons)."""
-    if obs.kind == "circle":
-        return np.hypot(*(pts - np.asarray(obs.c, float)).T) <= obs.r
-    verts = obstacle_polygon(obs)
-    a, b = verts, np.roll(verts, -1, axis=0)
-    x, y = pts[:, 0:1], pts[:, 1:2]
-    straddles = (a[:, 1] > y) != (b[:, 1] > y)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        x_cross = a[:, 0] + (y - a[:, 1]) * (b[:, 0] - a[:, 0]) / (b[:, 1] - a[:, 1])
-    return (np.count_nonzero(straddles & (x < x_cross), axis=1) % 2) == 1
 
 
 def _arena(scenario: Scenario, cell_m: float) -> tuple[np.ndarray, np.ndarray, tuple[int, int]]:
@@ -105,12 +93,12 @@ def sealed_goals(scenario: Scenario, cell_m: float = 0.05,
     """The robots whose final goal no free path joins to their start once every other robot
     stands at its final goal (see the module docstring); in scenario order."""
     lo, centres, shape = _arena(scenario, cell_m)
-    occupied = np.zeros(len(centres), bool)
+    # Clearance (m) of each cell: to the nearest obstacle, or to the arena's edge (a wall).
+    hi = centres.max(axis=0)
+    wall_m = np.minimum(centres - lo, hi - centres).min(axis=1)
     for obs in scenario.obstacles:
-        occupied |= _inside(obs, centres)
-    occupied = occupied.reshape(shape)
-    occupied[[0, -1], :] = occupied[:, [0, -1]] = True  # the arena's edge is a wall
-    wall_m = ndimage.distance_transform_edt(~occupied) * cell_m  # to the nearest obstacle cell
+        wall_m = np.minimum(wall_m, obstacle_signed_distance(obs, centres))
+    wall_m = wall_m.reshape(shape)
     goals = np.array([r.final_goal for r in scenario.robots])
     radii = np.array([r.model.radius_m for r in scenario.robots])
     grid_xy = centres.reshape(shape + (2,))
