@@ -298,11 +298,12 @@ class WaypointQueue:
         p = np.asarray(p, float).reshape(2)
         v = None if v is None else np.asarray(v, float).reshape(2)
         while self.index < len(self._wps) - 1:
-            off = np.asarray(self._wps[self.index].p, float) - p
+            this = np.asarray(self._wps[self.index].p, float)
+            off = this - p
             dist = float(np.hypot(*off))
             passed = (v is not None and dist <= self.pass_radius_m and float(v @ off) < 0.0)
             if not passed and dist <= self.ahead_radius_m:
-                leg = np.asarray(self._wps[self.index + 1].p, float) - p - off  # next - this
+                leg = np.asarray(self._wps[self.index + 1].p, float) - this
                 passed = float(leg @ off) < 0.0  # p - this has a positive part along the leg
             if dist <= self.tol_m or passed:
                 self.index += 1
