@@ -247,13 +247,27 @@ def diff_step(model: ModelSpec, v_mps: float, w_rps: float, ref_yaw_rad: float, 
             w_r = (rvx * ray - rvy * rax) / (v_r * v_r)
         else:
             ref_yaw, w_r = ref_yaw_rad, 0.0
-        c, s = math.cos(yaw_rad), math.sin(yaw_rad)
-        dx, dy = rpx - px, rpy - py
-        e_x = c * dx + s * dy  # along-track error in the robot frame, m
-        e_y = -s * dx + c * dy  # cross-track error, m
         e_th = wrap_angle(ref_yaw - yaw_rad)
+        # A reference behind the robot is tracked driving backward: the same law for the body
+        # turned round (heading yaw + pi, speed -v), instead of turning round on the spot. Two
+        # planning robots face to face re-plan between pressing on and backing off; a forward-
+        # only turtlebot spun 180 deg at each switch and two of them stood at a corner for 20 s
+        # (intersection-10 fleets). Hysteresis by the current direction: a robot going one way
+        # switches only when the reference is more than reverse_beyond_rad off that way.
+        back = v_mps < 0.0 and g.reverse_beyond_rad < math.pi
+        if (abs(wrap_angle(e_th + math.pi) if back else e_th) > g.reverse_beyond_rad
+                and g.reverse_beyond_rad < math.pi):
+            back = not back
+        heading = yaw_rad + math.pi if back else yaw_rad
+        c, s = math.cos(heading), math.sin(heading)
+        dx, dy = rpx - px, rpy - py
+        e_x = c * dx + s * dy  # along-track error in the (turned) robot frame, m
+        e_y = -s * dx + c * dy  # cross-track error, m
+        e_th = wrap_angle(ref_yaw - heading)
         v_target = v_r * math.cos(e_th) + g.kx * e_x
         w_target = w_r + g.ky * v_r * e_y + g.kth * 2.0 * math.sin(0.5 * e_th)
+        if back:
+            v_target = -v_target
     v_max, w_max = model.v_max_mps, model.yaw_rate_max_rps
     v_target = min(max(v_target, -v_max), v_max)
     w_target = min(max(w_target, -w_max), w_max)

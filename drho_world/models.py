@@ -53,13 +53,15 @@ class Gains:
     """Tracking-controller gains; each kind uses its own subset.
 
     diff (Kanayama et al. 1990): ``kx`` 1/s on the along-track error, ``ky`` 1/m^2 on the
-    cross-track error, ``kth`` 1/s on the heading error. aerial / holonomic: ``kp`` 1/s^2 on
-    position error, ``kd`` 1/s on velocity error.
+    cross-track error, ``kth`` 1/s on the heading error; a reference more than
+    ``reverse_beyond_rad`` behind the heading is tracked driving backward (pi: never). aerial /
+    holonomic: ``kp`` 1/s^2 on position error, ``kd`` 1/s on velocity error.
     """
 
     kx: float = 2.0
     ky: float = 12.0
     kth: float = 4.0
+    reverse_beyond_rad: float = math.radians(100.0)
     kp: float = 6.0
     kd: float = 4.0
 

@@ -13,6 +13,7 @@ y and, for diff drive, 0.3 rad off in heading; paths ramp up from rest over 2 s)
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -164,14 +165,46 @@ def test_brakes_to_a_stop_within_limits_and_holds(name):
     assert stop_dist >= 0.5 * speed * t_min * 0.99
 
 
-def test_diff_drive_turns_around_for_a_reference_behind_it():
-    # The reference leaves the origin along -x while the robot faces +x: heading error pi,
-    # where Kanayama's sin(e) term vanishes. The robot must turn around and follow.
-    model = MODELS["burger"]
+def _behind(reverse_beyond_rad: float):
+    """A burger facing +x tracks a reference leaving the origin along -x (heading error pi):
+    times, positions, headings and the reference, with the given reverse threshold."""
+    base = MODELS["burger"]
+    model = replace(base, gains=replace(base.gains, reverse_beyond_rad=reverse_beyond_rad))
     traj = fit_trajectory(*ramp_path("line", 0.15, 20.0, heading_rad=math.pi))
-    ts, ps, _, _, refs = simulate(model, traj, 20.0, yaw0=0.0)
+    ts, ps, _, ws, refs = simulate(model, traj, 20.0, yaw0=0.0)
+    return ts, ps, np.cumsum(ws) * DT, refs
+
+
+def test_diff_drive_backs_up_for_a_reference_behind_it():
+    # Driving backward, the robot keeps its heading: no turn on the spot before following.
+    ts, ps, yaws, refs = _behind(math.radians(100.0))
+    assert np.abs(yaws).max() < 0.1
+    assert ps[-1, 0] < -2.0  # it went the reference's way, backward
+    e_max, _ = tracking_error(ts, ps, refs, 4.0)
+    assert e_max < 0.01
+
+
+def test_diff_drive_forward_only_turns_around_for_a_reference_behind_it():
+    # reverse_beyond_rad = pi: never backward. Heading error pi is where Kanayama's sin(e) term
+    # vanishes; the robot must still turn around and follow.
+    ts, ps, yaws, refs = _behind(math.pi)
+    assert abs(wrap_angle(yaws[-1] - math.pi)) < 0.05
     e_max, _ = tracking_error(ts, ps, refs, 12.0)
     assert e_max < 0.02
+
+
+def test_diff_drive_keeps_its_direction_within_the_hysteresis():
+    # A reference 95 deg off the heading, moving: a robot driving forward turns to it forward;
+    # one driving backward (the same reference is 85 deg off its rear) keeps backing.
+    model = MODELS["burger"]
+    ang = math.radians(95.0)
+    ref = Ref(np.zeros(2), 0.1 * np.array([math.cos(ang), math.sin(ang)]), np.zeros(2),
+              np.zeros(2))
+    fwd, _ = track_diff(model, DiffState(v_mps=0.05), np.zeros(2), 0.0, ref, DT)
+    rev, _ = track_diff(model, DiffState(v_mps=-0.05), np.zeros(2), 0.0, ref, DT)
+    assert fwd.w_rps > 0.0  # turning left, toward the reference
+    assert rev.w_rps < 0.0  # turning right: its rear toward the reference
+    assert rev.v_mps < -0.04  # still going backward (within one step's deceleration)
 
 
 def test_plan_reference_matches_protocol_evaluate_and_rests_outside_span():
