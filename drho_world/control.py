@@ -9,8 +9,10 @@ limits and hold still.
   ``v_r = |v_ref|``, ``w_r = (v_ref x a_ref)/|v_ref|^2``. Two changes, both for a reference that
   comes from a holonomic (2nd-order) plan: the heading term does not vanish with ``v_r`` (so the
   robot turns toward a reference that starts from rest), and uses ``2 sin(e/2)`` rather than
-  ``sin(e)`` (so a reference behind the robot, ``e = pi``, is not an equilibrium). Outputs are
-  clipped to the speed/yaw-rate limits and rate-limited by the acceleration limits.
+  ``sin(e)`` (so a reference behind the robot, ``e = pi``, is not an equilibrium). A reference
+  more than ``Gains.reverse_beyond_rad`` behind the robot is tracked driving backward (the same
+  law for the body turned round). Outputs are clipped to the speed/yaw-rate limits and
+  rate-limited by the acceleration limits.
 - ``aerial`` (multirotor at fixed altitude): planar point mass whose achieved acceleration
   follows the command through a first-order attitude lag ``tau``. Command = PD on position and
   velocity error + feed-forward ``a_ref + tau * j_ref`` (the jerk term cancels the lag).
