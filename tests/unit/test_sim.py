@@ -254,6 +254,22 @@ def test_diff_drive_odom_yaw_and_rate():
     assert abs(math.remainder(vel_heading - o.yaw, 2 * math.pi)) < 0.02  # moves along heading
 
 
+def test_diff_drive_backs_up_in_the_physics_world():
+    # A reference leaving along -x while the burger faces +x: in pymunk too it drives backward,
+    # heading kept, odometry velocity against the heading, and tracks the reference.
+    world = SimWorld(one_robot("burger", goal=(-2.0, 0.0)), lidar=False)
+    traj = fit_trajectory(*ramp_path("line", 0.15, 14.0, heading_rad=math.pi))
+    log = []
+    follow(world, "a", traj, 14.0, log=log)
+    log = np.array(log)
+    o = world.odom("a")
+    assert np.abs(log[:, 3]).max() < 0.1  # heading never turned round
+    assert o.v[0] < -0.1
+    refs = PlanReference(traj)
+    ref_p = np.array([refs.at(t).p for t in log[:, 0]])
+    assert tracking_error(log[:, 0], log[:, 1:3], ref_p, 6.0)[0] < 0.010
+
+
 def test_odom_noise_is_gaussian_and_seeded():
     sc = one_robot(extra="odom_noise_m = 0.05")
     errs = []
