@@ -256,10 +256,11 @@ def diff_step(model: ModelSpec, v_mps: float, w_rps: float, ref_yaw_rad: float, 
         # only turtlebot spun 180 deg at each switch and two of them stood at a corner for 20 s
         # (intersection-10 fleets). Hysteresis by the current direction: a robot going one way
         # switches only when the reference is more than reverse_beyond_rad off that way.
-        back = v_mps < 0.0 and g.reverse_beyond_rad < math.pi
-        if (abs(wrap_angle(e_th + math.pi) if back else e_th) > g.reverse_beyond_rad
-                and g.reverse_beyond_rad < math.pi):
-            back = not back
+        back = False
+        if g.reverse_beyond_rad < math.pi:
+            back = v_mps < 0.0
+            if abs(wrap_angle(e_th + math.pi) if back else e_th) > g.reverse_beyond_rad:
+                back = not back
         heading = yaw_rad + math.pi if back else yaw_rad
         c, s = math.cos(heading), math.sin(heading)
         dx, dy = rpx - px, rpy - py
