@@ -258,15 +258,18 @@ def diff_step(model: ModelSpec, v_mps: float, w_rps: float, ref_yaw_rad: float, 
         # switches only when the reference is more than reverse_beyond_rad off that way.
         back = False
         if g.reverse_beyond_rad < math.pi:
+            rear = wrap_angle(e_th + math.pi)  # the heading error of the body turned round
             back = v_mps < 0.0
-            if abs(wrap_angle(e_th + math.pi) if back else e_th) > g.reverse_beyond_rad:
+            if abs(rear if back else e_th) > g.reverse_beyond_rad:
                 back = not back
-        heading = yaw_rad + math.pi if back else yaw_rad
-        c, s = math.cos(heading), math.sin(heading)
+            if back:
+                e_th = rear
+        c, s = math.cos(yaw_rad), math.sin(yaw_rad)
+        if back:
+            c, s = -c, -s
         dx, dy = rpx - px, rpy - py
         e_x = c * dx + s * dy  # along-track error in the (turned) robot frame, m
         e_y = -s * dx + c * dy  # cross-track error, m
-        e_th = wrap_angle(ref_yaw - heading)
         v_target = v_r * math.cos(e_th) + g.kx * e_x
         w_target = w_r + g.ky * v_r * e_y + g.kth * 2.0 * math.sin(0.5 * e_th)
         if back:
