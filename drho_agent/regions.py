@@ -458,6 +458,59 @@ def hold_at_contact(centres: np.ndarray, footprints: Sequence[Footprint], points
     return C
 
 
+def _nearest_on_swept_square(P: np.ndarray, S: np.ndarray, C: np.ndarray,
+                             half: np.ndarray) -> np.ndarray:
+    """The point nearest to ``P`` (K x 1 x 2) of each axis-aligned square of half-width ``half``
+    (N) swept from ``S`` to ``C`` (K x N x 2), for ``P`` outside it. The swept square is the hull
+    of both squares' corners; its boundary lies on the squares' edges and the corners' paths, all
+    inside it, so the nearest point over those 12 segments is the nearest point of the set."""
+    corners = np.array([[1, 1], [-1, 1], [-1, -1], [1, -1]], float)
+    off = corners[None, None, :, :] * half[None, :, None, None]  # 1 x N x 4 x 2
+    a_s, a_c = S[:, :, None] + off, C[:, :, None] + off  # K x N x 4 x 2
+    b_s, b_c = np.roll(a_s, -1, axis=2), np.roll(a_c, -1, axis=2)
+    seg_a = np.concatenate([a_s, a_c, a_s], axis=2)  # edges at S, edges at C, corner paths
+    seg_b = np.concatenate([b_s, b_c, a_c], axis=2)
+    e = seg_b - seg_a
+    w = P[:, :, None, :] - seg_a
+    u = np.clip(np.einsum("knsd,knsd->kns", w, e)
+                / np.maximum(np.einsum("knsd,knsd->kns", e, e), 1e-18), 0.0, 1.0)
+    q = seg_a + u[..., None] * e
+    best = np.argmin(np.einsum("knsd,knsd->kns", q - P[:, :, None, :], q - P[:, :, None, :]), 2)
+    return np.take_along_axis(q, best[..., None, None], axis=2)[:, :, 0]
+
+
+def brake_starts(centres: np.ndarray, times_s: np.ndarray, decel_mps2: float,
+                 window_s: float = math.inf) -> np.ndarray:
+    """Where each neighbour would be at each sample time (N x K x 2, m) had it begun braking at
+    ``decel_mps2`` along its predicted path (``centres``, N x K x 2, at ``times_s``) at the first
+    sample: the near end of the stretch of path it can be on then, if it neither speeds up beyond
+    its prediction nor leaves its path. Its speed at the first sample is the path's first step.
+    Samples more than ``window_s`` after the first keep the prediction itself (a zero sweep).
+
+    Why: the prediction extrapolates the neighbour's past states, and a neighbour that brakes
+    (it yields, or its own plan changed) lags it. Rows against the prediction alone then let this
+    robot plan into the place the neighbour is still in (measured: circle-16, two discs on
+    converging paths, each passing behind the other's predicted place, both braking at the
+    margin, met by 0.7 mm)."""
+    C = np.asarray(centres, float)
+    t = np.asarray(times_s, float).reshape(-1)
+    out = C.copy()
+    if C.ndim != 3 or C.shape[1] < 2 or decel_mps2 <= 0.0:
+        return out
+    step = np.linalg.norm(np.diff(C, axis=1), axis=-1)  # N x K-1
+    arc = np.concatenate([np.zeros((len(C), 1)), np.cumsum(step, axis=1)], axis=1)
+    dt = t - t[0]
+    v0 = step[:, 0] / max(t[1] - t[0], 1e-9)  # N
+    t_stop = v0 / decel_mps2
+    tt = np.minimum(dt[None, :], t_stop[:, None])
+    s_min = np.minimum(v0[:, None] * tt - 0.5 * decel_mps2 * tt * tt, arc)
+    swept = dt <= window_s + 1e-9
+    for j in range(len(C)):
+        out[j, swept, 0] = np.interp(s_min[j, swept], arc[j], C[j, :, 0])
+        out[j, swept, 1] = np.interp(s_min[j, swept], arc[j], C[j, :, 1])
+    return out
+
+
 def contract(
     regions: Sequence[Region],
     centres: np.ndarray,
@@ -467,6 +520,7 @@ def contract(
     share: float | np.ndarray = 1.0,
     map_margin_m: float = 0.0,
     until_s: float = math.inf,
+    starts: np.ndarray | None = None,
 ) -> RegionSet:
     """Feedback phase: add neighbour rows, then shrink every row by ``own_radius_m`` (map obstacle
     rows by ``map_margin_m`` more: shapes fitted to LiDAR points end up to a ray spacing short at
@@ -485,7 +539,10 @@ def contract(
     safe when both robots predict each other well: two robots that both close the whole gap at
     once can meet in the middle, two that each close complementary shares cannot. ``until_s``:
     neighbour rows only in the regions of times up to this (s); later ones keep their static rows
-    alone. Returns a new ``RegionSet``; the input is not modified.
+    alone. ``starts`` (N x K x 2, m, optional): the footprint of neighbour j at region k is
+    swept along the segment from ``starts[j, k]`` to ``centres[j, k]`` (where it may be if it
+    brakes: ``brake_starts``), not placed at the centre alone. Returns a new ``RegionSet``; the
+    input is not modified.
     """
     rs = RegionSet.from_regions(regions)
     n_k = len(rs)
@@ -505,13 +562,24 @@ def contract(
         half = np.array([fp.half_m for fp in footprints])
         square = np.array([fp.kind == "square" for fp in footprints])
         P = pts[:, None, :]
-        d = P - C
+        if starts is None:
+            S, Cn = None, C
+        else:  # the swept footprint: its centre nearest to P on the segment S -> C
+            S = np.asarray(starts, float).reshape(n_nb, n_k, 2).transpose(1, 0, 2)
+            seg = C - S
+            len2 = np.einsum("kjd,kjd->kj", seg, seg)
+            u = np.clip(np.einsum("kjd,kjd->kj", P - S, seg) / np.maximum(len2, 1e-18), 0.0, 1.0)
+            Cn = S + u[..., None] * seg
+        d = P - Cn
         dist_c = np.linalg.norm(d, axis=-1)
-        q_circle = C + d * np.minimum(1.0, half / np.maximum(dist_c, 1e-12))[..., None]
-        q_square = C + np.clip(d, -half[None, :, None], half[None, :, None])
+        q_circle = Cn + d * np.minimum(1.0, half / np.maximum(dist_c, 1e-12))[..., None]
+        if S is None or not square.any():
+            q_square = Cn + np.clip(d, -half[None, :, None], half[None, :, None])
+        else:
+            q_square = _nearest_on_swept_square(P, S, C, half)
         q = np.where(square[None, :, None], q_square, q_circle)
         inside = np.linalg.norm(q - P, axis=-1) < 1e-9
-        a = _unit_rows(np.where(inside[..., None], C - P, q - P))
+        a = _unit_rows(np.where(inside[..., None], Cn - P, q - P))
         tilt = np.broadcast_to(np.asarray(tilt_rad, float), (n_nb,))
         if tilt.any():
             c, s = np.cos(tilt), np.sin(tilt)  # clockwise by each neighbour's tilt
@@ -534,7 +602,12 @@ def contract(
             l1 = np.abs(normals[..., 0]) + np.abs(normals[..., 1])
             return np.sum(normals * cj, axis=-1) - half * np.where(square, l1, 1.0)
 
-        gap = support(a, C) - np.einsum("kjd,kd->kj", a, pts)
+        def support_swept(normals: np.ndarray) -> np.ndarray:
+            """``support`` over footprint j swept from S to C: the smaller of its two ends."""
+            out = support(normals, C)
+            return out if S is None else np.minimum(out, support(normals, S))
+
+        gap = support_swept(a) - np.einsum("kjd,kd->kj", a, pts)
         nb_a = a
         nb_gap = gap
         # The free gap is gap - r_own (negative: overlap in configuration space). This robot may
@@ -546,11 +619,15 @@ def contract(
         # Enters the (unshrunk) static region: no static row separates it; and within the
         # neighbour horizon (a region without a time, NaN, counts as within).
         dots = np.einsum("krd,kjd->krj", sa, C)
+        if S is not None:
+            dots = np.minimum(dots, np.einsum("krd,kjd->krj", sa, S))
         l1 = (np.abs(sa[..., 0]) + np.abs(sa[..., 1]))[..., None]
         sup = dots - half * np.where(square, l1, 1.0)
         enters = ~(sup >= sb[..., None] - 1e-9).any(axis=1) & ~(rs.t > until_s)[:, None]
         # Row of neighbour i against the footprint of neighbour j.
         dots_nb = np.einsum("kid,kjd->kij", nb_a, C)
+        if S is not None:
+            dots_nb = np.minimum(dots_nb, np.einsum("kid,kjd->kij", nb_a, S))
         l1_nb = (np.abs(nb_a[..., 0]) + np.abs(nb_a[..., 1]))[..., None]
         supp_nb = dots_nb - half * np.where(square, l1_nb, 1.0)
         sep = supp_nb >= nb_b[:, :, None] - 1e-9

@@ -14,6 +14,7 @@ from drho_agent.regions import (
     SRC_RANGE,
     Region,
     RegionSet,
+    brake_starts,
     build_corridor_regions,
     build_static_regions,
     contract,
@@ -429,3 +430,76 @@ def test_neighbours_passing_beside_or_already_overlapping_keep_their_prediction(
     held = hold_at_contact(C, [Footprint("circle", 0.2)] * 2, pts, 0.2)
     np.testing.assert_allclose(held, C)
     assert hold_at_contact(np.zeros((0, 11, 2)), [], pts, 0.2).shape == (0, 11, 2)
+
+
+def test_brake_starts_follow_a_stop_at_the_given_deceleration_along_the_path():
+    # A neighbour predicted at 1 m/s along x: braking at 2 m/s^2 from the first sample it covers
+    # t - t^2 (m) until it stops, 0.25 m on, at 0.5 s.
+    t = 3.0 + np.arange(21) * 0.1
+    C = np.stack([np.c_[t - t[0], np.zeros(21)]])
+    S = brake_starts(C, t, 2.0)
+    dt = t - t[0]
+    expect = np.where(dt < 0.5, dt - dt * dt, 0.25)
+    np.testing.assert_allclose(S[0, :, 0], expect, atol=1e-9)
+    np.testing.assert_allclose(S[0, :, 1], 0.0)
+    assert np.all(S[0, :, 0] <= C[0, :, 0] + 1e-12)  # never ahead of the prediction
+    # Beyond the window the prediction itself; no deceleration: no sweep at all.
+    W = brake_starts(C, t, 2.0, window_s=0.3)
+    np.testing.assert_allclose(W[0, :4, 0], expect[:4], atol=1e-9)
+    np.testing.assert_allclose(W[0, 4:], C[0, 4:])
+    np.testing.assert_allclose(brake_starts(C, t, 0.0), C)
+
+
+def test_brake_starts_follow_a_bend_and_leave_a_standing_neighbour_in_place():
+    # Along an L-shaped predicted path (0.2 m per 0.1 s: 2 m/s), braking at 4 m/s^2 stops after
+    # 0.5 m, round the corner at (0.4, 0).
+    t = np.arange(7) * 0.1
+    path = np.array([[0, 0], [0.2, 0], [0.4, 0], [0.4, 0.2], [0.4, 0.4], [0.4, 0.6], [0.4, 0.8]])
+    S = brake_starts(np.stack([path, np.full((7, 2), 5.0)]), t, 4.0)
+    np.testing.assert_allclose(S[0, -1], [0.4, 0.1], atol=1e-9)
+    np.testing.assert_allclose(S[0, 2], [0.32, 0.0], atol=1e-9)  # 2 t - 2 t^2 at 0.2 s
+    np.testing.assert_allclose(S[1], 5.0)
+
+
+@settings(max_examples=120, deadline=None, suppress_health_check=[HealthCheck.filter_too_much])
+@given(st.lists(st.tuples(points, points, fps), min_size=1, max_size=5), points,
+       st.floats(0.1, 0.4))
+def test_swept_contraction_keeps_the_robot_off_the_whole_swept_footprint(nbs, p, r_own):
+    p = np.array(p, float)
+    ends = np.array([[a, b] for a, b, _ in nbs], float)  # N x 2 (start, centre) x 2
+    feet = [f for _, _, f in nbs]
+
+    def centres_along(e):  # every 5 mm from start to centre
+        n = max(2, int(np.ceil(np.hypot(*(e[1] - e[0])) / 0.005)) + 1)
+        return e[0] + np.linspace(0.0, 1.0, n)[:, None] * (e[1] - e[0])
+
+    def distance(f, xs):  # from p to the footprint at each of the centres xs
+        d = np.abs(p - xs)
+        if f.kind == "circle":
+            return np.hypot(d[:, 0], d[:, 1]) - f.half_m
+        return np.hypot(*np.maximum(d - f.half_m, 0.0).T)
+
+    assume(all(distance(f, centres_along(e)).min() > r_own + 0.01
+               for e, f in zip(ends, feet, strict=True)))
+    static = build_static_regions(p[None], [[]], RANGE)
+    (reg,) = contract(static, ends[:, 1:2], feet, r_own, starts=ends[:, 0:1])
+    assert reg.contains(p)
+    safe = ConvexPolygon(polygon(reg.A, reg.b_safe, reg.p))
+    for e, f in zip(ends, feet, strict=True):
+        for x in centres_along(e)[::4]:
+            assert safe.signed_distance_many(footprint_points(f, x, 60)).min() >= r_own - 1e-6
+
+
+def test_a_robot_passing_behind_a_braking_neighbour_keeps_off_its_stretch_of_path():
+    # The neighbour (radius 0.2) is predicted 1 m up the y axis from where it is now; the robot's
+    # reference point sits on the axis, 0.5 m along: against the prediction alone (centre at
+    # y = 1) its row lets it stand there; swept back to the start (y = 0) the robot must keep
+    # r_own + 0.2 off the axis.
+    static = build_static_regions(np.array([[0.5, 0.5]]), [[]], RANGE)
+    centre, start = np.array([[[0.0, 1.0]]]), np.array([[[0.0, 0.0]]])
+    (plain,) = contract(static, centre, [footprint([0.2])], 0.2)
+    (swept,) = contract(static, centre, [footprint([0.2])], 0.2, starts=start)
+    on_axis_near = np.array([0.1, 0.5])
+    assert plain.contains(on_axis_near)
+    assert not swept.contains(on_axis_near)
+    assert swept.contains([0.5, 0.5])
