@@ -52,6 +52,7 @@ from drho_agent.regions import (
     SRC_NEIGHBOUR,
     Region,
     RegionSet,
+    brake_starts,
     build_corridor_regions,
     build_static_regions,
     contract,
@@ -148,6 +149,20 @@ class PlannerConfig:
     # against 0.094), circle-8 12.8 vs 19.4, cross-8 18.4 vs 23.8, random-swap-10 seeds 0-2
     # 11.0-11.4 vs 11.9-13.5, intersection-aerial-13 9 of 13 reached vs 5. False: the paper.
     hold_at_contact: bool = True
+    # Rows against each neighbour swept back along its predicted path to where it would be had
+    # it braked at this deceleration (regions.brake_starts: the fleet's largest, the firefly's),
+    # over the first neighbour_brake_window_s of the horizon (about a disc's stop from 1 m/s);
+    # 0: against the prediction alone (the paper). The prediction extrapolates past states, and
+    # a neighbour that brakes lags it: in a circle-16 fleet two discs on converging paths, each
+    # passing behind the other's predicted place, met by 0.7 mm. Fleets of circle-16 with it:
+    # 14.1, 16.4, 14.6 s, min clearance 0.093, 0.111, 0.078 m; without, the same day: 15.6,
+    # 17.5 s, 0.068, 0.084 m (benches: 16.4 and 17.9 s, 0.000 and -0.001 m). It costs time
+    # where robots follow or cross closely: headless cross-8 19.1 s (17.4), circle-16 14.6 s
+    # (13.0), intersection-aerial-13 10 of 13 (12); random-swap-10 and circle-8 no slower. A
+    # window of 1 s or 2 s cost more (headless circle-16 14.6 and 22.3 s); the 0.1 m margin cut
+    # to 0.02 m alongside gained time in circles but left intersection-aerial-13 6 of 13.
+    neighbour_brake_mps2: float = 2.5
+    neighbour_brake_window_s: float = 0.5
     # Parked (see Planner.plan): at rest on the final waypoint, its last plan a hold there, and
     # no neighbour predicted within park_clearance_m over the horizon: the plan is that hold
     # again, without a QP. The QP's own plan there is the hold (nothing pulls elsewhere and every
@@ -713,6 +728,14 @@ class Planner:
         h = self.cfg.neighbour_horizon_s
         return t_now + h + 1e-9 if h > 0 else math.inf
 
+    def _starts(self, centres: np.ndarray, times: np.ndarray) -> np.ndarray | None:
+        """The braking ends of the neighbours' swept footprints (``neighbour_brake_mps2``)."""
+        cfg = self.cfg
+        if cfg.neighbour_brake_mps2 <= 0.0 or not len(centres):
+            return None
+        return brake_starts(centres, times, cfg.neighbour_brake_mps2,
+                            cfg.neighbour_brake_window_s)
+
     def problem(self, t_now, p, v, a, terms: GoalTerms, times, regions, safety: str,
                 dyn_mode: str, ref_speed=None) -> PlanProblem:
         cfg = self.cfg
@@ -793,7 +816,7 @@ class Planner:
         # must stay clear of the neighbours' predicted places after 2 s too. The tilt is not
         # gated by closing speed here (measured that way; resting, the tilt only picks a side).
         regions = contract(hold, centres, fps, cfg.radius_m, cfg.neighbour_tilt_rad, shares,
-                           cfg.map_margin_m)
+                           cfg.map_margin_m, starts=self._starts(centres, times))
         try:
             qp = build_qp(self.problem(t_now, p, v, a, goal_terms(t_now, p, v, (), cfg), times,
                                        regions, modes[0], modes[1], ref_speed))
@@ -856,7 +879,8 @@ class Planner:
         tilts = np.where(closing_speeds(speeds) > cfg.tilt_min_closing_mps,
                          cfg.neighbour_tilt_rad, 0.0)
         regions = contract(static, centres, fps, cfg.radius_m, tilts,
-                           shares, cfg.map_margin_m, self._neighbour_until(t_now))
+                           shares, cfg.map_margin_m, self._neighbour_until(t_now),
+                           starts=self._starts(centres, times))
         t2 = time.perf_counter()
         timings["prediction"] = (t1 - t0) * 1e3
         timings["contraction"] = (t2 - t1) * 1e3

@@ -603,3 +603,21 @@ def test_a_robot_at_its_goal_is_not_pushed_by_a_neighbour_predicted_through_it(h
         assert moved < 0.05
     else:
         assert moved > 0.2  # the paper's prediction pushes it away (why the hold exists)
+
+
+def test_a_follower_keeps_clear_of_where_the_robot_ahead_would_be_if_it_braked():
+    # Both at 1 m/s along x, the neighbour (radius 0.2) 0.75 m ahead. Against its prediction
+    # alone the follower keeps about its speed. Swept back to where the neighbour would stop
+    # braking at 2.5 m/s^2 (0.2 m on, at 0.4 s), the follower's rows hold it to 0.36 m at 0.5 s
+    # instead of 0.6 m, and it slows.
+    t, p, v = 5.0, np.zeros(2), np.array([1.0, 0.0])
+    nb = _Driving([0.75, 0.0], [1.0, 0.0], 0.2, t)
+    wps = [Waypoint(p=np.array([20.0, 0.0]))]
+    ahead = {}
+    for brake in (0.0, 2.5):
+        cfg = PlannerConfig(radius_m=0.2, neighbour_brake_mps2=brake, yield_intrusion_m=0.0)
+        res = Planner(cfg).plan(t, p, v, np.zeros(2), wps, None, [nb])  # rows from here
+        assert res.fallback == "none"
+        ahead[brake] = float(evaluate(res.traj, t + 0.5)[0])
+    assert ahead[0.0] > 0.45
+    assert ahead[2.5] < ahead[0.0] - 0.05
