@@ -158,9 +158,10 @@ class PlannerConfig:
     # 14.1, 16.4, 14.6 s, min clearance 0.093, 0.111, 0.078 m; without, the same day: 15.6,
     # 17.5 s, 0.068, 0.084 m (benches: 16.4 and 17.9 s, 0.000 and -0.001 m). It costs time
     # where robots follow or cross closely: headless cross-8 19.1 s (17.4), circle-16 14.6 s
-    # (13.0), intersection-aerial-13 10 of 13 (12); random-swap-10 and circle-8 no slower. A
-    # window of 1 s or 2 s cost more (headless circle-16 14.6 and 22.3 s); the 0.1 m margin cut
-    # to 0.02 m alongside gained time in circles but left intersection-aerial-13 6 of 13.
+    # (13.0), intersection-aerial-13 10 of 13 (12); random-swap-10 and circle-8 no slower. A 2 s
+    # window cost far more (headless circle-16 22.3 s), 1 s more outside circle-16 (circle-8
+    # 15.0 s against 11.4, both with a 0.02 m margin); the margin cut to 0.02 m gained time in
+    # circles but left intersection-aerial-13 6 of 13.
     neighbour_brake_mps2: float = 2.5
     neighbour_brake_window_s: float = 0.5
     # Parked (see Planner.plan): at rest on the final waypoint, its last plan a hold there, and
