@@ -461,9 +461,11 @@ def hold_at_contact(centres: np.ndarray, footprints: Sequence[Footprint], points
 def _nearest_on_swept_square(P: np.ndarray, S: np.ndarray, C: np.ndarray,
                              half: np.ndarray) -> np.ndarray:
     """The point nearest to ``P`` (K x 1 x 2) of each axis-aligned square of half-width ``half``
-    (N) swept from ``S`` to ``C`` (K x N x 2), for ``P`` outside it. The swept square is the hull
-    of both squares' corners; its boundary lies on the squares' edges and the corners' paths, all
-    inside it, so the nearest point over those 12 segments is the nearest point of the set."""
+    (N) swept from ``S`` to ``C`` (K x N x 2); ``P`` itself where it lies inside (as clipping to
+    one square gives). The swept square is the hull of both squares' corners; its boundary lies
+    on the squares' edges and the corners' paths, all inside it, so the nearest point over those
+    12 segments is the nearest point of the set. ``P`` is inside when some corner lies beyond
+    the line through ``P`` normal to the way to that point."""
     corners = np.array([[1, 1], [-1, 1], [-1, -1], [1, -1]], float)
     off = corners[None, None, :, :] * half[None, :, None, None]  # 1 x N x 4 x 2
     a_s, a_c = S[:, :, None] + off, C[:, :, None] + off  # K x N x 4 x 2
@@ -476,7 +478,12 @@ def _nearest_on_swept_square(P: np.ndarray, S: np.ndarray, C: np.ndarray,
                 / np.maximum(np.einsum("knsd,knsd->kns", e, e), 1e-18), 0.0, 1.0)
     q = seg_a + u[..., None] * e
     best = np.argmin(np.einsum("knsd,knsd->kns", q - P[:, :, None, :], q - P[:, :, None, :]), 2)
-    return np.take_along_axis(q, best[..., None, None], axis=2)[:, :, 0]
+    q = np.take_along_axis(q, best[..., None, None], axis=2)[:, :, 0]
+    n = q - P
+    lowest = np.minimum(np.einsum("kncd,knd->knc", a_s, n).min(axis=2),
+                        np.einsum("kncd,knd->knc", a_c, n).min(axis=2))
+    inside = lowest < np.einsum("knd,knd->kn", np.broadcast_to(P, n.shape), n) - 1e-12
+    return np.where(inside[..., None], np.broadcast_to(P, q.shape), q)
 
 
 def brake_starts(centres: np.ndarray, times_s: np.ndarray, decel_mps2: float,

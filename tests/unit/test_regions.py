@@ -503,3 +503,17 @@ def test_a_robot_passing_behind_a_braking_neighbour_keeps_off_its_stretch_of_pat
     assert plain.contains(on_axis_near)
     assert not swept.contains(on_axis_near)
     assert swept.contains([0.5, 0.5])
+
+
+def test_a_robot_inside_a_swept_square_is_asked_out_away_from_its_path():
+    # A square neighbour (half 0.2) swept from (0, 0) to (2, 0); the robot's point (1.0, 0.1)
+    # lies inside the swept shape though outside both end squares. Its row must point at the
+    # path (the robot yields away from it, +y), as for a point inside one square.
+    static = build_static_regions(np.array([[1.0, 0.1]]), [[]], RANGE)
+    fp = Footprint("square", 0.2)
+    (reg,) = contract(static, np.array([[[2.0, 0.0]]]), [fp], 0.1, starts=np.zeros((1, 1, 2)))
+    row = reg.src == SRC_NEIGHBOUR
+    assert row.sum() == 1
+    np.testing.assert_allclose(reg.A[row][0], [0.0, -1.0], atol=1e-9)
+    assert reg.contains([1.0, 0.5], safe=False)
+    assert not reg.contains([1.0, 0.0], safe=False)
