@@ -809,7 +809,7 @@ class Planner:
         1.4 m/s into a disc). From here every row points at a neighbour's predicted place and
         holding back meets them all; the map region is the one the robot is in now."""
         cfg = self.cfg
-        centres, fps, shares = neighbours
+        centres, fps, shares, starts = neighbours
         tb = time.perf_counter()
         hold = static.take(np.zeros(len(times), int), times)
         hold.p = np.tile(p, (len(times), 1))
@@ -817,7 +817,7 @@ class Planner:
         # must stay clear of the neighbours' predicted places after 2 s too. The tilt is not
         # gated by closing speed here (measured that way; resting, the tilt only picks a side).
         regions = contract(hold, centres, fps, cfg.radius_m, cfg.neighbour_tilt_rad, shares,
-                           cfg.map_margin_m, starts=self._starts(centres, times))
+                           cfg.map_margin_m, starts=starts)
         try:
             qp = build_qp(self.problem(t_now, p, v, a, goal_terms(t_now, p, v, (), cfg), times,
                                        regions, modes[0], modes[1], ref_speed))
@@ -879,9 +879,9 @@ class Planner:
             centres = hold_at_contact(centres, fps, static.p, cfg.radius_m)
         tilts = np.where(closing_speeds(speeds) > cfg.tilt_min_closing_mps,
                          cfg.neighbour_tilt_rad, 0.0)
+        starts = self._starts(centres, times)
         regions = contract(static, centres, fps, cfg.radius_m, tilts,
-                           shares, cfg.map_margin_m, self._neighbour_until(t_now),
-                           starts=self._starts(centres, times))
+                           shares, cfg.map_margin_m, self._neighbour_until(t_now), starts)
         t2 = time.perf_counter()
         timings["prediction"] = (t1 - t0) * 1e3
         timings["contraction"] = (t2 - t1) * 1e3
@@ -916,8 +916,9 @@ class Planner:
                 if (cfg.yield_intrusion_m > 0 and terms.goals
                         and neighbour_intrusion(traj, regions, t_now + cfg.yield_horizon_s)
                         > cfg.yield_intrusion_m):
-                    yielded = self._yield(t_now, p, v, a, times, static, (centres, fps, shares),
-                                          (reg_mode, dyn_mode), ref_speed, timings)
+                    yielded = self._yield(t_now, p, v, a, times, static,
+                                          (centres, fps, shares, starts), (reg_mode, dyn_mode),
+                                          ref_speed, timings)
                     if yielded is not None:
                         traj, qp, regions = yielded
                         label = "yield"
