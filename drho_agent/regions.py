@@ -511,10 +511,15 @@ def brake_starts(centres: np.ndarray, times_s: np.ndarray, decel_mps2: float,
     t_stop = v0 / decel_mps2
     tt = np.minimum(dt[None, :], t_stop[:, None])
     s_min = np.minimum(v0[:, None] * tt - 0.5 * decel_mps2 * tt * tt, arc)
-    swept = dt <= window_s + 1e-9
-    for j in range(len(C)):
-        out[j, swept, 0] = np.interp(s_min[j, swept], arc[j], C[j, :, 0])
-        out[j, swept, 1] = np.interp(s_min[j, swept], arc[j], C[j, :, 1])
+    swept = np.flatnonzero(dt <= window_s + 1e-9)
+    # The point at arc length s_min on each polyline (np.interp, for all neighbours at once).
+    s = s_min[:, swept]  # N x S
+    seg = np.clip((arc[:, None, :] <= s[..., None]).sum(axis=-1) - 1, 0, C.shape[1] - 2)
+    a0 = np.take_along_axis(arc, seg, axis=1)
+    frac = (s - a0) / np.maximum(np.take_along_axis(step, seg, axis=1), 1e-12)
+    p0 = np.take_along_axis(C, seg[..., None], axis=1)
+    p1 = np.take_along_axis(C, seg[..., None] + 1, axis=1)
+    out[:, swept] = p0 + np.clip(frac, 0.0, 1.0)[..., None] * (p1 - p0)
     return out
 
 
@@ -580,10 +585,12 @@ def contract(
         d = P - Cn
         dist_c = np.linalg.norm(d, axis=-1)
         q_circle = Cn + d * np.minimum(1.0, half / np.maximum(dist_c, 1e-12))[..., None]
-        if S is None or not square.any():
-            q_square = Cn + np.clip(d, -half[None, :, None], half[None, :, None])
-        else:
-            q_square = _nearest_on_swept_square(P, S, C, half)
+        q_square = Cn + np.clip(d, -half[None, :, None], half[None, :, None])
+        if S is not None and square.any():
+            # Only the samples with a sweep (the first few): elsewhere that is the clip above.
+            ks = np.flatnonzero((S != C).any(axis=(1, 2)))
+            if ks.size:
+                q_square[ks] = _nearest_on_swept_square(P[ks], S[ks], C[ks], half)
         q = np.where(square[None, :, None], q_square, q_circle)
         inside = np.linalg.norm(q - P, axis=-1) < 1e-9
         a = _unit_rows(np.where(inside[..., None], Cn - P, q - P))
