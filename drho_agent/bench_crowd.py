@@ -25,7 +25,7 @@ import numpy as np
 
 from drho_agent.association import Tracker
 from drho_agent.config import planner_config_for
-from drho_agent.guide import GuideConfig, StallTrigger, guide_point
+from drho_agent.guide import GuideConfig, StallTrigger, guide_point, standing_discs
 from drho_agent.local_map import signed_distance
 from drho_agent.obstacles import from_message
 from drho_agent.planner import Planner, PlannerConfig, WaypointQueue, prepare_regions, sample_times
@@ -99,11 +99,13 @@ class CrowdResult:
 
 def run_crowd(scenario, configs: list[PlannerConfig] | None = None,
               duration_s: float | None = None, period_s: float = 0.04,
-              progress: Callable[[float, int], None] | None = None) -> CrowdResult:
+              progress: Callable[[float, int], None] | None = None,
+              guide_cfg: GuideConfig | None = None) -> CrowdResult:
     """Run ``scenario`` (a loaded ``drho_world.scenario.Scenario``) until every robot is at its
     final goal (within its tolerance, below 0.1 m/s) or ``duration_s`` (default: the scenario's).
     ``configs``: one ``PlannerConfig`` per robot (default: each model's, as ``drho-agent run``
-    builds it). ``progress(t_s, reached)`` is called about once per simulated second."""
+    builds it); ``guide_cfg``: the guide's (default: the runtime's). ``progress(t_s, reached)`` is
+    called about once per simulated second."""
     robots = scenario.robots
     if not robots:
         raise CrowdError(f"{scenario.name}: no robots")
@@ -116,7 +118,7 @@ def run_crowd(scenario, configs: list[PlannerConfig] | None = None,
     trackers = [Tracker() for _ in robots]
     world = _KnownMap(scenario.obstacles)
     stalls = [StallTrigger(0.1 * cfg.v_max_mps, GUIDE_AFTER_S, GUIDE_PROGRESS_S) for cfg in configs]
-    guide_cfg = GuideConfig()
+    guide_cfg = guide_cfg if guide_cfg is not None else GuideConfig()
     n = len(robots)
     radius = np.array([pl.cfg.radius_m for pl in planners])
     size = [np.array([r]) for r in radius]
@@ -140,7 +142,7 @@ def run_crowd(scenario, configs: list[PlannerConfig] | None = None,
         for i in range(n):
             trackers[i].update([s for j, s in enumerate(states) if j != i], t)
             wps = _targets(queues[i], stalls[i], world, t, P[i], V[i], planners[i].cfg,
-                           guide_cfg)
+                           guide_cfg, trackers[i].tracks)
             times, static = (world.static_regions(planners[i], t, P[i]) if world.shapes
                              else (None, None))
             res = planners[i].plan(t, P[i], V[i], A[i], wps, static, trackers[i].tracks,
@@ -180,21 +182,21 @@ def run_crowd(scenario, configs: list[PlannerConfig] | None = None,
 
 
 def _targets(queue: WaypointQueue, stall: StallTrigger, world: _KnownMap, t_s: float, p, v,
-             cfg: PlannerConfig, guide_cfg: GuideConfig) -> list:
+             cfg: PlannerConfig, guide_cfg: GuideConfig, tracks: list) -> list:
     """The waypoints this cycle plans for: the queue's remaining ones, or, once the robot has
     stalled off its goal (the runtime's stall trigger: standing still, or coming no closer to its
-    waypoint), the guide point around the obstacles toward the next one, until the straight line
-    is clear again."""
+    waypoint), the guide point around the obstacles and the standing neighbours among ``tracks``
+    toward the next one, until the straight line is clear again."""
     queue.advance(p, v)
     wps = queue.remaining()
-    if not world.shapes or not wps or not cfg.guide:
+    if not wps or not cfg.guide:
         return wps
     target = np.asarray(wps[0].p, float)
     if not stall.update(t_s, float(np.hypot(*v)), queue.at_final(p), target,
                         float(np.hypot(*(target - p)))):
         return wps
-    via = guide_point(p, wps[0].p, world.query(p, guide_cfg.window_m * 1.5), cfg.radius_m,
-                      guide_cfg)
+    obstacles = world.query(p, guide_cfg.window_m * 1.5) + standing_discs(tracks, guide_cfg)
+    via = guide_point(p, wps[0].p, obstacles, cfg.radius_m, guide_cfg)
     if via is None:
         stall.release()
         return wps

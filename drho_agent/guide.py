@@ -33,6 +33,8 @@ import numpy as np
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import dijkstra
 
+from drho_agent.obstacles import Circle
+
 
 @dataclass(frozen=True)
 class GuideConfig:
@@ -44,6 +46,10 @@ class GuideConfig:
     # The point is at least this far along the path (m) even where the path, hugging the margin
     # round a corner, is visible only a cell or two ahead (see guide_point).
     min_ahead_m: float = 1.0
+    # Neighbours slower than standing_mps in every state of their last standing_s are
+    # obstacles to the guide's path too (standing_discs).
+    standing_mps: float = 0.05
+    standing_s: float = 1.0
 
 
 def _clearance(pts: np.ndarray, obstacles: Sequence, cap_m: float = np.inf) -> np.ndarray:
@@ -164,6 +170,28 @@ def guide_point(p, goal, obstacles: Sequence, radius_m: float,
     if last <= 0:
         return None
     return nodes[last].copy()
+
+
+def standing_discs(tracks, cfg: GuideConfig = GuideConfig()) -> list[Circle]:
+    """Discs (``Circle``, bounding radius, at the newest position) of the neighbours among
+    ``tracks`` (``association.Track``) that have moved slower than ``cfg.standing_mps`` in every
+    state of their last ``cfg.standing_s``. Added to the guide's obstacles: the map drops robots
+    (perception keeps neighbours out of it), so a robot parked across the straight line was no
+    obstacle to the guide, whose path ran through it, and the planner's row against it, square
+    to the pull, held the robot behind it as a wall face would (an intersection-aerial-13 fleet:
+    a neo stood 10 s against an arm's wall behind a firefly parked at its goal, its own goal 3 m
+    beyond). A moving neighbour is left to the planner's rows (where it will be is not where it
+    is), and so is one slowed a moment in a crowd: as obstacles, every slow robot of a jam sent
+    the guide's paths round it (headless intersection-aerial-13: 8 of 13 reached, against 12)."""
+    out = []
+    for tr in tracks:
+        t, p, v, _ = tr.window()
+        if len(t) == 0 or t[-1] - t[0] < cfg.standing_s - 1e-9:
+            continue
+        recent = t >= t[-1] - cfg.standing_s - 1e-9
+        if float(np.max(np.hypot(v[recent, 0], v[recent, 1]))) < cfg.standing_mps:
+            out.append(Circle(p[-1], float(tr.radius_m)))
+    return out
 
 
 class StallTrigger:

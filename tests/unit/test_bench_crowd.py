@@ -79,3 +79,30 @@ def test_cli_prints_json_and_rejects_bad_input(tmp_path, capsys):
     assert main(["bench-crowd", "no-such-scenario"]) == 2
     assert "no-such-scenario" in capsys.readouterr().err
     assert main(["bench-crowd", "empty-swap-2", "--duration", "0"]) == 2
+
+
+def test_a_stalled_robot_is_guided_round_a_neighbour_standing_on_its_line():
+    from drho_agent.bench_crowd import _KnownMap, _targets
+    from drho_agent.guide import GuideConfig, StallTrigger
+    from drho_agent.planner import PlannerConfig, WaypointQueue
+    from protocol import Waypoint
+    from tests.unit.test_guide import _track
+
+    cfg, goal = PlannerConfig(), np.array([5.0, 0.0])
+    standing = _track([2.0, 0.0], [0.0, 0.0], 0.0, 1.5)
+    passing = _track([2.0, -0.75], [0.0, 0.5], 0.0, 1.5)  # at the same place now, but moving
+
+    def targets(track, still_s):
+        stall = StallTrigger(0.1 * cfg.v_max_mps, after_s=1.0)
+        queue = WaypointQueue([Waypoint(p=goal)], tol_m=0.1)
+        out = None
+        for t in np.arange(0.0, still_s + 1e-9, 0.04):
+            out = _targets(queue, stall, _KnownMap(()), float(t), np.zeros(2), np.zeros(2), cfg,
+                           GuideConfig(), [track])
+        return out
+
+    via = targets(standing, 1.2)[0].p
+    assert np.hypot(*(via - goal)) > 0.5  # a guide point, not the goal
+    assert np.hypot(*(via - standing.newest_state()[1])) >= 0.3 + cfg.radius_m
+    assert np.array_equal(targets(standing, 0.5)[0].p, goal)  # not stalled yet
+    assert np.array_equal(targets(passing, 1.2)[0].p, goal)  # a moving neighbour: the rows'

@@ -7,10 +7,11 @@ import math
 import numpy as np
 import pytest
 
-from drho_agent.guide import GuideConfig, StallTrigger, guide_point, line_blocked
+from drho_agent.association import Track, TrackerConfig
+from drho_agent.guide import GuideConfig, StallTrigger, guide_point, line_blocked, standing_discs
 from drho_agent.obstacles import Box, Circle
 from drho_agent.planner import Planner, PlannerConfig, WaypointQueue, prepare_regions, sample_times
-from protocol import Waypoint, evaluate
+from protocol import State, Waypoint, evaluate
 from tests.unit.test_closed_loop import MODELS, PERIOD
 
 R = 0.2
@@ -86,6 +87,50 @@ def test_an_enclosed_robot_gets_no_guide():
              Box(np.array([1.0, 0.0]), np.array([0.1, 1.2])),
              Box(np.array([-1.0, 0.0]), np.array([0.1, 1.2]))]
     assert guide_point(np.zeros(2), np.array([5.0, 0.0]), walls, R) is None
+
+
+def _track(p0, v, t0: float, t1: float, radius_m: float = 0.3, v_before=None, t_switch=None):
+    """A neighbour's track: states every 0.1 s from t0 to t1 moving at ``v`` (m/s), or at
+    ``v_before`` until ``t_switch``."""
+    tr, p = None, np.asarray(p0, float)
+    for t in np.arange(t0, t1 + 1e-9, 0.1):
+        vel = np.asarray(v_before if t_switch is not None and t < t_switch else v, float)
+        st = State(stamp=float(t), p=p.copy(), v=vel, a=np.zeros(2), size=np.array([radius_m]))
+        if tr is None:
+            tr = Track(st, TrackerConfig())
+        else:
+            tr.add(st)
+        p = p + 0.1 * vel
+    return tr
+
+
+def test_standing_discs_are_the_neighbours_slow_through_their_last_second():
+    parked = _track([1.0, 2.0], [0.01, 0.0], 0.0, 1.4, radius_m=0.4)
+    moving = _track([3.0, 0.0], [0.5, 0.0], 0.0, 1.4)
+    stopped_just_now = _track([0.0, 3.0], [0.0, 0.0], 0.0, 1.4, v_before=[0.6, 0.0],
+                              t_switch=0.9)
+    just_seen = _track([0.0, -3.0], [0.0, 0.0], 0.9, 1.4)  # standing, but only for 0.5 s
+    discs = standing_discs([parked, moving, stopped_just_now, just_seen])
+    assert len(discs) == 1
+    assert discs[0].radius == pytest.approx(0.4)
+    assert discs[0].centre == pytest.approx(parked.newest_state()[1])
+    # Slow, but not slower than the threshold:
+    assert standing_discs([parked], GuideConfig(standing_mps=0.005)) == []
+
+
+def test_a_standing_neighbour_on_the_line_beside_a_wall_is_rounded_on_the_free_side():
+    # The map alone (a wall on the robot's left) leaves the line clear, so there is no guide;
+    # with the neighbour standing on the line, the way is round its free (right) side.
+    wall = Box(np.array([-1.6, 3.0]), np.array([0.05, 4.0]))  # x = -1.55 .. -1.65
+    p, goal = np.array([-1.0, 3.0]), np.array([0.0, 7.6])
+    assert guide_point(p, goal, [wall], 0.4) is None
+    parked = _track([-0.7, 4.6], [0.0, 0.0], 0.0, 1.5)
+    discs = standing_discs([parked])
+    q = guide_point(p, goal, [wall, *discs], 0.4)
+    assert q is not None
+    u = goal - p
+    assert u[0] * (q[1] - p[1]) - u[1] * (q[0] - p[0]) < -0.3  # right of the line, not into the wall
+    assert discs[0].signed_distance(q) >= 0.4 + GuideConfig().clearance_m - 1e-9
 
 
 SCENES = {
