@@ -124,6 +124,7 @@ class PlannerConfig:
     # 2 s can always still stop short of what the next cycle's rows show.
     neighbour_tilt_rad: float = 0.5
     neighbour_horizon_s: float = 2.0  # <= 0: rows over the whole horizon (the paper)
+    # (from_model shortens it for fast 2nd-order models: the disc's is 1.5 s, see there)
     # The tilt only toward neighbours closing in faster than this (head-on and crossing, where
     # symmetry needs breaking): tilted rows against a slow robot crossing ahead kept a firefly
     # beside it, at its speed, for ~20 s in 3 of 3 default runs (arrival 43-59 s); gated, 22-27 s
@@ -239,8 +240,25 @@ class PlannerConfig:
             lidar = getattr(model, "lidar", None)
             if lidar is not None and hasattr(lidar, "range_max_m"):
                 kw["sensing_range_m"] = float(lidar.range_max_m)
-        if kw.get("order", 2) < 3:
+        known = {f.name for f in fields(cls)}
+        fig = {**kw, **{k: v for k, v in overrides.items() if k in known}}  # the robot's figures
+        if fig.get("order", 2) < 3:
             kw["j_max_mps3"] = None
+            # Rows over the time to cover 1.5 m at top speed, but at least three of its own
+            # stops (v/a) and at most the default 2 s: the disc (1 m/s, stops in 0.5 s) then
+            # gets 1.5 s, the turtlebots (0.22-0.26 m/s) keep 2. 2 s of a neighbour's
+            # extrapolated past is 2 m of its way at 1 m/s, and rows that far out held discs off
+            # ways that cleared. Headless, the disc scenes with 1.5 s against 2: circle-16 12.8 s
+            # against 16.0 (four jittered starts of it: mean 14.8 against 15.6), cross-8 18.8
+            # against 20.3, random-swap-10 9.8 against 10.9, circle-8 12.1 against 12.4,
+            # circle-32-r4 19.4 against 23.6, with as much room or more. The turtlebots gained
+            # nothing from 1.5 s (intersection-10 42.4 s against 40.4, unstructured-7 51.3
+            # against 49.8, free-10 and free-dense-10 within 0.3 s); the jerk-limited robots keep
+            # 2 s (with 1.5, two touched in intersection-aerial-13).
+            v_top = fig.get("v_max_mps", cls.v_max_mps)
+            a_top = fig.get("a_max_mps2", cls.a_max_mps2)
+            kw["neighbour_horizon_s"] = min(cls.neighbour_horizon_s,
+                                            max(3.0 * v_top / a_top, 1.5 / v_top))
         else:
             # Measured (lockstep, default and unstructured-firefly scenes): jerk-limited aerial
             # robots stalled or grazed obstacles with map rows at the samples only, and were clean
@@ -248,7 +266,6 @@ class PlannerConfig:
             # agile 2nd-order robots the hull's tighter rows left less room to evade neighbours
             # (circle-8, cross-8 collided in hull mode, not in samples mode).
             kw["safety"] = "hull"
-        known = {f.name for f in fields(cls)}
         kw.update({k: v for k, v in overrides.items() if k in known})
         unknown = set(overrides) - known
         if unknown:

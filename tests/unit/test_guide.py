@@ -129,7 +129,8 @@ def test_a_standing_neighbour_on_the_line_beside_a_wall_is_rounded_on_the_free_s
     q = guide_point(p, goal, [wall, *discs], 0.4)
     assert q is not None
     u = goal - p
-    assert u[0] * (q[1] - p[1]) - u[1] * (q[0] - p[0]) < -0.3  # right of the line, not into the wall
+    # Right of the line, not into the wall:
+    assert u[0] * (q[1] - p[1]) - u[1] * (q[0] - p[0]) < -0.3
     assert discs[0].signed_distance(q) >= 0.4 + GuideConfig().clearance_m - 1e-9
 
 

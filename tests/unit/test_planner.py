@@ -52,6 +52,18 @@ def test_config_from_models():
     firefly = PlannerConfig.from_model(models.MODELS["firefly"], safety="hull")
     assert firefly.order == 4 and firefly.limits == (1.5, 2.5, 8.0) and firefly.safety == "hull"
     assert firefly.spec.degree == 5 and firefly.spec.n_ctrl == 9
+    # Neighbour rows over 1.5 m at top speed, at least three stops, at most 2 s; 2 s when
+    # jerk-limited.
+    disc = PlannerConfig.from_model(models.MODELS["disc"])
+    assert disc.neighbour_horizon_s == pytest.approx(1.5)
+    assert burger.neighbour_horizon_s == 2.0 and firefly.neighbour_horizon_s == 2.0
+    slow_to_stop = PlannerConfig.from_model(SimpleNamespace(order=2, radius_m=0.2, v_max_mps=2.0,
+                                                            a_max_mps2=4.0))
+    assert slow_to_stop.neighbour_horizon_s == pytest.approx(1.5)  # three stops of 0.5 s
+    assert PlannerConfig.from_model(SimpleNamespace(order=2, radius_m=0.2, v_max_mps=2.0,
+                                                    a_max_mps2=2.0)).neighbour_horizon_s == 2.0
+    assert PlannerConfig.from_model(models.MODELS["disc"], neighbour_horizon_s=3.0
+                                    ).neighbour_horizon_s == 3.0  # an override wins
     plain = PlannerConfig.from_model(SimpleNamespace(order=2, radius_m=0.1, v_max_mps=0.5,
                                                      a_max_mps2=1.0, j_max_mps3=None))
     assert plain.v_max_mps == 0.5
