@@ -19,7 +19,9 @@ loop, 14 scenes with a wall, boxes, a circle across the line, orders 2 and 4: wi
 stalled; with the guide as an intermediate waypoint 5; with the guide as the target none).
 
 The runtime asks for a guide point only after the robot has stood still short of its goal
-(``StallTrigger``): where the local planner flows, aiming at a guide point is slower.
+(``StallTrigger``): where the local planner flows, aiming at a guide point is slower. Neighbours
+that have stood still for a second count as obstacles too (``standing_discs``): the map holds no
+robots.
 
 Pure: no I/O, no threads. Units: m. Graph search by ``scipy.sparse.csgraph.dijkstra``.
 """
@@ -181,8 +183,9 @@ def standing_discs(tracks, cfg: GuideConfig = GuideConfig()) -> list[Circle]:
     to the pull, held the robot behind it as a wall face would (an intersection-aerial-13 fleet:
     a neo stood 10 s against an arm's wall behind a firefly parked at its goal, its own goal 3 m
     beyond). A moving neighbour is left to the planner's rows (where it will be is not where it
-    is), and so is one slowed a moment in a crowd: as obstacles, every slow robot of a jam sent
-    the guide's paths round it (headless intersection-aerial-13: 8 of 13 reached, against 12)."""
+    is), and so is one slowed a moment in a crowd: counted by one state under 0.15 m/s, every
+    slow robot of a jam sent the guide's paths round it (headless intersection-aerial-13: 8 of
+    13 reached, against 12; with this rule, 12 at the same arrival times)."""
     out = []
     for tr in tracks:
         t, p, v, _ = tr.window()
