@@ -105,7 +105,6 @@ class AgentRuntime:
         self._static: tuple | None = None  # (times, regions) from the preparation thread
         self._static_t = -1e9  # sim time the preparation thread last built regions for
         self._neighbours: list = []
-        self._standing: list = []  # standing neighbours' discs, for the guide (see _cycle)
         self._prep_ms = 0.0
         self._via: tuple = (-1e9, None)  # (sim time, guide point or None), from preparation
         self.guide_cfg = GuideConfig()
@@ -308,7 +307,8 @@ class AgentRuntime:
         if not wps:
             return None
         obstacles = self.local_map.query(robot_xy, self.guide_cfg.window_m * 1.5)
-        obstacles = obstacles + self._standing
+        # The standing neighbours too: computed here, at the guide's rate, not in the 25 Hz cycle.
+        obstacles += standing_discs(self._neighbours, self.guide_cfg)
         return guide_point(robot_xy, wps[0].p, obstacles, self.cfg.radius_m, self.guide_cfg)
 
     # -- feedback ---------------------------------------------------------------------------
@@ -390,8 +390,6 @@ class AgentRuntime:
         engaged = self.stall.update(
             o.stamp, float(np.hypot(*o.v)), self.waypoints.at_final(o.p) or not wps, target,
             float(np.hypot(*(np.asarray(target) - o.p))) if wps else None)
-        if engaged and self.cfg.guide:  # for the preparation thread's guide
-            self._standing = standing_discs(tracks, self.guide_cfg)
         via = self._via
         if (engaged and wps and via[1] is not None
                 and o.stamp - via[0] <= self.opts.guide_max_age_s):
