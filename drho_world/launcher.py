@@ -61,6 +61,15 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
+def accepts_tcp(port: int, timeout_s: float = 0.2) -> bool:
+    """Whether something listens on loopback ``port`` (a bare connect, closed at once)."""
+    try:
+        with socket.create_connection(("127.0.0.1", port), timeout=timeout_s):
+            return True
+    except OSError:
+        return False
+
+
 def _die_with_parent() -> None:
     """Ask the kernel to SIGTERM this child when the launcher dies (Linux only)."""
     try:
@@ -278,14 +287,19 @@ class Launcher:
         from drho_world.reachability import sealed_goals
         for sealed in sealed_goals(scenario):  # the run then measures who arrives first
             self._say(f"launch: warning: {sealed.describe()} (drho-world scenarios --check)")
+        wall0 = time.monotonic()
+        try:
+            world = self._start_hub(len(names))
+        except (LaunchError, KeyboardInterrupt) as exc:
+            self._say(f"launch: {str(exc) or 'interrupted'}")
+            self.stop_all()
+            return EXIT_CRASH if isinstance(exc, LaunchError) else EXIT_FAILED
         session = open_session(TransportOptions("peer", ["tcp/127.0.0.1:0"], [self.hub]))
         monitor = Monitor(session, keys)
-        wall0 = time.monotonic()
         run_t0 = run_t1 = None  # wall times the fleet started running (all agents up) and ended
         status = EXIT_OK
         crashed: Child | None = None
         try:
-            world = self.start_world(len(names))
             self.start_recorder()
             if not self._wait(lambda: "recorder" in monitor.ready, o.start_timeout_s):
                 crashed = self._crashed()
@@ -339,6 +353,40 @@ class Launcher:
         wall = time.monotonic() - wall0
         running = run_t1 - run_t0 if run_t0 is not None and run_t1 is not None else None
         return self._summarize(status, wall, monitor.sim_t, running)
+
+    def _start_hub(self, n_robots: int, attempts: int = 3) -> Child:
+        """Start the world and return once it listens on the hub port, before any other session
+        binds a port of its own: a free port is only picked, not held, so a session listening
+        on port 0 in between may be handed the very same one. If the world still finds its
+        picked port taken, pick another (an explicit ``--port`` is not replaced)."""
+        attempt = 1
+        while True:
+            if accepts_tcp(self.port):  # someone else's listener, there before the world
+                if self.opts.port is not None:
+                    raise LaunchError(f"port {self.port} (--port) is already in use")
+                self._repick("was already in use")
+            world = self.start_world(n_robots)
+            deadline = time.monotonic() + self.opts.start_timeout_s
+            while world.proc.poll() is None:
+                if accepts_tcp(self.port):
+                    return world
+                if time.monotonic() > deadline:
+                    raise LaunchError(f"the world did not listen on {self.hub} within "
+                                      f"{self.opts.start_timeout_s:g} s")
+                time.sleep(0.05)
+            tail = world.last_stderr()
+            self.children.remove(world)
+            if self.opts.port is not None or "already in use" not in tail or attempt == attempts:
+                raise LaunchError(f"the world exited with status {world.proc.returncode} before "
+                                  f"listening on {self.hub}\n--- last stderr lines of world ---"
+                                  f"\n{tail}\n---")
+            self._repick("was taken before the world bound it")
+            attempt += 1
+
+    def _repick(self, why: str) -> None:
+        old, self.port = self.port, free_port()
+        self.hub = f"tcp/127.0.0.1:{self.port}"
+        self._say(f"launch: port {old} {why}; the hub is {self.hub} instead")
 
     def _wait(self, pred, timeout_s: float) -> bool:
         deadline = time.monotonic() + timeout_s

@@ -87,14 +87,20 @@ class Procs:
 
 
 def zenoh_test_session(connect_port: int | None = None, listen_port: int | None = None):
-    """A peer session on loopback only (multicast off, gossip on)."""
+    """A peer session on loopback only (multicast off, gossip on). It listens on a port picked
+    here, never the one it connects to: a listener on port 0 may be handed the very port, just
+    freed by ``free_port``, that the process under test is about to bind."""
     import zenoh
 
+    if listen_port is None:
+        listen_port = free_port()
+        while listen_port == connect_port:
+            listen_port = free_port()
     cfg = zenoh.Config()
     cfg.insert_json5("mode", '"peer"')
     cfg.insert_json5("scouting/multicast/enabled", "false")
     cfg.insert_json5("scouting/gossip/enabled", "true")
-    listen = [f"tcp/127.0.0.1:{listen_port or 0}"]
+    listen = [f"tcp/127.0.0.1:{listen_port}"]
     cfg.insert_json5("listen/endpoints", json.dumps(listen))
     if connect_port:
         cfg.insert_json5("connect/endpoints", json.dumps([f"tcp/127.0.0.1:{connect_port}"]))

@@ -93,11 +93,18 @@ def start_swap_with_session(procs, tmp_path, ns, port, zsession_factory, after_s
     world can act while the robots are on their way; returns (launch process, session, clock)."""
     keys = Keys(ns)
     proc = launch(procs, tmp_path, ns, "empty-swap-2", "--rtf", "1", port=port)
+
+    def launch_running():
+        if proc.poll() is not None:
+            out, err = procs.output(proc)
+            pytest.fail(f"launch exited {proc.returncode}\n{out[-2000:]}\n{err[-2000:]}")
+        return True
+
     s = _connect(zsession_factory, port)
     clock = {"t": 0.0}
     s.declare_subscriber(keys.clock(), lambda smp: clock.update(
         t=decode(Clock, smp.payload.to_bytes()).stamp))
-    wait_for(lambda: clock["t"] > after_s, 90, what="the run to start")
+    wait_for(lambda: launch_running() and clock["t"] > after_s, 90, what="the run to start")
     return proc, s, clock
 
 
