@@ -8,7 +8,7 @@ import socket
 
 import pytest
 
-from drho_world.launcher import LaunchError, Launcher, LaunchOptions, accepts_tcp
+from drho_world.launcher import Launcher, LaunchError, LaunchOptions, accepts_tcp
 
 pytestmark = pytest.mark.integration
 
