@@ -266,6 +266,13 @@ class PlannerConfig:
             # agile 2nd-order robots the hull's tighter rows left less room to evade neighbours
             # (circle-8, cross-8 collided in hull mode, not in samples mode).
             kw["safety"] = "hull"
+            # Half the tilt: tilted rows make a crowd circulate (each pair passes on its right),
+            # and in intersection-aerial-13 that was a vortex holding the crowd in the junction
+            # for 15-20 s (fitted there, as the disc's horizon was fitted to the disc). Headless,
+            # six starts jittered by +-3 cm reached 13, 12, 8, 11, 13, 12 of 13 in the 35 s with
+            # 0.25 rad, against 8, 7, 9, 5, 10, 8 with 0.5; no tilt touched (-0.14 m), 0.8 was
+            # worse still. (The exact starts, one draw of that spread: 4 against 12.)
+            kw["neighbour_tilt_rad"] = 0.25
         kw.update({k: v for k, v in overrides.items() if k in known})
         unknown = set(overrides) - known
         if unknown:

@@ -64,6 +64,13 @@ def test_config_from_models():
                                                     a_max_mps2=2.0)).neighbour_horizon_s == 2.0
     assert PlannerConfig.from_model(models.MODELS["disc"], neighbour_horizon_s=3.0
                                     ).neighbour_horizon_s == 3.0  # an override wins
+    # Jerk-limited robots tilt their neighbour rows half as far; an override wins.
+    neo = PlannerConfig.from_model(models.MODELS["neo"])
+    assert neo.neighbour_tilt_rad == firefly.neighbour_tilt_rad == pytest.approx(0.25)
+    assert disc.neighbour_tilt_rad == burger.neighbour_tilt_rad == pytest.approx(0.5)
+    assert PlannerConfig.from_model(models.MODELS["neo"], neighbour_tilt_rad=0.5
+                                    ).neighbour_tilt_rad == pytest.approx(0.5)
+    assert PlannerConfig.from_model(None, order=4, j_max_mps3=6.0).neighbour_tilt_rad == 0.25
     plain = PlannerConfig.from_model(SimpleNamespace(order=2, radius_m=0.1, v_max_mps=0.5,
                                                      a_max_mps2=1.0, j_max_mps3=None))
     assert plain.v_max_mps == 0.5
