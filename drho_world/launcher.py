@@ -174,9 +174,13 @@ class Launcher:
         self.children: list[Child] = []
         self._stop = threading.Event()
         self.port = opts.port or free_port()
-        self.hub = f"tcp/127.0.0.1:{self.port}"
         record = Path(opts.record)
         self.log_dir = Path(opts.log_dir) if opts.log_dir else record.with_suffix(".logs")
+
+    @property
+    def hub(self) -> str:
+        """The world's endpoint, which every other process connects to."""
+        return f"tcp/127.0.0.1:{self.port}"
 
     # -- processes -------------------------------------------------------------------------
     def _spawn(self, role: str, name: str, argv: list[str]) -> Child:
@@ -385,7 +389,6 @@ class Launcher:
 
     def _repick(self, why: str) -> None:
         old, self.port = self.port, free_port()
-        self.hub = f"tcp/127.0.0.1:{self.port}"
         self._say(f"launch: port {old} {why}; the hub is {self.hub} instead")
 
     def _wait(self, pred, timeout_s: float) -> bool:

@@ -36,7 +36,7 @@ def test_hub_picks_another_port_when_the_world_finds_its_own_taken(tmp_path, ns)
         launcher = Launcher(LaunchOptions(scenario="empty-swap-2", namespace=ns,
                                           record=str(tmp_path / "run.mcap"),
                                           start_timeout_s=30.0), out=said)
-        launcher.port, launcher.hub = taken, f"tcp/127.0.0.1:{taken}"
+        launcher.port = taken
         try:
             world = launcher._start_hub(2)
             assert launcher.port != taken
