@@ -436,9 +436,19 @@ def goal_terms(t_now: float, p, v, waypoints: Sequence, cfg: PlannerConfig) -> G
     t_end = t_now + cfg.horizon_s
     wf = cfg.w_final
     if not waypoints:
-        # Nothing to do: come to rest where braking would stop.
+        # Nothing to do (or yielding): come to rest where braking would stop, by the time braking
+        # takes, and stay there. With the stop point only at the horizon end, the plan spread its
+        # stop over the whole horizon and, re-planned each cycle from where it then was, never
+        # braked: a disc from 0.6 m/s was still moving 3 s and 0.58 m on (0.09 m at a_max).
         sp = float(np.hypot(*v))
         stop = p + v * (sp / (2 * cfg.a_max_mps2)) if sp > 1e-9 else p
+        jerk_t = cfg.a_max_mps2 / cfg.j_max_mps3 if (cfg.order >= 3 and cfg.j_max_mps3) else 0.0
+        t_stop = t_now + max(cfg.tau_s, sp / cfg.a_max_mps2 + (jerk_t if sp > 1e-9 else 0.0))
+        step = cfg.goal_stay_step_s if cfg.goal_stay_step_s > 0 else cfg.horizon_s
+        t_g = t_stop
+        while t_g < t_end - 1e-9:
+            out.goals.append((t_g, stop, wf))
+            t_g += step
         out.goals.append((t_end, stop, wf))
         out.end_velocity = (np.zeros(2), cfg.w_end_vel)
         return out

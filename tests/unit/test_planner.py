@@ -209,9 +209,30 @@ def test_goal_terms():
     assert 10.0 < gt.goals[0][0] < 14.0 and gt.goals[-1][0] == pytest.approx(14.0)
     assert all(np.allclose(g, [0.5, 0.0]) for _, g, _ in gt.goals)
     assert np.allclose(gt.end_velocity[0], 0.0)
-    # Nothing to do: come to rest where braking would stop.
+    # Nothing to do: come to rest where braking would stop, from when braking would have
+    # stopped it (0.5 s at 2 m/s²) to the horizon end.
     gt = goal_terms(10.0, p, np.array([1.0, 0.0]), [], CFG2)
-    assert np.allclose(gt.goals[0][1], [0.25, 0.0])
+    assert all(np.allclose(g, [0.25, 0.0]) for _, g, _ in gt.goals)
+    assert gt.goals[0][0] == pytest.approx(10.5) and gt.goals[-1][0] == pytest.approx(14.0)
+
+
+@pytest.mark.parametrize("cfg, within_m", [(CFG2, 0.3), (CFG4, 0.7)])
+def test_a_robot_with_nothing_to_do_stops_by_braking_not_by_drifting(cfg, within_m):
+    # Re-planned every cycle from where it is, at ideal tracking, from 0.6 m/s. With the stop
+    # point at the horizon end only, the plan spread the stop over the whole horizon every
+    # cycle and never braked: after 3 s the disc was 0.58 m on and still moving, the
+    # jerk-limited robot 0.92 m. With the stop point held from the braking time on: 0.22 m
+    # (stopped at 1.2 s) and 0.53 m (1.8 s); at a_max they would stop in 0.09 and 0.07 m, but
+    # 1 s knots do not let the acceleration change that fast.
+    planner = Planner(cfg)
+    p, v, a = np.zeros(2), np.array([0.6, 0.0]), np.zeros(2)
+    t = 0.0
+    for _ in range(50):  # 2 s
+        traj = planner.plan(t, p, v, a, [], None, []).traj
+        t += 0.04
+        p, v, a = evaluate(traj, t), evaluate(traj, t, 1), evaluate(traj, t, 2)
+    assert np.hypot(*v) < 0.05
+    assert p[0] < within_m
 
 
 def _plan_once(cfg, monkeypatch=None, fail=(), previous=None, tracks=(), wps=None):
