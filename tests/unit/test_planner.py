@@ -222,8 +222,8 @@ def test_a_robot_with_nothing_to_do_stops_by_braking_not_by_drifting(cfg, within
     # point at the horizon end only, the plan spread the stop over the whole horizon every
     # cycle and never braked: after 3 s the disc was 0.58 m on and still moving, the
     # jerk-limited robot 0.92 m. With the stop point held from the braking time on: 0.22 m
-    # (stopped at 1.2 s) and 0.53 m (1.8 s); at a_max they would stop in 0.09 and 0.07 m, but
-    # 1 s knots do not let the acceleration change that fast.
+    # (stopped at 1.2 s) and 0.53 m (1.8 s); within the limits they could stop in 0.09 and
+    # 0.16 m, but 1 s knots do not let the acceleration change that fast.
     planner = Planner(cfg)
     p, v, a = np.zeros(2), np.array([0.6, 0.0]), np.zeros(2)
     t = 0.0
