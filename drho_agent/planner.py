@@ -369,6 +369,30 @@ class WaypointQueue:
         return len(self._wps) - self.index
 
 
+def speed_change_time(dv_mps: float, a_mps2: float, cfg: PlannerConfig) -> float:
+    """Time to change speed by ``dv_mps`` at ``a_mps2``, s: plus ``a/j_max`` when jerk is limited
+    (order >= 3), the acceleration's own ramp up and down."""
+    if dv_mps <= 1e-9:
+        return 0.0
+    jerk_t = a_mps2 / cfg.j_max_mps3 if (cfg.order >= 3 and cfg.j_max_mps3) else 0.0
+    return dv_mps / a_mps2 + jerk_t
+
+
+def _held_goal(out: GoalTerms, point, t_first: float, t_end: float, cfg: PlannerConfig,
+               stay: bool = True, at_end: bool = True) -> None:
+    """``point`` as a goal at ``t_first``, again every ``goal_stay_step_s`` after (``stay``), and
+    at the horizon end ``t_end`` (``at_end``): staying there is part of the cost."""
+    out.goals.append((t_first, point, cfg.w_final))
+    step = cfg.goal_stay_step_s
+    if stay and step > 0:
+        t_g = t_first + step
+        while t_g < t_end - 1e-9:
+            out.goals.append((t_g, point, cfg.w_final))
+            t_g += step
+    if at_end:
+        out.goals.append((t_end, point, cfg.w_final))
+
+
 def arrival_time(dist_m: float, v_toward_mps: float, cfg: PlannerConfig,
                  v_final_mps: float = 0.0, reach: float = 1.0) -> float:
     """Time to cover ``dist_m`` and arrive at ``v_final_mps`` within the limits, s.
@@ -384,10 +408,9 @@ def arrival_time(dist_m: float, v_toward_mps: float, cfg: PlannerConfig,
     vm, am = cfg.v_max_mps * reach, cfg.a_max_mps2 * reach
     u0 = min(max(0.0, float(v_toward_mps)), vm)
     vf = min(max(0.0, float(v_final_mps)), vm)
-    jerk_t = am / cfg.j_max_mps3 if (cfg.order >= 3 and cfg.j_max_mps3) else 0.0
 
     def ramp(v_from: float, v_to: float) -> float:
-        return abs(v_to - v_from) / am + (jerk_t if abs(v_to - v_from) > 1e-9 else 0.0)
+        return speed_change_time(abs(v_to - v_from), am, cfg)
 
     if d < 1e-9 and u0 < 1e-9:
         return 0.0
@@ -442,14 +465,8 @@ def goal_terms(t_now: float, p, v, waypoints: Sequence, cfg: PlannerConfig) -> G
         # braked: a disc from 0.6 m/s was still moving 3 s and 0.58 m on (0.09 m at a_max).
         sp = float(np.hypot(*v))
         stop = p + v * (sp / (2 * cfg.a_max_mps2)) if sp > 1e-9 else p
-        jerk_t = cfg.a_max_mps2 / cfg.j_max_mps3 if (cfg.order >= 3 and cfg.j_max_mps3) else 0.0
-        t_stop = t_now + max(cfg.tau_s, sp / cfg.a_max_mps2 + (jerk_t if sp > 1e-9 else 0.0))
-        step = cfg.goal_stay_step_s if cfg.goal_stay_step_s > 0 else cfg.horizon_s
-        t_g = t_stop
-        while t_g < t_end - 1e-9:
-            out.goals.append((t_g, stop, wf))
-            t_g += step
-        out.goals.append((t_end, stop, wf))
+        t_stop = min(t_now + max(cfg.tau_s, speed_change_time(sp, cfg.a_max_mps2, cfg)), t_end)
+        _held_goal(out, stop, t_stop, t_end, cfg, at_end=t_stop < t_end - 1e-9)
         out.end_velocity = (np.zeros(2), cfg.w_end_vel)
         return out
     cur_t, cur_p, cur_v = t_now, p, v
@@ -488,18 +505,13 @@ def goal_terms(t_now: float, p, v, waypoints: Sequence, cfg: PlannerConfig) -> G
         t_arr = cur_t + arrival_time(d, toward, cfg, v_fin, reach)
         if t_arr <= t_end:
             t_goal = min(max(t_arr, last_eq_t + cfg.tau_s, t_now + cfg.tau_s), t_end)
-            out.goals.append((t_goal, wp_p, wf))
-            if last:
+            if not last:
+                out.goals.append((t_goal, wp_p, wf))
+            else:
                 # To stop there: the goal again every goal_stay_step_s after the arrival, and at
                 # the horizon end (a final waypoint to pass at speed: the end alone, as before).
-                step = cfg.goal_stay_step_s
-                if step > 0 and (wp_v is None or not np.any(wp_v)):
-                    t_g = t_goal + step
-                    while t_g < t_end - 1e-9:
-                        out.goals.append((t_g, wp_p, wf))
-                        t_g += step
-                if t_arr < t_end - 1e-9:
-                    out.goals.append((t_end, wp_p, wf))
+                _held_goal(out, wp_p, t_goal, t_end, cfg,
+                           stay=wp_v is None or not np.any(wp_v), at_end=t_arr < t_end - 1e-9)
                 out.end_velocity = (wp_v if wp_v is not None else np.zeros(2), cfg.w_end_vel)
                 return out
             cur_t, cur_p = t_arr, wp_p
