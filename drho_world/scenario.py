@@ -252,6 +252,26 @@ def circle_scenario(n: int, radius_m: float | None = None, model: str = "disc",
                     duration_s=float(dur), seed=0, obstacles=(), robots=robots)
 
 
+def jitter_starts(scenario: Scenario, jitter_m: float, seed: int) -> Scenario:
+    """``scenario`` with every start moved by an offset drawn uniformly from the square
+    ``[-jitter_m, jitter_m]^2`` (seeded: the same seed gives the same offsets); goals, waypoints
+    and yaws stay. The name gets ``-j<seed>``. A symmetric scene run once says how the planner
+    does when the symmetry holds exactly, which no fleet keeps: a few centimetres of jitter
+    measure the spread a real fleet would see. Raises ``ScenarioError`` when the moved starts
+    overlap each other or an obstacle."""
+    name = f"{scenario.name}-j{int(seed)}"
+    jit = float(jitter_m)
+    if not (math.isfinite(jit) and jit >= 0.0):
+        raise ScenarioError(scenario.name, "jitter", "a distance >= 0 m", jitter_m)
+    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
+        raise ScenarioError(scenario.name, "seed", "an integer >= 0", seed)
+    offsets = _rng("jitter", int(seed)).uniform(-jit, jit, (len(scenario.robots), 2))
+    robots = tuple(replace(r, start_xy=np.asarray(r.start_xy, float) + off)
+                   for r, off in zip(scenario.robots, offsets, strict=True))
+    _Parser(name).check_robot_layout(robots, scenario.obstacles)
+    return replace(scenario, name=name, robots=robots)
+
+
 def _symmetric_ring(n: int, radius_m: float) -> np.ndarray:
     """``n`` points evenly on a circle from angle 0, using exact rotations where they exist."""
     if n % 4 == 0:

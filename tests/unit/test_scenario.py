@@ -10,6 +10,7 @@ import pytest
 from drho_world.scenario import (
     ScenarioError,
     circle_scenario,
+    jitter_starts,
     list_scenarios,
     load_scenario,
     obstacle_distance,
@@ -282,3 +283,39 @@ def test_obstacle_distance_is_signed():
 def test_parse_scenario_reports_the_given_path():
     with pytest.raises(ScenarioError, match=r"^inline: line 2: expected valid TOML"):
         parse_scenario("a = 1\nb = = 2\n", "inline")
+
+
+def test_jittered_starts_move_each_start_within_the_bound_and_keep_everything_else():
+    sc = load_scenario("circle-16")
+    a, again, b = (jitter_starts(sc, 0.03, k) for k in (0, 0, 1))
+    assert (a.name, b.name) == ("circle-16-j0", "circle-16-j1")
+    off = np.array([r.start_xy - q.start_xy for r, q in zip(a.robots, sc.robots, strict=True)])
+    assert np.all(np.abs(off) <= 0.03) and np.abs(off).max() > 0.015  # moved, within the bound
+    assert all(np.array_equal(r.start_xy, q.start_xy) for r, q in zip(a.robots, again.robots))
+    assert not any(np.array_equal(r.start_xy, q.start_xy) for r, q in zip(a.robots, b.robots))
+    for r, q in zip(a.robots, sc.robots, strict=True):
+        assert np.array_equal(r.final_goal, q.final_goal) and r.start_yaw_rad == q.start_yaw_rad
+    assert np.array_equal(sc.robots[0].start_xy, [4.0, 0.0])  # the original is left alone
+    assert all(np.array_equal(r.start_xy, q.start_xy)
+               for r, q in zip(jitter_starts(sc, 0.0, 3).robots, sc.robots))
+
+
+def test_jitter_that_makes_starts_overlap_is_refused_naming_the_robot():
+    sc = parse_scenario(
+        "[[robots]]\nname = 'a'\nmodel = 'disc'\nstart = [0.0, 0.0]\ngoal = [3.0, 0.0]\n"
+        "[[robots]]\nname = 'b'\nmodel = 'disc'\nstart = [0.41, 0.0]\ngoal = [-3.0, 0.0]\n",
+        "two.toml")
+    outcomes = []
+    for k in range(20):  # 1 cm apart, moved by up to 5 cm: some layouts overlap, some do not
+        try:
+            jitter_starts(sc, 0.05, k)
+            outcomes.append("ok")
+        except ScenarioError as e:
+            assert "robots[1].start" in str(e) and "overlapping" in str(e)
+            outcomes.append("refused")
+    assert "ok" in outcomes and "refused" in outcomes
+    for bad in (-0.1, float("nan")):
+        with pytest.raises(ScenarioError, match="jitter"):
+            jitter_starts(sc, bad, 0)
+    with pytest.raises(ScenarioError, match="seed"):
+        jitter_starts(sc, 0.01, -1)
