@@ -70,8 +70,9 @@ def accepts_tcp(port: int, timeout_s: float = 0.2) -> bool:
         return False
 
 
-def _die_with_parent() -> None:
-    """Ask the kernel to SIGTERM this child when the launcher dies (Linux only)."""
+def die_with_parent() -> None:
+    """Ask the kernel to SIGTERM this process when its parent dies (Linux only): the launcher's
+    children, bench-crowd's workers."""
     try:
         libc = ctypes.CDLL("libc.so.6", use_errno=True)
         libc.prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
@@ -191,7 +192,7 @@ class Launcher:
         env = dict(os.environ, PYTHONUNBUFFERED="1")
         proc = subprocess.Popen(
             [sys.executable, *argv], stdout=out, stderr=err, stdin=subprocess.DEVNULL, env=env,
-            preexec_fn=_die_with_parent,
+            preexec_fn=die_with_parent,
         )
         out.close()
         err.close()
