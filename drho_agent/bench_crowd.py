@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import time
 from collections import Counter
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -201,6 +201,55 @@ def _targets(queue: WaypointQueue, stall: StallTrigger, world: _KnownMap, t_s: f
         stall.release()
         return wps
     return [Waypoint(p=via)]
+
+
+def summarize(results: Sequence[CrowdResult]) -> dict:
+    """Figures over repeated runs of one scene (``--jitter``): ``runs``; ``all_reached``, the
+    runs in which every robot reached; makespan ``mean``, ``median``, ``min`` and ``max`` (s)
+    over the runs with a makespan, with ``makespan_unfinished`` counting the others (the duration
+    ran out first); ``mean_arrival_s``, the mean of the runs' mean arrivals; and
+    ``min_separation_m``, the smallest of any run (< 0: some run had an overlap)."""
+    spans = np.array([r.makespan_s for r in results if r.makespan_s is not None], float)
+    arrivals = [r.mean_arrival_s for r in results if r.mean_arrival_s is not None]
+
+    def stat(fn) -> float | None:
+        return float(fn(spans)) if len(spans) else None
+
+    return {
+        "runs": len(results),
+        "all_reached": sum(r.reached == r.robots for r in results),
+        "makespan_mean_s": stat(np.mean),
+        "makespan_median_s": stat(np.median),
+        "makespan_min_s": stat(np.min),
+        "makespan_max_s": stat(np.max),
+        "makespan_unfinished": len(results) - len(spans),
+        "mean_arrival_s": float(np.mean(arrivals)) if arrivals else None,
+        "min_separation_m": min((r.min_separation_m for r in results), default=float("inf")),
+    }
+
+
+def format_run_line(r: CrowdResult) -> str:
+    """One run as one line (``--jitter`` prints one per run before the summary)."""
+    span = "-" if r.makespan_s is None else f"{r.makespan_s:.2f} s"
+    arr = "-" if r.mean_arrival_s is None else f"{r.mean_arrival_s:.2f} s"
+    return (f"{r.scenario:22s} reached {r.reached:3d}/{r.robots:<3d} makespan {span:>8s}  "
+            f"mean arrival {arr:>8s}  min separation {r.min_separation_m:6.3f} m  "
+            f"{r.cpu_s:5.1f} CPU s")
+
+
+def format_summary(s: dict) -> str:
+    def f(x):
+        return "-" if x is None else f"{x:.2f} s"
+
+    lines = [
+        f"runs              {s['runs']}, every robot reached in {s['all_reached']}",
+        f"makespan          mean {f(s['makespan_mean_s'])}, median {f(s['makespan_median_s'])}, "
+        f"{f(s['makespan_min_s'])} to {f(s['makespan_max_s'])}"
+        + (f"; {s['makespan_unfinished']} unfinished" if s["makespan_unfinished"] else ""),
+        f"mean arrival      {f(s['mean_arrival_s'])} (mean over the runs)",
+        f"min separation    {s['min_separation_m']:.3f} m (smallest of any run)",
+    ]
+    return "\n".join(lines)
 
 
 def format_result(r: CrowdResult) -> str:

@@ -8,7 +8,7 @@ import math
 import numpy as np
 import pytest
 
-from drho_agent.bench_crowd import CrowdError, run_crowd
+from drho_agent.bench_crowd import CrowdError, CrowdResult, run_crowd, summarize
 from drho_agent.cli import main
 from drho_agent.config import planner_config_for
 from drho_world.scenario import load_scenario, parse_scenario
@@ -106,3 +106,51 @@ def test_a_stalled_robot_is_guided_round_a_neighbour_standing_on_its_line():
     assert np.hypot(*(via - standing.newest_state()[1])) >= 0.3 + cfg.radius_m
     assert np.array_equal(targets(standing, 0.5)[0].p, goal)  # not stalled yet
     assert np.array_equal(targets(passing, 1.2)[0].p, goal)  # a moving neighbour: the rows'
+
+
+def _result(makespan, arrival, sep, reached=2):
+    return CrowdResult(scenario="s", robots=2, reached=reached, makespan_s=makespan,
+                       mean_arrival_s=arrival, min_separation_m=sep,
+                       min_obstacle_clearance_m=math.inf, sim_s=10.0, cpu_s=1.0)
+
+
+def test_the_summary_over_runs_counts_unfinished_runs_and_keeps_the_smallest_separation():
+    s = summarize([_result(10.0, 8.0, 0.2), _result(14.0, 9.0, 0.05),
+                   _result(None, 11.0, -0.01, reached=1), _result(12.0, 10.0, 0.3)])
+    assert (s["runs"], s["all_reached"], s["makespan_unfinished"]) == (4, 3, 1)
+    assert (s["makespan_mean_s"], s["makespan_median_s"]) == pytest.approx((12.0, 12.0))
+    assert (s["makespan_min_s"], s["makespan_max_s"]) == (10.0, 14.0)
+    assert s["mean_arrival_s"] == pytest.approx(9.5) and s["min_separation_m"] == -0.01
+    empty = summarize([_result(None, None, 0.1, reached=0)])
+    assert empty["makespan_mean_s"] is None and empty["mean_arrival_s"] is None
+
+
+def _runs(out: str) -> list:
+    return [{k: v for k, v in r.items() if k != "cpu_s"} for r in json.loads(out)["runs"]]
+
+
+def test_jittered_layouts_each_run_once_and_alike_in_parallel(capsys):
+    args = ["bench-crowd", "empty-swap-2", "--jitter", "0.05", "--repeats", "2",
+            "--duration", "3", "--json", "--quiet"]
+    assert main(args) == 0
+    out = capsys.readouterr().out
+    doc = json.loads(out)
+    assert [r["scenario"] for r in doc["runs"]] == ["empty-swap-2-j0", "empty-swap-2-j1"]
+    assert doc["summary"]["runs"] == 2 and doc["jitter_m"] == 0.05 and not doc["stopped"]
+    assert doc["runs"][0]["min_separation_m"] != doc["runs"][1]["min_separation_m"]
+    assert main(args + ["--jobs", "2"]) == 0  # worker processes: the same (deterministic) runs
+    assert _runs(capsys.readouterr().out) == _runs(out)
+    assert main(args[:-2] + ["--quiet"]) == 0
+    text = capsys.readouterr().out
+    assert "empty-swap-2-j1" in text and "every robot reached in" in text
+
+
+@pytest.mark.parametrize("flags, said", [
+    (["--repeats", "3"], "needs --jitter"),
+    (["--jitter", "-1"], "--jitter"),
+    (["--jitter", "0.01", "--repeats", "0"], "--repeats"),
+    (["--jitter", "0.01", "--jobs", "0"], "--jobs"),
+])
+def test_bad_jitter_flags_are_refused(capsys, flags, said):
+    assert main(["bench-crowd", "empty-swap-2", *flags]) == 2
+    assert said in capsys.readouterr().err
