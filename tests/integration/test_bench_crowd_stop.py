@@ -43,55 +43,49 @@ def _workers(pgid: int) -> list[int]:
     return out
 
 
+@pytest.fixture
+def procs(tmp_path):
+    p = Procs(tmp_path)
+    yield p
+    p.kill_all()
+
+
+def _mid_run(procs: Procs):
+    """bench-crowd with two workers, both mid-run (circle-16 runs take ~30 CPU s each): the
+    process and the workers' pids."""
+    p = procs.start("bench-crowd", "circle-16", "--jitter", "0.03", "--repeats", "4",
+                    "--jobs", "2", "--json", module="drho_agent")
+    workers = wait_for(lambda: len(_workers(p.pid)) == 2 and _workers(p.pid), timeout=30,
+                       what="two worker processes")
+    time.sleep(3.0)  # past the workers' imports and initialiser
+    return p, workers
+
+
 @pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
-def test_a_stopped_bench_crowd_takes_its_workers_with_it(tmp_path, sig):
-    procs = Procs(tmp_path)
-    try:
-        # circle-16 runs take ~30 CPU s each: both workers are mid-run when the signal comes.
-        p = procs.start("bench-crowd", "circle-16", "--jitter", "0.03", "--repeats", "4",
-                        "--jobs", "2", "--json", module="drho_agent")
-        wait_for(lambda: len(_workers(p.pid)) == 2, timeout=30, what="two worker processes")
-        time.sleep(3.0)  # past the workers' imports and initialiser
-        os.kill(p.pid, sig)  # the parent alone: it must stop its workers itself
-        assert p.wait(20) == 130
-        out, err = procs.output(p)
-        doc = json.loads(out)
-        assert doc["stopped"] and doc["runs"] == [] and doc["summary"]["runs"] == 0
-        assert "stopped; 0 of 4 runs done" in err
-        assert "Traceback" not in err
-        wait_for(lambda: not _group(p.pid), timeout=10, what="the workers to exit")
-    finally:
-        procs.kill_all()
+def test_a_stopped_bench_crowd_takes_its_workers_with_it(procs, sig):
+    p, _ = _mid_run(procs)
+    os.kill(p.pid, sig)  # the parent alone: it must stop its workers itself
+    assert p.wait(20) == 130
+    out, err = procs.output(p)
+    doc = json.loads(out)
+    assert doc["stopped"] and doc["runs"] == [] and doc["summary"]["runs"] == 0
+    assert "stopped; 0 of 4 runs done" in err and "Traceback" not in err
+    wait_for(lambda: not _group(p.pid), timeout=10, what="the workers to exit")
 
 
-def test_workers_of_a_killed_bench_crowd_do_not_outlive_it(tmp_path):
-    procs = Procs(tmp_path)
-    try:
-        p = procs.start("bench-crowd", "circle-16", "--jitter", "0.03", "--repeats", "4",
-                        "--jobs", "2", "--quiet", module="drho_agent")
-        wait_for(lambda: len(_workers(p.pid)) == 2, timeout=30, what="two worker processes")
-        time.sleep(3.0)
-        os.kill(p.pid, signal.SIGKILL)  # no handler runs: the kernel's parent-death signal must
-        p.wait(10)
-        wait_for(lambda: not _group(p.pid), timeout=10, what="the orphaned workers to exit")
-    finally:
-        procs.kill_all()
+def test_workers_of_a_killed_bench_crowd_do_not_outlive_it(procs):
+    p, _ = _mid_run(procs)
+    os.kill(p.pid, signal.SIGKILL)  # no handler runs: the kernel's parent-death signal must
+    p.wait(10)
+    wait_for(lambda: not _group(p.pid), timeout=10, what="the orphaned workers to exit")
 
 
-def test_a_worker_that_dies_is_reported_and_the_others_are_stopped(tmp_path):
-    procs = Procs(tmp_path)
-    try:
-        p = procs.start("bench-crowd", "circle-16", "--jitter", "0.03", "--repeats", "4",
-                        "--jobs", "2", "--json", module="drho_agent")
-        workers = wait_for(lambda: len(_workers(p.pid)) == 2 and _workers(p.pid), timeout=30,
-                           what="two worker processes")
-        time.sleep(3.0)
-        os.kill(workers[0], signal.SIGKILL)  # as the out-of-memory killer would
-        assert p.wait(20) == 1
-        out, err = procs.output(p)
-        doc = json.loads(out)
-        assert "exit code -9" in doc["failure"] and not doc["stopped"] and doc["runs"] == []
-        assert "a worker process died" in err
-        wait_for(lambda: not _group(p.pid), timeout=10, what="the other worker to exit")
-    finally:
-        procs.kill_all()
+def test_a_worker_that_dies_is_reported_and_the_others_are_stopped(procs):
+    p, workers = _mid_run(procs)
+    os.kill(workers[0], signal.SIGKILL)  # as the out-of-memory killer would
+    assert p.wait(20) == 1
+    out, err = procs.output(p)
+    doc = json.loads(out)
+    assert "exit code -9" in doc["failure"] and not doc["stopped"] and doc["runs"] == []
+    assert "a worker process died" in err
+    wait_for(lambda: not _group(p.pid), timeout=10, what="the other worker to exit")
