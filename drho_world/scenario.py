@@ -259,12 +259,15 @@ def jitter_starts(scenario: Scenario, jitter_m: float, seed: int) -> Scenario:
     does when the symmetry holds exactly, which no fleet keeps: a few centimetres of jitter
     measure the spread a real fleet would see. Raises ``ScenarioError`` when the moved starts
     overlap each other or an obstacle."""
-    name = f"{scenario.name}-j{int(seed)}"
-    jit = float(jitter_m)
+    try:
+        jit = float(jitter_m)
+    except (TypeError, ValueError):
+        jit = math.nan
     if not (math.isfinite(jit) and jit >= 0.0):
         raise ScenarioError(scenario.name, "jitter", "a distance >= 0 m", jitter_m)
     if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
         raise ScenarioError(scenario.name, "seed", "an integer >= 0", seed)
+    name = f"{scenario.name}-j{int(seed)}"
     offsets = _rng("jitter", int(seed)).uniform(-jit, jit, (len(scenario.robots), 2))
     robots = tuple(replace(r, start_xy=np.asarray(r.start_xy, float) + off)
                    for r, off in zip(scenario.robots, offsets, strict=True))

@@ -22,8 +22,9 @@ def register(sub) -> None:
             " or `drho-world bench`. --jitter runs the scene with its starts moved a little, "
             "--repeats times, and prints each run and the spread (a symmetric scene run exactly "
             "once says little about a fleet, whose symmetry never holds). Exit status: 0 when it "
-            "ran, 2 on a bad scenario, planner config or flag, 130 when stopped by SIGINT or "
-            "SIGTERM (the runs done by then are printed)."
+            "ran, 1 when a worker process died, 2 on a bad scenario, planner config or flag, 130 "
+            "when stopped by SIGINT or SIGTERM (in both of the last the runs done by then are "
+            "printed)."
         ),
     )
     p.add_argument("scenario", metavar="SCENARIO", help="built-in name or TOML file")

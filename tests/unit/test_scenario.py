@@ -286,18 +286,20 @@ def test_parse_scenario_reports_the_given_path():
 
 
 def test_jittered_starts_move_each_start_within_the_bound_and_keep_everything_else():
+    def starts(scenario):
+        return np.array([r.start_xy for r in scenario.robots])
+
     sc = load_scenario("circle-16")
     a, again, b = (jitter_starts(sc, 0.03, k) for k in (0, 0, 1))
     assert (a.name, b.name) == ("circle-16-j0", "circle-16-j1")
-    off = np.array([r.start_xy - q.start_xy for r, q in zip(a.robots, sc.robots, strict=True)])
+    off = starts(a) - starts(sc)
     assert np.all(np.abs(off) <= 0.03) and np.abs(off).max() > 0.015  # moved, within the bound
-    assert all(np.array_equal(r.start_xy, q.start_xy) for r, q in zip(a.robots, again.robots))
-    assert not any(np.array_equal(r.start_xy, q.start_xy) for r, q in zip(a.robots, b.robots))
+    assert np.array_equal(starts(a), starts(again))
+    assert not np.any(np.all(starts(a) == starts(b), axis=1))
     for r, q in zip(a.robots, sc.robots, strict=True):
         assert np.array_equal(r.final_goal, q.final_goal) and r.start_yaw_rad == q.start_yaw_rad
     assert np.array_equal(sc.robots[0].start_xy, [4.0, 0.0])  # the original is left alone
-    assert all(np.array_equal(r.start_xy, q.start_xy)
-               for r, q in zip(jitter_starts(sc, 0.0, 3).robots, sc.robots))
+    assert np.array_equal(starts(jitter_starts(sc, 0.0, 3)), starts(sc))
 
 
 def test_jitter_that_makes_starts_overlap_is_refused_naming_the_robot():
@@ -314,8 +316,9 @@ def test_jitter_that_makes_starts_overlap_is_refused_naming_the_robot():
             assert "robots[1].start" in str(e) and "overlapping" in str(e)
             outcomes.append("refused")
     assert "ok" in outcomes and "refused" in outcomes
-    for bad in (-0.1, float("nan")):
+    for bad in (-0.1, float("nan"), "far"):
         with pytest.raises(ScenarioError, match="jitter"):
             jitter_starts(sc, bad, 0)
-    with pytest.raises(ScenarioError, match="seed"):
-        jitter_starts(sc, 0.01, -1)
+    for bad_seed in (-1, "3", 1.5):
+        with pytest.raises(ScenarioError, match="seed"):
+            jitter_starts(sc, 0.01, bad_seed)
