@@ -154,3 +154,13 @@ def test_jittered_layouts_each_run_once_and_alike_in_parallel(capsys):
 def test_bad_jitter_flags_are_refused(capsys, flags, said):
     assert main(["bench-crowd", "empty-swap-2", *flags]) == 2
     assert said in capsys.readouterr().err
+
+
+def test_a_jittered_layout_with_overlapping_starts_is_refused_before_any_run(tmp_path, capsys):
+    close = tmp_path / "close.toml"
+    close.write_text("[[robots]]\nname = 'a'\nmodel = 'disc'\nstart = [0.0, 0.0]\n"
+                     "goal = [3.0, 0.0]\n[[robots]]\nname = 'b'\nmodel = 'disc'\n"
+                     "start = [0.41, 0.0]\ngoal = [-3.0, 0.0]\n")
+    assert main(["bench-crowd", str(close), "--jitter", "0.05", "--repeats", "20"]) == 2
+    captured = capsys.readouterr()
+    assert "robots[1].start" in captured.err and captured.out == ""  # nothing ran
