@@ -60,6 +60,7 @@ from drho_agent.regions import (
     range_regions,
 )
 from drho_agent.robot_size import Footprint
+from drho_agent.roundabout import roundabout_direction
 from drho_agent.solver import QPSolver
 from protocol import Trajectory, evaluate
 
@@ -165,6 +166,24 @@ class PlannerConfig:
     # circles but left intersection-aerial-13 6 of 13.
     neighbour_brake_mps2: float = 2.5
     neighbour_brake_window_s: float = 0.5
+    # Roundabouts (drho_agent.roundabout): when at least roundabout_min_conflicts neighbours
+    # would come within roundabout_clear_m of this robot's straight run to its next waypoint
+    # within roundabout_horizon_s, the plan is pulled (a soft goal of roundabout_weight,
+    # roundabout_lead_s ahead at top speed) along the clockwise tangent of a ring around their
+    # meeting point, with room for all of them roundabout_gap_m apart; not within
+    # roundabout_min_dist_m of the waypoint. Headless, exact starts, against none: circle-16
+    # with +-3 cm jitter (six layouts) 13.2 s mean makespan against 14.7, circle-8 10.9 against
+    # 14.3, circle-32-r4 19.0 against 21.2, cross-8 17.5 against 19.5, intersection-aerial-13
+    # 32.4 against 45.6 s, random-swap-10 9.6 against 9.8; unstructured-7 51.3 against 49.8; the
+    # free and turtlebot-intersection scenes unchanged. False: none (the paper).
+    roundabout: bool = True
+    roundabout_horizon_s: float = 3.0
+    roundabout_clear_m: float = 0.3
+    roundabout_gap_m: float = 0.4
+    roundabout_min_conflicts: int = 2
+    roundabout_lead_s: float = 1.0
+    roundabout_weight: float = 10.0
+    roundabout_min_dist_m: float = 1.0
     # Parked (see Planner.plan): at rest on the final waypoint, its last plan a hold there, and
     # no neighbour predicted within park_clearance_m over the horizon: the plan is that hold
     # again, without a QP. The QP's own plan there is the hold (nothing pulls elsewhere and every
@@ -220,6 +239,16 @@ class PlannerConfig:
         n_seg = self.horizon_s / self.segment_s
         if self.segment_s <= 0 or abs(n_seg - round(n_seg)) > 1e-9 or round(n_seg) < 1:
             raise ValueError("horizon_s must be a positive multiple of segment_s")
+        for name in ("roundabout_horizon_s", "roundabout_lead_s"):
+            if not 0.0 < getattr(self, name) < math.inf:
+                raise ValueError(f"{name}: expected > 0, got {getattr(self, name)}")
+        for name in ("roundabout_clear_m", "roundabout_gap_m", "roundabout_weight",
+                     "roundabout_min_dist_m"):
+            if not 0.0 <= getattr(self, name) < math.inf:
+                raise ValueError(f"{name}: expected >= 0, got {getattr(self, name)}")
+        if self.roundabout_min_conflicts < 1:
+            raise ValueError("roundabout_min_conflicts: expected >= 1, got "
+                             f"{self.roundabout_min_conflicts}")
         for name in ("radius_m", "v_max_mps", "a_max_mps2", "tau_s", "sensing_range_m"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"{name}: expected > 0, got {getattr(self, name)}")
@@ -521,6 +550,32 @@ def goal_terms(t_now: float, p, v, waypoints: Sequence, cfg: PlannerConfig) -> G
         out.goals.append((t_end, cur_p + u * min(d, ahead), wf))
         return out
     return out
+
+
+def _add_roundabout(terms: GoalTerms, t_now: float, p: np.ndarray, target, tracks: Sequence,
+                    cfg: PlannerConfig) -> bool:
+    """Append the roundabout pull (see ``PlannerConfig.roundabout``) to ``terms`` when the run
+    to ``target`` (a waypoint) meets a crowd; True if it did. Neighbours are their newest
+    states carried to ``t_now`` at constant velocity."""
+    goal = np.asarray(target.p, float).reshape(2)
+    if float(np.hypot(*(goal - p))) < cfg.roundabout_min_dist_m:
+        return False
+    nbs = []
+    for tr in tracks:
+        t_j, p_j, v_j, _ = tr.newest_state()
+        p_j = p_j + v_j * max(0.0, t_now - t_j)
+        if np.all(np.isfinite(p_j)) and np.all(np.isfinite(v_j)):
+            nbs.append((p_j, v_j, tr.radius_m))
+    if len(nbs) < cfg.roundabout_min_conflicts:
+        return False
+    u = roundabout_direction(p, goal, cfg.v_max_mps, cfg.radius_m, nbs,
+                             cfg.roundabout_horizon_s, cfg.roundabout_clear_m,
+                             cfg.roundabout_gap_m, cfg.roundabout_min_conflicts)
+    if u is None:
+        return False
+    lead = cfg.roundabout_lead_s
+    terms.goals.append((t_now + lead, p + u * (lead * cfg.v_max_mps), cfg.roundabout_weight))
+    return True
 
 
 # ---- results, fallbacks --------------------------------------------------------------------
@@ -933,6 +988,8 @@ class Planner:
         timings["contraction"] = (t2 - t1) * 1e3
 
         terms = goal_terms(t_now, p, v, wps, cfg)
+        if cfg.roundabout and wps:
+            _add_roundabout(terms, t_now, p, wps[0], tracks, cfg)
         ref_speed = (np.linalg.norm(evaluate(prev, times, 1), axis=1) if prev is not None
                      else np.zeros(len(times)))
         if cfg.safety == "hull":
