@@ -171,11 +171,13 @@ class PlannerConfig:
     # within roundabout_horizon_s, the plan is pulled (a soft goal of roundabout_weight,
     # roundabout_lead_s ahead at top speed) along the clockwise tangent of a ring around their
     # meeting point, with room for all of them roundabout_gap_m apart; not within
-    # roundabout_min_dist_m of the waypoint. Headless, exact starts, against none: circle-16
-    # with +-3 cm jitter (six layouts) 13.2 s mean makespan against 14.7, circle-8 10.9 against
-    # 14.3, circle-32-r4 19.0 against 21.2, cross-8 17.5 against 19.5, intersection-aerial-13
-    # 32.4 against 45.6 s, random-swap-10 9.6 against 9.8; unstructured-7 51.3 against 49.8; the
-    # free and turtlebot-intersection scenes unchanged. False: none (the paper).
+    # roundabout_min_dist_m of the waypoint. Headless, against none: the twelve layouts of
+    # bench-crowd --jitter 0.03, mean makespan circle-16 13.5 s against 14.6, circle-8 11.2
+    # against 11.8, cross-8 18.4 against 19.6; exact starts: circle-8 10.9 against 14.3,
+    # circle-32-r4 19.0 against 21.2, cross-8 17.5 against 19.5, intersection-aerial-13 32.4
+    # against 45.6, random-swap-10 9.6 against 9.8, unstructured-7 51.3 against 49.8; the
+    # free and turtlebot-intersection scenes unchanged. Off for jerk-limited robots (from_model).
+    # Fleets: circle-16 13.4 s (the last bench before it: 14.1). False: none (the paper).
     roundabout: bool = True
     roundabout_horizon_s: float = 3.0
     roundabout_clear_m: float = 0.3
@@ -302,6 +304,11 @@ class PlannerConfig:
             # 0.25 rad, against 8, 7, 9, 5, 10, 8 with 0.5; no tilt touched (-0.14 m), 0.8 was
             # worse still. (The exact starts, one draw of that spread: 4 against 12.)
             kw["neighbour_tilt_rad"] = 0.25
+            # No roundabout pull: headless it sped intersection-aerial-13 up (32.4 s against
+            # 45.6), but its first fleet run had two robots touch (2.6 mm), where the fleets
+            # without it kept 0.05 m. A jerk-limited robot turns onto the tangent late, and its
+            # neighbours' rows, margins fitted without the pull, do not cover that.
+            kw["roundabout"] = False
         kw.update({k: v for k, v in overrides.items() if k in known})
         unknown = set(overrides) - known
         if unknown:
