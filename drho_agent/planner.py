@@ -306,8 +306,8 @@ class PlannerConfig:
             kw["neighbour_tilt_rad"] = 0.25
             # No roundabout pull: headless it sped intersection-aerial-13 up (32.4 s against
             # 45.6), but its first fleet run had two robots touch (2.6 mm), where the fleets
-            # without it kept 0.05 m. A jerk-limited robot turns onto the tangent late, and its
-            # neighbours' rows, margins fitted without the pull, do not cover that.
+            # without it kept 0.05 m (and did again: 35.2 s, 0.054 m). Why is not yet known;
+            # these robots' margins and tilt were fitted without the pull.
             kw["roundabout"] = False
         kw.update({k: v for k, v in overrides.items() if k in known})
         unknown = set(overrides) - known
