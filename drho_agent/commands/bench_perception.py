@@ -5,6 +5,8 @@ from __future__ import annotations
 import argparse
 import json
 
+from drho_agent.commands import HelpFormatter
+
 
 def register(sub) -> None:
     p = sub.add_parser(
@@ -18,7 +20,7 @@ def register(sub) -> None:
             "inside mapped shapes), excess (mapped area outside true obstacles / seen true "
             "area), false and missed obstacles, per-scan time p50/p95 (ms) and map size."
         ),
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+        formatter_class=HelpFormatter,
     )
     p.add_argument("--scenario", nargs="+", default=None, metavar="NAME",
                    help="scenes to run (intersection, field, clutter; default: all)")
@@ -36,7 +38,7 @@ def register(sub) -> None:
     p.add_argument("--odom-noise", type=float, default=0.0, metavar="SIGMA",
                    help="odometry noise sigma (m, and rad for heading)")
     p.add_argument("--max-scans", type=int, default=None, metavar="N",
-                   help="stop each drive after N scans (smoke runs)")
+                   help="stop each drive after N scans (smoke runs; default: the whole drive)")
     p.add_argument("--seed", type=int, default=0, help="noise seed")
     p.add_argument("--json", action="store_true", help="print JSON instead of a table")
     p.set_defaults(func=func)

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-import argparse
+from drho_agent.commands import HelpFormatter
 
 
 def register(sub) -> None:
@@ -15,7 +15,7 @@ def register(sub) -> None:
             "modes, and print per-phase wall times (p50/p95/max, ms), QP size and iterations, "
             "with the same QPs solved by daqp for comparison."
         ),
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+        formatter_class=HelpFormatter,
     )
     p.add_argument("--json", action="store_true", help="print {\"rows\": [...]} as JSON")
     p.add_argument("--cycles", type=int, default=25, help="plan cycles per problem")
@@ -25,9 +25,9 @@ def register(sub) -> None:
     p.add_argument("--obstacles", type=int, nargs="*", default=None, metavar="N",
                    help="only these obstacle counts (default 0 10 30)")
     p.add_argument("--order", type=int, nargs="*", default=None, choices=(2, 4),
-                   help="only these planning orders")
+                   help="only these planning orders (default 2 and 4)")
     p.add_argument("--safety", nargs="*", default=None, choices=("samples", "hull"),
-                   help="only these safety modes")
+                   help="only these safety modes (default both)")
     p.add_argument("--no-other", action="store_true", help="skip the daqp comparison")
     p.set_defaults(func=run)
 

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import json
 
+import pytest
+
 from drho_agent.bench_planner import format_table, make_problem, run_bench
 from drho_agent.cli import main
 
@@ -42,3 +44,15 @@ def test_cli_json(capsys):
 
 def test_cli_rejects_an_empty_selection(capsys):
     assert main(["bench-planner", "--neighbours", "3"]) == 2
+
+
+@pytest.mark.parametrize("command", ["bench-planner", "bench-perception"])
+def test_help_shows_real_defaults_and_never_none(command, capsys):
+    from drho_agent.cli import build_parser
+
+    with pytest.raises(SystemExit) as done:
+        build_parser().parse_args([command, "--help"])
+    assert done.value.code == 0
+    text = " ".join(capsys.readouterr().out.split())  # argparse wraps lines
+    assert "(default: None)" not in text and "(default: False)" not in text
+    assert "(default: 0)" in text  # --seed: a real default is still shown
