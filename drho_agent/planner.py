@@ -176,7 +176,8 @@ class PlannerConfig:
     # against 11.8, cross-8 18.4 against 19.6; exact starts: circle-8 10.9 against 14.3,
     # circle-32-r4 19.0 against 21.2, cross-8 17.5 against 19.5, intersection-aerial-13 32.4
     # against 45.6, random-swap-10 9.6 against 9.8, unstructured-7 51.3 against 49.8; the
-    # free and turtlebot-intersection scenes unchanged. Off for jerk-limited robots (from_model).
+    # free and turtlebot-intersection scenes unchanged. Off for diff-drive and jerk-limited
+    # robots (from_model): in use, the disc scenes only.
     # Fleets: circle-16 13.4 s (the last bench before it: 14.1). False: none (the paper).
     roundabout: bool = True
     roundabout_horizon_s: float = 3.0
@@ -290,6 +291,13 @@ class PlannerConfig:
             a_top = fig.get("a_max_mps2", cls.a_max_mps2)
             kw["neighbour_horizon_s"] = min(cls.neighbour_horizon_s,
                                             max(3.0 * v_top / a_top, 1.5 / v_top))
+            if getattr(model, "kind", None) == "diff":
+                # No roundabout pull for diff-drive robots: the turtlebots gained nothing from
+                # it and lost in places. Headless, free-dense-10 seed 2 took 30.2 s against
+                # 26.3, unstructured-7 51.3 against 49.8, intersection-10 and free-10 the
+                # same; in the bench of 391e1f0 a free-dense-10 fleet (seed 2) left one short
+                # in its 60 s. At 0.22 m/s, 1 s of pull is 0.22 m: a turn in place, not a way.
+                kw["roundabout"] = False
         else:
             # Measured (lockstep, default and unstructured-firefly scenes): jerk-limited aerial
             # robots stalled or grazed obstacles with map rows at the samples only, and were clean

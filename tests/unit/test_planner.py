@@ -71,9 +71,12 @@ def test_config_from_models():
     assert PlannerConfig.from_model(models.MODELS["neo"], neighbour_tilt_rad=0.5
                                     ).neighbour_tilt_rad == pytest.approx(0.5)
     assert PlannerConfig.from_model(None, order=4, j_max_mps3=6.0).neighbour_tilt_rad == 0.25
-    # Roundabouts for the 2nd-order robots only; an override wins.
-    assert disc.roundabout and burger.roundabout
+    # Roundabouts for holonomic 2nd-order robots only; an override wins.
+    assert disc.roundabout
+    waffle = PlannerConfig.from_model(models.MODELS["waffle"])
+    assert not burger.roundabout and not waffle.roundabout
     assert not neo.roundabout and not firefly.roundabout
+    assert PlannerConfig.from_model(None).roundabout  # no model: the dataclass default
     assert PlannerConfig.from_model(models.MODELS["neo"], roundabout=True).roundabout
     plain = PlannerConfig.from_model(SimpleNamespace(order=2, radius_m=0.1, v_max_mps=0.5,
                                                      a_max_mps2=1.0, j_max_mps3=None))
