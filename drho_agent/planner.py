@@ -178,7 +178,8 @@ class PlannerConfig:
     # against 45.6, random-swap-10 9.6 against 9.8, unstructured-7 51.3 against 49.8; the
     # free and turtlebot-intersection scenes unchanged. Off for diff-drive and jerk-limited
     # robots (from_model): in use, the disc scenes only.
-    # Fleets: circle-16 13.4 s (the last bench before it: 14.1). False: none (the paper).
+    # Fleets: circle-16 13.4 and 13.6 s (the last bench before it: 14.1). False: none (the
+    # paper).
     roundabout: bool = True
     roundabout_horizon_s: float = 3.0
     roundabout_clear_m: float = 0.3
@@ -296,7 +297,8 @@ class PlannerConfig:
                 # it and lost in places. Headless, free-dense-10 seed 2 took 30.2 s against
                 # 26.3, unstructured-7 51.3 against 49.8, intersection-10 and free-10 the
                 # same; in the bench of 391e1f0 a free-dense-10 fleet (seed 2) left one short
-                # in its 60 s. At 0.22 m/s, 1 s of pull is 0.22 m: a turn in place, not a way.
+                # in its 60 s. (A guess at why: at 0.22 m/s, 1 s of pull is 0.22 m, which a
+                # diff-drive robot meets by turning in place.)
                 kw["roundabout"] = False
         else:
             # Measured (lockstep, default and unstructured-firefly scenes): jerk-limited aerial
