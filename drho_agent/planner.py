@@ -569,25 +569,24 @@ def goal_terms(t_now: float, p, v, waypoints: Sequence, cfg: PlannerConfig) -> G
     return out
 
 
-def _add_roundabout(terms: GoalTerms, t_now: float, p: np.ndarray, target, tracks: Sequence,
-                    cfg: PlannerConfig) -> bool:
+def _add_roundabout(terms: GoalTerms, t_now: float, p: np.ndarray, target,
+                    newest: Sequence, radii: np.ndarray, cfg: PlannerConfig) -> bool:
     """Append the roundabout pull (see ``PlannerConfig.roundabout``) to ``terms`` when the run
-    to ``target`` (a waypoint) meets a crowd; True if it did. Neighbours are their newest
-    states carried to ``t_now`` at constant velocity."""
+    to ``target`` (a waypoint) meets a crowd; True if it did. ``newest``: each neighbour's
+    newest ``(t, p, v, a)`` (carried to ``t_now`` at constant velocity), ``radii`` theirs (m)."""
     goal = np.asarray(target.p, float).reshape(2)
-    if float(np.hypot(*(goal - p))) < cfg.roundabout_min_dist_m:
+    if (len(newest) < cfg.roundabout_min_conflicts
+            or float(np.hypot(*(goal - p))) < cfg.roundabout_min_dist_m):
         return False
-    nbs = []
-    for tr in tracks:
-        t_j, p_j, v_j, _ = tr.newest_state()
-        p_j = p_j + v_j * max(0.0, t_now - t_j)
-        if np.all(np.isfinite(p_j)) and np.all(np.isfinite(v_j)):
-            nbs.append((p_j, v_j, tr.radius_m))
-    if len(nbs) < cfg.roundabout_min_conflicts:
-        return False
-    u = roundabout_direction(p, goal, cfg.v_max_mps, cfg.radius_m, nbs,
-                             cfg.roundabout_horizon_s, cfg.roundabout_clear_m,
-                             cfg.roundabout_gap_m, cfg.roundabout_min_conflicts)
+    t_j = np.array([st[0] for st in newest], float)
+    v_j = np.array([st[2] for st in newest], float).reshape(-1, 2)
+    p_j = (np.array([st[1] for st in newest], float).reshape(-1, 2)
+           + v_j * np.maximum(0.0, t_now - t_j)[:, None])
+    ok = np.all(np.isfinite(p_j), axis=1) & np.all(np.isfinite(v_j), axis=1)
+    u = roundabout_direction(p, goal, cfg.v_max_mps, cfg.radius_m, p_j[ok], v_j[ok],
+                             np.asarray(radii, float)[ok], cfg.roundabout_horizon_s,
+                             cfg.roundabout_clear_m, cfg.roundabout_gap_m,
+                             cfg.roundabout_min_conflicts)
     if u is None:
         return False
     lead = cfg.roundabout_lead_s
@@ -977,7 +976,8 @@ class Planner:
         tracks = list(tracks or ())
         centres = predict_centres(tracks, times)
         fps = [_footprint_of(tr, neighbour_margin(v, cfg)) for tr in tracks]
-        speeds = approach_speeds(p, v, [tr.newest_state() for tr in tracks])
+        newest = [tr.newest_state() for tr in tracks]  # also the roundabout's
+        speeds = approach_speeds(p, v, newest)
         shares = (_shares(speeds, cfg.neighbour_share)
                   if cfg.share_by_speed else np.full(len(tracks), cfg.neighbour_share))
         if len(fps):
@@ -1006,7 +1006,8 @@ class Planner:
 
         terms = goal_terms(t_now, p, v, wps, cfg)
         if cfg.roundabout and wps:
-            _add_roundabout(terms, t_now, p, wps[0], tracks, cfg)
+            _add_roundabout(terms, t_now, p, wps[0], newest,
+                            np.array([tr.radius_m for tr in tracks], float), cfg)
         ref_speed = (np.linalg.norm(evaluate(prev, times, 1), axis=1) if prev is not None
                      else np.zeros(len(times)))
         if cfg.safety == "hull":

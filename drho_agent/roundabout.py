@@ -20,36 +20,32 @@ Units: m, s, m/s.
 from __future__ import annotations
 
 import math
-from collections.abc import Iterable
 
 import numpy as np
 
 
-def meeting_points(p, u, speed_mps: float, radius_m: float,
-                   neighbours: Iterable[tuple[np.ndarray, np.ndarray, float]],
+def meeting_points(p, u, speed_mps: float, radius_m: float, p_nb, v_nb, radius_nb,
                    horizon_s: float, clear_m: float) -> np.ndarray:
     """Where this robot (at ``p``, running straight along unit ``u`` at ``speed_mps``) and each
-    neighbour ``(p_j, v_j, radius_j)`` (at constant velocity, all at the same time) come within
-    ``radius_m + radius_j + clear_m`` of each other within ``(0, horizon_s]``: the midpoint of
-    the two at their closest approach, one row per such neighbour (k x 2)."""
+    neighbour (rows of ``p_nb``, ``v_nb``: N x 2 m and m/s at the same time, constant velocity;
+    ``radius_nb``: N radii or one) come within ``radius_m + radius_j + clear_m`` of each other
+    within ``(0, horizon_s]``: the midpoint of the two at their closest approach, one row per
+    such neighbour (k x 2)."""
     p = np.asarray(p, float).reshape(2)
     v_own = np.asarray(u, float).reshape(2) * speed_mps
-    out = []
-    for pj, vj, rj in neighbours:
-        pj = np.asarray(pj, float).reshape(2)
-        vj = np.asarray(vj, float).reshape(2)
-        dp, dv = pj - p, vj - v_own
-        q = float(dv @ dv)
-        if q < 1e-12:
-            continue  # no relative motion: they neither meet nor part
-        tc = -float(dp @ dv) / q
-        if tc <= 0.0:
-            continue  # already parting
-        # A meeting beyond the horizon is judged by where they are at its end (still closing).
-        tc = min(tc, horizon_s)
-        if float(np.hypot(*(dp + dv * tc))) < radius_m + rj + clear_m:
-            out.append(0.5 * (p + v_own * tc + pj + vj * tc))
-    return np.asarray(out, float).reshape(-1, 2)
+    P = np.asarray(p_nb, float).reshape(-1, 2)
+    V = np.asarray(v_nb, float).reshape(-1, 2)
+    R = np.broadcast_to(np.asarray(radius_nb, float), (len(P),))
+    dp, dv = P - p, V - v_own
+    q = np.einsum("ij,ij->i", dv, dv)
+    moving = q >= 1e-12  # no relative motion: they neither meet nor part
+    tc = np.where(moving, -np.einsum("ij,ij->i", dp, dv) / np.where(moving, q, 1.0), 0.0)
+    closing = moving & (tc > 0.0)  # else already parting
+    # A meeting beyond the horizon is judged by where they are at its end (still closing).
+    tc = np.minimum(tc, horizon_s)[:, None]
+    apart = np.linalg.norm(dp + dv * tc, axis=1)
+    hit = closing & (apart < radius_m + R + clear_m)
+    return 0.5 * (p + v_own * tc[hit] + P[hit] + V[hit] * tc[hit])
 
 
 def ring_radius_m(n_robots: int, radius_m: float, gap_m: float) -> float:
@@ -85,20 +81,21 @@ def tangent_direction(p, target, centre, ring_m: float) -> np.ndarray | None:
     return np.array([c * w[0] - s * w[1], s * w[0] + c * w[1]])
 
 
-def roundabout_direction(p, target, speed_mps: float, radius_m: float,
-                         neighbours: Iterable[tuple[np.ndarray, np.ndarray, float]],
+def roundabout_direction(p, target, speed_mps: float, radius_m: float, p_nb, v_nb, radius_nb,
                          horizon_s: float, clear_m: float, gap_m: float,
                          min_conflicts: int) -> np.ndarray | None:
     """The direction to head in now (unit), or None to head straight for ``target``: the
     tangent of ``tangent_direction`` around the mean meeting point when at least
-    ``min_conflicts`` neighbours would meet this robot there (``meeting_points``), on a ring
+    ``min_conflicts`` neighbours (``p_nb, v_nb, radius_nb`` as for ``meeting_points``) would
+    meet this robot there, on a ring
     (``ring_radius_m``) for them and this robot."""
     p = np.asarray(p, float).reshape(2)
     d = np.asarray(target, float).reshape(2) - p
     dist = float(np.hypot(*d))
     if dist < 1e-9:
         return None
-    pts = meeting_points(p, d / dist, speed_mps, radius_m, neighbours, horizon_s, clear_m)
+    pts = meeting_points(p, d / dist, speed_mps, radius_m, p_nb, v_nb, radius_nb, horizon_s,
+                         clear_m)
     if len(pts) < max(1, min_conflicts):
         return None
     ring = ring_radius_m(len(pts) + 1, radius_m, gap_m)

@@ -26,26 +26,33 @@ def _circle(n: int, r: float = 4.0):
     return p, -p / r
 
 
+def _nb(*rows):
+    """Neighbour rows (p, v, radius) as the arrays meeting_points takes."""
+    return (np.array([r[0] for r in rows], float).reshape(-1, 2),
+            np.array([r[1] for r in rows], float).reshape(-1, 2),
+            np.array([r[2] for r in rows], float))
+
+
 def _cross(a, b) -> float:
     return float(a[0] * b[1] - a[1] * b[0])
 
 
 def test_a_head_on_neighbour_meets_halfway_and_one_parting_or_beside_does_not():
     u = np.array([1.0, 0.0])
-    pts = meeting_points([0, 0], u, 1.0, 0.2, [([4.0, 0.0], [-1.0, 0.0], 0.2)], 3.0, 0.3)
+    pts = meeting_points([0, 0], u, 1.0, 0.2, *_nb(([4.0, 0.0], [-1.0, 0.0], 0.2)), 3.0, 0.3)
     assert pts.shape == (1, 2) and np.allclose(pts[0], [2.0, 0.0])
     parting = ([-2.0, 0.0], [-1.0, 0.0], 0.2)  # behind, driving away
     beside = ([0.0, 1.5], [1.0, 0.0], 0.2)  # alongside at the same speed: no relative motion
     passing_wide = ([4.0, 1.0], [-1.0, 0.0], 0.2)  # 1.0 m apart at closest: > 0.2+0.2+0.3
-    assert len(meeting_points([0, 0], u, 1.0, 0.2, [parting, beside, passing_wide], 3.0,
+    assert len(meeting_points([0, 0], u, 1.0, 0.2, *_nb(parting, beside, passing_wide), 3.0,
                               0.3)) == 0
 
 
 def test_a_meeting_beyond_the_horizon_counts_only_if_still_close_at_its_end():
     u = np.array([1.0, 0.0])
     far = ([10.0, 0.0], [-1.0, 0.0], 0.2)  # would meet at 5 s, 6 m apart at 2 s
-    assert len(meeting_points([0, 0], u, 1.0, 0.2, [far], 2.0, 0.3)) == 0
-    assert len(meeting_points([0, 0], u, 1.0, 0.2, [far], 5.0, 0.3)) == 1
+    assert len(meeting_points([0, 0], u, 1.0, 0.2, *_nb(far), 2.0, 0.3)) == 0
+    assert len(meeting_points([0, 0], u, 1.0, 0.2, *_nb(far), 5.0, 0.3)) == 1
 
 
 def test_the_ring_has_room_for_everyone_and_never_less_than_one_robot():
@@ -79,8 +86,8 @@ def test_a_circle_swap_goes_round_the_middle_all_the_same_way():
     p, v = _circle(16)
     dirs = []
     for i in range(16):
-        nbs = [(p[j], v[j], 0.2) for j in range(16) if j != i]
-        d = roundabout_direction(p[i], -p[i], 1.0, 0.2, nbs, 5.0, 0.3, 0.4, 2)
+        nbs = _nb(*[(p[j], v[j], 0.2) for j in range(16) if j != i])
+        d = roundabout_direction(p[i], -p[i], 1.0, 0.2, *nbs, 5.0, 0.3, 0.4, 2)
         assert d is not None
         dirs.append(d)
     # every robot keeps the middle on its right, by the same angle (the layout's symmetry)
@@ -90,9 +97,15 @@ def test_a_circle_swap_goes_round_the_middle_all_the_same_way():
 
 
 def test_one_conflict_is_below_the_default_threshold():
-    nbs = [(np.array([4.0, 0.0]), np.array([-1.0, 0.0]), 0.2)]
-    assert roundabout_direction([0, 0], [8, 0], 1.0, 0.2, nbs, 3.0, 0.3, 0.4, 2) is None
-    assert roundabout_direction([0, 0], [8, 0], 1.0, 0.2, nbs, 3.0, 0.3, 0.4, 1) is not None
+    nbs = _nb(([4.0, 0.0], [-1.0, 0.0], 0.2))
+    assert roundabout_direction([0, 0], [8, 0], 1.0, 0.2, *nbs, 3.0, 0.3, 0.4, 2) is None
+    assert roundabout_direction([0, 0], [8, 0], 1.0, 0.2, *nbs, 3.0, 0.3, 0.4, 1) is not None
+
+
+def _add(terms, t_now, p, target, tracks):
+    """The planner's call: each track's newest state and radius."""
+    return _add_roundabout(terms, t_now, p, target, [tr.newest_state() for tr in tracks],
+                           np.array([tr.radius_m for tr in tracks]), CFG)
 
 
 class _Moving:
@@ -110,7 +123,7 @@ def test_the_planner_adds_one_pull_along_the_tangent_in_a_crowd():
     p, v = _circle(16)
     tracks = [_Moving(p[j], v[j], 0.0) for j in range(1, 16)]
     terms = GoalTerms()
-    assert _add_roundabout(terms, 0.0, p[0], Waypoint(p=-p[0]), tracks, CFG)
+    assert _add(terms, 0.0, p[0], Waypoint(p=-p[0]), tracks)
     (t, q, w), = terms.goals
     assert t == pytest.approx(CFG.roundabout_lead_s) and w == CFG.roundabout_weight
     step = q - p[0]
@@ -122,11 +135,11 @@ def test_the_planner_adds_nothing_near_the_waypoint_alone_or_for_a_broken_state(
     p, v = _circle(16)
     tracks = [_Moving(p[j], v[j], 0.0) for j in range(1, 16)]
     near = Waypoint(p=p[0] + [-0.5, 0.0])  # inside roundabout_min_dist_m
-    assert not _add_roundabout(GoalTerms(), 0.0, p[0], near, tracks, CFG)
+    assert not _add(GoalTerms(), 0.0, p[0], near, tracks)
     lone = [_Moving([0.0, 6.0], [0.0, 1.0], 0.0)]
-    assert not _add_roundabout(GoalTerms(), 0.0, p[0], Waypoint(p=-p[0]), lone, CFG)
+    assert not _add(GoalTerms(), 0.0, p[0], Waypoint(p=-p[0]), lone)
     broken = [_Moving([np.nan, 0.0], [0.0, 0.0], 0.0) for _ in range(15)]
-    assert not _add_roundabout(GoalTerms(), 0.0, p[0], Waypoint(p=-p[0]), broken, CFG)
+    assert not _add(GoalTerms(), 0.0, p[0], Waypoint(p=-p[0]), broken)
 
 
 def test_old_states_are_carried_to_now():
@@ -135,8 +148,8 @@ def test_old_states_are_carried_to_now():
     tracks_old = [_Moving([-2.0, 0.2], [1.0, 0.0], 4.0), _Moving([-2.0, -0.2], [1.0, 0.0], 4.0)]
     a, b = GoalTerms(), GoalTerms()
     here, goal = np.array([2.0, 0.1]), Waypoint(p=np.array([-5.0, 0.1]))
-    assert _add_roundabout(a, 5.0, here, goal, tracks_now, CFG)
-    assert _add_roundabout(b, 5.0, here, goal, tracks_old, CFG)
+    assert _add(a, 5.0, here, goal, tracks_now)
+    assert _add(b, 5.0, here, goal, tracks_old)
     assert np.allclose(a.goals[0][1], b.goals[0][1])
 
 
