@@ -179,10 +179,20 @@ class PlannerConfig:
     # free and turtlebot-intersection scenes unchanged. Off for diff-drive and jerk-limited
     # robots (from_model): in use, the disc scenes only.
     # Fleets: circle-16 13.4 and 13.6 s (the last bench before it: 14.1). False: none (the
-    # paper).
+    # paper). roundabout_clear_m 2 m rather than the first 0.3: a neighbour counts while its
+    # run comes anywhere near this one's, so the pull stays on for the whole crowd until it
+    # leaves the ring. With 0.3, robots bent off their straight runs stopped counting the
+    # others, 40-60 % of a circle-16 crowd dropped the pull at 4-6 s and cut across the middle
+    # while the rest still circled, and the pull came back near the goals; with 2 m it held for
+    # all until 5 s and never came back. Twelve --jitter 0.03 layouts, mean makespan: circle-16
+    # 12.60 s (0.3: 13.50; 0.6, 1.0, 1.5, 3.0 m: 13.49, 13.22, 13.04, 12.64), circle-8 10.12
+    # (11.22), cross-8 17.87 (18.44); exact starts: circle-16 12.00 (14.64), circle-32-r4 15.56
+    # (19.04). The cost: random-swap-10 seeds 0-5, 11.41 s mean against 10.70 (rings round
+    # two or three robots that would have passed). Entering at 0.3 and staying at 2 m gave
+    # circle-16 13.16 s and random-swap-10 11.13: the early, crowd-wide count is the gain.
     roundabout: bool = True
     roundabout_horizon_s: float = 3.0
-    roundabout_clear_m: float = 0.3
+    roundabout_clear_m: float = 2.0
     roundabout_gap_m: float = 0.4
     roundabout_min_conflicts: int = 2
     roundabout_lead_s: float = 1.0

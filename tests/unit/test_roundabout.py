@@ -160,3 +160,17 @@ def test_old_states_are_carried_to_now():
 def test_bad_roundabout_settings_are_refused_by_name(field, value):
     with pytest.raises(ValueError, match=field):
         PlannerConfig(**{field: value})
+
+
+
+def test_a_jittered_circle_crowd_circles_as_one():
+    # The whole crowd keeps the pull until it leaves the ring only if every neighbour whose run
+    # comes near counts (roundabout_clear_m): with the first 0.3 m, robots bent off their
+    # straight runs dropped it and cut across the middle, and this layout of circle-8 took
+    # 12.16 s; the twelve --jitter 0.03 layouts took 10.5-12.2 s then, 10.1-10.2 s now.
+    from drho_agent.bench_crowd import run_crowd
+    from drho_world.scenario import jitter_starts, load_scenario
+
+    res = run_crowd(jitter_starts(load_scenario("circle-8"), 0.03, 5))
+    assert res.reached == 8 and res.min_separation_m > 0.0
+    assert res.makespan_s <= 10.6
