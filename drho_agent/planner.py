@@ -178,11 +178,12 @@ class PlannerConfig:
     # against 45.6, random-swap-10 9.6 against 9.8, unstructured-7 51.3 against 49.8; the
     # free and turtlebot-intersection scenes unchanged. Off for diff-drive and jerk-limited
     # robots (from_model): in use, the disc scenes only.
-    # Fleets: circle-16 13.4 and 13.6 s (the last bench before it: 14.1). False: none (the
-    # paper). roundabout_clear_m 2 m rather than the first 0.3: a neighbour counts while its
+    # Fleets: circle-16 13.4 and 13.6 s with the first 0.3 m count, 13.1 s with 2 m (the last
+    # bench before roundabouts: 14.1). False: none (the paper).
+    # roundabout_clear_m 2 m rather than the first 0.3: a neighbour counts while its
     # run comes anywhere near this one's, so the pull stays on for the whole crowd until it
     # leaves the ring. With 0.3, robots bent off their straight runs stopped counting the
-    # others, 40-60 % of a circle-16 crowd dropped the pull at 4-6 s and cut across the middle
+    # others, 38-65 % of a circle-16 crowd had dropped the pull at 5-6 s, cutting across the middle
     # while the rest still circled, and the pull came back near the goals; with 2 m it held for
     # all until 5 s and never came back. Twelve --jitter 0.03 layouts, mean makespan: circle-16
     # 12.60 s (0.3: 13.50; 0.6, 1.0, 1.5, 3.0 m: 13.49, 13.22, 13.04, 12.64), circle-8 10.12
