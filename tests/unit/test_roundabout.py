@@ -162,7 +162,6 @@ def test_bad_roundabout_settings_are_refused_by_name(field, value):
         PlannerConfig(**{field: value})
 
 
-
 def test_a_jittered_circle_crowd_circles_as_one():
     # The whole crowd keeps the pull until it leaves the ring only if every neighbour whose run
     # comes near counts (roundabout_clear_m): with the first 0.3 m, robots bent off their
