@@ -171,13 +171,13 @@ class PlannerConfig:
     # within roundabout_horizon_s, the plan is pulled (a soft goal of roundabout_weight,
     # roundabout_lead_s ahead at top speed) along the clockwise tangent of a ring around their
     # meeting point, with room for all of them roundabout_gap_m apart; not within
-    # roundabout_min_dist_m of the waypoint. Headless, against none: the twelve layouts of
-    # bench-crowd --jitter 0.03, mean makespan circle-16 13.5 s against 14.6, circle-8 11.2
-    # against 11.8, cross-8 18.4 against 19.6; exact starts: circle-8 10.9 against 14.3,
-    # circle-32-r4 19.0 against 21.2, cross-8 17.5 against 19.5, intersection-aerial-13 32.4
-    # against 45.6, random-swap-10 9.6 against 9.8, unstructured-7 51.3 against 49.8; the
-    # free and turtlebot-intersection scenes unchanged. Off for diff-drive and jerk-limited
-    # robots (from_model): in use, the disc scenes only.
+    # roundabout_min_dist_m of the waypoint. Headless, with the first 0.3 m count, against
+    # none: the twelve layouts of bench-crowd --jitter 0.03, mean makespan circle-16 13.5 s
+    # against 14.6, circle-8 11.2 against 11.8, cross-8 18.4 against 19.6; exact starts:
+    # circle-8 10.9 against 14.3, circle-32-r4 19.0 against 21.2, cross-8 17.5 against 19.5,
+    # intersection-aerial-13 32.4 against 45.6, random-swap-10 9.6 against 9.8,
+    # unstructured-7 51.3 against 49.8; the free and turtlebot-intersection scenes unchanged.
+    # Off for diff-drive and jerk-limited robots (from_model): in use, the disc scenes only.
     # Fleets: circle-16 13.4 and 13.6 s with the first 0.3 m count, 13.1 s with 2 m (the last
     # bench before roundabouts: 14.1). False: none (the paper).
     # roundabout_clear_m 2 m rather than the first 0.3: a neighbour counts while its

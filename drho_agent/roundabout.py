@@ -87,8 +87,7 @@ def roundabout_direction(p, target, speed_mps: float, radius_m: float, p_nb, v_n
     """The direction to head in now (unit), or None to head straight for ``target``: the
     tangent of ``tangent_direction`` around the mean meeting point when at least
     ``min_conflicts`` neighbours (``p_nb, v_nb, radius_nb`` as for ``meeting_points``) would
-    meet this robot there, on a ring
-    (``ring_radius_m``) for them and this robot."""
+    meet this robot there, on a ring (``ring_radius_m``) for them and this robot."""
     p = np.asarray(p, float).reshape(2)
     d = np.asarray(target, float).reshape(2) - p
     dist = float(np.hypot(*d))
