@@ -179,7 +179,8 @@ class PlannerConfig:
     # unstructured-7 51.3 against 49.8; the free and turtlebot-intersection scenes unchanged.
     # Off for diff-drive and jerk-limited robots (from_model): in use, the disc scenes only.
     # Fleets: circle-16 13.4 and 13.6 s with the first 0.3 m count, 13.1 s with 2 m (the last
-    # bench before roundabouts: 14.1). False: none (the paper).
+    # bench before roundabouts: 14.1); eleven fleets with 2 m: 11.7-13.4 s, mean 12.5 (the
+    # jittered layouts' spread). False: none (the paper).
     # roundabout_clear_m 2 m rather than the first 0.3: a neighbour counts while its
     # run comes anywhere near this one's, so the pull stays on for the whole crowd until it
     # leaves the ring. With 0.3, robots bent off their straight runs stopped counting the
