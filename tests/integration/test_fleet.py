@@ -57,6 +57,28 @@ def test_scenario_reaches_without_collision(procs, tmp_path, ns, scenario):
     assert_clean_success(report, out, err)
     assert rc == 0, f"launch exit {rc}\n{out[-2000:]}\n{err[-2000:]}"
     assert "success" in out  # the summary was printed
+    assert_figures_drawn(procs, tmp_path / "run.mcap", report)
+
+
+def assert_figures_drawn(procs, mcap, report):
+    """Issue 6 §4 on a real run: ``drho-world plot --kind all`` writes every figure kind from the
+    fleet's recording, and what it drew from is that run (its robots, its whole time span, one
+    plan cycle's regions with neighbour rows)."""
+    pytest.importorskip("matplotlib")
+    from drho_world import plot
+
+    out = mcap.parent / "fig.png"
+    proc = procs.start("plot", str(mcap), "-o", str(out), "--kind", "all", name="plot")
+    rc, pout, perr = finish(procs, proc, timeout_s=120.0)
+    assert rc == 0, f"plot exit {rc}\n{pout[-2000:]}\n{perr[-2000:]}"
+    for kind in plot.KINDS:
+        png = mcap.parent / f"fig-{kind}.png"
+        data = png.read_bytes()
+        assert data.startswith(b"\x89PNG\r\n\x1a\n") and len(data) > 5000, kind
+    data = plot.load_run(mcap, regions=True)
+    assert sorted(data.names) == sorted(report["per_robot"])
+    assert data.t[-1] - data.t[0] > 0.9 * report["makespan_s"]
+    assert np.any(np.asarray(data.diag.region_src) == 1)  # neighbour rows: the fleet's own
 
 
 def test_firefly_through_the_field_along_three_waypoints(procs, tmp_path, ns):
