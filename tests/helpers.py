@@ -15,6 +15,7 @@ from pathlib import Path
 import pytest
 
 REPO = Path(__file__).resolve().parents[1]
+PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 
 
 def free_port() -> int:
@@ -144,3 +145,17 @@ def gate_toml(*, wall_y_m: float = 1.55, length_m: float = 8.0, parked: str = "f
     return f"duration_s = {duration_s}\n" + walls + "".join(
         f'[[robots]]\nname = "{n}"\nmodel = "{m}"\nstart = [{s[0]}, {s[1]}]\n'
         f"goal = [{g[0]}, {g[1]}]\n" for n, m, s, g in robots)
+
+
+def assert_png_drawn(png: Path) -> None:
+    """``png`` is a PNG of some size with a figure on it, not a blank canvas (needs matplotlib)."""
+    import numpy as np
+    from matplotlib.image import imread
+
+    data = Path(png).read_bytes()
+    assert data.startswith(PNG_MAGIC) and len(data) > 5000, png
+    img = imread(png)
+    assert img.shape[0] > 100 and img.shape[1] > 100, png
+    # Something other than the background was drawn: many distinct grey levels.
+    grey = (img[::4, ::4, :3].mean(axis=2) * 255).astype(np.uint8)
+    assert np.unique(grey).size > 20, png

@@ -12,7 +12,7 @@ import pytest
 from drho_world.commands.inspect import inspect_file
 from drho_world.mcap_io import RunFile
 from protocol import Clock, Goal, Keys, Waypoint, decode, encode
-from tests.helpers import gate_toml, wait_for
+from tests.helpers import assert_png_drawn, gate_toml, wait_for
 
 pytestmark = pytest.mark.integration
 
@@ -72,9 +72,7 @@ def assert_figures_drawn(procs, mcap, report):
     rc, pout, perr = finish(procs, proc, timeout_s=120.0)
     assert rc == 0, f"plot exit {rc}\n{pout[-2000:]}\n{perr[-2000:]}"
     for kind in plot.KINDS:
-        png = mcap.parent / f"fig-{kind}.png"
-        data = png.read_bytes()
-        assert data.startswith(b"\x89PNG\r\n\x1a\n") and len(data) > 5000, kind
+        assert_png_drawn(mcap.parent / f"fig-{kind}.png")
     data = plot.load_run(mcap, regions=True)
     assert sorted(data.names) == sorted(report["per_robot"])
     assert data.t[-1] - data.t[0] > 0.9 * report["makespan_s"]

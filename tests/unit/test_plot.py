@@ -9,14 +9,11 @@ import pytest
 
 pytest.importorskip("matplotlib")
 
-from matplotlib.image import imread  # noqa: E402
-
 from drho_world import plot  # noqa: E402
 from drho_world.cli import main  # noqa: E402
 from protocol import Keys, encode  # noqa: E402
+from tests.helpers import assert_png_drawn  # noqa: E402
 from tests.unit.test_mcap_io import _diag, synthetic_run, write_run  # noqa: E402
-
-PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 
 
 @pytest.fixture(scope="module")
@@ -27,29 +24,19 @@ def recording(tmp_path_factory):
     return path
 
 
-def _assert_drawn(png):
-    data = png.read_bytes()
-    assert data.startswith(PNG_MAGIC) and len(data) > 5000
-    img = imread(png)
-    assert img.shape[0] > 100 and img.shape[1] > 100
-    # Something other than the background was drawn: many distinct grey levels.
-    grey = (img[::4, ::4, :3].mean(axis=2) * 255).astype(np.uint8)
-    assert np.unique(grey).size > 20
-
-
 def test_all_kinds_write_pngs(recording, tmp_path):
     written, skipped = plot.plot_file(recording, tmp_path / "fig.png", "all")
     assert skipped == {}
     assert sorted(p.name for p in written) == sorted(f"fig-{k}.png" for k in plot.KINDS)
     for p in written:
-        _assert_drawn(p)
+        assert_png_drawn(p)
 
 
 def test_single_kind_writes_exactly_out(recording, tmp_path):
     out = tmp_path / "paths.png"
     written, _ = plot.plot_file(recording, out, "paths")
     assert written == [out]
-    _assert_drawn(out)
+    assert_png_drawn(out)
 
 
 def test_regions_picks_the_cycle_nearest_the_time(recording):
@@ -83,7 +70,7 @@ def test_regions_cli(recording, tmp_path):
     out = tmp_path / "reg.png"
     assert main(["plot", str(recording), "-o", str(out), "--kind", "regions", "--robot", "a",
                  "--at", "2.0"]) == 0
-    _assert_drawn(out)
+    assert_png_drawn(out)
 
 
 def test_unknown_robot_and_missing_data_are_clear_errors(recording, tmp_path):
