@@ -181,17 +181,11 @@ class PlannerConfig:
     # Fleets: circle-16 13.4 and 13.6 s with the first 0.3 m count, 13.1 s with 2 m (the last
     # bench before roundabouts: 14.1); eleven fleets with 2 m: 11.7-13.4 s, mean 12.5 (the
     # jittered layouts' spread). False: none (the paper).
-    # roundabout_clear_m 2 m rather than the first 0.3: a neighbour counts while its
-    # run comes anywhere near this one's, so the pull stays on for the whole crowd until it
-    # leaves the ring. With 0.3, robots bent off their straight runs stopped counting the
-    # others, 38-65 % of a circle-16 crowd had dropped the pull at 5-6 s, cutting across the middle
-    # while the rest still circled, and the pull came back near the goals; with 2 m it held for
-    # all until 5 s and never came back. Twelve --jitter 0.03 layouts, mean makespan: circle-16
-    # 12.60 s (0.3: 13.50; 0.6, 1.0, 1.5, 3.0 m: 13.49, 13.22, 13.04, 12.64), circle-8 10.12
-    # (11.22), cross-8 17.87 (18.44); exact starts: circle-16 12.00 (14.64), circle-32-r4 15.56
-    # (19.04). The cost: random-swap-10 seeds 0-5, 11.41 s mean against 10.70 (rings round
-    # two or three robots that would have passed). Entering at 0.3 and staying at 2 m gave
-    # circle-16 13.16 s and random-swap-10 11.13: the early, crowd-wide count is the gain.
+    # roundabout_clear_m 2 m rather than the first 0.3: a neighbour counts while its run comes
+    # anywhere near this one's, so the whole crowd keeps the pull until it leaves the ring (with
+    # 0.3, robots bent off their straight runs stopped counting the others and cut across the
+    # middle). Headless circle-16 over twelve --jitter 0.03 layouts: 12.60 s mean against 13.50;
+    # the cost, random-swap-10 seeds 0-5: 11.41 s against 10.70. README, "A crowd-wide count".
     roundabout: bool = True
     roundabout_horizon_s: float = 3.0
     roundabout_clear_m: float = 2.0
