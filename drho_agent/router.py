@@ -2,7 +2,7 @@
 
 No standalone Zenoh router binary is installable here, and a Python session in ``mode: "router"``
 routes for clients and peers like one, so ``drho-agent router`` is this module plus signal
-handling. Configuration follows ``drho_agent.transport``: a ``deploy/*.json5`` file, with
+handling. Configuration follows ``protocol.transport``: a ``deploy/*.json5`` file, with
 ``--listen``/``--connect`` replacing its endpoint lists; the mode is always forced to router.
 """
 
@@ -12,7 +12,7 @@ import json
 import threading
 from dataclasses import dataclass
 
-from drho_agent.transport import DEFAULT_HUB, TransportError, TransportOptions, make_config
+from protocol.transport import DEFAULT_HUB, TransportError, TransportOptions, make_config
 
 
 @dataclass

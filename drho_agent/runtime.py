@@ -25,8 +25,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from drho_agent.guide import GuideConfig, StallTrigger, guide_point, standing_discs
 from drho_agent.inbox import Inbox
+from drho_agent.planning.guide import GuideConfig, StallTrigger, guide_point, standing_discs
 from protocol import (
     Clock,
     Diag,
@@ -69,11 +69,11 @@ class AgentRuntime:
 
     def __init__(self, session, keys: Keys, robot, planner_cfg, opts: RuntimeOptions | None = None,
                  log=sys.stderr) -> None:
-        from drho_agent.association import Tracker
-        from drho_agent.local_map import LocalMap
-        from drho_agent.perception import PerceptionParams
-        from drho_agent.planner import Planner, WaypointQueue
-        from drho_agent.pose_history import PoseHistory
+        from drho_agent.perception.local_map import LocalMap
+        from drho_agent.perception.pose_history import PoseHistory
+        from drho_agent.perception.scan import PerceptionParams
+        from drho_agent.planning.planner import Planner, WaypointQueue
+        from drho_agent.tracking.association import Tracker
 
         self.session = session
         self.keys = keys
@@ -240,8 +240,8 @@ class AgentRuntime:
 
     # -- preparation ------------------------------------------------------------------------
     def _preparation_loop(self) -> None:
-        from drho_agent.perception import update_map
-        from drho_agent.planner import prepare_regions, sample_times
+        from drho_agent.perception.scan import update_map
+        from drho_agent.planning.planner import prepare_regions, sample_times
         from protocol import evaluate
 
         early_scan = None
@@ -363,7 +363,7 @@ class AgentRuntime:
         )
 
     def _publish_brake(self) -> None:
-        from drho_agent.planner import brake_trajectory
+        from drho_agent.planning.planner import brake_trajectory
 
         odom = self.inbox.get("odom").msg
         traj = brake_trajectory(odom.stamp, odom.p, odom.v, odom.a, self.cfg)
@@ -429,7 +429,7 @@ class AgentRuntime:
                                          or self._stop.is_set(), self.opts.regions_wait_s)
 
     def _diag(self, stamp, result, feedback_ms, latency_ms, n_tracks) -> Diag:
-        from drho_agent.regions import RegionSet
+        from drho_agent.planning.regions import RegionSet
 
         regions = RegionSet.from_regions(result.regions)
         counts, rows, src = regions.packed()

@@ -15,7 +15,6 @@ a killed launcher leaves no orphans.
 
 from __future__ import annotations
 
-import ctypes
 import os
 import signal
 import socket
@@ -28,6 +27,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from drho_world.procstat import ProcTrack
+from protocol.process import die_with_parent
 
 EXIT_OK, EXIT_FAILED, EXIT_USAGE, EXIT_CRASH = 0, 1, 2, 3
 
@@ -68,16 +68,6 @@ def accepts_tcp(port: int, timeout_s: float = 0.2) -> bool:
             return True
     except OSError:
         return False
-
-
-def die_with_parent() -> None:
-    """Ask the kernel to SIGTERM this process when its parent dies (Linux only): the launcher's
-    children, bench-crowd's workers."""
-    try:
-        libc = ctypes.CDLL("libc.so.6", use_errno=True)
-        libc.prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
-    except OSError:
-        pass
 
 
 @dataclass
@@ -209,7 +199,7 @@ class Launcher:
         """What every process loads: a file's absolute path, or the built-in name with the seed
         folded in for random scenarios (``random-swap-10-s3``), so world and agents build the same
         layout from the name alone."""
-        from drho_world.scenario import seeded_name
+        from protocol.scenario import seeded_name
 
         s = self.opts.scenario
         if Path(s).is_file():
@@ -274,9 +264,9 @@ class Launcher:
 
     # -- the run ---------------------------------------------------------------------------
     def run(self) -> int:
-        from drho_agent.transport import TransportOptions, open_session
-        from drho_world.scenario import ScenarioError, load_scenario
         from protocol import Keys
+        from protocol.scenario import ScenarioError, load_scenario
+        from protocol.transport import TransportOptions, open_session
 
         o = self.opts
         try:
@@ -416,8 +406,8 @@ class Launcher:
         the wall time from all agents up to the world's exit (the real-time factor is taken over
         it: the start-up before it, ~4 s of nine Python processes importing on 2 cores, is no
         simulation)."""
-        from drho_world.commands.inspect import inspect_file
-        from drho_world.metrics import format_summary
+        from drho_world.recording.metrics import format_summary
+        from drho_world.recording.report import inspect_file
 
         path = Path(self.opts.record)
         try:

@@ -24,8 +24,8 @@ from dataclasses import dataclass
 import numpy as np
 from scipy import ndimage
 
-from drho_world.metrics import obstacle_signed_distance
-from drho_world.scenario import Scenario, obstacle_polygon
+from protocol.geometry import obstacle_distances, obstacle_vertices
+from protocol.scenario import Scenario
 
 # The planner's own spacing: each neighbour's footprint grows by its 0.1 m margin, and map
 # obstacles keep 0.05 m (drho_agent.planner.PlannerConfig neighbour_margin_m, map_margin_m).
@@ -57,7 +57,7 @@ def _arena(scenario: Scenario, cell_m: float) -> tuple[np.ndarray, np.ndarray, t
             c = np.asarray(obs.c, float)
             pts += [c - obs.r, c + obs.r]
         else:
-            pts += list(obstacle_polygon(obs))
+            pts += list(obstacle_vertices(obs))
     pts = np.asarray(pts)
     pad = max(r.model.radius_m for r in scenario.robots) + OBSTACLE_MARGIN_M + cell_m
     lo, hi = pts.min(axis=0) - pad, pts.max(axis=0) + pad
@@ -97,7 +97,7 @@ def sealed_goals(scenario: Scenario, cell_m: float = 0.05,
     hi = centres.max(axis=0)
     wall_m = np.minimum(centres - lo, hi - centres).min(axis=1)
     for obs in scenario.obstacles:
-        wall_m = np.minimum(wall_m, obstacle_signed_distance(obs, centres))
+        wall_m = np.minimum(wall_m, obstacle_distances(obs, centres))
     wall_m = wall_m.reshape(shape)
     goals = np.array([r.final_goal for r in scenario.robots])
     radii = np.array([r.model.radius_m for r in scenario.robots])

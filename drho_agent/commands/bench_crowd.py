@@ -53,9 +53,9 @@ def register(sub) -> None:
 def run(args) -> int:
     import json
 
-    from drho_agent.bench_crowd import CrowdError, format_result, run_crowd
-    from drho_agent.config import ConfigError, planner_config_for
-    from drho_world.scenario import ScenarioError, jitter_starts, load_scenario
+    from drho_agent.bench.crowd import CrowdError, format_result, run_crowd
+    from drho_agent.planning.config import ConfigError, planner_config_for
+    from protocol.scenario import ScenarioError, jitter_starts, load_scenario
 
     prog = "drho-agent bench-crowd"
     problem = _flag_problem(args)
@@ -115,9 +115,9 @@ def _flag_problem(args) -> str | None:
 
 def _one_layout(task: tuple):
     """One jittered run (in a worker process, or in this one with --jobs 1)."""
-    from drho_agent.bench_crowd import run_crowd
-    from drho_agent.config import planner_config_for
-    from drho_world.scenario import jitter_starts, load_scenario
+    from drho_agent.bench.crowd import run_crowd
+    from drho_agent.planning.config import planner_config_for
+    from protocol.scenario import jitter_starts, load_scenario
 
     name, seed, jitter_m, k, planner_config, duration_s = task
     scenario = jitter_starts(load_scenario(name, seed), jitter_m, k)
@@ -128,7 +128,7 @@ def _one_layout(task: tuple):
 def _worker(task: tuple, send) -> None:
     """A worker process: one run, its result sent back. It leaves SIGINT to the parent (which
     stops it) and dies with the parent."""
-    from drho_world.launcher import die_with_parent
+    from protocol.process import die_with_parent
 
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     die_with_parent()
@@ -183,7 +183,7 @@ def _run_jittered(args, name: str, repeats: int, prog: str) -> int:
     far are printed all the same."""
     import json
 
-    from drho_agent.bench_crowd import format_run_line, format_summary, summarize
+    from drho_agent.bench.crowd import format_run_line, format_summary, summarize
 
     tasks = [(args.scenario, args.seed, args.jitter, k, args.planner_config, args.duration)
              for k in range(repeats)]

@@ -45,8 +45,8 @@ def register(sub) -> None:
 
 
 def func(args: argparse.Namespace) -> int:
-    from drho_agent.bench_perception import SCENES, format_table, run_bench, summary
-    from drho_agent.shapes import DEFAULT_METHOD, METHODS
+    from drho_agent.bench.perception import SCENES, format_table, run_bench, summary
+    from drho_agent.perception.shapes import DEFAULT_METHOD, METHODS
 
     scenes = args.scenario or list(SCENES)
     unknown = [s for s in scenes if s not in SCENES]

@@ -35,7 +35,7 @@ def register(sub) -> None:
 def run(args) -> int:
     import json
 
-    from drho_agent.bench_planner import default_grid, format_table, run_bench
+    from drho_agent.bench.planner import default_grid, format_table, run_bench
 
     if args.cycles < 1:
         print("bench-planner: --cycles must be >= 1")

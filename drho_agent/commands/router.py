@@ -7,7 +7,7 @@ import signal
 import sys
 import threading
 
-from drho_agent.transport import DEFAULT_HUB
+from protocol.transport import DEFAULT_HUB
 
 EXIT_OK, EXIT_FAILED, EXIT_USAGE = 0, 1, 2
 
@@ -40,7 +40,7 @@ def register(sub) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from drho_agent.router import Router, router_options
-    from drho_agent.transport import TransportError
+    from protocol.transport import TransportError
 
     prog = "drho-agent router"
     stop = threading.Event()

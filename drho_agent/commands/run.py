@@ -7,7 +7,7 @@ import sys
 import threading
 import time
 
-from drho_agent.transport import add_transport_args
+from protocol.transport import add_transport_args
 
 
 def register(sub) -> None:
@@ -42,11 +42,11 @@ def register(sub) -> None:
 
 
 def run(args) -> int:
-    from drho_agent.config import ConfigError, planner_config_for
+    from drho_agent.planning.config import ConfigError, planner_config_for
     from drho_agent.runtime import AgentRuntime, RuntimeOptions
-    from drho_agent.transport import TransportError, open_session, options_from_args
-    from drho_world.scenario import ScenarioError, load_scenario
     from protocol import Keys, ProtocolError
+    from protocol.scenario import ScenarioError, load_scenario
+    from protocol.transport import TransportError, open_session, options_from_args
 
     prog = "drho-agent run"
     try:

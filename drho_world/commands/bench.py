@@ -23,7 +23,7 @@ def _seeds(text: str) -> int:
 
 
 def register(sub) -> None:
-    from drho_world.suites import SUITES
+    from drho_world.bench.suites import SUITES
 
     suites = "; ".join(f"{k}: {', '.join(v)}" for k, v in SUITES.items() if k != "all")
     p = sub.add_parser(
@@ -61,7 +61,7 @@ def _err(msg: str) -> None:
 
 def run(args: argparse.Namespace, runner=None) -> int:
     """The command; ``runner`` replaces the launcher (tests)."""
-    from drho_world.bench import (
+    from drho_world.bench.fleet import (
         EXIT_USAGE,
         BenchError,
         BenchInterrupted,

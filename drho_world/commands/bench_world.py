@@ -28,7 +28,7 @@ def func(args: argparse.Namespace) -> int:
             or not (0 < args.physics_dt <= 0.05):
         print("bench-world: expected --sim-seconds > 0, --robots >= 2, 0 < --physics-dt <= 0.05")
         return 2
-    from drho_world.bench_world import format_table, run_bench
+    from drho_world.bench.world import format_table, run_bench
 
     rows = run_bench(args.sim_seconds, tuple(args.robots), args.physics_dt)
     if args.json:

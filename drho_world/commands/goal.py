@@ -7,7 +7,7 @@ import math
 import sys
 import time
 
-from drho_agent.transport import add_transport_args
+from protocol.transport import add_transport_args
 
 EXIT_OK, EXIT_FAILED, EXIT_USAGE = 0, 1, 2
 
@@ -54,8 +54,8 @@ def run(args: argparse.Namespace) -> int:
     import numpy as np
     import zenoh
 
-    from drho_agent.transport import TransportError, open_session, options_from_args
     from protocol import Clock, Goal, Keys, ProtocolError, Waypoint, decode, encode
+    from protocol.transport import TransportError, open_session, options_from_args
 
     try:
         keys = Keys(args.namespace)

@@ -31,8 +31,8 @@ def register(sub) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from drho_world.mcap_io import RecordingError
-    from drho_world.plot import plot_file
+    from drho_world.recording.mcap_io import RecordingError
+    from drho_world.recording.plot import plot_file
 
     try:
         written, skipped = plot_file(args.file, args.out, args.kind, robot=args.robot,

@@ -9,7 +9,7 @@ import threading
 
 
 def register(sub) -> None:
-    from drho_agent.transport import add_transport_args
+    from protocol.transport import add_transport_args
 
     p = sub.add_parser(
         "record", help="record every message under drho/<ns>/** to an MCAP file",
@@ -29,11 +29,11 @@ def register(sub) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from drho_agent.transport import TransportError, open_session, options_from_args
-    from drho_world.mcap_io import RecordingError
-    from drho_world.recorder import Recorder
+    from drho_world.recording.mcap_io import RecordingError
+    from drho_world.recording.recorder import Recorder
     from protocol.errors import ProtocolError
     from protocol.keys import Keys
+    from protocol.transport import TransportError, open_session, options_from_args
 
     if args.chunk_size < 1024:
         print("record: --chunk-size: expected >= 1024 bytes", file=sys.stderr)

@@ -41,7 +41,7 @@ def recover(src: str | Path, dst: str | Path) -> RecoverResult:
     from mcap.records import Attachment, Channel, Header, Message, Metadata, Schema
     from mcap.writer import CompressionType, Writer
 
-    from drho_world.mcap_io import RecordingError, RunFile
+    from drho_world.recording.mcap_io import RecordingError, RunFile
 
     run = RunFile(src)
     res = RecoverResult()
@@ -99,7 +99,7 @@ def recover(src: str | Path, dst: str | Path) -> RecoverResult:
 
 
 def run(args: argparse.Namespace) -> int:
-    from drho_world.mcap_io import NotMcapError, RecordingError
+    from drho_world.recording.mcap_io import NotMcapError, RecordingError
 
     src, dst = Path(args.input), Path(args.output)
     try:

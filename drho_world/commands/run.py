@@ -7,7 +7,7 @@ import math
 import signal
 import sys
 
-from drho_agent.transport import add_transport_args
+from protocol.transport import add_transport_args
 
 EXIT_OK, EXIT_FAILED, EXIT_USAGE = 0, 1, 2
 
@@ -86,11 +86,11 @@ def _err(msg: str) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from drho_agent.transport import TransportError, open_session, options_from_args
     from drho_world.node import NodeOptions, WorldNode
-    from drho_world.scenario import ScenarioError, load_scenario
-    from drho_world.sim import SimError, SimWorld
+    from drho_world.sim.world import SimError, SimWorld
     from protocol import Keys, ProtocolError
+    from protocol.scenario import ScenarioError, load_scenario
+    from protocol.transport import TransportError, open_session, options_from_args
 
     try:
         keys = Keys(args.namespace)
@@ -119,7 +119,7 @@ def run(args: argparse.Namespace) -> int:
     recorder_cls = None
     if args.record:
         try:
-            from drho_world.recorder import Recorder as recorder_cls
+            from drho_world.recording.recorder import Recorder as recorder_cls
         except ImportError as exc:
             _err(f"--record: the recorder is not available ({exc})")
             return EXIT_FAILED

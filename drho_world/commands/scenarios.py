@@ -20,7 +20,7 @@ def register(sub) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from drho_world.scenario import list_scenarios
+    from protocol.scenario import list_scenarios
 
     if args.check is not None:
         return _check(args.check)
@@ -32,14 +32,14 @@ def run(args: argparse.Namespace) -> int:
 
 
 def _check(names: list[str]) -> int:
+    from drho_world.bench.suites import SUITES
     from drho_world.reachability import sealed_goals
-    from drho_world.scenario import (
+    from protocol.scenario import (
         ScenarioError,
         is_random_scenario,
         list_scenarios,
         load_scenario,
     )
-    from drho_world.suites import SUITES
 
     if not names:  # the suites and every built-in file (generators as the suites size them)
         fixed = [n for n, _ in list_scenarios() if not n.endswith("-N")]

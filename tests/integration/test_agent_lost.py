@@ -55,7 +55,7 @@ def test_agent_brakes_when_the_world_is_lost_but_not_when_it_pauses(procs, ns, p
         (time.monotonic(), decode(Trajectory, smp.payload.to_bytes()))))
     agent = procs.start("run", "--robot", "a", "--scenario", "empty-swap-2", "--namespace", ns,
                         "--connect", f"tcp/127.0.0.1:{port}", module="drho_agent", name="agent")
-    from drho_world.scenario import load_scenario
+    from protocol.scenario import load_scenario
 
     start = load_scenario("empty-swap-2").robot("a").start_xy
     world = _FakeWorld(s, keys, start)

@@ -74,7 +74,7 @@ class _FakeWorld:
 
 def test_a_neighbour_seen_before_its_first_state_is_not_mapped(procs, ns, port,
                                                                 zsession_factory):
-    from drho_world.scenario import load_scenario
+    from protocol.scenario import load_scenario
 
     keys = Keys(ns)
     s = zsession_factory(listen_port=port)

@@ -9,8 +9,8 @@ import msgpack
 import numpy as np
 import pytest
 
-from drho_world.commands.inspect import inspect_file
-from drho_world.mcap_io import RunFile
+from drho_world.recording.mcap_io import RunFile
+from drho_world.recording.report import inspect_file
 from protocol import Clock, Goal, Keys, Waypoint, decode, encode
 from tests.helpers import assert_png_drawn, gate_toml, wait_for
 
@@ -65,7 +65,7 @@ def assert_figures_drawn(procs, mcap, report):
     fleet's recording, and what it drew from is that run (its robots, its whole time span, one
     plan cycle's regions with neighbour rows)."""
     pytest.importorskip("matplotlib")
-    from drho_world import plot
+    from drho_world.recording import plot
 
     out = mcap.parent / "fig.png"
     proc = procs.start("plot", str(mcap), "-o", str(out), "--kind", "all", name="plot")

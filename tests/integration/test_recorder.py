@@ -11,7 +11,7 @@ from collections import Counter
 import pytest
 from mcap.reader import make_reader
 
-from drho_world.mcap_io import RunFile, relative_key
+from drho_world.recording.mcap_io import RunFile, relative_key
 from protocol import Keys
 from tests.helpers import wait_for
 from tests.unit.test_mcap_io import GARBAGE, synthetic_run
@@ -145,7 +145,7 @@ def test_sigkilled_recording_reads_back_after_recover(procs, port, ns, zsession_
 
 
 def test_recorder_api_in_process(zsession_factory, port, ns, tmp_path):
-    from drho_world.recorder import Recorder
+    from drho_world.recording.recorder import Recorder
 
     pub = zsession_factory(listen_port=port)
     sub = zsession_factory(connect_port=port)

@@ -340,7 +340,7 @@ def test_lockstep_timeouts_bound_sim_time(procs, port, ns, zsession_factory, tmp
 
 def test_sigterm_exits_cleanly_and_record_holds_every_channel(procs, port, ns, zsession_factory,
                                                               tmp_path):
-    pytest.importorskip("drho_world.recorder")
+    pytest.importorskip("drho_world.recording.recorder")
     from mcap.reader import make_reader
 
     scen = write_scenario(tmp_path, disc("a", 0.0, 0.0) + disc("b", 0.0, 1.5))

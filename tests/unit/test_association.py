@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from drho_agent.association import Tracker, TrackerConfig
+from drho_agent.tracking.association import Tracker, TrackerConfig
 from protocol import State
 
 PERIOD = 0.04
@@ -174,7 +174,7 @@ def test_seen_keys_expire_like_the_window():
 def test_single_state_match_is_the_linear_assignment():
     from scipy.optimize import linear_sum_assignment
 
-    from drho_agent.association import _single_match
+    from drho_agent.tracking.association import _single_match
 
     rng = np.random.default_rng(0)
     for _ in range(200):

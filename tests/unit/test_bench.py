@@ -10,7 +10,7 @@ import threading
 import pytest
 
 from drho_world import cli
-from drho_world.bench import (
+from drho_world.bench.fleet import (
     BenchError,
     BenchInterrupted,
     Progress,
@@ -22,10 +22,10 @@ from drho_world.bench import (
     plan_runs,
     run_bench,
 )
+from drho_world.bench.suites import lower_bound_s
 from drho_world.commands import bench as bench_cmd
-from drho_world.metrics import RunMetrics
-from drho_world.scenario import load_scenario
-from drho_world.suites import lower_bound_s
+from drho_world.recording.metrics import RunMetrics
+from protocol.scenario import load_scenario
 
 INSPECT_KEYS = set(RunMetrics().result())
 

@@ -8,10 +8,10 @@ import math
 import numpy as np
 import pytest
 
-from drho_agent.bench_crowd import CrowdError, CrowdResult, run_crowd, summarize
+from drho_agent.bench.crowd import CrowdError, CrowdResult, run_crowd, summarize
 from drho_agent.cli import main
-from drho_agent.config import planner_config_for
-from drho_world.scenario import load_scenario, parse_scenario
+from drho_agent.planning.config import planner_config_for
+from protocol.scenario import load_scenario, parse_scenario
 
 
 def test_two_robots_swap_without_touching_and_no_faster_than_physics():
@@ -82,9 +82,9 @@ def test_cli_prints_json_and_rejects_bad_input(tmp_path, capsys):
 
 
 def test_a_stalled_robot_is_guided_round_a_neighbour_standing_on_its_line():
-    from drho_agent.bench_crowd import _KnownMap, _targets
-    from drho_agent.guide import GuideConfig, StallTrigger
-    from drho_agent.planner import PlannerConfig, WaypointQueue
+    from drho_agent.bench.crowd import _KnownMap, _targets
+    from drho_agent.planning.guide import GuideConfig, StallTrigger
+    from drho_agent.planning.planner import PlannerConfig, WaypointQueue
     from protocol import Waypoint
     from tests.unit.test_guide import _track
 

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from drho_agent import cli
-from drho_agent.bench_perception import SCENES, SENSORS, Drive, record, run_bench, score
+from drho_agent.bench.perception import SCENES, SENSORS, Drive, record, run_bench, score
 
 
 def test_scenes_and_drive_are_sane():
@@ -37,7 +37,7 @@ def test_smoke_run_on_one_scene():
 
 def test_score_of_the_truth_itself_is_perfect():
     scene = SCENES["clutter"]
-    from drho_agent.obstacles import from_message
+    from protocol.geometry import from_message
 
     truth = [from_message(o) for o in scene.obstacles]
     seen = np.ones(len(truth), dtype=bool)

@@ -6,7 +6,7 @@ import json
 
 import pytest
 
-from drho_agent.bench_planner import format_table, make_problem, run_bench
+from drho_agent.bench.planner import format_table, make_problem, run_bench
 from drho_agent.cli import main
 
 KEYS = {"neighbours", "obstacles", "order", "safety", "variables", "constraints", "iterations",

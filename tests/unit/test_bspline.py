@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from drho_agent.bspline import (
+from drho_agent.planning.bspline import (
     SplineSpec,
     bezier_matrix,
     ctrl_segments,

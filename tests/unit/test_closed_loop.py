@@ -10,11 +10,11 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from drho_agent.association import Tracker
-from drho_agent.obstacles import Box
-from drho_agent.planner import Planner, PlannerConfig, WaypointQueue, sample_times
-from drho_agent.regions import build_static_regions
+from drho_agent.planning.planner import Planner, PlannerConfig, WaypointQueue, sample_times
+from drho_agent.planning.regions import build_static_regions
+from drho_agent.tracking.association import Tracker
 from protocol import State, Waypoint, evaluate
+from protocol.geometry import Box
 
 PERIOD = 0.04
 MODELS = {

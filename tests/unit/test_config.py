@@ -1,11 +1,11 @@
-"""Planner configuration from a robot and an override file (drho_agent.config)."""
+"""Planner configuration from a robot and an override file (drho_agent.planning.config)."""
 
 from __future__ import annotations
 
 import pytest
 
-from drho_agent.config import ConfigError, planner_config_for
-from drho_world.scenario import load_scenario
+from drho_agent.planning.config import ConfigError, planner_config_for
+from protocol.scenario import load_scenario
 
 
 def robot(name="disc1"):

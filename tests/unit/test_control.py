@@ -18,8 +18,8 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from drho_world.bench_world import fit_trajectory
-from drho_world.control import (
+from drho_world.bench.world import fit_trajectory
+from drho_world.sim.control import (
     AerialState,
     DiffState,
     PlanReference,
@@ -30,8 +30,8 @@ from drho_world.control import (
     track_holonomic,
     wrap_angle,
 )
-from drho_world.models import MODELS
 from protocol import Trajectory, evaluate
+from protocol.models import MODELS
 
 DT = 0.005
 

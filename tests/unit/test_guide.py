@@ -1,4 +1,4 @@
-"""The guide point around mapped obstacles (drho_agent.guide), alone and in the closed loop."""
+"""The guide point around mapped obstacles (planning.guide), alone and in the closed loop."""
 
 from __future__ import annotations
 
@@ -7,11 +7,23 @@ import math
 import numpy as np
 import pytest
 
-from drho_agent.association import Track, TrackerConfig
-from drho_agent.guide import GuideConfig, StallTrigger, guide_point, line_blocked, standing_discs
-from drho_agent.obstacles import Box, Circle
-from drho_agent.planner import Planner, PlannerConfig, WaypointQueue, prepare_regions, sample_times
+from drho_agent.planning.guide import (
+    GuideConfig,
+    StallTrigger,
+    guide_point,
+    line_blocked,
+    standing_discs,
+)
+from drho_agent.planning.planner import (
+    Planner,
+    PlannerConfig,
+    WaypointQueue,
+    prepare_regions,
+    sample_times,
+)
+from drho_agent.tracking.association import Track, TrackerConfig
 from protocol import State, Waypoint, evaluate
+from protocol.geometry import Box, Circle
 from tests.unit.test_closed_loop import MODELS, PERIOD
 
 R = 0.2

@@ -7,8 +7,8 @@ import math
 import numpy as np
 import pytest
 
-from drho_world.lidar import cast_rays, ray_dt_s, sensor_angles
-from drho_world.physics import static_space
+from drho_world.sim.lidar import cast_rays, ray_dt_s, sensor_angles
+from drho_world.sim.physics import static_space
 from protocol import Obstacle
 
 TOL_M = 1e-6
@@ -140,7 +140,7 @@ def test_sensor_angles_and_timing():
 
 
 def test_own_shape_excluded_other_robots_visible():
-    from drho_world.physics import add_robot
+    from drho_world.sim.physics import add_robot
 
     space = static_space([Obstacle("circle", c=np.array([-3.0, 0.0]), r=0.5)])
     me = add_robot(space, "me", 0.3, 1.0, (0.0, 0.0), 0.0, group=1)

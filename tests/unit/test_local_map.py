@@ -10,17 +10,22 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from drho_agent.local_map import (
+from drho_agent.perception.local_map import (
     LocalMap,
     LocalMapError,
     convex_hull,
     crossing_counts,
     ray_crossings,
     refit_box,
+)
+from protocol.geometry import (
+    Box,
+    Circle,
+    ConvexPolygon,
+    Triangle,
     signed_distance,
     signed_distance_many,
 )
-from drho_agent.obstacles import Box, Circle, ConvexPolygon, Triangle
 
 
 def face_points(x0, x1, y, n=30, noise=0.0, seed=0):

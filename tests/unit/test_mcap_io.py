@@ -9,8 +9,8 @@ import pytest
 from mcap.reader import make_reader
 
 from drho_world.commands.recover import recover
-from drho_world.mcap_io import NotMcapError, RunFile, check_mcap
-from drho_world.recorder import RunWriter
+from drho_world.recording.mcap_io import NotMcapError, RunFile, check_mcap
+from drho_world.recording.recorder import RunWriter
 from protocol import Keys, encode
 from protocol.messages import (
     Clock,

@@ -7,8 +7,8 @@ import math
 import numpy as np
 import pytest
 
-from drho_world import metrics
-from drho_world.metrics import RunMetrics, compute, obstacle_signed_distance
+from drho_world.recording import metrics
+from drho_world.recording.metrics import RunMetrics, compute, obstacle_signed_distance
 from protocol.messages import Diag, Event, Map, Obstacle, RobotInfo, Truth
 
 DT = 0.02  # truth period, s

@@ -8,7 +8,7 @@ import sys
 
 import pytest
 
-from drho_world.models import MODELS, ModelError, get_model, with_overrides
+from protocol.models import MODELS, ModelError, get_model, with_overrides
 
 
 def test_paper_hardware_figures():
@@ -79,7 +79,7 @@ def test_unknown_model_lists_the_choices():
 
 
 def test_scenario_and_models_import_neither_pymunk_nor_zenoh():
-    code = ("import sys, drho_world.scenario, drho_world.models, drho_world.control; "
+    code = ("import sys, protocol.scenario, protocol.models, drho_world.sim.control; "
             "bad = [m for m in ('pymunk', 'zenoh') if m in sys.modules]; "
             "print(bad); sys.exit(1 if bad else 0)")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)

@@ -8,9 +8,9 @@ import math
 import numpy as np
 import pytest
 
-from drho_agent.local_map import LocalMap, ray_crossings, signed_distance_many
-from drho_agent.obstacles import Box, Circle
-from drho_agent.perception import (
+from drho_agent.perception.local_map import LocalMap, ray_crossings
+from drho_agent.perception.pose_history import PoseHistory
+from drho_agent.perception.scan import (
     PerceptionError,
     PerceptionParams,
     extract_clusters,
@@ -18,10 +18,10 @@ from drho_agent.perception import (
     scan_to_clusters,
     update_map,
 )
-from drho_agent.pose_history import PoseHistory
-from drho_world.lidar import cast_rays
-from drho_world.physics import static_space
+from drho_world.sim.lidar import cast_rays
+from drho_world.sim.physics import static_space
 from protocol import Obstacle, Scan
+from protocol.geometry import Box, Circle, signed_distance_many
 
 N = 360
 INC = 2 * math.pi / N

@@ -8,15 +8,15 @@ import numpy as np
 import pymunk
 import pytest
 
-from drho_world.physics import (
+from drho_world.sim.physics import (
     OBSTACLE_TYPE,
     ContactTracker,
     add_robot,
     drive,
-    obstacle_vertices,
     static_space,
 )
 from protocol import Obstacle
+from protocol.geometry import obstacle_vertices
 
 DT = 0.005
 

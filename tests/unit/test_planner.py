@@ -7,8 +7,7 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
-from drho_agent.obstacles import Box
-from drho_agent.planner import (
+from drho_agent.planning.planner import (
     Planner,
     PlannerConfig,
     WaypointQueue,
@@ -19,9 +18,10 @@ from drho_agent.planner import (
     hold_trajectory,
     sample_times,
 )
-from drho_agent.regions import SRC_NEIGHBOUR, build_static_regions
-from drho_agent.solver import SolveResult
+from drho_agent.planning.regions import SRC_NEIGHBOUR, build_static_regions
+from drho_agent.planning.solver import SolveResult
 from protocol import Trajectory, Waypoint, evaluate
+from protocol.geometry import Box
 
 CFG2 = PlannerConfig(order=2, radius_m=0.2, v_max_mps=1.0, a_max_mps2=2.0, sensing_range_m=5.0)
 CFG4 = PlannerConfig(order=4, radius_m=0.3, v_max_mps=1.5, a_max_mps2=2.5, j_max_mps3=8.0,
@@ -45,7 +45,7 @@ def test_sample_times_are_on_an_absolute_grid():
 
 
 def test_config_from_models():
-    models = pytest.importorskip("drho_world.models")
+    models = pytest.importorskip("protocol.models")
     burger = PlannerConfig.from_model(models.MODELS["burger"])
     assert burger.order == 2 and burger.j_max_mps3 is None and burger.limits == (0.22, 1.0)
     assert burger.sensing_range_m == 3.5 and burger.radius_m == models.MODELS["burger"].radius_m
@@ -402,7 +402,7 @@ def test_an_impact_sized_acceleration_is_clamped_to_the_limit():
 
 
 def test_gap_shares_split_by_closing_speed_and_add_up_to_the_whole_gap():
-    from drho_agent.planner import gap_shares
+    from drho_agent.planning.planner import gap_shares
 
     pa, pb = np.array([0.0, 0.0]), np.array([2.0, 0.0])
     st = lambda p, v: (0.0, p, np.asarray(v, float), np.zeros(2))  # noqa: E731
@@ -420,7 +420,7 @@ def test_gap_shares_split_by_closing_speed_and_add_up_to_the_whole_gap():
 
 
 def test_jerk_limited_robots_keep_more_margin_the_faster_they_go():
-    from drho_agent.planner import neighbour_margin
+    from drho_agent.planning.planner import neighbour_margin
 
     assert neighbour_margin([1.0, 0.0], CFG2) == pytest.approx(CFG2.neighbour_margin_m)
     assert neighbour_margin([0.0, 0.0], CFG4) == pytest.approx(CFG4.neighbour_margin_m)
@@ -519,7 +519,7 @@ def test_neighbour_rows_reach_only_the_neighbour_horizon(horizon_s):
 
 
 def test_closing_speeds_are_signed_along_the_line_between_the_robots():
-    from drho_agent.planner import approach_speeds, closing_speeds
+    from drho_agent.planning.planner import approach_speeds, closing_speeds
 
     st = lambda p, v: (0.0, np.asarray(p, float), np.asarray(v, float), np.zeros(2))  # noqa: E731
     out = closing_speeds(approach_speeds(
@@ -570,7 +570,7 @@ def test_a_robot_parked_on_its_goal_holds_without_a_qp_and_the_qp_agrees(cfg):
                                    [[Box([2.5, 0.5], [0.2, 1.0])]] * len(times),
                                    cfg.sensing_range_m, cfg, times_s=times)
     nb = _Standing([3.0, -1.5], 0.2)
-    from drho_agent.planner import hold_trajectory
+    from drho_agent.planning.planner import hold_trajectory
 
     prev = hold_trajectory(t - 0.04, goal, cfg)
     zero = np.zeros(2)
@@ -590,7 +590,7 @@ def test_a_robot_parked_on_its_goal_holds_without_a_qp_and_the_qp_agrees(cfg):
 @pytest.mark.parametrize("case", ["moving", "off_goal", "neighbour_near", "old_plan_moves",
                                   "timed_end_velocity", "not_final"])
 def test_a_robot_is_parked_only_at_rest_on_its_goal_with_no_neighbour_near(case):
-    from drho_agent.planner import hold_trajectory
+    from drho_agent.planning.planner import hold_trajectory
 
     cfg = CFG2
     goal = np.array([0.0, 0.0])

@@ -9,8 +9,8 @@ import pytest
 
 pytest.importorskip("matplotlib")
 
-from drho_world import plot  # noqa: E402
 from drho_world.cli import main  # noqa: E402
+from drho_world.recording import plot  # noqa: E402
 from protocol import Keys, encode  # noqa: E402
 from tests.helpers import assert_png_drawn  # noqa: E402
 from tests.unit.test_mcap_io import _diag, synthetic_run, write_run  # noqa: E402

@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from drho_agent.pose_history import PoseHistory, PoseHistoryError
+from drho_agent.perception.pose_history import PoseHistory, PoseHistoryError
 
 
 def _filled(times, xy_of_t, yaw_of_t, **kw) -> PoseHistory:

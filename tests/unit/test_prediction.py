@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from drho_agent.prediction import (
+from drho_agent.tracking.prediction import (
     PredictionConfig,
     Predictor,
     fit_window,
@@ -121,7 +121,7 @@ def test_wild_window_is_speed_capped():
 
 
 def test_batched_fit_and_evaluation_match_one_by_one():
-    from drho_agent.prediction import evaluate_many, fit_windows
+    from drho_agent.tracking.prediction import evaluate_many, fit_windows
 
     cfg = PredictionConfig()
     rng = np.random.default_rng(1)
@@ -173,7 +173,7 @@ def _mixed_predictors(rng, cfg):
 def test_evaluate_many_matches_one_by_one_on_every_path(shift):
     """Batched evaluation (polynomial, capped, constant acceleration; times partly before the
     newest stamp) agrees with Predictor.evaluate row by row."""
-    from drho_agent.prediction import evaluate_many
+    from drho_agent.tracking.prediction import evaluate_many
 
     cfg = PredictionConfig()
     preds = _mixed_predictors(np.random.default_rng(2), cfg)
@@ -186,7 +186,7 @@ def test_evaluate_many_matches_one_by_one_on_every_path(shift):
 
 
 def test_batched_speed_cap_is_the_one_by_one_cap():
-    from drho_agent.prediction import _cap_speed, _cap_speed_rows
+    from drho_agent.tracking.prediction import _cap_speed, _cap_speed_rows
 
     rng = np.random.default_rng(4)
     t = np.sort(rng.uniform(0.0, 3.0, 30))

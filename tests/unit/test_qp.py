@@ -5,13 +5,13 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from drho_agent.bspline import SplineSpec, segment_of
-from drho_agent.obstacles import Box, Circle, Triangle
-from drho_agent.qp import QP, PlanProblem, build_qp
-from drho_agent.regions import SRC_NEIGHBOUR, RegionSet, build_static_regions, contract
-from drho_agent.robot_size import footprint
-from drho_agent.solver import STATUS_INVALID, STATUS_SOLVED, QPSolver
+from drho_agent.planning.bspline import SplineSpec, segment_of
+from drho_agent.planning.qp import QP, PlanProblem, build_qp
+from drho_agent.planning.regions import SRC_NEIGHBOUR, RegionSet, build_static_regions, contract
+from drho_agent.planning.solver import STATUS_INVALID, STATUS_SOLVED, QPSolver
+from drho_agent.tracking.robot_size import footprint
 from protocol import Trajectory, evaluate
+from protocol.geometry import Box, Circle, Triangle
 
 OCT = np.cos(np.pi / 8)
 DIRS = np.array([[1.0, 0.0], [0.0, 1.0], [np.sqrt(0.5), np.sqrt(0.5)],
@@ -278,7 +278,7 @@ def test_cached_blocks_do_not_leak_into_the_qp(modes):
 
 
 def test_end_time_insertion_is_numpys_unique():
-    from drho_agent.qp import _with_end
+    from drho_agent.planning.qp import _with_end
 
     rng = np.random.default_rng(0)
     for _ in range(200):
@@ -290,7 +290,7 @@ def test_end_time_insertion_is_numpys_unique():
 
 
 def test_slack_layout_numbers_groups_like_unique():
-    from drho_agent.qp import _slack_layout
+    from drho_agent.planning.qp import _slack_layout
 
     rng = np.random.default_rng(1)
     for _ in range(100):
@@ -310,7 +310,7 @@ def test_slack_layout_numbers_groups_like_unique():
 def test_hull_vertices_are_convexhulls():
     from scipy.spatial import ConvexHull
 
-    from drho_agent.qp import _hull_vertices_2d
+    from drho_agent.planning.qp import _hull_vertices_2d
 
     rng = np.random.default_rng(2)
     for k in range(300):
@@ -359,7 +359,7 @@ def test_a_limit_octagon_turned_to_the_heading_lets_a_straight_run_reach_full_sp
     # octagon at 0, 45 and 90 deg): the fixed octagon caps the cruise at cos(22.5 deg) of v_max;
     # turned so that a vertex points along the run (``limit_align``), it reaches v_max, and
     # the speed stays within v_max everywhere either way.
-    from drho_agent.planner import Planner, PlannerConfig
+    from drho_agent.planning.planner import Planner, PlannerConfig
     from protocol import Waypoint, evaluate
 
     u = np.array([np.cos(np.radians(heading_deg)), np.sin(np.radians(heading_deg))])
@@ -384,7 +384,7 @@ def test_limit_reach_is_the_polygon_of_the_limit_rows(n_dirs):
     # Along every direction, the largest vector the limit rows let through (found by a line
     # search against the rows themselves) has the length limit_reach says; the inscribed
     # polygons touch the norm limit at their vertices and lose cos(pi / 2n) on their faces.
-    from drho_agent.qp import _dirs, limit_reach
+    from drho_agent.planning.qp import _dirs, limit_reach
 
     dirs, fac = _dirs(n_dirs)
     reach = []
@@ -404,7 +404,7 @@ def test_limit_reach_is_the_polygon_of_the_limit_rows(n_dirs):
 
 
 def test_a_sixteen_gon_limit_lets_a_run_along_an_octagon_face_go_faster():
-    from drho_agent.planner import Planner, PlannerConfig
+    from drho_agent.planning.planner import Planner, PlannerConfig
     from protocol import Waypoint, evaluate
 
     top = {}

@@ -4,9 +4,9 @@ from __future__ import annotations
 
 import pytest
 
+from drho_world.bench.suites import SUITES
 from drho_world.reachability import sealed_goals
-from drho_world.scenario import is_random_scenario, list_scenarios, load_scenario, parse_scenario
-from drho_world.suites import SUITES
+from protocol.scenario import is_random_scenario, list_scenarios, load_scenario, parse_scenario
 from tests.helpers import gate_toml
 
 # gate_toml's defaults: a 3 m corridor (wall faces at y = +-1.5), two fireflies (r 0.3) parked

@@ -7,8 +7,7 @@ import pytest
 from hypothesis import HealthCheck, assume, given, settings
 from hypothesis import strategies as st
 
-from drho_agent.obstacles import Box, Circle, ConvexPolygon, Triangle
-from drho_agent.regions import (
+from drho_agent.planning.regions import (
     SRC_NEIGHBOUR,
     SRC_OBSTACLE,
     SRC_RANGE,
@@ -21,7 +20,8 @@ from drho_agent.regions import (
     hold_at_contact,
     polygon,
 )
-from drho_agent.robot_size import Footprint, footprint
+from drho_agent.tracking.robot_size import Footprint, footprint
+from protocol.geometry import Box, Circle, ConvexPolygon, Triangle
 
 RANGE = 5.0
 

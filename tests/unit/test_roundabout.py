@@ -7,8 +7,8 @@ import math
 import numpy as np
 import pytest
 
-from drho_agent.planner import GoalTerms, PlannerConfig, _add_roundabout
-from drho_agent.roundabout import (
+from drho_agent.planning.planner import GoalTerms, PlannerConfig, _add_roundabout
+from drho_agent.planning.roundabout import (
     meeting_points,
     ring_radius_m,
     roundabout_direction,
@@ -167,8 +167,8 @@ def test_a_jittered_circle_crowd_circles_as_one():
     # comes near counts (roundabout_clear_m): with the first 0.3 m, robots bent off their
     # straight runs dropped it and cut across the middle, and this layout of circle-8 took
     # 12.16 s; the twelve --jitter 0.03 layouts took 10.5-12.2 s then, 10.1-10.2 s now.
-    from drho_agent.bench_crowd import run_crowd
-    from drho_world.scenario import jitter_starts, load_scenario
+    from drho_agent.bench.crowd import run_crowd
+    from protocol.scenario import jitter_starts, load_scenario
 
     res = run_crowd(jitter_starts(load_scenario("circle-8"), 0.03, 5))
     assert res.reached == 8 and res.min_separation_m > 0.0

@@ -7,17 +7,17 @@ import math
 import numpy as np
 import pytest
 
-from drho_world.scenario import (
+from protocol import Obstacle
+from protocol.geometry import obstacle_distance
+from protocol.scenario import (
     ScenarioError,
     circle_scenario,
     jitter_starts,
     list_scenarios,
     load_scenario,
-    obstacle_distance,
     parse_scenario,
     polygon_problem,
 )
-from protocol import Obstacle
 from tests.helpers import clearances_needed
 
 BUILTINS = ["default", "empty-swap-2", "circle-8", "intersection-4", "unstructured-firefly"]

@@ -7,18 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from drho_world.scenario import (
-    START_CLEARANCE_M,
-    ScenarioError,
-    cross_walls,
-    is_random_scenario,
-    list_scenarios,
-    load_scenario,
-    obstacle_distance,
-    parse_scenario,
-    seeded_name,
-)
-from drho_world.suites import (
+from drho_world.bench.suites import (
     LITERATURE,
     PAPER,
     SUITES,
@@ -26,6 +15,17 @@ from drho_world.suites import (
     lower_bound_s,
     makespan_ratio,
     robot_lower_bound_s,
+)
+from protocol.geometry import obstacle_distance
+from protocol.scenario import (
+    START_CLEARANCE_M,
+    ScenarioError,
+    cross_walls,
+    is_random_scenario,
+    list_scenarios,
+    load_scenario,
+    parse_scenario,
+    seeded_name,
 )
 from tests.helpers import clearances_needed
 

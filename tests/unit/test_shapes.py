@@ -8,11 +8,9 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from drho_agent.local_map import signed_distance_many
-from drho_agent.obstacles import Box, Circle, ConvexPolygon
-from drho_agent.perception import PerceptionParams, extract_clusters
-from drho_agent.pose_history import PoseHistory
-from drho_agent.shapes import (
+from drho_agent.perception.pose_history import PoseHistory
+from drho_agent.perception.scan import PerceptionParams, extract_clusters
+from drho_agent.perception.shapes import (
     DEFAULT_METHOD,
     DEFAULT_PARAMS,
     METHODS,
@@ -21,9 +19,10 @@ from drho_agent.shapes import (
     detect_shape,
     detect_shapes,
 )
-from drho_world.lidar import cast_rays
-from drho_world.physics import static_space
+from drho_world.sim.lidar import cast_rays
+from drho_world.sim.physics import static_space
 from protocol import Obstacle, Scan
+from protocol.geometry import Box, Circle, ConvexPolygon, signed_distance_many
 
 N_RAYS = 360
 RANGE_M = 5.0

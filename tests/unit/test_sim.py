@@ -8,11 +8,11 @@ import math
 import numpy as np
 import pytest
 
-from drho_world.bench_world import bench_one, fit_trajectory, format_table, straight_trajectory
-from drho_world.control import PlanReference
-from drho_world.scenario import load_scenario, parse_scenario
-from drho_world.sim import STALE_AFTER_S, SimError, SimWorld
+from drho_world.bench.world import bench_one, fit_trajectory, format_table, straight_trajectory
+from drho_world.sim.control import PlanReference
+from drho_world.sim.world import STALE_AFTER_S, SimError, SimWorld
 from protocol import Goal, Trajectory, Waypoint, evaluate
+from protocol.scenario import load_scenario, parse_scenario
 from tests.unit.test_control import ramp_path, tracking_error
 
 

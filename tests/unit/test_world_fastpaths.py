@@ -10,13 +10,13 @@ import numpy as np
 import pymunk
 import pytest
 
-from drho_world.bench_world import fit_trajectory, straight_trajectory
-from drho_world.control import PlanReference, hypot2
-from drho_world.lidar import cast_rays, cast_segments, ray_filter, sensor_angles
-from drho_world.physics import add_robot, drive, new_space, static_space
-from drho_world.scenario import load_scenario
-from drho_world.sim import SimWorld
+from drho_world.bench.world import fit_trajectory, straight_trajectory
+from drho_world.sim.control import PlanReference, hypot2
+from drho_world.sim.lidar import cast_rays, cast_segments, ray_filter, sensor_angles
+from drho_world.sim.physics import add_robot, drive, new_space, static_space
+from drho_world.sim.world import SimWorld
 from protocol import Obstacle, Trajectory
+from protocol.scenario import load_scenario
 
 
 def _restamped(tr: Trajectory, stamp: float) -> Trajectory:

@@ -1,0 +1,372 @@
+"""The bench: many scenarios (x seeds) run as fleets in lockstep, one table of their metrics.
+
+The pure part plans the runs (``plan_runs``: suites and names -> ``RunSpec``), turns each run's
+inspect report into a row (``make_row``), aggregates rows per scenario (``aggregate``) and formats
+the table and JSON. Running is delegated to a *runner*, a callable ``RunSpec -> (exit status,
+inspect report or None)``: ``LauncherRunner`` starts the real fleet through the launcher; tests
+inject a fake one. ``run_bench`` joins the two and reports progress.
+
+Row keys: ``scenario`` (the bench name, e.g. ``random-swap-10``), ``seed``, ``random``, ``name``
+(what was launched, ``random-swap-10-s2``), ``status`` (the launcher's exit status: 0 success,
+1 collision or goal missed, 2 scenario error, 3 crash), ``record``, every inspect key, then
+``lower_bound_s``, ``makespan_ratio`` and ``stalled`` (inspect's list of stalled robots).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import math
+import os
+import sys
+import threading
+import time
+from collections.abc import Callable, Iterable
+from dataclasses import dataclass
+from pathlib import Path
+
+from drho_world.bench.suites import SUITES, expand, lower_bound_s, makespan_ratio
+from protocol.scenario import ScenarioError, is_random_scenario, load_scenario, seeded_name
+
+EXIT_OK, EXIT_FAILED, EXIT_USAGE, EXIT_CRASH = 0, 1, 2, 3
+
+
+class BenchError(ValueError):
+    """Bad bench arguments (an unknown scenario or suite, a bad seed count)."""
+
+
+@dataclass(frozen=True)
+class RunSpec:
+    """One run: bench scenario ``scenario`` with ``seed`` (launched as ``name``)."""
+
+    index: int
+    scenario: str
+    seed: int
+    random: bool
+    name: str
+    robots: int
+    lower_bound_s: float
+    duration_s: float
+
+
+Report = dict
+Runner = Callable[[RunSpec], "tuple[int, Report | None]"]
+
+
+def plan_runs(targets: Iterable[str], seeds: int = 1) -> list[RunSpec]:
+    """Suites and scenario names -> the runs: a random scenario once per seed ``0..seeds-1``, a
+    fixed one once (with its own seed). Every scenario is loaded (and so validated) here."""
+    if isinstance(seeds, bool) or not isinstance(seeds, int) or seeds < 1:
+        raise BenchError(f"--seeds: expected an integer >= 1, got {seeds!r}")
+    names = expand(list(targets))
+    if not names:
+        raise BenchError("expected at least one suite or scenario")
+    runs: list[RunSpec] = []
+    for base in names:
+        random = is_random_scenario(base)
+        for seed in (range(seeds) if random else [None]):
+            try:
+                sc = load_scenario(base, seed=seed)
+            except ScenarioError as exc:
+                suites = ", ".join(SUITES)
+                raise BenchError(f"{exc} (suites: {suites})") from None
+            runs.append(RunSpec(
+                index=len(runs), scenario=base, seed=sc.seed, random=random,
+                name=seeded_name(base, sc.seed) if random else base, robots=len(sc.robots),
+                lower_bound_s=round(lower_bound_s(sc), 4), duration_s=sc.duration_s))
+    return runs
+
+
+def _empty_report() -> Report:
+    """The inspect dict of a run with no data: every key, no values."""
+    from drho_world.recording.metrics import RunMetrics
+
+    return RunMetrics().result()
+
+
+def make_row(spec: RunSpec, status: int, report: Report | None, record: str | None = None,
+             error: str | None = None) -> dict:
+    """One run's row: the spec, the launcher's status, every inspect key, the bound and ratio."""
+    rep = dict(report) if report is not None else _empty_report()
+    rep.pop("scenario", None)  # the recorded name (``free-6-s2``) is ``name`` here
+    row = {"scenario": spec.scenario, "seed": spec.seed, "random": spec.random,
+           "name": spec.name, "status": int(status), "record": record}
+    if error:
+        row["error"] = error
+    row.update(rep)
+    row["lower_bound_s"] = spec.lower_bound_s
+    row["makespan_ratio"] = makespan_ratio(rep.get("makespan_s"), spec.lower_bound_s)
+    row["stalled"] = rep.get("stalled")
+    return row
+
+
+class BenchInterrupted(Exception):
+    """The bench was stopped (SIGINT/SIGTERM) before every run was done; ``rows`` has the
+    finished ones."""
+
+    def __init__(self, rows: list[dict]) -> None:
+        super().__init__(f"interrupted after {len(rows)} runs")
+        self.rows = rows
+
+
+def run_bench(specs: list[RunSpec], runner: Runner, progress: Progress | None = None,
+              stop: threading.Event | None = None) -> list[dict]:
+    """Run every spec through ``runner`` in order; rows in the same order. A runner that raises
+    is a crashed run (status 3, the error kept in the row); the bench goes on. ``stop`` set (or
+    a KeyboardInterrupt) ends it with ``BenchInterrupted``; the run it cut short is dropped."""
+    rows: list[dict] = []
+    try:
+        for spec in specs:
+            if stop is not None and stop.is_set():
+                raise BenchInterrupted(rows)
+            if progress is not None:
+                progress.begin(spec)
+            try:
+                status, report = runner(spec)
+                row = make_row(spec, status, report, getattr(runner, "last_record", None))
+            except KeyboardInterrupt:
+                raise BenchInterrupted(rows) from None
+            except Exception as exc:  # a broken run must not lose the others' results
+                row = make_row(spec, EXIT_CRASH, None, getattr(runner, "last_record", None),
+                               error=f"{type(exc).__name__}: {exc}")
+            if stop is not None and stop.is_set():
+                raise BenchInterrupted(rows)  # this run was cut short: not a result
+            rows.append(row)
+            if progress is not None:
+                progress.end(row)
+    finally:
+        if progress is not None:
+            progress.close()
+    return rows
+
+
+def exit_status(rows: list[dict]) -> int:
+    """0 when every run ran (even if some failed: the table says so), 3 if one crashed."""
+    return EXIT_CRASH if any(_crashed(r) for r in rows) else EXIT_OK
+
+
+def _crashed(row: dict) -> bool:
+    # 2 cannot happen for a planned (validated) run unless something is broken: a crash too.
+    return row["status"] not in (EXIT_OK, EXIT_FAILED)
+
+
+# ---------------------------------------------------------------------------------------------
+# Aggregation and text
+
+
+def _collisions(row: dict) -> int | None:
+    c = row.get("collisions")
+    if not c:
+        return None
+    return int(c.get("robot_robot", 0)) + int(c.get("robot_obstacle", 0))
+
+
+def _get(row: dict, *path):
+    x = row
+    for k in path:
+        if not isinstance(x, dict):
+            return None
+        x = x.get(k)
+    return x
+
+
+def _mean(xs) -> float | None:
+    xs = [float(x) for x in xs if x is not None]
+    return sum(xs) / len(xs) if xs else None
+
+
+def _summary(label: str, rows: list[dict]) -> dict:
+    coll = [_collisions(r) for r in rows]
+    clear = [r.get("min_clearance_m") for r in rows if r.get("min_clearance_m") is not None]
+    fb = [_get(r, "plan", "feedback_ms", "p95") for r in rows]
+    fb = [x for x in fb if x is not None]
+    stalled = [len(r["stalled"]) for r in rows if r.get("stalled") is not None]
+    timed = [r for r in rows if r.get("makespan_s") is not None]
+    return {
+        "scenario": label,
+        "runs": len(rows),
+        "success": sum(bool(r.get("success")) for r in rows),
+        "crashed": sum(_crashed(r) for r in rows),
+        "success_rate": (sum(bool(r.get("success")) for r in rows) / len(rows)) if rows else None,
+        "collisions": sum(c for c in coll if c is not None) if any(
+            c is not None for c in coll) else None,
+        "min_clearance_m": min(clear) if clear else None,
+        "makespan_s": _mean(r.get("makespan_s") for r in rows),
+        # Over the runs with a makespan (if any), so that makespan / bound ~ ratio in the table.
+        "lower_bound_s": _mean(r.get("lower_bound_s") for r in (timed or rows)),
+        "makespan_ratio": _mean(r.get("makespan_ratio") for r in rows),
+        "makespan_ratio_max": max((r["makespan_ratio"] for r in rows
+                                   if r.get("makespan_ratio") is not None), default=None),
+        "path_length_ratio": _mean(r.get("path_length_ratio") for r in rows),
+        "plan_rate_hz": _mean(_get(r, "plan", "rate_hz") for r in rows),
+        "feedback_ms_p95": max(fb) if fb else None,
+        "stalled": sum(stalled) if stalled else None,
+    }
+
+
+def aggregate(rows: list[dict]) -> list[dict]:
+    """One summary per scenario (in first-run order) and a last one, ``all``, over every run.
+
+    Means over the runs that have the figure (makespan only exists when all robots reached);
+    min clearance is the minimum, feedback p95 the worst run's, collisions and stalled robots
+    are totals.
+    """
+    groups: dict[str, list[dict]] = {}
+    for r in rows:
+        groups.setdefault(r["scenario"], []).append(r)
+    out = [_summary(name, rs) for name, rs in groups.items()]
+    if len(groups) > 1:
+        out.append(_summary("all", rows))
+    return out
+
+
+def _fmt(x, digits: int = 2) -> str:
+    if x is None:
+        return "-"
+    if isinstance(x, float):
+        return f"{x:.{digits}f}" if math.isfinite(x) else "-"
+    return str(x)
+
+
+TABLE_COLUMNS = ("scenario", "runs", "success", "coll", "min clr m", "makespan s", "LB s",
+                 "ratio", "path", "plan Hz", "fb p95 ms", "stalled")
+
+
+def format_table(summaries: list[dict]) -> str:
+    """The bench table: one line per scenario (and ``all``)."""
+    lines = [TABLE_COLUMNS]
+    for s in summaries:
+        rate = s["success_rate"]
+        success = f"{s['success']}/{s['runs']}" + (f" {100 * rate:.0f}%" if rate is not None
+                                                  else "")
+        if s["crashed"]:
+            success += f" ({s['crashed']} crashed)"
+        lines.append((
+            s["scenario"], str(s["runs"]), success, _fmt(s["collisions"]),
+            _fmt(s["min_clearance_m"], 3), _fmt(s["makespan_s"], 1), _fmt(s["lower_bound_s"], 1),
+            _fmt(s["makespan_ratio"], 2), _fmt(s["path_length_ratio"], 2),
+            _fmt(s["plan_rate_hz"], 1), _fmt(s["feedback_ms_p95"], 1), _fmt(s["stalled"]),
+        ))
+    widths = [max(len(row[i]) for row in lines) for i in range(len(TABLE_COLUMNS))]
+    text = []
+    for k, row in enumerate(lines):
+        if k == len(lines) - 1 and k > 1 and summaries[-1]["scenario"] == "all":
+            text.append("  ".join("-" * w for w in widths))
+        text.append("  ".join(c.ljust(widths[i]) if i == 0 else c.rjust(widths[i])
+                              for i, c in enumerate(row)).rstrip())
+    return "\n".join(text)
+
+
+def bench_json(rows: list[dict]) -> dict:
+    """``{"runs": [row, ...], "summary": [per scenario, ..., all]}``."""
+    return {"runs": rows, "summary": aggregate(rows)}
+
+
+# ---------------------------------------------------------------------------------------------
+# Progress on stderr
+
+
+class Progress:
+    """``bench [3/12] 25%  circle-16  elapsed 0:02:13``: redrawn in place every second on a
+    terminal (a thread ticks the clock), one line per run start and end otherwise."""
+
+    def __init__(self, total: int, stream=None, tty: bool | None = None,
+                 clock: Callable[[], float] = time.monotonic) -> None:
+        self.total = total
+        self.stream = stream if stream is not None else sys.stderr
+        self.tty = self.stream.isatty() if tty is None else tty
+        self.clock = clock
+        self.t0 = clock()
+        self.done = 0
+        self.current: RunSpec | None = None
+        self._lock = threading.Lock()
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        if self.tty:
+            self._thread = threading.Thread(target=self._tick, name="bench-progress",
+                                            daemon=True)
+            self._thread.start()
+
+    def _elapsed(self) -> str:
+        s = int(self.clock() - self.t0)
+        return f"{s // 3600}:{s // 60 % 60:02d}:{s % 60:02d}"
+
+    def line(self) -> str:
+        pct = 100 * self.done / self.total if self.total else 100.0
+        cur = ""
+        if self.current is not None:
+            cur = f"  {self.current.name} ({self.current.robots} robots)"
+        return (f"bench [{self.done}/{self.total}] {pct:3.0f}%{cur}  "
+                f"elapsed {self._elapsed()}")
+
+    def _write(self, text: str, final: bool = False) -> None:
+        with self._lock:
+            if self.tty:
+                self.stream.write("\r\x1b[K" + text + ("\n" if final else ""))
+            else:
+                self.stream.write(text + "\n")
+            self.stream.flush()
+
+    def _tick(self) -> None:
+        while not self._stop.wait(1.0):
+            if self.current is not None:
+                self._write(self.line())
+
+    def begin(self, spec: RunSpec) -> None:
+        self.current = spec
+        self._write(self.line())
+
+    def end(self, row: dict) -> None:
+        self.done += 1
+        spec, self.current = self.current, None
+        what = {EXIT_OK: "ok", EXIT_FAILED: "failed"}.get(row["status"], "crashed")
+        name = spec.name if spec is not None else row.get("name")
+        self._write(f"bench [{self.done}/{self.total}] {name}: {what}  "
+                    f"elapsed {self._elapsed()}", final=True)
+
+    def close(self) -> None:
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(2.0)
+
+
+# ---------------------------------------------------------------------------------------------
+# The real runner
+
+
+class LauncherRunner:
+    """Runs a spec as a fleet through ``drho_world.launcher``: lockstep, as fast as the machine
+    allows, one namespace per run, the recording and logs under ``out_dir``.
+
+    The run's name carries its seed (``free-6-s2``), so the world and every agent build the same
+    random layout from the name alone; ``seed`` also goes to the launcher (the world's noise).
+    The launcher's own lines (and the summary it prints) go to ``<run>.launch.txt``.
+    """
+
+    def __init__(self, out_dir: str | Path, planner_config: str | None = None,
+                 start_timeout_s: float = 60.0) -> None:
+        self.out_dir = Path(out_dir)
+        self.planner_config = planner_config
+        self.start_timeout_s = start_timeout_s
+        self.last_record: str | None = None
+        self._tag = f"bench-{os.getpid()}"
+
+    def paths(self, spec: RunSpec) -> tuple[Path, Path, Path]:
+        stem = f"{spec.index:03d}-{spec.name}"
+        return (self.out_dir / f"{stem}.mcap", self.out_dir / f"{stem}.logs",
+                self.out_dir / f"{stem}.launch.txt")
+
+    def __call__(self, spec: RunSpec) -> tuple[int, Report | None]:
+        from drho_world.launcher import Launcher, LaunchOptions
+
+        record, log_dir, launch_log = self.paths(spec)
+        self.out_dir.mkdir(parents=True, exist_ok=True)
+        self.last_record = str(record)
+        opts = LaunchOptions(
+            scenario=spec.name, record=str(record), namespace=f"{self._tag}-{spec.index}",
+            lockstep=True, rtf=0.0, seed=spec.seed, quiet=True, log_dir=str(log_dir),
+            planner_config=self.planner_config, start_timeout_s=self.start_timeout_s,
+        )
+        with launch_log.open("w") as out, contextlib.redirect_stdout(out):
+            launcher = Launcher(opts, out=out)
+            status = launcher.run()
+        return status, getattr(launcher, "report", None)

@@ -1,0 +1,261 @@
+"""The run recorder: every message under ``drho/<ns>/**`` into one MCAP file, streamed to disk.
+
+``RunWriter`` is the file side (no Zenoh): one channel per key (topic = the full key expression,
+message encoding ``msgpack``, the key's JSON Schema registered once per type), the payload exactly
+as received (malformed included, but counted), log time = receive time, publish time = the
+message's sim ``stamp``. It cuts zstd chunks itself and flushes each to the OS at once, so a killed
+recorder leaves a file readable to its last chunk (at most ``chunk_size`` bytes or
+``flush_interval_s`` of data lost).
+
+``Recorder`` adds the Zenoh side: a subscriber whose callback only enqueues (bounded queue,
+overflow counted), a writer thread, and a ``ready/recorder`` liveliness token.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import queue
+import threading
+import time
+from datetime import UTC, datetime
+from pathlib import Path
+
+from drho_world.recording.mcap_io import DRHO_METADATA, STATS_METADATA, RecordingError
+from protocol import codec, schemas
+from protocol.errors import ProtocolError
+from protocol.keys import Keys, message_type_for_relative
+from protocol.messages import PROTOCOL_VERSION
+
+log = logging.getLogger(__name__)
+
+MESSAGE_ENCODING = "msgpack"
+SCHEMA_ENCODING = "jsonschema"
+_MESSAGE_OVERHEAD = 31  # bytes of an MCAP message record besides its payload
+_MAX_TIME_NS = 2**63 - 1
+
+
+def drho_version() -> str:
+    try:
+        from importlib.metadata import version
+
+        return version("drho")
+    except Exception:
+        return "unknown"
+
+
+class RunWriter:
+    """Writes one run's messages to an MCAP file (``write`` from a single thread only)."""
+
+    def __init__(self, path: str | Path, keys: Keys, *, chunk_size: int = 256 * 1024,
+                 flush_interval_s: float = 1.0, start_wall_ns: int | None = None) -> None:
+        from mcap.writer import CompressionType, IndexType, Writer
+
+        if chunk_size < 1:
+            raise RecordingError(f"chunk_size: expected >= 1 byte, got {chunk_size}")
+        self.path = Path(path)
+        self.keys = keys
+        self.chunk_size = int(chunk_size)
+        self.flush_interval_s = float(flush_interval_s)
+        try:
+            self._stream = self.path.open("wb")
+        except OSError as exc:
+            raise RecordingError(f"{self.path}: cannot write: {exc.strerror or exc}") from None
+        # The library's own chunk cut is a backstop only: ours (below) also flushes the stream.
+        # No per-chunk message indexes: the writer keeps them all in memory until finish (per
+        # chunk x channel), which grows without bound over a long run; chunk indexes suffice.
+        self._w = Writer(self._stream, chunk_size=2 * self.chunk_size + 1024,
+                         compression=CompressionType.ZSTD,
+                         index_types=IndexType.ALL & ~IndexType.MESSAGE)
+        self._w.start(profile="", library=f"drho-recorder/{drho_version()}")
+        start_ns = time.time_ns() if start_wall_ns is None else int(start_wall_ns)
+        self._w.add_metadata(DRHO_METADATA, {
+            "namespace": keys.ns,
+            "start_wall_time": datetime.fromtimestamp(start_ns / 1e9, UTC).isoformat(),
+            "start_wall_time_ns": str(start_ns),
+            "drho_version": drho_version(),
+            "protocol_version": str(PROTOCOL_VERSION),
+        })
+        self._stream.flush()
+        self._schemas: dict[str, int] = {}
+        self._channels: dict[str, tuple[int, str, str | None]] = {}  # key -> id, rel, type
+        self._seq: dict[int, int] = {}
+        self.counts: dict[str, int] = {}
+        self.malformed: dict[str, int] = {}
+        self._pending = 0
+        self._last_flush = time.monotonic()
+        self._closed = False
+
+    def _channel(self, key: str) -> tuple[int, str, str | None]:
+        ch = self._channels.get(key)
+        if ch is not None:
+            return ch
+        try:
+            rel = self.keys.relative(key)
+        except ProtocolError:
+            rel = key
+        type_name = message_type_for_relative(rel)
+        schema_id = 0  # keys outside the contract get a schemaless channel
+        if type_name is not None:
+            schema_id = self._schemas.get(type_name, 0)
+            if not schema_id:
+                schema_id = self._w.register_schema(
+                    type_name, SCHEMA_ENCODING, schemas.json_schema_bytes(type_name))
+                self._schemas[type_name] = schema_id
+        cid = self._w.register_channel(key, MESSAGE_ENCODING, schema_id)
+        self._channels[key] = ch = (cid, rel, type_name)
+        return ch
+
+    def write(self, key: str, data: bytes, log_time_ns: int) -> None:
+        """Record one payload received on full key ``key`` at wall time ``log_time_ns``."""
+        if self._closed:
+            raise RecordingError("write after close")
+        cid, rel, type_name = self._channel(key)
+        publish_ns = log_time_ns
+        if type_name is not None:
+            try:
+                stamp = codec.decode_named(type_name, data).stamp
+                ns = round(stamp * 1e9)
+                if 0 <= ns <= _MAX_TIME_NS:
+                    publish_ns = ns
+            except ProtocolError:
+                self.malformed[rel] = self.malformed.get(rel, 0) + 1
+        seq = self._seq.get(cid, 0)
+        self._seq[cid] = (seq + 1) & 0xFFFFFFFF
+        self._w.add_message(cid, log_time=log_time_ns, data=data, publish_time=publish_ns,
+                            sequence=seq)
+        self.counts[rel] = self.counts.get(rel, 0) + 1
+        self._pending += len(data) + _MESSAGE_OVERHEAD + len(key)
+        if self._pending >= self.chunk_size:
+            self.flush()
+
+    def tick(self) -> None:
+        """Flush a partly filled chunk that has waited ``flush_interval_s``."""
+        if self._pending and time.monotonic() - self._last_flush >= self.flush_interval_s:
+            self.flush()
+
+    def flush(self) -> None:
+        """End the current chunk and hand it to the OS."""
+        self._w.flush()
+        self._pending = 0
+        self._last_flush = time.monotonic()
+
+    def close(self, overflow: int = 0) -> None:
+        """Write the statistics metadata and the summary, then close the file (idempotent)."""
+        if self._closed:
+            return
+        self._closed = True
+        try:
+            self._w.add_metadata(STATS_METADATA, {
+                "counts": json.dumps(self.counts, sort_keys=True),
+                "malformed": json.dumps(self.malformed, sort_keys=True),
+                "overflow": str(int(overflow)),
+            })
+            self._w.finish()
+        finally:
+            self._stream.close()
+
+
+_STOP = object()
+
+
+class Recorder:
+    """Records every key of ``keys``' namespace heard on ``session`` to ``path``."""
+
+    def __init__(self, session, keys: Keys, path: str, *, chunk_size: int = 256 * 1024,
+                 queue_size: int = 65536, flush_interval_s: float = 1.0) -> None:
+        self.session = session
+        self.keys = keys
+        self.path = str(path)
+        self.chunk_size = chunk_size
+        self.flush_interval_s = flush_interval_s
+        self._q: queue.Queue = queue.Queue(maxsize=queue_size)
+        self._writer: RunWriter | None = None
+        self._thread: threading.Thread | None = None
+        self._sub = None
+        self._token = None
+        self._lock = threading.Lock()
+        self._closed = False
+        self.overflow = 0  # messages dropped because the writer fell behind
+        self.error: str | None = None  # first write error (the recorder then only counts)
+
+    @property
+    def counts(self) -> dict[str, int]:
+        """Relative key -> messages written."""
+        return dict(self._writer.counts) if self._writer else {}
+
+    @property
+    def malformed(self) -> dict[str, int]:
+        """Relative key -> payloads written that failed to decode."""
+        return dict(self._writer.malformed) if self._writer else {}
+
+    def start(self) -> None:
+        import zenoh
+
+        self._writer = RunWriter(self.path, self.keys, chunk_size=self.chunk_size,
+                                 flush_interval_s=self.flush_interval_s)
+        self._thread = threading.Thread(target=self._run, name="recorder-writer", daemon=True)
+        self._thread.start()
+        self._sub = self.session.declare_subscriber(self.keys.all(), self._on_sample)
+        self._token = self.session.liveliness().declare_token(self.keys.ready("recorder"))
+        self._put_kind = zenoh.SampleKind.PUT
+
+    def _on_sample(self, sample) -> None:
+        # Runs on a Zenoh thread: copy out and enqueue, never block.
+        if sample.kind != self._put_kind:
+            return
+        item = (str(sample.key_expr), sample.payload.to_bytes(), time.time_ns())
+        try:
+            self._q.put_nowait(item)
+        except queue.Full:
+            self.overflow += 1
+
+    def _run(self) -> None:
+        w = self._writer
+        # Polled, not woken per message: a writer blocked in get() was woken by every one of the
+        # ~1100 messages a second of a 7-robot fleet, a thread switch and a GIL hand-over each.
+        poll_s = max(0.005, min(0.02, self.flush_interval_s / 4))
+        while True:
+            try:
+                item = self._q.get_nowait()
+            except queue.Empty:
+                item = None
+            if item is _STOP:
+                return
+            if self.error is None:  # after an error: keep draining so Zenoh never blocks
+                try:
+                    if item is not None:
+                        w.write(*item)
+                    w.tick()
+                except Exception as exc:  # disk full, closed file...: keep the process alive
+                    self.error = f"{type(exc).__name__}: {exc}"
+                    log.error("recorder: writing %s failed: %s", self.path, self.error)
+            if item is None:
+                time.sleep(poll_s)
+
+    def close(self) -> None:
+        """Stop listening, write what is queued, finish the file (idempotent)."""
+        with self._lock:
+            if self._closed:
+                return
+            self._closed = True
+        for handle in (self._token, self._sub):
+            if handle is not None:
+                try:
+                    handle.undeclare()
+                except Exception as exc:  # session already closed
+                    log.debug("recorder: undeclare: %s", exc)
+        if self._thread is not None:
+            while self._thread.is_alive():
+                try:
+                    self._q.put(_STOP, timeout=0.5)
+                    break
+                except queue.Full:
+                    continue
+            self._thread.join()
+        if self._writer is not None:
+            try:
+                self._writer.close(overflow=self.overflow)
+            except Exception as exc:
+                self.error = self.error or f"{type(exc).__name__}: {exc}"
+                log.error("recorder: finishing %s failed: %s", self.path, exc)
