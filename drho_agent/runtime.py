@@ -1,6 +1,6 @@
 """One robot's brain as a process: Zenoh in and out, and the two real-time-iteration threads.
 
-The only module of the agent that touches Zenoh or threads (DESIGN.md §5 step 9):
+The agent's process: its Zenoh session and threads (docs/design.md, "The agent"):
 
 - Zenoh callbacks decode and hand over through an ``Inbox`` (latest-wins slots for clock, odom,
   scan and goal; a bounded queue for the anonymous ``fleet/state``); they never block.
@@ -26,7 +26,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from drho_agent.inbox import Inbox
-from drho_agent.planning.guide import GuideConfig, StallTrigger, guide_point, standing_discs
+from drho_agent.planning.step import PlanStep
 from protocol import (
     Clock,
     Diag,
@@ -37,7 +37,6 @@ from protocol import (
     Scan,
     State,
     Trajectory,
-    Waypoint,
     decode,
     encode,
 )
@@ -52,10 +51,7 @@ class RuntimeOptions:
     regions_period_s: float = 0.12
     lost_timeout_s: float = 1.0
     perception_method: str | None = None  # None = the perception module's default
-    guide_max_age_s: float = 0.5  # sim s a guide point from the preparation thread stays in use
     regions_wait_s: float = 0.03  # wall s the feedback waits for a region rebuild it asked for
-    guide_after_s: float = 1.0  # sim s of standing still (not at the goal) before the guide is used
-    guide_progress_s: float = 2.0  # ... or of coming no closer to the next waypoint (StallTrigger)
     # Scans wait (the newest kept) until the feedback thread has run this many cycles: before,
     # the neighbours' first states may not be in, and a neighbour the scan sees but the tracker
     # does not know is mapped as an obstacle for good (measured: at 0.12 s into circle-16 one
@@ -72,7 +68,6 @@ class AgentRuntime:
         from drho_agent.perception.local_map import LocalMap
         from drho_agent.perception.pose_history import PoseHistory
         from drho_agent.perception.scan import PerceptionParams
-        from drho_agent.planning.planner import Planner, WaypointQueue
         from drho_agent.tracking.association import Tracker
 
         self.session = session
@@ -87,9 +82,8 @@ class AgentRuntime:
         self.local_map = LocalMap()
         self.perception_params = PerceptionParams()
         self.tracker = Tracker()
-        self.planner = Planner(planner_cfg)
+        self.step = PlanStep(planner_cfg, robot.waypoints, robot.goal_tol_m)
         self.cfg = planner_cfg
-        self.waypoints = WaypointQueue(list(robot.waypoints), tol_m=robot.goal_tol_m)
         self.size = np.asarray(robot.model.size, dtype=float)
         self._stop = threading.Event()
         # The preparation thread's work, under one condition: a scan to map, and region rebuilds
@@ -106,11 +100,6 @@ class AgentRuntime:
         self._static_t = -1e9  # sim time the preparation thread last built regions for
         self._neighbours: list = []
         self._prep_ms = 0.0
-        self._via: tuple = (-1e9, None)  # (sim time, guide point or None), from preparation
-        self.guide_cfg = GuideConfig()
-        # Stalled: slower than a tenth of the robot's top speed (0.022-0.15 m/s by model).
-        self.stall = StallTrigger(0.1 * planner_cfg.v_max_mps, self.opts.guide_after_s,
-                                  self.opts.guide_progress_s)
         self._threads: list[threading.Thread] = []
         self._subs: list = []
         self._clock_sub = None  # declared only while odometry is overdue (see _watch_clock)
@@ -289,27 +278,15 @@ class AgentRuntime:
             reach = float(np.max(np.linalg.norm(points - centre, axis=1)))
             candidates = self.local_map.query(centre, reach + self.cfg.sensing_range_m)
             regions = prepare_regions(times, points, candidates, t_next, self.cfg)
-            if self.cfg.guide and self.stall.engaged:
-                via = self._guide(robot_xy)
-                if via is None:
-                    self.stall.release()  # the straight line is clear again
-                self._via = (float(odom.msg.stamp), via)
+            if self.cfg.guide.enabled and self.step.stall.engaged:
+                near = self.local_map.query(robot_xy, self.step.guide_window_m())
+                self.step.guide(float(odom.msg.stamp), robot_xy, near, self._neighbours)
             self._static = (times, regions)
             self._static_t = float(odom.msg.stamp)
             self._prep_ms = (time.perf_counter() - t0) * 1e3
             with self._prep_cond:
                 self._prep_done = max(self._prep_done, req)
                 self._prep_cond.notify_all()
-
-    def _guide(self, robot_xy) -> np.ndarray | None:
-        """A guide point around mapped obstacles toward the next waypoint (see guide.py)."""
-        wps = self.waypoints.remaining()
-        if not wps:
-            return None
-        obstacles = self.local_map.query(robot_xy, self.guide_cfg.window_m * 1.5)
-        # The standing neighbours too: computed here, at the guide's rate, not in the 25 Hz cycle.
-        obstacles += standing_discs(self._neighbours, self.guide_cfg)
-        return guide_point(robot_xy, wps[0].p, obstacles, self.cfg.radius_m, self.guide_cfg)
 
     # -- feedback ---------------------------------------------------------------------------
     def _feedback_loop(self) -> None:
@@ -381,26 +358,13 @@ class AgentRuntime:
         self._neighbours = list(tracks)
         goal = self.inbox.take("goal")
         if goal is not None:
-            self.waypoints.replace(list(goal.msg.waypoints))
-            self._via = (-1e9, None)  # computed for the old goal
-            self.stall.release()
-        self.waypoints.advance(o.p, o.v)
-        wps = self.waypoints.remaining()
-        target = wps[0].p if wps else None
-        engaged = self.stall.update(
-            o.stamp, float(np.hypot(*o.v)), self.waypoints.at_final(o.p) or not wps, target,
-            float(np.hypot(*(np.asarray(target) - o.p))) if wps else None)
-        via = self._via
-        if (engaged and wps and via[1] is not None
-                and o.stamp - via[0] <= self.opts.guide_max_age_s):
-            # The guide point replaces the waypoints while the line is blocked (see guide.py).
-            wps = [Waypoint(p=via[1])]
+            self.step.set_goal(goal.msg.waypoints)
         self._await_regions()
         static = self._static
-        result = self.planner.plan(
-            o.stamp, o.p, o.v, o.a, wps,
-            static[1] if static is not None else None, tracks,
+        result = self.step.cycle(
+            o.stamp, o.p, o.v, o.a, tracks,
             static_times=static[0] if static is not None else None,
+            static_regions=static[1] if static is not None else None,
             previous=self._plan,
         )
         self._pubs["traj"].put(encode(result.traj))

@@ -3,8 +3,8 @@
 Every process is a separate OS process joined through one Zenoh layout: the world listens on a
 free loopback port (the hub); the recorder, the agents and the launcher's own monitoring session
 connect to it in peer mode with gossip on, each listening on its own loopback port, so they find
-each other through the hub and form a full mesh (a hub alone does not route between peers; see
-API-NOTES). ``fleet/state`` therefore flows agent to agent directly.
+each other through the hub and form a full mesh (a hub alone does not route between
+peers). ``fleet/state`` therefore flows agent to agent directly.
 
 Order: world (holds sim time at 0 until every agent's liveliness token is up), recorder (waited
 for through its ``ready/recorder`` token so nothing is missed), agents. The run ends when the world

@@ -4,11 +4,11 @@ Threads: Zenoh callbacks (trajectories, goals, liveliness, map queries) only dec
 hand over through a lock-protected latest-wins ``Mailbox``; the one sim thread (the caller of
 ``WorldNode.run``) owns the simulator, applies what arrived, steps, publishes and paces.
 
-Publications (DESIGN.md §2): ``clock`` at 100 Hz sim time (and at every lockstep boundary),
+Publications (docs/design.md): ``clock`` at 100 Hz sim time (and at every lockstep boundary),
 ``robot/<name>/odom`` and ``world/truth`` at 50 Hz, ``robot/<name>/scan`` as revolutions
 complete, ``world/map`` at 1 Hz (and as a queryable), ``world/events`` as they happen.
 
-Time (DESIGN.md §3): free-running, sim time follows ``rtf`` x wall time (``rtf`` 0: as fast as
+Time (docs/design.md): free-running, sim time follows ``rtf`` x wall time (``rtf`` 0: as fast as
 the machine goes). In lockstep, at each plan-period boundary the world publishes clock and odom
 and waits until every live agent (liveliness token at ``alive/<name>``) has sent a trajectory
 stamped at or after a boundary, or a wall-clock timeout; ``rtf`` then only caps the speed.

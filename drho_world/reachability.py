@@ -28,7 +28,7 @@ from protocol.geometry import obstacle_distances, obstacle_vertices
 from protocol.scenario import Scenario
 
 # The planner's own spacing: each neighbour's footprint grows by its 0.1 m margin, and map
-# obstacles keep 0.05 m (drho_agent.planner.PlannerConfig neighbour_margin_m, map_margin_m).
+# obstacles keep 0.05 m (the planner's neighbours.margin_m and safety.map_margin_m).
 ROBOT_MARGIN_M = 0.1
 OBSTACLE_MARGIN_M = 0.05
 

@@ -1,4 +1,4 @@
-"""Zenoh key expressions of the wire contract (DESIGN.md §2), all under ``drho/<ns>/``.
+"""Zenoh key expressions of the wire contract (docs/protocol.md), all under ``drho/<ns>/``.
 
 Only strings are built here; nothing imports zenoh.
 """

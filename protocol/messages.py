@@ -1,4 +1,4 @@
-"""The wire messages (DESIGN.md §2) as dataclasses.
+"""The wire messages (docs/protocol.md) as dataclasses.
 
 SI units, radians, one world frame (x right, y up, yaw counter-clockwise from +x). Every message
 has ``stamp``: sim time in seconds. Arrays are numpy arrays in memory and packed little-endian

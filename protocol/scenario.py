@@ -1,6 +1,6 @@
 """Scenarios: TOML files (``tomllib``) or built-in names, validated into frozen dataclasses.
 
-``load_scenario("default")`` finds ``drho_world/scenarios/default.toml``; generated names are
+``load_scenario("default")`` finds ``protocol/scenarios/default.toml``; generated names are
 ``circle-N`` (and ``circle-N-r<radius>``, ``circle-N-<model>``, ``circle-N-r<radius>-<model>``),
 ``cross-N``, and the seeded random ones ``free-N``, ``free-dense-N``, ``free-mixed-N`` and
 ``random-swap-N``; any other argument is a path. The format is documented in

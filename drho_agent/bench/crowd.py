@@ -23,23 +23,12 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from drho_agent.planning.config import planner_config_for
-from drho_agent.planning.guide import GuideConfig, StallTrigger, guide_point, standing_discs
-from drho_agent.planning.planner import (
-    Planner,
-    PlannerConfig,
-    WaypointQueue,
-    prepare_regions,
-    sample_times,
-)
+from drho_agent.planning.config import PlannerConfig, planner_config_for
+from drho_agent.planning.planner import prepare_regions, sample_times
+from drho_agent.planning.step import PlanStep
 from drho_agent.tracking.association import Tracker
-from protocol import State, Waypoint, evaluate
+from protocol import State, evaluate
 from protocol.geometry import from_message, signed_distance
-
-# As the runtime (RuntimeOptions): the guide after 1 s below a tenth of v_max off the goal, or
-# 2 s without coming closer to the next waypoint.
-GUIDE_AFTER_S = 1.0
-GUIDE_PROGRESS_S = 2.0
 
 
 class _KnownMap:
@@ -62,12 +51,12 @@ class _KnownMap:
         """Smallest distance (m) from the circles at ``pts`` (n x 2) of ``radii_m`` to a shape."""
         return float(min((s.signed_distance_many(pts) - radii_m).min() for s in self.shapes))
 
-    def static_regions(self, planner: Planner, t_s: float, p) -> tuple:
+    def static_regions(self, step: PlanStep, t_s: float, p) -> tuple:
         """``(times, regions)`` for a cycle at ``t_s``: built along the last plan (at ``p``
         before the first), from the shapes within its reach plus the sensing range."""
-        cfg = planner.cfg
+        cfg = step.cfg
         times = sample_times(t_s, cfg)
-        pts = (evaluate(planner.last, times) if planner.last is not None
+        pts = (evaluate(step.last, times) if step.last is not None
                else np.tile(p, (len(times), 1)))
         centre = pts.mean(axis=0)
         reach = float(np.max(np.linalg.norm(pts - centre, axis=1)))
@@ -105,12 +94,13 @@ class CrowdResult:
 def run_crowd(scenario, configs: list[PlannerConfig] | None = None,
               duration_s: float | None = None, period_s: float = 0.04,
               progress: Callable[[float, int], None] | None = None,
-              guide_cfg: GuideConfig | None = None) -> CrowdResult:
-    """Run ``scenario`` (a loaded ``drho_world.scenario.Scenario``) until every robot is at its
+              on_plan: Callable | None = None) -> CrowdResult:
+    """Run ``scenario`` (a loaded ``protocol.scenario.Scenario``) until every robot is at its
     final goal (within its tolerance, below 0.1 m/s) or ``duration_s`` (default: the scenario's).
     ``configs``: one ``PlannerConfig`` per robot (default: each model's, as ``drho-agent run``
-    builds it); ``guide_cfg``: the guide's (default: the runtime's). ``progress(t_s, reached)`` is
-    called about once per simulated second."""
+    builds it). ``progress(t_s, reached)`` is called about once per simulated second;
+    ``on_plan(index, t_s, heard, result)`` after every robot's plan step, with the states it
+    heard from the others (``State``) and its ``PlanResult``."""
     robots = scenario.robots
     if not robots:
         raise CrowdError(f"{scenario.name}: no robots")
@@ -118,14 +108,12 @@ def run_crowd(scenario, configs: list[PlannerConfig] | None = None,
         configs = [planner_config_for(r) for r in robots]
     if len(configs) != len(robots):
         raise CrowdError(f"{scenario.name}: {len(configs)} configs for {len(robots)} robots")
-    planners = [Planner(cfg) for cfg in configs]
-    queues = [WaypointQueue(list(r.waypoints), tol_m=r.goal_tol_m) for r in robots]
+    steps = [PlanStep(cfg, r.waypoints, r.goal_tol_m) for cfg, r in zip(configs, robots,
+                                                                            strict=True)]
     trackers = [Tracker() for _ in robots]
     world = _KnownMap(scenario.obstacles)
-    stalls = [StallTrigger(0.1 * cfg.v_max_mps, GUIDE_AFTER_S, GUIDE_PROGRESS_S) for cfg in configs]
-    guide_cfg = guide_cfg if guide_cfg is not None else GuideConfig()
     n = len(robots)
-    radius = np.array([pl.cfg.radius_m for pl in planners])
+    radius = np.array([s.cfg.radius_m for s in steps])
     size = [np.array([r]) for r in radius]
     goal = np.array([r.final_goal for r in robots], float)
     tol = np.array([r.goal_tol_m for r in robots])
@@ -145,13 +133,17 @@ def run_crowd(scenario, configs: list[PlannerConfig] | None = None,
                   for i in range(n)]
         trajs = []
         for i in range(n):
-            trackers[i].update([s for j, s in enumerate(states) if j != i], t)
-            wps = _targets(queues[i], stalls[i], world, t, P[i], V[i], planners[i].cfg,
-                           guide_cfg, trackers[i].tracks)
-            times, static = (world.static_regions(planners[i], t, P[i]) if world.shapes
+            heard = [s for j, s in enumerate(states) if j != i]
+            trackers[i].update(heard, t)
+            tracks = trackers[i].tracks
+            # As the runtime's preparation thread: the guide point, then the regions.
+            steps[i].guide(t, P[i], world.query(P[i], steps[i].guide_window_m()), tracks)
+            times, static = (world.static_regions(steps[i], t, P[i]) if world.shapes
                              else (None, None))
-            res = planners[i].plan(t, P[i], V[i], A[i], wps, static, trackers[i].tracks,
-                                   static_times=times)
+            res = steps[i].cycle(t, P[i], V[i], A[i], tracks, static_times=times,
+                                 static_regions=static)
+            if on_plan is not None:
+                on_plan(i, t, heard, res)
             fallbacks[res.fallback] += 1
             trajs.append(res.traj)
         step += 1
@@ -184,28 +176,6 @@ def run_crowd(scenario, configs: list[PlannerConfig] | None = None,
         sim_s=t, cpu_s=time.process_time() - cpu0, fallbacks=dict(fallbacks),
         arrivals_s={r.name: a for r, a in zip(robots, arrival, strict=True)},
     )
-
-
-def _targets(queue: WaypointQueue, stall: StallTrigger, world: _KnownMap, t_s: float, p, v,
-             cfg: PlannerConfig, guide_cfg: GuideConfig, tracks: list) -> list:
-    """The waypoints this cycle plans for: the queue's remaining ones, or, once the robot has
-    stalled off its goal (the runtime's stall trigger: standing still, or coming no closer to its
-    waypoint), the guide point around the obstacles and the standing neighbours among ``tracks``
-    toward the next one, until the straight line is clear again."""
-    queue.advance(p, v)
-    wps = queue.remaining()
-    if not wps or not cfg.guide:
-        return wps
-    target = np.asarray(wps[0].p, float)
-    if not stall.update(t_s, float(np.hypot(*v)), queue.at_final(p), target,
-                        float(np.hypot(*(target - p)))):
-        return wps
-    obstacles = world.query(p, guide_cfg.window_m * 1.5) + standing_discs(tracks, guide_cfg)
-    via = guide_point(p, wps[0].p, obstacles, cfg.radius_m, guide_cfg)
-    if via is None:
-        stall.release()
-        return wps
-    return [Waypoint(p=via)]
 
 
 def summarize(results: Sequence[CrowdResult]) -> dict:

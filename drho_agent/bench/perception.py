@@ -1,7 +1,7 @@
 """Perception benchmark: the local map built from simulated scans, held against ground truth.
 
 A robot drives a scripted, smoothed path through a scene at its top speed. Scans are cast with the
-world's own LiDAR code (``drho_world.lidar.cast_rays`` on ``drho_world.physics.static_space``)
+world's own LiDAR code (``drho_world.sim.lidar.cast_rays`` on ``drho_world.sim.physics.static_space``)
 ray by ray from the true pose at each ray's time, so they carry the motion distortion of a spinning
 scanner; range noise is Gaussian. Perception sees only the scans and an odometry history sampled
 at 50 Hz from the true trajectory (plus optional noise), as the agent does.

@@ -118,9 +118,10 @@ def _daqp_solve(qp):
 
 
 def run_row(n_neighbours: int, n_obstacles: int, order: int, safety: str, cycles: int = 40,
-            seed: int = 0, other: bool = True, **overrides) -> dict:
-    """Closed-loop run of one problem family; per-phase statistics (wall ms)."""
-    cfg = PlannerConfig(**{**MODELS[order], "safety": safety, **overrides})
+            seed: int = 0, other: bool = True, overrides: dict | None = None) -> dict:
+    """Closed-loop run of one problem family; per-phase statistics (wall ms). ``overrides``:
+    changes to the planner config, nested as ``PlannerConfig.updated`` takes them."""
+    cfg = PlannerConfig(**MODELS[order]).updated({"safety": {"mode": safety}, **(overrides or {})})
     pb = make_problem(n_neighbours, n_obstacles, seed)
     planner = Planner(cfg)
     tracker = Tracker()
@@ -198,8 +199,8 @@ def default_grid() -> list[tuple]:
 
 
 def run_bench(cycles: int = 25, seed: int = 0, grid=None, other: bool = True,
-              **overrides) -> dict:
-    rows = [run_row(nb, ob, n, s, cycles=cycles, seed=seed, other=other, **overrides)
+              overrides: dict | None = None) -> dict:
+    rows = [run_row(nb, ob, n, s, cycles=cycles, seed=seed, other=other, overrides=overrides)
             for nb, ob, n, s in (grid or default_grid())]
     return {"rows": rows}
 

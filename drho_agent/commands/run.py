@@ -28,8 +28,8 @@ def register(sub) -> None:
     p.add_argument("--namespace", default="default",
                    help="Zenoh key namespace, drho/<ns>/... (default: default)")
     p.add_argument("--planner-config", default=None, metavar="FILE",
-                   help="TOML file of planner parameter overrides (keys of PlannerConfig, "
-                        "see the README)")
+                   help="TOML file of planner parameter overrides: top-level fields and "
+                        "one table per section of PlannerConfig (see docs/planner.md)")
     p.add_argument("--plan-period", type=float, default=0.04, metavar="S",
                    help="feedback cycle period in sim seconds (default: 0.04, 25 Hz as in the "
                         "paper)")

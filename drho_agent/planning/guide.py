@@ -29,29 +29,15 @@ Pure: no I/O, no threads. Units: m. Graph search by ``scipy.sparse.csgraph.dijks
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import dataclass
 
 import numpy as np
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import dijkstra
 
+from drho_agent.planning.config import GuideConfig
 from protocol.geometry import Circle
 
-
-@dataclass(frozen=True)
-class GuideConfig:
-    cell_m: float = 0.1  # grid resolution
-    window_m: float = 4.0  # half side of the square window around the robot
-    clearance_m: float = 0.1  # kept from obstacles beyond the robot's radius
-    look_m: float = 3.0  # how far along the straight line a blockage counts
-    left_cost: float = 0.05  # extra relative cost of cells left of the line: a fixed tie-break
-    # The point is at least this far along the path (m) even where the path, hugging the margin
-    # round a corner, is visible only a cell or two ahead (see guide_point).
-    min_ahead_m: float = 1.0
-    # Neighbours slower than standing_mps in every state of their last standing_s are
-    # obstacles to the guide's path too (standing_discs).
-    standing_mps: float = 0.05
-    standing_s: float = 1.0
+DEFAULT_GUIDE = GuideConfig()
 
 
 def _clearance(pts: np.ndarray, obstacles: Sequence, cap_m: float = np.inf) -> np.ndarray:
@@ -66,7 +52,7 @@ def _clearance(pts: np.ndarray, obstacles: Sequence, cap_m: float = np.inf) -> n
 
 
 def line_blocked(p, goal, obstacles: Sequence, radius_m: float,
-                 cfg: GuideConfig = GuideConfig()) -> bool:
+                 cfg: GuideConfig = DEFAULT_GUIDE) -> bool:
     """Whether the segment from ``p`` toward ``goal`` (its first ``look_m``) comes within
     ``radius_m + clearance_m`` of an obstacle, beyond the robot's own cell (a robot already
     passing close to a wall is not blocked by it)."""
@@ -87,7 +73,7 @@ def line_blocked(p, goal, obstacles: Sequence, radius_m: float,
 
 
 def guide_point(p, goal, obstacles: Sequence, radius_m: float,
-                cfg: GuideConfig = GuideConfig()) -> np.ndarray | None:
+                cfg: GuideConfig = DEFAULT_GUIDE) -> np.ndarray | None:
     """The point to aim at instead of ``goal`` (m, world frame), or None when the straight line
     is clear, or no free path leaves the robot's cell."""
     p = np.asarray(p, float).reshape(2)
@@ -174,7 +160,7 @@ def guide_point(p, goal, obstacles: Sequence, radius_m: float,
     return nodes[last].copy()
 
 
-def standing_discs(tracks, cfg: GuideConfig = GuideConfig()) -> list[Circle]:
+def standing_discs(tracks, cfg: GuideConfig = DEFAULT_GUIDE) -> list[Circle]:
     """Discs (``Circle``, bounding radius, at the newest position) of the neighbours among
     ``tracks`` (``association.Track``) that have moved slower than ``cfg.standing_mps`` in every
     state of their last ``cfg.standing_s``. Added to the guide's obstacles: the map drops robots

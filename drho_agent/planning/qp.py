@@ -1,5 +1,5 @@
 """The planner's QP as one pure function: ``build_qp(PlanProblem) -> QP`` (paper §Trajectory
-generation; DESIGN.md §5 step 8).
+generation; docs/planner.md).
 
 Decision variables: the control points of a uniform B-spline of degree ``d = n + 1`` per axis,
 ``x = [Px_0..Px_{m-1}, Py_0..Py_{m-1}]``, in coordinates relative to the current position (keeps

@@ -18,7 +18,7 @@ Two phases, as in the RTI split of the agent:
 
 A row can only be skipped when one existing row separates the whole obstacle: a sufficient test
 (an obstacle just outside a corner of the polygon still adds a row); it never makes a region unsafe,
-only sometimes smaller than necessary. Past ``max_region_obstacles`` rows, the range box shrinks
+only sometimes smaller than necessary. Past ``max_obstacles`` rows, the range box shrinks
 to the square inscribed in the disc that reaches the nearest obstacle left out, so a capped region
 is still safe.
 
@@ -241,7 +241,7 @@ def build_static_regions(
     points_k: np.ndarray,
     obstacles_per_k: Sequence[Sequence],
     range_m: float,
-    cfg=None,
+    max_obstacles: int = 16,
     times_s: np.ndarray | None = None,
 ) -> RegionSet:
     """Static regions (preparation phase) around each reference point.
@@ -249,14 +249,14 @@ def build_static_regions(
     ``points_k`` (K x 2, m): the previous plan at the sample times ``times_s`` (optional, only
     recorded). ``obstacles_per_k[k]``: candidate obstacles for sample k (the runtime's local-map
     query; any order, may repeat across samples). ``range_m``: half-side of the bounding box.
-    ``cfg.max_region_obstacles`` (default 16) caps the obstacle rows per region (nearest first);
+    ``max_obstacles`` caps the obstacle rows per region (nearest first);
     past the cap the range box shrinks so that the region still excludes every obstacle.
     Returns a ``RegionSet`` (a sequence of ``Region``).
     """
     pts = np.asarray(points_k, float).reshape(-1, 2)
     n_k = len(pts)
     t = np.full(n_k, np.nan) if times_s is None else np.asarray(times_s, float).reshape(-1)
-    max_rows = int(getattr(cfg, "max_region_obstacles", 16))
+    max_rows = int(max_obstacles)
     range_m = float(range_m)
     # Unique obstacles over all samples, and which sample may use which.
     uniq: dict[int, int] = {}
@@ -345,7 +345,7 @@ def build_corridor_regions(
     times_s: np.ndarray,
     t0_s: float,
     segment_s: float,
-    cfg=None,
+    max_obstacles: int = 16,
     lead: int = 2,
 ) -> RegionSet:
     """Hull mode: one region per spline segment, shared by that segment's samples, that contains
@@ -364,7 +364,7 @@ def build_corridor_regions(
     points) that leaves every seed point the most room; when no candidate has every seed point on
     its safe side (the old plan grazed the obstacle), the row facing the segment's first point is
     kept, as the point rule would. The box is the seed's bounding box grown by ``range_m``. More
-    than ``cfg.max_region_obstacles`` obstacles near a seed: that segment keeps the point rule
+    than ``cfg.safety.max_obstacles`` obstacles near a seed: that segment keeps the point rule
     (its range box shrinks to stay safe, which a corridor box cannot do as simply).
     ``t0_s``: the start of the plan the regions are for (segments are ``[t0 + j dt, ...)``).
     """
@@ -372,8 +372,8 @@ def build_corridor_regions(
     t = np.asarray(times_s, float).reshape(-1)
     n_k = len(pts)
     if n_k == 0:
-        return build_static_regions(pts, [], range_m, cfg, times_s=t)
-    max_rows = int(getattr(cfg, "max_region_obstacles", 16))
+        return build_static_regions(pts, [], range_m, max_obstacles, times_s=t)
+    max_rows = int(max_obstacles)
     seg = np.floor((t - t0_s) / segment_s + 1e-9).astype(int)
     segs, seg_idx = np.unique(seg, return_inverse=True)  # sample -> row of the segment tables
     n_j = len(segs)
@@ -419,7 +419,8 @@ def build_corridor_regions(
     src_j[:, n_o:] = SRC_RANGE
     out = RegionSet(t, pts, A_j[seg_idx], B_j[seg_idx], src_j[seg_idx], ok_j[seg_idx])
     if np.any(use_point):
-        point_rs = build_static_regions(pts, [obstacles] * n_k, range_m, cfg, times_s=t)
+        point_rs = build_static_regions(pts, [obstacles] * n_k, range_m, max_obstacles,
+                                        times_s=t)
         idx = np.flatnonzero(use_point[seg_idx])
         width = max(out.A.shape[1], point_rs.A.shape[1])
         out = _pad(out, width)

@@ -3,7 +3,7 @@
 The neighbour contraction settles conflicts pair by pair and late, a second or two ahead; a
 crowd heading for one place (a circle swap, a crossing) then presses on that place from all
 sides, each robot held by the rows of the ones in front of it, and the crowd winds itself into a
-slow ring around it. This is issue #6's tie-breaker in the end cost, made early: when at least
+slow ring around it. This is a tie-breaker in the end cost, made early: when at least
 ``min_conflicts`` neighbours would come within ``clear_m`` of this robot's straight run to its
 target within ``horizon_s``, the mean of those meeting points (the conflict centre) is kept on
 the robot's right, on a ring that has room for everyone who meets there, and the plan is pulled

@@ -1,6 +1,6 @@
 """The one adapter between the planner's QPs and PIQP's dense solver.
 
-PIQP (0.7) pitfalls this adapter exists for (API-NOTES §PIQP): an ``update()`` with a wrong shape
+PIQP (0.7) pitfalls this adapter exists for: an ``update()`` with a wrong shape
 only prints a warning and solves the old problem; a ``solve()`` after a failed ``setup()`` crashes
 the process; rows whose two bounds are both infinite print a warning on every call. So every array
 is checked (shape, finiteness) before PIQP sees it, a failed setup forgets the workspace, and a bad

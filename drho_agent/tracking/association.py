@@ -1,4 +1,4 @@
-"""Neighbour tracks from anonymous ``fleet/state`` messages (DESIGN.md §5 step 6).
+"""Neighbour tracks from anonymous ``fleet/state`` messages (docs/planner.md).
 
 States carry no id. Each batch is sorted by stamp and split into groups of (nearly) equal stamps:
 one robot sends at most one state per stamp, so within a group the states are matched one-to-one

@@ -1,4 +1,4 @@
-"""``drho-world run SCENARIO``: the simulated world as a Zenoh node (DESIGN.md §3-4)."""
+"""``drho-world run SCENARIO``: the simulated world as a Zenoh node (docs/design.md)."""
 
 from __future__ import annotations
 

@@ -82,9 +82,8 @@ def test_cli_prints_json_and_rejects_bad_input(tmp_path, capsys):
 
 
 def test_a_stalled_robot_is_guided_round_a_neighbour_standing_on_its_line():
-    from drho_agent.bench.crowd import _KnownMap, _targets
-    from drho_agent.planning.guide import GuideConfig, StallTrigger
-    from drho_agent.planning.planner import PlannerConfig, WaypointQueue
+    from drho_agent.planning.config import PlannerConfig
+    from drho_agent.planning.step import PlanStep
     from protocol import Waypoint
     from tests.unit.test_guide import _track
 
@@ -93,19 +92,20 @@ def test_a_stalled_robot_is_guided_round_a_neighbour_standing_on_its_line():
     passing = _track([2.0, -0.75], [0.0, 0.5], 0.0, 1.5)  # at the same place now, but moving
 
     def targets(track, still_s):
-        stall = StallTrigger(0.1 * cfg.v_max_mps, after_s=1.0)
-        queue = WaypointQueue([Waypoint(p=goal)], tol_m=0.1)
+        # The bench's order each cycle: the guide (as the preparation thread), then the step.
+        step = PlanStep(cfg, [Waypoint(p=goal)], 0.1)
         out = None
         for t in np.arange(0.0, still_s + 1e-9, 0.04):
-            out = _targets(queue, stall, _KnownMap(()), float(t), np.zeros(2), np.zeros(2), cfg,
-                           GuideConfig(), [track])
+            step.guide(float(t), np.zeros(2), [], [track])
+            step.advance(float(t), np.zeros(2), np.zeros(2))
+            out = step.targets(float(t))
         return out
 
-    via = targets(standing, 1.2)[0].p
+    via = targets(standing, 1.24)[0].p
     assert np.hypot(*(via - goal)) > 0.5  # a guide point, not the goal
     assert np.hypot(*(via - standing.newest_state()[1])) >= 0.3 + cfg.radius_m
     assert np.array_equal(targets(standing, 0.5)[0].p, goal)  # not stalled yet
-    assert np.array_equal(targets(passing, 1.2)[0].p, goal)  # a moving neighbour: the rows'
+    assert np.array_equal(targets(passing, 1.24)[0].p, goal)  # a moving neighbour: the rows'
 
 
 def _result(makespan, arrival, sep, reached=2):

@@ -31,13 +31,14 @@ def static_regions(planner: Planner, t: float, p: np.ndarray, obstacles: list):
                                                                                      1))
     near = [o for o in obstacles
             if np.min(np.hypot(*(pts - o.centre).T)) - o.bounding_radius < cfg.sensing_range_m]
-    return times, build_static_regions(pts, [near] * len(times), cfg.sensing_range_m, cfg,
+    return times, build_static_regions(pts, [near] * len(times), cfg.sensing_range_m,
+                                       cfg.safety.max_obstacles,
                                        times_s=times)
 
 
 @pytest.mark.parametrize("order,safety", [(2, "samples"), (4, "hull")])
 def test_reaches_a_goal_behind_a_wall_without_touching_it(order, safety):
-    cfg = PlannerConfig(safety=safety, **MODELS[order])
+    cfg = PlannerConfig(**MODELS[order]).updated(safety={"mode": safety})
     wall = Box([2.5, 0.6], [0.1, 1.2])  # spans y in [-0.6, 1.8]; the straight line is blocked
     goal = np.array([5.0, -0.9])
     assert wall.signed_distance(np.array([2.5, -0.54])) < 0  # the line start->goal hits it
@@ -103,7 +104,7 @@ def test_holding_the_goal_after_the_arrival_keeps_a_fast_approach_from_overshoot
     # (eta_slack 1): with the goal only at the estimated arrival and the horizon end it runs
     # past the goal tolerance and comes back (measured: 0.11 m past a 0.1 m tolerance); with the
     # goal again every 0.5 s after the arrival it stops on it.
-    cfg = PlannerConfig(eta_slack=1.0, goal_stay_step_s=stay_step_s, **MODELS[2])
+    cfg = PlannerConfig(**MODELS[2]).updated(arrival={"eta_slack": 1.0, "stay_step_s": stay_step_s})
     planner = Planner(cfg)
     goal = np.array([4.0, 0.0])
     queue = WaypointQueue([Waypoint(p=goal)], tol_m=0.1)

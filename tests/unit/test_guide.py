@@ -160,7 +160,8 @@ GOAL = np.array([5.0, 0.0])
 def _run(order: int, obstacles: list, use_guide: bool, seconds: float = 20.0):
     """Planner + ideal integrator from the origin to GOAL, as the runtime drives it: corridor
     regions along the last plan, and the guide point (when there is one) as the only waypoint."""
-    cfg = PlannerConfig(safety="samples" if order == 2 else "hull", **MODELS[order])
+    cfg = PlannerConfig(**MODELS[order]).updated(
+        safety={"mode": "samples" if order == 2 else "hull"})
     planner = Planner(cfg)
     queue = WaypointQueue([Waypoint(p=GOAL)], tol_m=0.1)
     p, v, a = np.zeros(2), np.zeros(2), np.zeros(2)

@@ -366,7 +366,7 @@ def test_free_run_publishes_each_stream_at_its_rate_and_ends_at_the_duration():
     summary = node.run()
     assert summary.ended_by == "duration"
     assert sim.t == pytest.approx(0.5)
-    # Rates from DESIGN.md: clock 100 Hz, odom/truth 50 Hz, map 1 Hz, counting t = 0 and the end.
+    # Rates of docs/design.md: clock 100 Hz, odom/truth 50 Hz, map 1 Hz, counting t = 0 and the end.
     assert s.count(k.clock()) == 51
     for n in ("a", "b"):
         assert s.count(k.odom(n)) == 26

@@ -7,6 +7,7 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
+from drho_agent.planning.config import ConfigError
 from drho_agent.planning.planner import (
     Planner,
     PlannerConfig,
@@ -49,42 +50,46 @@ def test_config_from_models():
     burger = PlannerConfig.from_model(models.MODELS["burger"])
     assert burger.order == 2 and burger.j_max_mps3 is None and burger.limits == (0.22, 1.0)
     assert burger.sensing_range_m == 3.5 and burger.radius_m == models.MODELS["burger"].radius_m
-    firefly = PlannerConfig.from_model(models.MODELS["firefly"], safety="hull")
-    assert firefly.order == 4 and firefly.limits == (1.5, 2.5, 8.0) and firefly.safety == "hull"
+    firefly = PlannerConfig.from_model(models.MODELS["firefly"], {"safety": {"mode": "hull"}})
+    assert firefly.order == 4 and firefly.limits == (1.5, 2.5, 8.0) and firefly.safety.mode == "hull"
     assert firefly.spec.degree == 5 and firefly.spec.n_ctrl == 9
     # Neighbour rows over 1.5 m at top speed, at least three stops, at most 2 s; 2 s when
     # jerk-limited.
     disc = PlannerConfig.from_model(models.MODELS["disc"])
-    assert disc.neighbour_horizon_s == pytest.approx(1.5)
-    assert burger.neighbour_horizon_s == 2.0 and firefly.neighbour_horizon_s == 2.0
+    assert disc.neighbours.horizon_s == pytest.approx(1.5)
+    assert burger.neighbours.horizon_s == 2.0 and firefly.neighbours.horizon_s == 2.0
     slow_to_stop = PlannerConfig.from_model(SimpleNamespace(order=2, radius_m=0.2, v_max_mps=2.0,
                                                             a_max_mps2=4.0))
-    assert slow_to_stop.neighbour_horizon_s == pytest.approx(1.5)  # three stops of 0.5 s
+    assert slow_to_stop.neighbours.horizon_s == pytest.approx(1.5)  # three stops of 0.5 s
     assert PlannerConfig.from_model(SimpleNamespace(order=2, radius_m=0.2, v_max_mps=2.0,
-                                                    a_max_mps2=2.0)).neighbour_horizon_s == 2.0
-    assert PlannerConfig.from_model(models.MODELS["disc"], neighbour_horizon_s=3.0
-                                    ).neighbour_horizon_s == 3.0  # an override wins
+                                                    a_max_mps2=2.0)).neighbours.horizon_s == 2.0
+    assert PlannerConfig.from_model(models.MODELS["disc"], {"neighbours": {"horizon_s": 3.0}}
+                                    ).neighbours.horizon_s == 3.0  # an override wins
     # Jerk-limited robots tilt their neighbour rows half as far; an override wins.
     neo = PlannerConfig.from_model(models.MODELS["neo"])
-    assert neo.neighbour_tilt_rad == firefly.neighbour_tilt_rad == pytest.approx(0.25)
-    assert disc.neighbour_tilt_rad == burger.neighbour_tilt_rad == pytest.approx(0.5)
-    assert PlannerConfig.from_model(models.MODELS["neo"], neighbour_tilt_rad=0.5
-                                    ).neighbour_tilt_rad == pytest.approx(0.5)
-    assert PlannerConfig.from_model(None, order=4, j_max_mps3=6.0).neighbour_tilt_rad == 0.25
+    assert neo.neighbours.tilt_rad == firefly.neighbours.tilt_rad == pytest.approx(0.25)
+    assert disc.neighbours.tilt_rad == burger.neighbours.tilt_rad == pytest.approx(0.5)
+    assert PlannerConfig.from_model(models.MODELS["neo"], {"neighbours": {"tilt_rad": 0.5}}
+                                    ).neighbours.tilt_rad == pytest.approx(0.5)
+    assert PlannerConfig.from_model(None, {"order": 4, "j_max_mps3": 6.0}
+                                    ).neighbours.tilt_rad == 0.25
     # Roundabouts for holonomic 2nd-order robots only; an override wins.
-    assert disc.roundabout
+    assert disc.roundabout.enabled
     waffle = PlannerConfig.from_model(models.MODELS["waffle"])
-    assert not burger.roundabout and not waffle.roundabout
-    assert not neo.roundabout and not firefly.roundabout
-    assert PlannerConfig.from_model(None).roundabout  # no model: the dataclass default
-    assert PlannerConfig.from_model(models.MODELS["neo"], roundabout=True).roundabout
+    assert not burger.roundabout.enabled and not waffle.roundabout.enabled
+    assert not neo.roundabout.enabled and not firefly.roundabout.enabled
+    assert PlannerConfig.from_model(None).roundabout.enabled  # no model: the dataclass default
+    assert PlannerConfig.from_model(models.MODELS["neo"], {"roundabout": {"enabled": True}}
+                                    ).roundabout.enabled
     plain = PlannerConfig.from_model(SimpleNamespace(order=2, radius_m=0.1, v_max_mps=0.5,
                                                      a_max_mps2=1.0, j_max_mps3=None))
     assert plain.v_max_mps == 0.5
-    with pytest.raises(ValueError):
-        PlannerConfig.from_model(None, no_such_thing=1)
-    with pytest.raises(ValueError):
-        PlannerConfig(safety="sometimes")
+    with pytest.raises(ConfigError, match="no_such_thing"):
+        PlannerConfig.from_model(None, {"no_such_thing": 1})
+    with pytest.raises(ConfigError, match="neighbours.tilt"):
+        PlannerConfig.from_model(None, {"neighbours": {"tilt": 1.0}})
+    with pytest.raises(ValueError, match="safety.mode"):
+        PlannerConfig().updated(safety={"mode": "sometimes"})
     with pytest.raises(ValueError):
         PlannerConfig(horizon_s=3.5, segment_s=1.0)
 
@@ -145,41 +150,15 @@ def test_arrival_time_follows_the_limits():
     # Too fast to stop before the goal: it takes longer than the naive distance/speed.
     assert arrival_time(0.05, 1.0, CFG2) > 0.5
     # Jerk-limited robots need longer for the same move.
-    cfg4 = PlannerConfig(**{**CFG4.__dict__, "v_max_mps": 1.0, "a_max_mps2": 2.0})
+    cfg4 = CFG4.updated(v_max_mps=1.0, a_max_mps2=2.0)
     assert arrival_time(3.0, 0.0, cfg4) > arrival_time(3.0, 0.0, CFG2)
-
-
-def test_arrival_estimates_can_follow_the_limit_polygon_along_the_way():
-    # The octagon limit (limit_dirs 4) leaves cos(22.5 deg) of v_max and a_max along a face
-    # normal (the x axis) and all of them at a vertex (22.5 deg): with eta_by_direction the
-    # estimate for 2 m along x is the trapezoid under those smaller limits, the one toward the
-    # vertex stays the plain estimate, and the far-goal pull point comes in by cos(22.5 deg).
-    cfg = PlannerConfig(**{**CFG2.__dict__, "eta_by_direction": True})
-    face = np.array([2.0, 0.0])
-    vertex = 2.0 * np.array([np.cos(np.pi / 8), np.sin(np.pi / 8)])
-    p, v = np.zeros(2), np.zeros(2)
-    t_of = {}
-    for name, c in (("plain", CFG2), ("dir", cfg)):
-        for where, g in (("face", face), ("vertex", vertex)):
-            (t_g, _, _), *_ = goal_terms(0.0, p, v, [Waypoint(p=g)], c).goals
-            t_of[name, where] = t_g
-    assert t_of["plain", "face"] == pytest.approx(t_of["plain", "vertex"])
-    assert t_of["dir", "vertex"] == pytest.approx(t_of["plain", "vertex"])
-    slower = arrival_time(2.0, 0.0, CFG2, reach=np.cos(np.pi / 8))
-    assert t_of["dir", "face"] == pytest.approx(slower) and slower > t_of["plain", "face"] + 0.1
-    far = [Waypoint(p=np.array([30.0, 0.0]))]
-    (_, g_plain, _), = goal_terms(0.0, p, v, far, CFG2).goals
-    (_, g_dir, _), = goal_terms(0.0, p, v, far, cfg).goals
-    assert g_dir[0] == pytest.approx(g_plain[0] * np.cos(np.pi / 8))
 
 
 def test_the_goal_is_held_every_stay_step_after_the_arrival():
     goal = [Waypoint(p=np.array([0.5, 0.0]))]
     p, v = np.zeros(2), np.zeros(2)
-    plain = goal_terms(10.0, p, v, goal, PlannerConfig(**{**CFG2.__dict__,
-                                                          "goal_stay_step_s": 0.0})).goals
-    held = goal_terms(10.0, p, v, goal, PlannerConfig(**{**CFG2.__dict__,
-                                                         "goal_stay_step_s": 0.5})).goals
+    plain = goal_terms(10.0, p, v, goal, CFG2.updated(arrival={"stay_step_s": 0.0})).goals
+    held = goal_terms(10.0, p, v, goal, CFG2.updated(arrival={"stay_step_s": 0.5})).goals
     assert len(plain) == 2 and plain[-1][0] == pytest.approx(14.0)
     t_arr = plain[0][0]
     times = [t for t, _, _ in held]
@@ -190,8 +169,8 @@ def test_the_goal_is_held_every_stay_step_after_the_arrival():
     # A final waypoint to pass at speed is not held: the arrival and the horizon end, as before.
     fly = [Waypoint(p=np.array([0.5, 0.0]), v=np.array([0.3, 0.0]))]
     assert len(goal_terms(10.0, p, v, fly, CFG2).goals) == 2
-    with pytest.raises(ValueError, match="goal_stay_step_s"):
-        PlannerConfig(goal_stay_step_s=-0.5)
+    with pytest.raises(ValueError, match="arrival.stay_step_s"):
+        CFG2.updated(arrival={"stay_step_s": -0.5})
 
 
 def test_goal_terms():
@@ -253,7 +232,7 @@ def _plan_once(cfg, monkeypatch=None, fail=(), previous=None, tracks=(), wps=Non
     times = sample_times(t, cfg)
     pts = p + v * (times - t)[:, None]
     regions = build_static_regions(pts, [[Box([3.0, 0.0], [0.2, 1.0])]] * len(times),
-                                   cfg.sensing_range_m, cfg, times_s=times)
+                                   cfg.sensing_range_m, cfg.safety.max_obstacles, times_s=times)
     wq = wps if wps is not None else [Waypoint(p=np.array([6.0, 1.5]))]
     res = planner.plan(t, p, v, a, wq, regions, tracks, static_times=times, previous=previous)
     return res, (t, p, v, a)
@@ -286,15 +265,13 @@ def test_fallback_knots(monkeypatch, cfg):
 
 
 def test_hull_mode_falls_back_to_the_sampled_qp_then_to_the_knots():
-    from dataclasses import replace
-
-    cfg = replace(CFG4, safety="hull")
+    cfg = CFG4.updated(safety={"mode": "hull"})
     ok, (t, *_) = _plan_once(cfg)
     assert ok.fallback == "none"
     res, (t, p, v, a) = _plan_once(cfg, pytest.MonkeyPatch(), fail=("solver",))
     assert res.fallback == "samples" and res.status == -2
     assert np.allclose(evaluate(res.traj, t), p, atol=1e-6)
-    ts = sample_times(t, cfg)[:: cfg.dyn_stride]
+    ts = sample_times(t, cfg)[:: cfg.safety.dyn_stride]
     ts = ts[ts > t]
     for r, lim in enumerate(cfg.limits, start=1):  # limits at the samples (octagon inside)
         assert np.linalg.norm(evaluate(res.traj, ts, r), axis=1).max() <= lim + 1e-5
@@ -422,11 +399,11 @@ def test_gap_shares_split_by_closing_speed_and_add_up_to_the_whole_gap():
 def test_jerk_limited_robots_keep_more_margin_the_faster_they_go():
     from drho_agent.planning.planner import neighbour_margin
 
-    assert neighbour_margin([1.0, 0.0], CFG2) == pytest.approx(CFG2.neighbour_margin_m)
-    assert neighbour_margin([0.0, 0.0], CFG4) == pytest.approx(CFG4.neighbour_margin_m)
+    assert neighbour_margin([1.0, 0.0], CFG2) == pytest.approx(CFG2.neighbours.margin_m)
+    assert neighbour_margin([0.0, 0.0], CFG4) == pytest.approx(CFG4.neighbours.margin_m)
     m = neighbour_margin([0.6, 0.8], CFG4)  # 1 m/s, a_max 2.5, j_max 8
-    assert m == pytest.approx(CFG4.neighbour_margin_m + CFG4.jerk_margin_factor * 2.5 / 8.0)
-    assert CFG4.jerk_margin_factor == pytest.approx(1.0)  # the default (see neighbour_margin)
+    assert m == pytest.approx(CFG4.neighbours.margin_m + CFG4.neighbours.jerk_margin_factor * 2.5 / 8.0)
+    assert CFG4.neighbours.jerk_margin_factor == pytest.approx(1.0)  # the default (see neighbour_margin)
 
 
 class _Standing:
@@ -449,9 +426,10 @@ def test_a_jerk_limited_robot_at_speed_brakes_for_a_robot_standing_ahead(hull_dy
     # within its 1 s knot spans and runs into it at full speed (measured: min plan separation
     # 0.22 m for 0.6 m of radii); with the limits at the samples it slows to ~0.6 m/s and keeps
     # clear.
-    cfg = PlannerConfig.from_model(None, order=4, radius_m=0.3, v_max_mps=1.5, a_max_mps2=2.5,
-                                   j_max_mps3=8.0, sensing_range_m=5.0, safety="hull",
-                                   hull_dyn=hull_dyn, yield_intrusion_m=0.0)
+    cfg = PlannerConfig.from_model(None, {
+        "order": 4, "radius_m": 0.3, "v_max_mps": 1.5, "a_max_mps2": 2.5, "j_max_mps3": 8.0,
+        "sensing_range_m": 5.0, "safety": {"mode": "hull", "hull_dyn": hull_dyn},
+        "neighbours": {"yield_intrusion_m": 0.0}})
     planner = Planner(cfg)
     p, v, a = np.zeros(2), np.array([1.36, 0.0]), np.zeros(2)
     wps = [Waypoint(p=np.array([6.0, 0.0]))]
@@ -474,7 +452,7 @@ def test_a_plan_that_cannot_keep_its_share_of_a_gap_stops_pressing_on(yield_m):
     # tie and the plan heads for the goal at speed; yielding, with rows around where it is and a
     # rest goal, it stops short of them.
     cfg = PlannerConfig(order=2, radius_m=0.2, v_max_mps=1.0, a_max_mps2=2.0,
-                        sensing_range_m=5.0, yield_intrusion_m=yield_m)
+                        sensing_range_m=5.0).updated(neighbours={"yield_intrusion_m": yield_m})
     planner = Planner(cfg)
     p, v, a = np.zeros(2), np.array([0.8, 0.0]), np.zeros(2)
     wps = [Waypoint(p=np.array([6.0, 0.0]))]
@@ -487,7 +465,7 @@ def test_a_plan_that_cannot_keep_its_share_of_a_gap_stops_pressing_on(yield_m):
     # Once it has yielded, the last plan stops short, the rows along it agree, and the next
     # cycles plan the stop without yielding. Neighbour rows reach neighbour_horizon_s ahead:
     # the plan waits that long (past it, the plan is a hope the next cycles' rows revise).
-    t_rows = cfg.neighbour_horizon_s
+    t_rows = cfg.neighbours.horizon_s
     x_rows = evaluate(res.traj, np.linspace(0.0, t_rows, 21))[:, 0]
     x_end = float(evaluate(res.traj, 4.0)[0])  # measured: 0.44 m yielding, 3.13 m pressing on
     if yield_m:
@@ -503,7 +481,7 @@ def test_neighbour_rows_reach_only_the_neighbour_horizon(horizon_s):
     # A robot standing 1.5 m ahead: its rows are in the regions of the first 2 s only (or of
     # the whole 4 s with the paper's setting, 0), and the plan stays clear of it while they hold.
     cfg = PlannerConfig(order=2, radius_m=0.2, v_max_mps=1.0, a_max_mps2=2.0,
-                        sensing_range_m=5.0, neighbour_horizon_s=horizon_s)
+                        sensing_range_m=5.0).updated(neighbours={"horizon_s": horizon_s})
     planner = Planner(cfg)
     p, v, a = np.zeros(2), np.zeros(2), np.zeros(2)
     wps = [Waypoint(p=np.array([6.0, 0.0]))]
@@ -532,7 +510,7 @@ def test_closing_speeds_are_signed_along_the_line_between_the_robots():
 def test_rows_are_tilted_only_toward_neighbours_closing_in():
     # One neighbour comes head-on (its row tilted), one drives away ahead (its row plain).
     cfg = PlannerConfig(order=2, radius_m=0.2, v_max_mps=1.0, a_max_mps2=2.0,
-                        sensing_range_m=5.0, yield_intrusion_m=0.0)
+                        sensing_range_m=5.0).updated(neighbours={"yield_intrusion_m": 0.0})
 
     class _Moving(_Standing):
         def __init__(self, p, v):
@@ -554,7 +532,7 @@ def test_rows_are_tilted_only_toward_neighbours_closing_in():
         k0 = res.regions.src[0] == SRC_NEIGHBOUR
         a = res.regions.A[0][k0 & res.regions.valid[0]][0]
         angle = float(np.arctan2(a[1], a[0]))
-        assert angle == pytest.approx(-cfg.neighbour_tilt_rad if tilted else 0.0, abs=1e-6)
+        assert angle == pytest.approx(-cfg.neighbours.tilt_rad if tilted else 0.0, abs=1e-6)
 
 
 @pytest.mark.parametrize("cfg", [CFG2, CFG4])
@@ -568,7 +546,7 @@ def test_a_robot_parked_on_its_goal_holds_without_a_qp_and_the_qp_agrees(cfg):
     times = sample_times(t, cfg)
     regions = build_static_regions(np.tile(goal, (len(times), 1)),
                                    [[Box([2.5, 0.5], [0.2, 1.0])]] * len(times),
-                                   cfg.sensing_range_m, cfg, times_s=times)
+                                   cfg.sensing_range_m, cfg.safety.max_obstacles, times_s=times)
     nb = _Standing([3.0, -1.5], 0.2)
     from drho_agent.planning.planner import hold_trajectory
 
@@ -579,12 +557,12 @@ def test_a_robot_parked_on_its_goal_holds_without_a_qp_and_the_qp_agrees(cfg):
     assert parked.fallback == "hold" and parked.status == 0
     assert parked.traj.stamp == t and np.allclose(parked.traj.ctrl, goal)
     assert len(parked.regions) == len(times)  # the static regions, for Diag
-    off = cfg.__class__(**{**cfg.__dict__, "park": False})
+    off = cfg.updated(arrival={"park": False})
     qp = Planner(off).plan(t, goal, zero, zero, wps, regions, [nb], static_times=times,
                            previous=prev)
     assert qp.fallback == "none" and qp.status == 1
     tt = np.linspace(t, t + cfg.horizon_s, 201)
-    assert np.abs(evaluate(qp.traj, tt) - goal).max() < cfg.park_tol_m
+    assert np.abs(evaluate(qp.traj, tt) - goal).max() < cfg.arrival.park_tol_m
 
 
 @pytest.mark.parametrize("case", ["moving", "off_goal", "neighbour_near", "old_plan_moves",
@@ -639,7 +617,8 @@ def test_a_robot_at_its_goal_is_not_pushed_by_a_neighbour_predicted_through_it(h
     # A robot resting on its goal; a neighbour 1.5 m off drives straight at it at 1 m/s. Its
     # extrapolated path runs through the robot; held where it would first touch (the neighbour
     # plans too and keeps its share of the gap), the robot stays put instead of backing away.
-    cfg = PlannerConfig(radius_m=0.2, hold_at_contact=hold, yield_intrusion_m=0.0)
+    cfg = PlannerConfig(radius_m=0.2).updated(
+        neighbours={"hold_at_contact": hold, "yield_intrusion_m": 0.0})
     t, p = 5.0, np.zeros(2)
     nb = _Driving([1.5, 0.0], [-1.0, 0.0], 0.2, t)
     res = Planner(cfg).plan(t, p, np.zeros(2), np.zeros(2), [Waypoint(p=p.copy())], None, [nb],
@@ -662,7 +641,8 @@ def test_a_follower_keeps_clear_of_where_the_robot_ahead_would_be_if_it_braked()
     wps = [Waypoint(p=np.array([20.0, 0.0]))]
     ahead = {}
     for brake in (0.0, 2.5):
-        cfg = PlannerConfig(radius_m=0.2, neighbour_brake_mps2=brake, yield_intrusion_m=0.0)
+        cfg = PlannerConfig(radius_m=0.2).updated(
+            neighbours={"brake_mps2": brake, "yield_intrusion_m": 0.0})
         res = Planner(cfg).plan(t, p, v, np.zeros(2), wps, None, [nb])  # rows from here
         assert res.fallback == "none"
         ahead[brake] = float(evaluate(res.traj, t + 0.5)[0])

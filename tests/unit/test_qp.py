@@ -353,32 +353,6 @@ def test_an_impossible_row_toward_one_neighbour_does_not_loosen_another_neighbou
     assert x14[1] >= 0.1 - 1e-4  # ... and the other neighbour's still holds
 
 
-@pytest.mark.parametrize("heading_deg", [0.0, 45.0, 90.0, 200.0])
-def test_a_limit_octagon_turned_to_the_heading_lets_a_straight_run_reach_full_speed(heading_deg):
-    # A disc from rest to a goal 6 m away along ``heading_deg`` (a face normal of the fixed
-    # octagon at 0, 45 and 90 deg): the fixed octagon caps the cruise at cos(22.5 deg) of v_max;
-    # turned so that a vertex points along the run (``limit_align``), it reaches v_max, and
-    # the speed stays within v_max everywhere either way.
-    from drho_agent.planning.planner import Planner, PlannerConfig
-    from protocol import Waypoint, evaluate
-
-    u = np.array([np.cos(np.radians(heading_deg)), np.sin(np.radians(heading_deg))])
-    top = {}
-    for align in (False, True):
-        cfg = PlannerConfig(order=2, radius_m=0.2, v_max_mps=1.0, a_max_mps2=2.0,
-                            sensing_range_m=5.0, limit_align=align)
-        planner = Planner(cfg)
-        res = planner.plan(0.0, np.zeros(2), np.zeros(2), np.zeros(2), [Waypoint(p=6.0 * u)],
-                           None, [])
-        t = np.linspace(0.0, 4.0, 801)
-        vel = evaluate(res.traj, t, 1)
-        speed = np.linalg.norm(vel, axis=1)
-        assert speed.max() <= 1.0 + 1e-6
-        top[align] = float((vel @ u).max())
-    assert top[False] < np.cos(np.pi / 8) + 1e-3 or heading_deg == 200.0
-    assert top[True] > 0.99
-
-
 @pytest.mark.parametrize("n_dirs", [2, 4, 8])
 def test_limit_reach_is_the_polygon_of_the_limit_rows(n_dirs):
     # Along every direction, the largest vector the limit rows let through (found by a line
@@ -410,7 +384,7 @@ def test_a_sixteen_gon_limit_lets_a_run_along_an_octagon_face_go_faster():
     top = {}
     for n_dirs in (4, 8):
         cfg = PlannerConfig(order=2, radius_m=0.2, v_max_mps=1.0, a_max_mps2=2.0,
-                            sensing_range_m=5.0, limit_dirs=n_dirs)
+                            sensing_range_m=5.0).updated(safety={"limit_dirs": n_dirs})
         res = Planner(cfg).plan(0.0, np.zeros(2), np.zeros(2), np.zeros(2),
                                 [Waypoint(p=np.array([6.0, 0.0]))], None, [])
         speed = np.linalg.norm(evaluate(res.traj, np.linspace(0.0, 4.0, 801), 1), axis=1)

@@ -112,10 +112,7 @@ def test_obstacle_cap_keeps_regions_safe():
     obstacles = [Circle(c, 0.15) for c in rng.uniform(-3, 3, size=(60, 2))
                  if np.hypot(*c) > 0.5]
 
-    class Cfg:
-        max_region_obstacles = 3
-
-    (reg,) = build_static_regions(np.zeros((1, 2)), [obstacles], RANGE, Cfg())
+    (reg,) = build_static_regions(np.zeros((1, 2)), [obstacles], RANGE, max_obstacles=3)
     assert np.sum(reg.src == SRC_OBSTACLE) <= 3
     assert reg.contains(np.zeros(2), safe=False)
     for obs in obstacles:
@@ -308,7 +305,7 @@ def test_packed_rows_match_the_regions_one_by_one():
     # Regions of different row counts (padded slots must not leak into the packed rows).
     pts = np.array([[0.0, 0.0], [1.0, 0.2], [2.0, 0.5]])
     obs = [[Circle(np.array([0.5, 1.5]), 0.3)], [], [Box(np.array([2.5, -1.0]), (0.4, 0.4), 0.3)]]
-    rs = build_static_regions(pts, obs, 3.0, None)
+    rs = build_static_regions(pts, obs, 3.0)
     assert len({len(r) for r in rs}) > 1
     counts, rows, src = rs.packed()
     assert counts.tolist() == [len(r) for r in rs]
@@ -347,7 +344,7 @@ def test_corridor_regions_hold_the_whole_segment_and_reach_through_a_gap():
     obs = [Circle([0.2, 3.6], 0.5), Box([0.8, 1.2], [0.35, 0.35], np.pi / 4)]
     times, pts = _old_plan([-0.53, 2.89], [0.9, -0.3], wait_s=1.0)
     corr = build_corridor_regions(pts, obs, 3.5, times, times[0], 1.0)
-    point = build_static_regions(pts, [obs] * len(pts), 3.5, None, times_s=times)
+    point = build_static_regions(pts, [obs] * len(pts), 3.5, times_s=times)
     seg = np.floor((times - times[0]) / 1.0 + 1e-9).astype(int)
     for k, reg in enumerate(corr):
         seed = np.flatnonzero(seg == seg[k])
@@ -366,13 +363,10 @@ def test_corridor_regions_hold_the_whole_segment_and_reach_through_a_gap():
 
 
 def test_corridor_regions_fall_back_to_the_point_rule_past_the_obstacle_cap():
-    class Cfg:
-        max_region_obstacles = 2
-
     obs = [Circle([x, 1.0], 0.2) for x in (-1.0, 0.0, 1.0, 2.0)]
     times, pts = _old_plan([-1.0, 0.0], [0.5, 0.0])
-    corr = build_corridor_regions(pts, obs, 3.0, times, times[0], 1.0, Cfg())
-    point = build_static_regions(pts, [obs] * len(pts), 3.0, Cfg(), times_s=times)
+    corr = build_corridor_regions(pts, obs, 3.0, times, times[0], 1.0, max_obstacles=2)
+    point = build_static_regions(pts, [obs] * len(pts), 3.0, max_obstacles=2, times_s=times)
     for c, p in zip(corr, point, strict=True):
         np.testing.assert_allclose(c.A, p.A)
         np.testing.assert_allclose(c.b, p.b)

@@ -125,9 +125,9 @@ def test_the_planner_adds_one_pull_along_the_tangent_in_a_crowd():
     terms = GoalTerms()
     assert _add(terms, 0.0, p[0], Waypoint(p=-p[0]), tracks)
     (t, q, w), = terms.goals
-    assert t == pytest.approx(CFG.roundabout_lead_s) and w == CFG.roundabout_weight
+    assert t == pytest.approx(CFG.roundabout.lead_s) and w == CFG.roundabout.weight
     step = q - p[0]
-    assert np.hypot(*step) == pytest.approx(CFG.roundabout_lead_s * CFG.v_max_mps)
+    assert np.hypot(*step) == pytest.approx(CFG.roundabout.lead_s * CFG.v_max_mps)
     assert _cross(step, -p[0]) < 0  # the middle on the right
 
 
@@ -154,12 +154,12 @@ def test_old_states_are_carried_to_now():
 
 
 @pytest.mark.parametrize("field,value", [
-    ("roundabout_horizon_s", 0.0), ("roundabout_lead_s", -1.0), ("roundabout_gap_m", -0.1),
-    ("roundabout_weight", math.inf), ("roundabout_min_conflicts", 0),
+    ("horizon_s", 0.0), ("lead_s", -1.0), ("gap_m", -0.1), ("weight", math.inf),
+    ("min_conflicts", 0),
 ])
 def test_bad_roundabout_settings_are_refused_by_name(field, value):
-    with pytest.raises(ValueError, match=field):
-        PlannerConfig(**{field: value})
+    with pytest.raises(ValueError, match=f"roundabout.{field}"):
+        PlannerConfig().updated(roundabout={field: value})
 
 
 def test_a_jittered_circle_crowd_circles_as_one():

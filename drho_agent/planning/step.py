@@ -1,0 +1,93 @@
+"""The one plan step a robot runs each cycle: waypoint advance, stall trigger, guide, plan.
+
+The agent runtime and ``bench-crowd`` both drive a robot through ``PlanStep``, so the bench the
+planner is tuned with runs the code the fleet runs. Pure: no threads, no I/O. The runtime calls
+``guide`` from its preparation thread (the guide's grid search is too slow for every 40 ms
+cycle) and ``cycle`` from its feedback thread; the bench calls both in turn.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import numpy as np
+
+from drho_agent.planning.config import PlannerConfig
+from drho_agent.planning.guide import StallTrigger, guide_point, standing_discs
+from drho_agent.planning.planner import Planner, PlanResult, WaypointQueue
+from protocol import Waypoint
+
+# Stalled: slower than this fraction of the robot's top speed (0.022-0.15 m/s by model).
+STALL_SPEED_FRACTION = 0.1
+
+
+class PlanStep:
+    """One robot's planner with its waypoints, stall trigger and guide point."""
+
+    def __init__(self, cfg: PlannerConfig, waypoints: Sequence[Waypoint] = (),
+                 goal_tol_m: float | None = None) -> None:
+        self.cfg = cfg
+        self.planner = Planner(cfg)
+        tol = cfg.goal_tol_m if goal_tol_m is None else goal_tol_m
+        self.waypoints = WaypointQueue(list(waypoints), tol_m=tol)
+        self.stall = StallTrigger(STALL_SPEED_FRACTION * cfg.v_max_mps, cfg.guide.after_s,
+                                  cfg.guide.progress_s)
+        # (sim s it was computed, guide point or None); replaced whole, so another thread may
+        # read it while the guide runs.
+        self.via: tuple[float, np.ndarray | None] = (-1e9, None)
+
+    @property
+    def last(self):
+        """The newest plan (a ``Trajectory``), or None before the first."""
+        return self.planner.last
+
+    def set_goal(self, waypoints: Sequence[Waypoint]) -> None:
+        """Replace the whole waypoint list: the guide point and the stall were for the old one."""
+        self.waypoints.replace(list(waypoints))
+        self.via = (-1e9, None)
+        self.stall.release()
+
+    def guide(self, t_s: float, p, obstacles: list, neighbours: Sequence) -> None:
+        """While the stall trigger is engaged, the guide point round ``obstacles`` (map shapes
+        near ``p``) and the standing ``neighbours`` toward the next waypoint; none releases the
+        trigger (the straight line is clear again)."""
+        wps = self.waypoints.remaining()
+        if not (self.cfg.guide.enabled and self.stall.engaged and wps):
+            return
+        shapes = list(obstacles) + standing_discs(neighbours, self.cfg.guide)
+        via = guide_point(p, wps[0].p, shapes, self.cfg.radius_m, self.cfg.guide)
+        if via is None:
+            self.stall.release()
+        self.via = (float(t_s), via)
+
+    def guide_window_m(self) -> float:
+        """How far round the robot the guide's obstacles are wanted."""
+        return self.cfg.guide.window_m * 1.5
+
+    def advance(self, t_s: float, p, v) -> bool:
+        """Advance the waypoints past those reached and update the stall trigger with this
+        state; returns whether the guide is engaged."""
+        self.waypoints.advance(p, v)
+        wps = self.waypoints.remaining()
+        target = wps[0].p if wps else None
+        dist = float(np.hypot(*(np.asarray(target) - p))) if wps else None
+        return self.stall.update(t_s, float(np.hypot(*v)),
+                                 self.waypoints.at_final(p) or not wps, target, dist)
+
+    def targets(self, t_s: float) -> list[Waypoint]:
+        """What this cycle plans for: the remaining waypoints, or a fresh guide point in their
+        place while the guide is engaged."""
+        wps = self.waypoints.remaining()
+        t_via, via = self.via
+        if (self.stall.engaged and wps and via is not None
+                and t_s - t_via <= self.cfg.guide.max_age_s):
+            return [Waypoint(p=via)]
+        return wps
+
+    def cycle(self, t_s: float, p, v, a, tracks: Sequence, static_times=None,
+              static_regions=None, previous=None) -> PlanResult:
+        """One cycle from the robot's state (m, m/s, m/s^2 at ``t_s``): advance, targets, plan.
+        ``static_times``/``static_regions``: the preparation phase's regions along the last plan."""
+        self.advance(t_s, p, v)
+        return self.planner.plan(t_s, p, v, a, self.targets(t_s), static_regions, tracks,
+                                 static_times=static_times, previous=previous)
