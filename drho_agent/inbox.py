@@ -79,8 +79,11 @@ class Inbox:
             if now - self._last_log.get(key, -1e9) < 1.0:
                 return
             self._last_log[key] = now
-        print(f"drho-agent: dropped a message on {key}: {reason} ({total} so far)",
-              file=self._log, flush=True)
+        print(
+            f"drho-agent: dropped a message on {key}: {reason} ({total} so far)",
+            file=self._log,
+            flush=True,
+        )
 
     @property
     def dropped_total(self) -> int:

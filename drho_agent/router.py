@@ -23,8 +23,9 @@ class RouterStats:
     closed: int = 0
 
 
-def router_options(listen: list[str] | None, connect: list[str] | None,
-                   config_file: str | None) -> TransportOptions:
+def router_options(
+    listen: list[str] | None, connect: list[str] | None, config_file: str | None
+) -> TransportOptions:
     """Transport options of a router.
 
     Without a config file and without ``listen``, listen on ``DEFAULT_HUB`` (loopback), where
@@ -33,8 +34,12 @@ def router_options(listen: list[str] | None, connect: list[str] | None,
     """
     if listen is None and config_file is None:
         listen = [DEFAULT_HUB]
-    return TransportOptions(mode="router", listen=list(listen or []),
-                            connect=list(connect or []), config_file=config_file)
+    return TransportOptions(
+        mode="router",
+        listen=list(listen or []),
+        connect=list(connect or []),
+        config_file=config_file,
+    )
 
 
 def router_config(opts: TransportOptions, adminspace: bool = True):
@@ -50,8 +55,10 @@ def router_config(opts: TransportOptions, adminspace: bool = True):
     cfg = make_config(opts)
     if adminspace:
         try:
-            cfg.insert_json5("adminspace", json.dumps(
-                {"enabled": True, "permissions": {"read": True, "write": False}}))
+            cfg.insert_json5(
+                "adminspace",
+                json.dumps({"enabled": True, "permissions": {"read": True, "write": False}}),
+            )
         except Exception as exc:
             raise TransportError(f"cannot enable the admin space: {exc}") from None
     return cfg
@@ -89,7 +96,8 @@ class Router:
             raise TransportError(f"cannot open the router session: {exc}") from None
         try:
             self._listener = self._session.info.declare_transport_events_listener(
-                self._on_transport, history=False)
+                self._on_transport, history=False
+            )
         except Exception as exc:  # an optional report: routing works without it
             self._say(f"no transport events ({exc}); connections will not be logged")
 

@@ -63,8 +63,15 @@ class RuntimeOptions:
 class AgentRuntime:
     """Wires one robot's planner to Zenoh. ``start()``, then ``stop()`` (idempotent)."""
 
-    def __init__(self, session, keys: Keys, robot, planner_cfg, opts: RuntimeOptions | None = None,
-                 log=sys.stderr) -> None:
+    def __init__(
+        self,
+        session,
+        keys: Keys,
+        robot,
+        planner_cfg,
+        opts: RuntimeOptions | None = None,
+        log=sys.stderr,
+    ) -> None:
         from drho_agent.perception.local_map import LocalMap
         from drho_agent.perception.pose_history import PoseHistory
         from drho_agent.perception.scan import PerceptionParams
@@ -139,7 +146,8 @@ class AgentRuntime:
         if on and self._clock_sub is None:
             self.inbox.take("clock")  # a clock from an earlier watch says nothing about now
             self._clock_sub = self._subscribe(
-                self.keys.clock(), Clock, lambda m: self.inbox.put("clock", m, wake=False))
+                self.keys.clock(), Clock, lambda m: self.inbox.put("clock", m, wake=False)
+            )
         elif not on and self._clock_sub is not None:
             sub, self._clock_sub = self._clock_sub, None
             self._subs.remove(sub)
@@ -166,7 +174,8 @@ class AgentRuntime:
             # default, drop, a tenth of the diags of a loaded 7-robot fleet never reached the
             # recorder). It is put after the trajectory, so a wait never delays a plan.
             "diag": self.session.declare_publisher(
-                k.diag(self.name), congestion_control=zenoh.CongestionControl.BLOCK),
+                k.diag(self.name), congestion_control=zenoh.CongestionControl.BLOCK
+            ),
         }
         # Only odometry wakes the feedback thread (it waits for the odometry that crosses a cycle
         # boundary); scan and goal are read when it runs, the clock only while odometry is late.
@@ -175,8 +184,10 @@ class AgentRuntime:
         self._subscribe(k.goal(self.name), Goal, lambda m: self.inbox.put("goal", m, wake=False))
         self._subscribe(k.fleet_state(), State, self.inbox.push_state, remote_only=True)
         self._token = self.session.liveliness().declare_token(k.alive(self.name))
-        for target, name in ((self._preparation_loop, "preparation"),
-                             (self._feedback_loop, "feedback")):
+        for target, name in (
+            (self._preparation_loop, "preparation"),
+            (self._feedback_loop, "feedback"),
+        ):
             t = threading.Thread(target=self._guard, args=(target,), name=name, daemon=True)
             t.start()
             self._threads.append(t)
@@ -220,8 +231,12 @@ class AgentRuntime:
                 return
             except Exception as exc:  # pragma: no cover - defensive
                 self.errors += 1
-                print(f"drho-agent {self.name}: {threading.current_thread().name} thread error: "
-                      f"{exc!r}", file=self.log, flush=True)
+                print(
+                    f"drho-agent {self.name}: {threading.current_thread().name} thread error: "
+                    f"{exc!r}",
+                    file=self.log,
+                    flush=True,
+                )
                 import traceback
 
                 traceback.print_exc(file=self.log)
@@ -240,8 +255,13 @@ class AgentRuntime:
                 # wait timing out and the clear was lost, and the next cycle waited for it in
                 # vain: the whole wait, on turtlebots, whose 5 Hz scans were the only other wake.)
                 woken = self._prep_cond.wait_for(
-                    lambda: self._stop.is_set() or self._scan_pending
-                    or self._prep_req > self._prep_done, 0.1)
+                    lambda: (
+                        self._stop.is_set()
+                        or self._scan_pending
+                        or self._prep_req > self._prep_done
+                    ),
+                    0.1,
+                )
                 self._scan_pending = False
                 req = self._prep_req  # the requests this build answers (it reads the newest plan)
             if self._stop.is_set():
@@ -264,8 +284,15 @@ class AgentRuntime:
                 kwargs = {}
                 if self.opts.perception_method:
                     kwargs["method"] = self.opts.perception_method
-                update_map(self.local_map, scan.msg, poses, self._neighbours, robot_xy,
-                           self.perception_params, **kwargs)
+                update_map(
+                    self.local_map,
+                    scan.msg,
+                    poses,
+                    self._neighbours,
+                    robot_xy,
+                    self.perception_params,
+                    **kwargs,
+                )
             # Regions along the last plan, for the sample times of the next feedback cycle.
             t_next = self._next_cycle_s if self._next_cycle_s is not None else odom.msg.stamp
             times = sample_times(t_next, self.cfg)
@@ -295,8 +322,11 @@ class AgentRuntime:
         braking = False
         while not self._stop.is_set():
             got = self.inbox.wait(
-                lambda due=self._next_cycle_s, seen=last_odom_seq: self._stop.is_set()
-                or self._odom_due(due, seen), 0.1)
+                lambda due=self._next_cycle_s, seen=last_odom_seq: (
+                    self._stop.is_set() or self._odom_due(due, seen)
+                ),
+                0.1,
+            )
             if self._stop.is_set():
                 return
             if not got:
@@ -346,8 +376,12 @@ class AgentRuntime:
         traj = brake_trajectory(odom.stamp, odom.p, odom.v, odom.a, self.cfg)
         self._pubs["traj"].put(encode(traj))
         self._plan = traj
-        print(f"drho-agent {self.name}: lost clock/odometry for {self.opts.lost_timeout_s:g} s; "
-              "braking and waiting", file=self.log, flush=True)
+        print(
+            f"drho-agent {self.name}: lost clock/odometry for {self.opts.lost_timeout_s:g} s; "
+            "braking and waiting",
+            file=self.log,
+            flush=True,
+        )
 
     def _cycle(self, odom) -> None:
         t_start = time.perf_counter()
@@ -362,7 +396,11 @@ class AgentRuntime:
         self._await_regions()
         static = self._static
         result = self.step.cycle(
-            o.stamp, o.p, o.v, o.a, tracks,
+            o.stamp,
+            o.p,
+            o.v,
+            o.a,
+            tracks,
             static_times=static[0] if static is not None else None,
             static_regions=static[1] if static is not None else None,
             previous=self._plan,
@@ -376,8 +414,9 @@ class AgentRuntime:
                 self._prep_req += 1
                 self._prep_cond.notify_all()
         self._pubs["state"].put(encode(State(stamp=o.stamp, p=o.p, v=o.v, a=o.a, size=self.size)))
-        self._pubs["diag"].put(encode(self._diag(o.stamp, result, feedback_ms, latency_ms,
-                                                 len(tracks))))
+        self._pubs["diag"].put(
+            encode(self._diag(o.stamp, result, feedback_ms, latency_ms, len(tracks)))
+        )
         self.cycles += 1
 
     def _await_regions(self) -> None:
@@ -389,8 +428,10 @@ class AgentRuntime:
         wait is bounded and rare."""
         with self._prep_cond:
             if self._prep_done < self._prep_req:
-                self._prep_cond.wait_for(lambda: self._prep_done >= self._prep_req
-                                         or self._stop.is_set(), self.opts.regions_wait_s)
+                self._prep_cond.wait_for(
+                    lambda: self._prep_done >= self._prep_req or self._stop.is_set(),
+                    self.opts.regions_wait_s,
+                )
 
     def _diag(self, stamp, result, feedback_ms, latency_ms, n_tracks) -> Diag:
         from drho_agent.planning.regions import RegionSet

@@ -135,17 +135,20 @@ class Monitor:
         self._subs = [
             session.declare_subscriber(keys.truth(), on_truth),
             session.declare_subscriber(f"{keys.prefix}/robot/*/traj", on_traj),
-            lv.declare_subscriber(f"{keys.prefix}/ready/*", lambda s: on_token(s, self.ready),
-                                  history=True),
-            lv.declare_subscriber(keys.alive_all(), lambda s: on_token(s, self.alive),
-                                  history=True),
+            lv.declare_subscriber(
+                f"{keys.prefix}/ready/*", lambda s: on_token(s, self.ready), history=True
+            ),
+            lv.declare_subscriber(
+                keys.alive_all(), lambda s: on_token(s, self.alive), history=True
+            ),
         ]
 
     def plan_rate_hz(self) -> float | None:
         """Mean plan rate over agents in sim time (cycles per sim second, recent window)."""
         with self._lock:
             rates = [
-                (len(q) - 1) / (q[-1] - q[0]) for q in self.cycles.values()
+                (len(q) - 1) / (q[-1] - q[0])
+                for q in self.cycles.values()
                 if len(q) > 2 and q[-1] > q[0]
             ]
         return sum(rates) / len(rates) if rates else None
@@ -181,7 +184,11 @@ class Launcher:
         err = err_path.open("w")
         env = dict(os.environ, PYTHONUNBUFFERED="1")
         proc = subprocess.Popen(
-            [sys.executable, *argv], stdout=out, stderr=err, stdin=subprocess.DEVNULL, env=env,
+            [sys.executable, *argv],
+            stdout=out,
+            stderr=err,
+            stdin=subprocess.DEVNULL,
+            env=env,
             preexec_fn=die_with_parent,
         )
         out.close()
@@ -208,12 +215,29 @@ class Launcher:
 
     def start_world(self, n_robots: int) -> Child:
         o = self.opts
-        argv = ["-m", "drho_world", "run", self._scenario_arg(), "--namespace", o.namespace,
-                "--quiet", "--stop-when-reached", "--rtf", str(o.rtf),
-                "--wait-agents", str(o.start_timeout_s), *self._net(hub=True)]
+        argv = [
+            "-m",
+            "drho_world",
+            "run",
+            self._scenario_arg(),
+            "--namespace",
+            o.namespace,
+            "--quiet",
+            "--stop-when-reached",
+            "--rtf",
+            str(o.rtf),
+            "--wait-agents",
+            str(o.start_timeout_s),
+            *self._net(hub=True),
+        ]
         if o.lockstep:
-            argv += ["--lockstep", "--lockstep-timeout", str(o.lockstep_timeout_s),
-                     "--lockstep-lag", str(o.lockstep_lag)]
+            argv += [
+                "--lockstep",
+                "--lockstep-timeout",
+                str(o.lockstep_timeout_s),
+                "--lockstep-lag",
+                str(o.lockstep_lag),
+            ]
         if o.duration_s is not None:
             argv += ["--duration", str(o.duration_s)]
         if o.seed is not None:
@@ -221,14 +245,33 @@ class Launcher:
         return self._spawn("world", "world", argv)
 
     def start_recorder(self) -> Child:
-        argv = ["-m", "drho_world", "record", "--out", str(Path(self.opts.record).resolve()),
-                "--namespace", self.opts.namespace, *self._net()]
+        argv = [
+            "-m",
+            "drho_world",
+            "record",
+            "--out",
+            str(Path(self.opts.record).resolve()),
+            "--namespace",
+            self.opts.namespace,
+            *self._net(),
+        ]
         return self._spawn("recorder", "recorder", argv)
 
     def start_agent(self, name: str) -> Child:
         o = self.opts
-        argv = ["-m", "drho_agent", "run", "--robot", name, "--scenario", self._scenario_arg(),
-                "--namespace", o.namespace, *self._net(), *o.extra_agent_args]
+        argv = [
+            "-m",
+            "drho_agent",
+            "run",
+            "--robot",
+            name,
+            "--scenario",
+            self._scenario_arg(),
+            "--namespace",
+            o.namespace,
+            *self._net(),
+            *o.extra_agent_args,
+        ]
         if o.planner_config:
             argv += ["--planner-config", str(Path(o.planner_config).resolve())]
         return self._spawn("agent", name, argv)
@@ -276,10 +319,13 @@ class Launcher:
             return EXIT_USAGE
         keys = Keys(o.namespace)
         names = [r.name for r in scenario.robots]
-        self._say(f"launch: scenario {scenario.name!r}, {len(names)} robots, hub {self.hub}, "
-                  f"namespace {o.namespace!r}, logs in {self.log_dir}/"
-                  + (", lockstep" if o.lockstep else f", rtf {o.rtf:g}"))
+        self._say(
+            f"launch: scenario {scenario.name!r}, {len(names)} robots, hub {self.hub}, "
+            f"namespace {o.namespace!r}, logs in {self.log_dir}/"
+            + (", lockstep" if o.lockstep else f", rtf {o.rtf:g}")
+        )
         from drho_world.reachability import sealed_goals
+
         for sealed in sealed_goals(scenario):  # the run then measures who arrives first
             self._say(f"launch: warning: {sealed.describe()} (drho-world scenarios --check)")
         wall0 = time.monotonic()
@@ -306,14 +352,15 @@ class Launcher:
                 missing = sorted(set(names) - monitor.alive)
                 raise LaunchError(f"agents never came up: {', '.join(missing)}")
             run_t0 = time.monotonic()
-            self._say(f"launch: all {len(names)} agents up after "
-                      f"{run_t0 - wall0:.1f} s; running")
+            self._say(f"launch: all {len(names)} agents up after {run_t0 - wall0:.1f} s; running")
             last_progress = 0.0
             while world.proc.poll() is None and not self._stop.is_set():
                 crashed = self._crashed()
                 if crashed is not None:
-                    raise LaunchError(f"{crashed.role} {crashed.name} exited with status "
-                                      f"{crashed.proc.returncode}")
+                    raise LaunchError(
+                        f"{crashed.role} {crashed.name} exited with status "
+                        f"{crashed.proc.returncode}"
+                    )
                 for c in self.children:
                     c.track.update(c.proc.pid)
                 now = time.monotonic()
@@ -366,15 +413,19 @@ class Launcher:
                 if accepts_tcp(self.port):
                     return world
                 if time.monotonic() > deadline:
-                    raise LaunchError(f"the world did not listen on {self.hub} within "
-                                      f"{self.opts.start_timeout_s:g} s")
+                    raise LaunchError(
+                        f"the world did not listen on {self.hub} within "
+                        f"{self.opts.start_timeout_s:g} s"
+                    )
                 time.sleep(0.05)
             tail = world.last_stderr()
             self.children.remove(world)
             if self.opts.port is not None or "already in use" not in tail or attempt == attempts:
-                raise LaunchError(f"the world exited with status {world.proc.returncode} before "
-                                  f"listening on {self.hub}\n--- last stderr lines of world ---"
-                                  f"\n{tail}\n---")
+                raise LaunchError(
+                    f"the world exited with status {world.proc.returncode} before "
+                    f"listening on {self.hub}\n--- last stderr lines of world ---"
+                    f"\n{tail}\n---"
+                )
             self._repick("was taken before the world bound it")
             attempt += 1
 
@@ -395,13 +446,15 @@ class Launcher:
     def _progress(self, m: Monitor, wall_s: float, n: int) -> None:
         rate = m.plan_rate_hz()
         rtf = m.sim_t / wall_s if wall_s > 0 else 0.0
-        line = (f"t={m.sim_t:6.1f}s  rtf={rtf:4.2f}  reached {m.reached}/{n}"
-                + (f"  plan {rate:4.1f} Hz" if rate else ""))
+        line = f"t={m.sim_t:6.1f}s  rtf={rtf:4.2f}  reached {m.reached}/{n}" + (
+            f"  plan {rate:4.1f} Hz" if rate else ""
+        )
         end = "\r" if self.out.isatty() else "\n"
         print(line, end=end, file=self.out, flush=True)
 
-    def _summarize(self, status: int, wall_s: float, sim_s: float,
-                   running_s: float | None = None) -> int:
+    def _summarize(
+        self, status: int, wall_s: float, sim_s: float, running_s: float | None = None
+    ) -> int:
         """Inspect the recording and print its summary and the process table. ``running_s``:
         the wall time from all agents up to the world's exit (the real-time factor is taken over
         it: the start-up before it, ~4 s of nine Python processes importing on 2 cores, is no
@@ -422,8 +475,9 @@ class Launcher:
                 "cpu_s": round(c.track.cpu_s, 2),
                 "cpu_s_per_sim_s": round(c.track.cpu_s / sim_s, 3) if sim_s else None,
                 "peak_rss_mb": round(c.track.peak_rss_mb, 1),
-                "first_rss_mb": (round(c.track.first_rss_mb, 1)
-                                 if c.track.first_rss_mb is not None else None),
+                "first_rss_mb": (
+                    round(c.track.first_rss_mb, 1) if c.track.first_rss_mb is not None else None
+                ),
             }
             for c in self.children
         }
@@ -438,18 +492,21 @@ class Launcher:
         return EXIT_OK if report.get("success") else EXIT_FAILED
 
 
-def format_processes(procs: dict, sim_s: float, wall_s: float,
-                     running_s: float | None = None) -> str:
+def format_processes(
+    procs: dict, sim_s: float, wall_s: float, running_s: float | None = None
+) -> str:
     """The resource table: CPU seconds per simulated second and peak memory per process; with
     ``running_s`` (wall s from all agents up to the end), the real-time factor over it."""
     head = f"processes (sim {sim_s:.1f} s in {wall_s:.1f} s wall"
     if running_s and running_s > 0:
-        head += (f": {running_s:.1f} s running at {sim_s / running_s:.2f} x real time, "
-                 f"{wall_s - running_s:.1f} s starting and stopping")
-    lines = [head + "):",
-             f"  {'name':<16}{'role':<10}{'cpu s':>8}{'cpu/sim s':>11}{'peak MB':>9}"]
+        head += (
+            f": {running_s:.1f} s running at {sim_s / running_s:.2f} x real time, "
+            f"{wall_s - running_s:.1f} s starting and stopping"
+        )
+    lines = [head + "):", f"  {'name':<16}{'role':<10}{'cpu s':>8}{'cpu/sim s':>11}{'peak MB':>9}"]
     for name, p in procs.items():
         per = "-" if p["cpu_s_per_sim_s"] is None else f"{p['cpu_s_per_sim_s']:.3f}"
-        lines.append(f"  {name:<16}{p['role']:<10}{p['cpu_s']:>8.1f}{per:>11}"
-                     f"{p['peak_rss_mb']:>9.1f}")
+        lines.append(
+            f"  {name:<16}{p['role']:<10}{p['cpu_s']:>8.1f}{per:>11}{p['peak_rss_mb']:>9.1f}"
+        )
     return "\n".join(lines)

@@ -134,8 +134,11 @@ class LockstepGate:
 
     def waiting_for(self, t_p_s: float) -> list[str]:
         """Live robots that have not answered the boundary at ``t_p_s`` (in scenario order)."""
-        return [n for n in self.robots
-                if n in self.live and self.last_stamp.get(n, -math.inf) < t_p_s - self.tol_s]
+        return [
+            n
+            for n in self.robots
+            if n in self.live and self.last_stamp.get(n, -math.inf) < t_p_s - self.tol_s
+        ]
 
     def all_present(self) -> bool:
         return all(n in self.live for n in self.robots)
@@ -156,8 +159,12 @@ class DropLog:
     (key, reason) is logged with its detail; after that at most one line per ``interval_s``.
     """
 
-    def __init__(self, write: Callable[[str], object] | None = None,
-                 clock: Callable[[], float] = time.monotonic, interval_s: float = 2.0) -> None:
+    def __init__(
+        self,
+        write: Callable[[str], object] | None = None,
+        clock: Callable[[], float] = time.monotonic,
+        interval_s: float = 2.0,
+    ) -> None:
         self._write = write or _stderr_line
         self._clock = clock
         self.interval_s = interval_s
@@ -178,8 +185,11 @@ class DropLog:
                 return
             self._last_log[k] = now
         more = f" ({n} so far)" if n > 1 else ""
-        self._write(f"drho-world: dropped message on {k[0]}: {reason}"
-                    + (f": {detail}" if detail else "") + more)
+        self._write(
+            f"drho-world: dropped message on {k[0]}: {reason}"
+            + (f": {detail}" if detail else "")
+            + more
+        )
 
     @property
     def total(self) -> int:
@@ -195,8 +205,11 @@ class DropLog:
         items = self.by_reason()
         if not items:
             return "dropped 0"
-        return f"dropped {sum(items.values())} (" + "; ".join(
-            f"{k} x{n}" for k, n in items.items()) + ")"
+        return (
+            f"dropped {sum(items.values())} ("
+            + "; ".join(f"{k} x{n}" for k, n in items.items())
+            + ")"
+        )
 
 
 def _wildcard_key(key: str) -> str:
@@ -261,8 +274,13 @@ class Mailbox:
 class Progress:
     """The once-per-wall-second status line ``t=12.3s rtf=1.00 reached=3/7 dropped=0``."""
 
-    def __init__(self, write: Callable[[str], object], tty: bool, interval_s: float = 1.0,
-                 clock: Callable[[], float] = time.monotonic) -> None:
+    def __init__(
+        self,
+        write: Callable[[str], object],
+        tty: bool,
+        interval_s: float = 1.0,
+        clock: Callable[[], float] = time.monotonic,
+    ) -> None:
         self._write = write
         self.tty = tty
         self.interval_s = interval_s
@@ -335,14 +353,19 @@ class RunSummary:
     def line(self) -> str:
         rtf = self.sim_s / self.wall_s if self.wall_s > 0 else float("inf")
         run_s = self.wall_s - self.hold_s
-        after = (f"; {self.sim_s / run_s:.2f} after {self.hold_s:.1f} s waiting for agents"
-                 if self.hold_s > 0.05 and run_s > 0 else "")
+        after = (
+            f"; {self.sim_s / run_s:.2f} after {self.hold_s:.1f} s waiting for agents"
+            if self.hold_s > 0.05 and run_s > 0
+            else ""
+        )
         drops = "; ".join(f"{k} x{n}" for k, n in self.drops.items())
-        return (f"drho-world run: sim {self.sim_s:.2f} s, wall {self.wall_s:.2f} s "
-                f"(rtf {rtf:.2f}{after}), ended by {self.ended_by}, reached {self.reached}/"
-                f"{self.robots}"
-                f", lockstep timeouts {self.lockstep_timeouts}, dropped {self.dropped}"
-                + (f" ({drops})" if drops else ""))
+        return (
+            f"drho-world run: sim {self.sim_s:.2f} s, wall {self.wall_s:.2f} s "
+            f"(rtf {rtf:.2f}{after}), ended by {self.ended_by}, reached {self.reached}/"
+            f"{self.robots}"
+            f", lockstep timeouts {self.lockstep_timeouts}, dropped {self.dropped}"
+            + (f" ({drops})" if drops else "")
+        )
 
 
 # -- the runtime ---------------------------------------------------------------------------------
@@ -355,12 +378,19 @@ class WorldNode:
     ``close()`` (undeclare). ``stop()`` is safe from a signal handler or another thread.
     """
 
-    def __init__(self, sim, session, keys: Keys, opts: NodeOptions, *,
-                 sim_error: type[Exception] = Exception,
-                 write_err: Callable[[str], object] | None = None,
-                 err_is_tty: bool = False,
-                 wall_clock: Callable[[], float] = time.monotonic,
-                 sleep: Callable[[float], None] = time.sleep) -> None:
+    def __init__(
+        self,
+        sim,
+        session,
+        keys: Keys,
+        opts: NodeOptions,
+        *,
+        sim_error: type[Exception] = Exception,
+        write_err: Callable[[str], object] | None = None,
+        err_is_tty: bool = False,
+        wall_clock: Callable[[], float] = time.monotonic,
+        sleep: Callable[[float], None] = time.sleep,
+    ) -> None:
         self.sim = sim
         self.session = session
         self.keys = keys
@@ -416,13 +446,18 @@ class WorldNode:
             pub(k.scan(n), block)
         self._set_map(protocol.encode(self.sim.map_message()))
 
-        self._decls.append(self.session.declare_subscriber(
-            f"{k.prefix}/robot/*/traj", self._on_traj))
-        self._decls.append(self.session.declare_subscriber(
-            f"{k.prefix}/robot/*/goal", self._on_goal))
+        self._decls.append(
+            self.session.declare_subscriber(f"{k.prefix}/robot/*/traj", self._on_traj)
+        )
+        self._decls.append(
+            self.session.declare_subscriber(f"{k.prefix}/robot/*/goal", self._on_goal)
+        )
         self._decls.append(self.session.declare_queryable(k.world_map(), self._on_map_query))
-        self._decls.append(self.session.liveliness().declare_subscriber(
-            k.alive_all(), self._on_alive, history=True))
+        self._decls.append(
+            self.session.liveliness().declare_subscriber(
+                k.alive_all(), self._on_alive, history=True
+            )
+        )
 
     def close(self) -> None:
         for d in self._decls + list(self._pubs.values()):
@@ -441,7 +476,7 @@ class WorldNode:
     def _robot_of(self, key: str) -> str | None:
         if not key.startswith(self._robot_prefix):
             return None
-        return key[len(self._robot_prefix):].split("/", 1)[0]
+        return key[len(self._robot_prefix) :].split("/", 1)[0]
 
     def _on_inbound(self, sample, cls, put: Callable[[str, object], None]) -> None:
         key = str(sample.key_expr)
@@ -476,7 +511,7 @@ class WorldNode:
             key = str(sample.key_expr)
             if not key.startswith(self._alive_prefix):
                 return
-            name = key[len(self._alive_prefix):]
+            name = key[len(self._alive_prefix) :]
             self.mailbox.put_live(name, sample.kind != zenoh.SampleKind.DELETE)
         except Exception as exc:
             self.drops.drop("alive", "internal error", repr(exc))
@@ -585,8 +620,10 @@ class WorldNode:
                 return
             now = self._now()
             if now >= deadline:
-                self._log(f"--wait-agents {self.opts.wait_agents_s:g} s passed; missing: "
-                          f"{', '.join(self.gate.missing())}; starting anyway")
+                self._log(
+                    f"--wait-agents {self.opts.wait_agents_s:g} s passed; missing: "
+                    f"{', '.join(self.gate.missing())}; starting anyway"
+                )
                 return
             t_rel = now - wall0
             t = self.sim.t
@@ -611,9 +648,11 @@ class WorldNode:
             if now >= deadline:
                 self.gate.note_timeout(missing)
                 if self.gate.timeouts <= 3 or self.gate.timeouts % 50 == 0:
-                    self._log(f"lockstep: no trajectory from {', '.join(missing)} for "
-                              f"t={t_p:.3f}s within {self.opts.lockstep_timeout_s:g} s "
-                              f"(timeout {self.gate.timeouts})")
+                    self._log(
+                        f"lockstep: no trajectory from {', '.join(missing)} for "
+                        f"t={t_p:.3f}s within {self.opts.lockstep_timeout_s:g} s "
+                        f"(timeout {self.gate.timeouts})"
+                    )
                 return
             if now >= next_republish:
                 # The boundary odom may have reached an agent before its subscriber did.
@@ -626,8 +665,10 @@ class WorldNode:
         o = self.opts
         wall0 = self._now()
         sched = {
-            "clock": Periodic(o.clock_period_s), "odom": Periodic(o.odom_period_s),
-            "truth": Periodic(o.truth_period_s), "map": Periodic(o.map_period_s),
+            "clock": Periodic(o.clock_period_s),
+            "odom": Periodic(o.odom_period_s),
+            "truth": Periodic(o.truth_period_s),
+            "map": Periodic(o.map_period_s),
         }
         plan = Periodic(o.plan_period_s)
         pacer = Pacer(o.rtf)
@@ -677,16 +718,26 @@ class WorldNode:
                 self._sleep(min(delay, 0.1))
                 delay = pacer.delay_s(t, self._now())
             if progress is not None and progress.ready():
-                progress.maybe(t, self._reached, len(self.robots), self.drops.total,
-                               f"lockstep_timeouts={self.gate.timeouts}" if o.lockstep else "")
+                progress.maybe(
+                    t,
+                    self._reached,
+                    len(self.robots),
+                    self.drops.total,
+                    f"lockstep_timeouts={self.gate.timeouts}" if o.lockstep else "",
+                )
         if progress is not None:
             progress.finish()
         if self._truth_stamp != self.sim.t:
             self._publish_truth()  # so the record ends at the final state
         return RunSummary(
-            sim_s=self.sim.t, wall_s=self._now() - wall0, ended_by=ended_by,
-            reached=self._reached, robots=len(self.robots), drops=self.drops.by_reason(),
-            dropped=self.drops.total, lockstep_timeouts=self.gate.timeouts,
+            sim_s=self.sim.t,
+            wall_s=self._now() - wall0,
+            ended_by=ended_by,
+            reached=self._reached,
+            robots=len(self.robots),
+            drops=self.drops.by_reason(),
+            dropped=self.drops.total,
+            lockstep_timeouts=self.gate.timeouts,
             published={self.keys.relative(k): n for k, n in sorted(self.published.items())},
             hold_s=hold_s,
         )

@@ -43,8 +43,11 @@ class SealedGoal:
 
     def describe(self) -> str:
         """One line for a person: whose goal, and which parked robots close the way."""
-        by = (f"; any one of {', '.join(self.blockers)} gone would open a way"
-              if self.blockers else "")
+        by = (
+            f"; any one of {', '.join(self.blockers)} gone would open a way"
+            if self.blockers
+            else ""
+        )
         return f"{self.robot}'s goal is sealed off once the others stand at theirs{by}"
 
 
@@ -61,7 +64,7 @@ def _arena(scenario: Scenario, cell_m: float) -> tuple[np.ndarray, np.ndarray, t
     pts = np.asarray(pts)
     pad = max(r.model.radius_m for r in scenario.robots) + OBSTACLE_MARGIN_M + cell_m
     lo, hi = pts.min(axis=0) - pad, pts.max(axis=0) + pad
-    nx, ny = (np.ceil((hi - lo) / cell_m).astype(int) + 1)
+    nx, ny = np.ceil((hi - lo) / cell_m).astype(int) + 1
     xs, ys = lo[0] + cell_m * np.arange(nx), lo[1] + cell_m * np.arange(ny)
     gx, gy = np.meshgrid(xs, ys)
     return lo, np.column_stack([gx.ravel(), gy.ravel()]), (int(ny), int(nx))
@@ -71,12 +74,13 @@ def _labels_near(labels: np.ndarray, lo: np.ndarray, p, cell_m: float, reach_m: 
     """The free components (nonzero labels) within ``reach_m`` of point ``p``."""
     ix, iy = np.rint((np.asarray(p, float) - lo) / cell_m).astype(int)
     k = int(np.ceil(reach_m / cell_m))
-    win = labels[max(iy - k, 0):iy + k + 1, max(ix - k, 0):ix + k + 1]
+    win = labels[max(iy - k, 0) : iy + k + 1, max(ix - k, 0) : ix + k + 1]
     return set(np.unique(win[win > 0]).tolist())
 
 
-def _joined(free: np.ndarray, parked: list[np.ndarray], ends, lo: np.ndarray, cell_m: float,
-            reach_m: float) -> bool:
+def _joined(
+    free: np.ndarray, parked: list[np.ndarray], ends, lo: np.ndarray, cell_m: float, reach_m: float
+) -> bool:
     """Whether one free component (``free`` minus every ``parked`` disc, boolean grids where
     True is clear of it) comes within ``reach_m`` of both ``ends`` (m)."""
     cells = free.copy()
@@ -87,9 +91,12 @@ def _joined(free: np.ndarray, parked: list[np.ndarray], ends, lo: np.ndarray, ce
     return bool(a & b)
 
 
-def sealed_goals(scenario: Scenario, cell_m: float = 0.05,
-                 robot_margin_m: float = ROBOT_MARGIN_M,
-                 obstacle_margin_m: float = OBSTACLE_MARGIN_M) -> list[SealedGoal]:
+def sealed_goals(
+    scenario: Scenario,
+    cell_m: float = 0.05,
+    robot_margin_m: float = ROBOT_MARGIN_M,
+    obstacle_margin_m: float = OBSTACLE_MARGIN_M,
+) -> list[SealedGoal]:
     """The robots whose final goal no free path joins to their start once every other robot
     stands at its final goal (see the module docstring); in scenario order."""
     lo, centres, shape = _arena(scenario, cell_m)
@@ -116,8 +123,11 @@ def sealed_goals(scenario: Scenario, cell_m: float = 0.05,
         ends, reach_m = (start, goals[i]), robot.goal_tol_m
         if not _joined(free, list(parked.values()), ends, lo, cell_m, reach_m):
             blockers = tuple(
-                scenario.robots[j].name for j in parked
-                if _joined(free, [c for k, c in parked.items() if k != j], ends, lo, cell_m,
-                           reach_m))
+                scenario.robots[j].name
+                for j in parked
+                if _joined(
+                    free, [c for k, c in parked.items() if k != j], ends, lo, cell_m, reach_m
+                )
+            )
             out.append(SealedGoal(robot.name, blockers))
     return out

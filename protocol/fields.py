@@ -126,8 +126,9 @@ class Str(Kind):
         if len(raw) > self.max_len:
             raise ProtocolError(f"{field}: longer than {self.max_len} characters", field)
         if self.choices is not None and raw not in self.choices:
-            raise ProtocolError(f"{field}: expected one of {list(self.choices)}, got {raw!r}",
-                                field)
+            raise ProtocolError(
+                f"{field}: expected one of {list(self.choices)}, got {raw!r}", field
+            )
         return raw
 
     def schema(self) -> dict:

@@ -176,8 +176,14 @@ class Box(ConvexPolygon):
         box.box_centre = np.array([cx, cy])
         box.half = np.array([hx, hy])
         box.yaw = float(yaw)
-        box.vertices = np.array([[cx + ux + vx, cy + uy + vy], [cx - ux + vx, cy - uy + vy],
-                                 [cx - ux - vx, cy - uy - vy], [cx + ux - vx, cy + uy - vy]])
+        box.vertices = np.array(
+            [
+                [cx + ux + vx, cy + uy + vy],
+                [cx - ux + vx, cy - uy + vy],
+                [cx - ux - vx, cy - uy - vy],
+                [cx + ux - vx, cy + uy - vy],
+            ]
+        )
         pu, pv = c * cx + s * cy, -s * cx + c * cy  # centre along the box axes
         box._normals = np.array([[-s, c], [-c, -s], [s, -c], [c, s]])
         box._offsets = np.array([pv + hy, -pu + hx, -pv + hy, pu + hx])

@@ -95,7 +95,7 @@ class Keys:
         p = self.prefix + "/"
         if not key.startswith(p):
             raise ProtocolError(f"key {key!r} is not under {p}", field="key")
-        return key[len(p):]
+        return key[len(p) :]
 
     def message_type_for(self, key: str) -> str | None:
         """Name of the message type carried on ``key`` (None for a key outside the contract)."""

@@ -193,9 +193,10 @@ class Diag:
         "latency_ms": Float(min=0.0, doc="new odom received -> trajectory published, ms wall"),
         "qp_status": Int(doc="solver status (PIQP: 1 solved; 0 no QP this cycle: hold)"),
         "iterations": Int(min=0),
-        "fallback": Str(choices=("none", "samples", "previous", "knots", "brake", "yield",
-                                 "hold"),
-                        doc="fallback used (hold: parked at the goal, no QP needed)"),
+        "fallback": Str(
+            choices=("none", "samples", "previous", "knots", "brake", "yield", "hold"),
+            doc="fallback used (hold: parked at the goal, no QP needed)",
+        ),
         "tracks": Int(min=0, doc="neighbour tracks"),
         "obstacles": Int(min=0, doc="obstacles in the local map"),
         "dropped": Int(min=0, doc="malformed messages dropped so far"),

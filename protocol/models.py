@@ -108,35 +108,81 @@ MODELS: dict[str, ModelSpec] = {
     m.name: m
     for m in (
         ModelSpec(
-            name="burger", kind="diff", order=2, radius_m=_half_diagonal(0.138, 0.178),
-            size=(0.138, 0.178, 0.192), v_max_mps=0.22, a_max_mps2=1.0, j_max_mps3=None,
-            yaw_rate_max_rps=2.84, yaw_acc_max_rps2=3.2, lidar=LDS_01, mass_kg=1.0,
+            name="burger",
+            kind="diff",
+            order=2,
+            radius_m=_half_diagonal(0.138, 0.178),
+            size=(0.138, 0.178, 0.192),
+            v_max_mps=0.22,
+            a_max_mps2=1.0,
+            j_max_mps3=None,
+            yaw_rate_max_rps=2.84,
+            yaw_acc_max_rps2=3.2,
+            lidar=LDS_01,
+            mass_kg=1.0,
             gains=Gains(kx=2.0, ky=50.0, kth=3.0),
         ),
         ModelSpec(
-            name="waffle", kind="diff", order=2, radius_m=_half_diagonal(0.281, 0.306),
-            size=(0.281, 0.306, 0.141), v_max_mps=0.26, a_max_mps2=1.0, j_max_mps3=None,
-            yaw_rate_max_rps=1.82, yaw_acc_max_rps2=3.2, lidar=LDS_01, mass_kg=1.8,
+            name="waffle",
+            kind="diff",
+            order=2,
+            radius_m=_half_diagonal(0.281, 0.306),
+            size=(0.281, 0.306, 0.141),
+            v_max_mps=0.26,
+            a_max_mps2=1.0,
+            j_max_mps3=None,
+            yaw_rate_max_rps=1.82,
+            yaw_acc_max_rps2=3.2,
+            lidar=LDS_01,
+            mass_kg=1.8,
             gains=Gains(kx=2.0, ky=50.0, kth=3.0),
         ),
         ModelSpec(
-            name="firefly", kind="aerial", order=4, radius_m=0.30, size=(0.30, 0.17),
-            v_max_mps=1.5, a_max_mps2=2.5, j_max_mps3=8.0, yaw_rate_max_rps=math.inf,
-            yaw_acc_max_rps2=math.inf, lidar=PUCK_2D, attitude_tau_s=0.12, mass_kg=1.6,
+            name="firefly",
+            kind="aerial",
+            order=4,
+            radius_m=0.30,
+            size=(0.30, 0.17),
+            v_max_mps=1.5,
+            a_max_mps2=2.5,
+            j_max_mps3=8.0,
+            yaw_rate_max_rps=math.inf,
+            yaw_acc_max_rps2=math.inf,
+            lidar=PUCK_2D,
+            attitude_tau_s=0.12,
+            mass_kg=1.6,
             gains=Gains(kp=6.0, kd=4.5),
         ),
         ModelSpec(
-            name="neo", kind="aerial", order=4, radius_m=0.40, size=(0.40, 0.24),
-            v_max_mps=1.2, a_max_mps2=2.0, j_max_mps3=6.0, yaw_rate_max_rps=math.inf,
-            yaw_acc_max_rps2=math.inf, lidar=PUCK_2D, attitude_tau_s=0.18, mass_kg=3.0,
+            name="neo",
+            kind="aerial",
+            order=4,
+            radius_m=0.40,
+            size=(0.40, 0.24),
+            v_max_mps=1.2,
+            a_max_mps2=2.0,
+            j_max_mps3=6.0,
+            yaw_rate_max_rps=math.inf,
+            yaw_acc_max_rps2=math.inf,
+            lidar=PUCK_2D,
+            attitude_tau_s=0.18,
+            mass_kg=3.0,
             gains=Gains(kp=4.0, kd=3.5),
         ),
         ModelSpec(
-            name="disc", kind="holonomic", order=2, radius_m=0.20, size=(0.20,),
-            v_max_mps=1.0, a_max_mps2=2.0, j_max_mps3=None, yaw_rate_max_rps=math.inf,
+            name="disc",
+            kind="holonomic",
+            order=2,
+            radius_m=0.20,
+            size=(0.20,),
+            v_max_mps=1.0,
+            a_max_mps2=2.0,
+            j_max_mps3=None,
+            yaw_rate_max_rps=math.inf,
             yaw_acc_max_rps2=math.inf,
             lidar=LidarSpec(n_rays=360, range_min_m=0.05, range_max_m=5.0, rate_hz=10.0),
-            mass_kg=1.0, gains=Gains(kp=8.0, kd=5.0),
+            mass_kg=1.0,
+            gains=Gains(kp=8.0, kd=5.0),
         ),
     )
 }
@@ -183,21 +229,25 @@ def with_overrides(model: ModelSpec, overrides: dict) -> ModelSpec:
             top["size"] = _size(value)
         elif key == "j_max_mps3":
             if model.order < 3:
-                raise ModelError(f"got {value!r}", key,
-                                 f"no jerk limit ({model.name} is planned as 2nd order)")
+                raise ModelError(
+                    f"got {value!r}", key, f"no jerk limit ({model.name} is planned as 2nd order)"
+                )
             top[key] = _positive(value, key)
         elif key in OVERRIDABLE:
             top[key] = _positive(value, key, allow_zero=key == "attitude_tau_s")
         else:
             raise ModelError(
-                f"got unknown key {key!r}", key,
+                f"got unknown key {key!r}",
+                key,
                 f"one of {', '.join((*OVERRIDABLE, 'lidar', 'gains'))}",
             )
     out = replace(model, **top)
     if out.lidar.range_min_m >= out.lidar.range_max_m:
-        raise ModelError(f"got {out.lidar.range_min_m:g} >= range_max_m "
-                         f"{out.lidar.range_max_m:g}", "lidar.range_min_m",
-                         "range_min_m < range_max_m")
+        raise ModelError(
+            f"got {out.lidar.range_min_m:g} >= range_max_m {out.lidar.range_max_m:g}",
+            "lidar.range_min_m",
+            "range_min_m < range_max_m",
+        )
     return out
 
 

@@ -46,8 +46,9 @@ START_CLEARANCE_M = 0.5
 class ScenarioError(ValueError):
     """A scenario that cannot be used. ``str`` is ``path: field: expected ...; got ...``."""
 
-    def __init__(self, path: str, field: str, expected: str, got: Any = None,
-                 detail: str | None = None) -> None:
+    def __init__(
+        self, path: str, field: str, expected: str, got: Any = None, detail: str | None = None
+    ) -> None:
         self.path, self.field, self.expected, self.got = str(path), field, expected, got
         msg = f"{self.path}: {field}: expected {expected}"
         if detail is not None:
@@ -71,8 +72,11 @@ class RobotSpec:
     @property
     def final_goal(self) -> np.ndarray:
         """The last waypoint's position (the start if there are no waypoints), m."""
-        return (np.asarray(self.waypoints[-1].p, float) if self.waypoints
-                else np.asarray(self.start_xy, float)).copy()
+        return (
+            np.asarray(self.waypoints[-1].p, float)
+            if self.waypoints
+            else np.asarray(self.start_xy, float)
+        ).copy()
 
 
 @dataclass(frozen=True)
@@ -113,8 +117,13 @@ def list_scenarios() -> list[tuple[str, str]]:
         except ScenarioError as e:  # a broken built-in is a bug; show it rather than hide it
             desc = f"(invalid: {e})"
         out.append((path.stem, desc))
-    out.append(("circle-N", circle_description("N", 4.0, "disc")
-                + " (any N >= 2; circle-N-r<radius_m>, circle-N-<model> vary it)"))
+    out.append(
+        (
+            "circle-N",
+            circle_description("N", 4.0, "disc")
+            + " (any N >= 2; circle-N-r<radius_m>, circle-N-<model> vary it)",
+        )
+    )
     out.append(("cross-N", cross_description("N", "N/4") + " (N a multiple of 4)"))
     out.append(("free-N", free_description("N", "plain") + " (seeded; 2 <= N <= 40)"))
     out.append(("free-dense-N", free_description("N", "dense") + " (seeded)"))
@@ -147,8 +156,9 @@ def load_scenario(name_or_path: str, seed: int | None = None) -> Scenario:
     scenario. The same name and seed give the same scenario, bit for bit.
     """
     arg = str(name_or_path)
-    if seed is not None and (isinstance(seed, bool) or not isinstance(seed, (int, np.integer))
-                             or seed < 0):
+    if seed is not None and (
+        isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0
+    ):
         raise ScenarioError(arg, "seed", "an integer >= 0", seed)
     sc = _load(arg, None if seed is None else int(seed))
     return sc if seed is None or sc.seed == seed else replace(sc, seed=int(seed))
@@ -180,8 +190,9 @@ def _load(arg: str, seed: int | None) -> Scenario:
         shown = source = arg
         if not path.is_file():
             names = ", ".join(n for n, _ in list_scenarios())
-            raise ScenarioError(arg, "scenario", f"a TOML file or a built-in name ({names})",
-                                detail="no such file")
+            raise ScenarioError(
+                arg, "scenario", f"a TOML file or a built-in name ({names})", detail="no such file"
+            )
     try:
         text = path.read_text(encoding="utf-8")
     except (OSError, UnicodeDecodeError) as e:
@@ -189,8 +200,9 @@ def _load(arg: str, seed: int | None) -> Scenario:
     return parse_scenario(text, shown, default_name=path.stem, source=source)
 
 
-def parse_scenario(text: str, path: str = "<string>", default_name: str = "scenario",
-                   source: str | None = None) -> Scenario:
+def parse_scenario(
+    text: str, path: str = "<string>", default_name: str = "scenario", source: str | None = None
+) -> Scenario:
     """Parse and validate TOML text; ``path`` names it in error messages (and is the
     ``source`` unless one is given)."""
     try:
@@ -208,8 +220,10 @@ def parse_scenario(text: str, path: str = "<string>", default_name: str = "scena
 
 
 def circle_description(n, radius_m: float, model: str) -> str:
-    return (f"{n} {model} robots on a circle of radius {radius_m:g} m, each to its antipode "
-            f"(exactly symmetric), no obstacles")
+    return (
+        f"{n} {model} robots on a circle of radius {radius_m:g} m, each to its antipode "
+        f"(exactly symmetric), no obstacles"
+    )
 
 
 def circle_radius_for(n: int, robot_radius_m: float, min_radius_m: float = 4.0) -> float:
@@ -219,8 +233,13 @@ def circle_radius_for(n: int, robot_radius_m: float, min_radius_m: float = 4.0) 
     return max(min_radius_m, math.ceil(need * 10) / 10)
 
 
-def circle_scenario(n: int, radius_m: float | None = None, model: str = "disc",
-                    name: str | None = None, duration_s: float | None = None) -> Scenario:
+def circle_scenario(
+    n: int,
+    radius_m: float | None = None,
+    model: str = "disc",
+    name: str | None = None,
+    duration_s: float | None = None,
+) -> Scenario:
     """``n`` robots evenly on a circle, each to its antipode.
 
     ``radius_m`` None: 4 m, enlarged for large ``n`` so neighbours start >= 0.5 m apart.
@@ -240,17 +259,26 @@ def circle_scenario(n: int, radius_m: float | None = None, model: str = "disc",
     starts = _symmetric_ring(n, radius)
     robots = tuple(
         RobotSpec(
-            name=f"r{i}", model=spec, start_xy=starts[i].copy(),
+            name=f"r{i}",
+            model=spec,
+            start_xy=starts[i].copy(),
             start_yaw_rad=float(math.atan2(-starts[i, 1], -starts[i, 0])),
-            waypoints=(Waypoint(p=-starts[i]),), goal_tol_m=spec.goal_tol_m,
+            waypoints=(Waypoint(p=-starts[i]),),
+            goal_tol_m=spec.goal_tol_m,
         )
         for i in range(n)
     )
     # Straight across at v_max plus generous slack for the crowd in the middle.
     dur = duration_s or max(30.0, math.ceil(2 * radius / spec.v_max_mps * 3 + 10))
     _Parser(name).check_robot_layout(robots, ())
-    return Scenario(name=name, description=circle_description(n, radius, model),
-                    duration_s=float(dur), seed=0, obstacles=(), robots=robots)
+    return Scenario(
+        name=name,
+        description=circle_description(n, radius, model),
+        duration_s=float(dur),
+        seed=0,
+        obstacles=(),
+        robots=robots,
+    )
 
 
 def jitter_starts(scenario: Scenario, jitter_m: float, seed: int) -> Scenario:
@@ -270,8 +298,10 @@ def jitter_starts(scenario: Scenario, jitter_m: float, seed: int) -> Scenario:
         raise ScenarioError(scenario.name, "seed", "an integer >= 0", seed)
     name = f"{scenario.name}-j{int(seed)}"
     offsets = _rng("jitter", int(seed)).uniform(-jit, jit, (len(scenario.robots), 2))
-    robots = tuple(replace(r, start_xy=np.asarray(r.start_xy, float) + off)
-                   for r, off in zip(scenario.robots, offsets, strict=True))
+    robots = tuple(
+        replace(r, start_xy=np.asarray(r.start_xy, float) + off)
+        for r, off in zip(scenario.robots, offsets, strict=True)
+    )
     _Parser(name).check_robot_layout(robots, scenario.obstacles)
     return replace(scenario, name=name, robots=robots)
 
@@ -318,8 +348,14 @@ def _rng(kind: str, seed: int) -> np.random.Generator:
     return np.random.default_rng([int(seed), zlib.crc32(kind.encode())])
 
 
-def _sample_free(rng: np.random.Generator, placed: np.ndarray, radii: np.ndarray, radius_m: float,
-                 propose, tries: int = 2000) -> np.ndarray | None:
+def _sample_free(
+    rng: np.random.Generator,
+    placed: np.ndarray,
+    radii: np.ndarray,
+    radius_m: float,
+    propose,
+    tries: int = 2000,
+) -> np.ndarray | None:
     """A point from ``propose(rng)`` whose disc keeps START_CLEARANCE_M from every placed disc
     (``placed`` k x 2, ``radii`` k); None if ``tries`` proposals all failed."""
     for _ in range(tries):
@@ -348,12 +384,15 @@ FREE_MAX_ROBOTS = 40
 def free_description(n, variant: str) -> str:
     half, (d0, d1), models = FREE_VARIANTS[variant]
     who = " and ".join(f"{m}s" for m in models) + (" alternating" if len(models) > 1 else "")
-    return (f"{n} turtlebots ({who}) with random starts, yaws and goals in +-{half:g} m "
-            f"({d0:g}-{d1:g} m trips), no obstacles")
+    return (
+        f"{n} turtlebots ({who}) with random starts, yaws and goals in +-{half:g} m "
+        f"({d0:g}-{d1:g} m trips), no obstacles"
+    )
 
 
-def free_scenario(n: int, variant: str = "plain", seed: int = 0,
-                  name: str | None = None) -> Scenario:
+def free_scenario(
+    n: int, variant: str = "plain", seed: int = 0, name: str | None = None
+) -> Scenario:
     """The paper's obstacle-free experiment: ``n`` turtlebots, random starts in a square, random
     whole-degree yaws (as the paper drew them), random goals ``d`` m away, all from ``seed``.
 
@@ -389,18 +428,35 @@ def free_scenario(n: int, variant: str = "plain", seed: int = 0,
 
         gl = None if s is None else _sample_free(rng, goals, radii, r, goal_from)
         if s is None or gl is None:
-            raise ScenarioError(name, "N", f"robots that fit in +-{half:g} m with "
-                                f"{START_CLEARANCE_M:g} m between them", n)
+            raise ScenarioError(
+                name,
+                "N",
+                f"robots that fit in +-{half:g} m with {START_CLEARANCE_M:g} m between them",
+                n,
+            )
         yaw = math.radians(int(rng.integers(0, 360)))
-        robots.append(RobotSpec(name=f"{spec.name}{i}", model=spec, start_xy=s,
-                                start_yaw_rad=yaw, waypoints=(Waypoint(p=gl),),
-                                goal_tol_m=spec.goal_tol_m))
+        robots.append(
+            RobotSpec(
+                name=f"{spec.name}{i}",
+                model=spec,
+                start_xy=s,
+                start_yaw_rad=yaw,
+                waypoints=(Waypoint(p=gl),),
+                goal_tol_m=spec.goal_tol_m,
+            )
+        )
         starts, goals = np.vstack([starts, s]), np.vstack([goals, gl])
         radii = np.append(radii, r)
     robots = tuple(robots)
     _Parser(name).check_robot_layout(robots, ())
-    return Scenario(name=name, description=free_description(n, variant) + f", seed {seed}",
-                    duration_s=_duration(robots), seed=int(seed), obstacles=(), robots=robots)
+    return Scenario(
+        name=name,
+        description=free_description(n, variant) + f", seed {seed}",
+        duration_s=_duration(robots),
+        seed=int(seed),
+        obstacles=(),
+        robots=robots,
+    )
 
 
 SWAP_SIDE_M = 10.0
@@ -408,12 +464,15 @@ SWAP_MIN_TRIP_M = 3.0
 
 
 def swap_description(n, side_m: float) -> str:
-    return (f"{n} discs with random non-overlapping starts and goals in a {side_m:g} x {side_m:g}"
-            f" m square, trips >= {SWAP_MIN_TRIP_M:g} m, no obstacles")
+    return (
+        f"{n} discs with random non-overlapping starts and goals in a {side_m:g} x {side_m:g}"
+        f" m square, trips >= {SWAP_MIN_TRIP_M:g} m, no obstacles"
+    )
 
 
-def random_swap_scenario(n: int, seed: int = 0, side_m: float = SWAP_SIDE_M,
-                         name: str | None = None) -> Scenario:
+def random_swap_scenario(
+    n: int, seed: int = 0, side_m: float = SWAP_SIDE_M, name: str | None = None
+) -> Scenario:
     """The literature's random swap: ``n`` discs, starts and goals drawn uniformly in a square
     of ``side_m`` (the whole disc inside), each set keeping START_CLEARANCE_M between discs, every
     trip at least SWAP_MIN_TRIP_M long; all from ``seed``."""
@@ -434,20 +493,35 @@ def random_swap_scenario(n: int, seed: int = 0, side_m: float = SWAP_SIDE_M,
 
         gl = None if s is None else _sample_free(rng, goals, radii, spec.radius_m, goal_for)
         if s is None or gl is None:
-            raise ScenarioError(name, "N", f"discs that fit in {side_m:g} x {side_m:g} m with "
-                                f"{START_CLEARANCE_M:g} m between them", n)
+            raise ScenarioError(
+                name,
+                "N",
+                f"discs that fit in {side_m:g} x {side_m:g} m with "
+                f"{START_CLEARANCE_M:g} m between them",
+                n,
+            )
         starts, goals = np.vstack([starts, s]), np.vstack([goals, gl])
         radii = np.append(radii, spec.radius_m)
     robots = tuple(
-        RobotSpec(name=f"r{i}", model=spec, start_xy=starts[i].copy(),
-                  start_yaw_rad=float(math.atan2(*(goals[i] - starts[i])[::-1])),
-                  waypoints=(Waypoint(p=goals[i].copy()),), goal_tol_m=spec.goal_tol_m)
+        RobotSpec(
+            name=f"r{i}",
+            model=spec,
+            start_xy=starts[i].copy(),
+            start_yaw_rad=float(math.atan2(*(goals[i] - starts[i])[::-1])),
+            waypoints=(Waypoint(p=goals[i].copy()),),
+            goal_tol_m=spec.goal_tol_m,
+        )
         for i in range(n)
     )
     _Parser(name).check_robot_layout(robots, ())
-    return Scenario(name=name, description=swap_description(n, side_m) + f", seed {seed}",
-                    duration_s=_duration(robots, slack_s=10.0), seed=int(seed), obstacles=(),
-                    robots=robots)
+    return Scenario(
+        name=name,
+        description=swap_description(n, side_m) + f", seed {seed}",
+        duration_s=_duration(robots, slack_s=10.0),
+        seed=int(seed),
+        obstacles=(),
+        robots=robots,
+    )
 
 
 # The literature's cross: 3 m corridors (between wall faces) with arms reaching 10 m from the
@@ -460,18 +534,21 @@ CROSS_LANE_M = 0.6  # lateral offset of the two lanes
 CROSS_ROW_M = 1.2  # between rows further out
 
 
-def cross_walls(half_width_m: float = CROSS_HALF_WIDTH_M, arm_m: float = CROSS_ARM_M,
-                thickness_m: float = CROSS_WALL_M) -> tuple[Obstacle, ...]:
+def cross_walls(
+    half_width_m: float = CROSS_HALF_WIDTH_M,
+    arm_m: float = CROSS_ARM_M,
+    thickness_m: float = CROSS_WALL_M,
+) -> tuple[Obstacle, ...]:
     """The 8 walls (axis-aligned boxes) of a plus-shaped junction: corridors ``2 half_width_m``
     wide between the wall faces, arms reaching ``arm_m`` from the centre. Each corner is an L
     of two boxes; the four corners are exact mirror images."""
     hw, t, a = half_width_m, thickness_m, arm_m
     if not (hw > 0 and t > 0 and a > hw + t):
-        raise ValueError("cross_walls: need half_width > 0, thickness > 0, arm > half_width + "
-                         "thickness")
+        raise ValueError(
+            "cross_walls: need half_width > 0, thickness > 0, arm > half_width + thickness"
+        )
     along = (np.array([0.5 * (hw + a), hw + 0.5 * t]), np.array([0.5 * (a - hw), 0.5 * t]))
-    across = (np.array([hw + 0.5 * t, 0.5 * (hw + t + a)]),
-              np.array([0.5 * t, 0.5 * (a - hw - t)]))
+    across = (np.array([hw + 0.5 * t, 0.5 * (hw + t + a)]), np.array([0.5 * t, 0.5 * (a - hw - t)]))
     out = []
     for sx, sy in ((1, 1), (-1, 1), (-1, -1), (1, -1)):
         flip = np.array([sx, sy], float)
@@ -481,8 +558,10 @@ def cross_walls(half_width_m: float = CROSS_HALF_WIDTH_M, arm_m: float = CROSS_A
 
 
 def cross_description(n, per_arm) -> str:
-    return (f"{n} discs, {per_arm} per arm of a cross of 3 m corridors (walls) with 10 m arms, "
-            f"each to the point opposite its start")
+    return (
+        f"{n} discs, {per_arm} per arm of a cross of 3 m corridors (walls) with 10 m arms, "
+        f"each to the point opposite its start"
+    )
 
 
 def cross_scenario(n: int = 8, name: str | None = None) -> Scenario:
@@ -509,16 +588,26 @@ def cross_scenario(n: int = 8, name: str | None = None) -> Scenario:
         quarters.append(np.c_[-quarters[-1][:, 1], quarters[-1][:, 0]])
     starts = np.vstack(quarters)
     robots = tuple(
-        RobotSpec(name=f"r{i}", model=spec, start_xy=starts[i].copy(),
-                  start_yaw_rad=float(math.atan2(-starts[i, 1], -starts[i, 0])),
-                  waypoints=(Waypoint(p=-starts[i]),), goal_tol_m=spec.goal_tol_m)
+        RobotSpec(
+            name=f"r{i}",
+            model=spec,
+            start_xy=starts[i].copy(),
+            start_yaw_rad=float(math.atan2(-starts[i, 1], -starts[i, 0])),
+            waypoints=(Waypoint(p=-starts[i]),),
+            goal_tol_m=spec.goal_tol_m,
+        )
         for i in range(n)
     )
     obstacles = cross_walls()
     _Parser(name).check_robot_layout(robots, obstacles)
-    return Scenario(name=name, description=cross_description(n, k),
-                    duration_s=_duration(robots, slack_s=10.0), seed=0, obstacles=obstacles,
-                    robots=robots)
+    return Scenario(
+        name=name,
+        description=cross_description(n, k),
+        duration_s=_duration(robots, slack_s=10.0),
+        seed=0,
+        obstacles=obstacles,
+        robots=robots,
+    )
 
 
 # ----------------------------------------------------------------------------------------------
@@ -552,16 +641,23 @@ def polygon_problem(pts: np.ndarray) -> str | None:
 # The parser/validator
 
 
-_TOP_KEYS = ("name", "description", "duration_s", "seed", "lidar_noise_m", "odom_noise_m",
-             "obstacles", "robots")
+_TOP_KEYS = (
+    "name",
+    "description",
+    "duration_s",
+    "seed",
+    "lidar_noise_m",
+    "odom_noise_m",
+    "obstacles",
+    "robots",
+)
 _OBSTACLE_KEYS = {
     "circle": ("kind", "center", "radius"),
     "box": ("kind", "center", "size", "yaw_deg"),
     "polygon": ("kind", "points"),
     "wall": ("kind", "from", "to", "thickness"),
 }
-_ROBOT_KEYS = ("name", "model", "start", "yaw_deg", "goal", "waypoints", "goal_tol_m",
-               "overrides")
+_ROBOT_KEYS = ("name", "model", "start", "yaw_deg", "goal", "waypoints", "goal_tol_m", "overrides")
 _WAYPOINT_KEYS = ("p", "t", "v")
 DEFAULT_WALL_THICKNESS_M = 0.1
 
@@ -588,11 +684,19 @@ class _Parser:
     def keys(self, tbl: dict, allowed, where: str) -> None:
         for k in tbl:
             if k not in allowed:
-                self.fail(f"{where}{k}" if where.endswith(".") or not where else f"{where}.{k}",
-                          f"a known key ({_one_of(allowed)})", detail=f"got unknown key {k!r}")
+                self.fail(
+                    f"{where}{k}" if where.endswith(".") or not where else f"{where}.{k}",
+                    f"a known key ({_one_of(allowed)})",
+                    detail=f"got unknown key {k!r}",
+                )
 
-    def number(self, value, where: str, minimum: float | None = None, strict: bool = False,
-               ) -> float:
+    def number(
+        self,
+        value,
+        where: str,
+        minimum: float | None = None,
+        strict: bool = False,
+    ) -> float:
         if isinstance(value, bool) or not isinstance(value, (int, float)):
             self.fail(where, "a number", value)
         x = float(value)
@@ -603,8 +707,11 @@ class _Parser:
         return x
 
     def vec2(self, value, where: str) -> np.ndarray:
-        if (not isinstance(value, list) or len(value) != 2
-                or any(isinstance(v, bool) or not isinstance(v, (int, float)) for v in value)):
+        if (
+            not isinstance(value, list)
+            or len(value) != 2
+            or any(isinstance(v, bool) or not isinstance(v, (int, float)) for v in value)
+        ):
             self.fail(where, "[x, y] (two numbers, m)", value)
         out = np.array(value, dtype=float)
         if not np.all(np.isfinite(out)):
@@ -637,9 +744,17 @@ class _Parser:
             self.fail("robots", "at least one [[robots]] table", detail="got none")
         robots = tuple(self.robot(r, f"robots[{i}]") for i, r in enumerate(raw_robots))
         self.check_robot_layout(robots, obstacles)
-        return Scenario(name=name, description=description, duration_s=duration, seed=seed,
-                        obstacles=obstacles, robots=robots, lidar_noise_m=lidar_noise,
-                        odom_noise_m=odom_noise, source=self.path)
+        return Scenario(
+            name=name,
+            description=description,
+            duration_s=duration,
+            seed=seed,
+            obstacles=obstacles,
+            robots=robots,
+            lidar_noise_m=lidar_noise,
+            odom_noise_m=odom_noise,
+            source=self.path,
+        )
 
     def obstacle(self, raw, where: str) -> Obstacle:
         tbl = self.table(raw, where)
@@ -651,26 +766,38 @@ class _Parser:
             if k not in tbl and k not in ("yaw_deg", "thickness"):
                 self.fail(f"{where}.{k}", f"a value (required for a {kind})", detail="missing")
         if kind == "circle":
-            return Obstacle("circle", c=self.vec2(tbl["center"], f"{where}.center"),
-                            r=self.number(tbl["radius"], f"{where}.radius", 0.0, strict=True))
+            return Obstacle(
+                "circle",
+                c=self.vec2(tbl["center"], f"{where}.center"),
+                r=self.number(tbl["radius"], f"{where}.radius", 0.0, strict=True),
+            )
         if kind == "box":
             size = self.vec2(tbl["size"], f"{where}.size")
             if np.any(size <= 0):
                 self.fail(f"{where}.size", "[width, height] > 0 (m)", tbl["size"])
             yaw = math.radians(self.number(tbl.get("yaw_deg", 0.0), f"{where}.yaw_deg"))
-            return Obstacle("box", c=self.vec2(tbl["center"], f"{where}.center"),
-                            half=0.5 * size, yaw=yaw)
+            return Obstacle(
+                "box", c=self.vec2(tbl["center"], f"{where}.center"), half=0.5 * size, yaw=yaw
+            )
         if kind == "wall":
             a = self.vec2(tbl["from"], f"{where}.from")
             b = self.vec2(tbl["to"], f"{where}.to")
-            thick = self.number(tbl.get("thickness", DEFAULT_WALL_THICKNESS_M),
-                                f"{where}.thickness", 0.0, strict=True)
+            thick = self.number(
+                tbl.get("thickness", DEFAULT_WALL_THICKNESS_M),
+                f"{where}.thickness",
+                0.0,
+                strict=True,
+            )
             length = float(np.hypot(*(b - a)))
             if length <= 0:
                 self.fail(f"{where}.to", "a point different from 'from'", tbl["to"])
             # A wall is a box along the segment, its ends flush with the given points.
-            return Obstacle("box", c=0.5 * (a + b), half=np.array([0.5 * length, 0.5 * thick]),
-                            yaw=math.atan2(b[1] - a[1], b[0] - a[0]))
+            return Obstacle(
+                "box",
+                c=0.5 * (a + b),
+                half=np.array([0.5 * length, 0.5 * thick]),
+                yaw=math.atan2(b[1] - a[1], b[0] - a[0]),
+            )
         pts_raw = tbl["points"]
         if not isinstance(pts_raw, list) or not 3 <= len(pts_raw) <= 64:
             self.fail(f"{where}.points", "3 to 64 points [[x, y], ...]", pts_raw)
@@ -704,30 +831,39 @@ class _Parser:
         start = self.vec2(tbl["start"], f"{where}.start")
         yaw = math.radians(self.number(tbl.get("yaw_deg", 0.0), f"{where}.yaw_deg"))
         if "goal" in tbl and "waypoints" in tbl:
-            self.fail(f"{where}.goal", "either goal or waypoints, not both",
-                      detail="got both")
+            self.fail(f"{where}.goal", "either goal or waypoints, not both", detail="got both")
         if "goal" in tbl:
             waypoints = (Waypoint(p=self.vec2(tbl["goal"], f"{where}.goal")),)
             self.goal_shorthand.add(name)
         else:
             raw_wps = tbl.get("waypoints", [])
             if not isinstance(raw_wps, list):
-                self.fail(f"{where}.waypoints", "an array of {p = [x, y], t = s, v = [vx, vy]}",
-                          type(raw_wps).__name__)
-            waypoints = tuple(self.waypoint(w, f"{where}.waypoints[{j}]")
-                              for j, w in enumerate(raw_wps))
+                self.fail(
+                    f"{where}.waypoints",
+                    "an array of {p = [x, y], t = s, v = [vx, vy]}",
+                    type(raw_wps).__name__,
+                )
+            waypoints = tuple(
+                self.waypoint(w, f"{where}.waypoints[{j}]") for j, w in enumerate(raw_wps)
+            )
         last_t = -math.inf
         for j, w in enumerate(waypoints):
             if w.t is None:
                 continue
             if w.t <= last_t:
-                self.fail(f"{where}.waypoints[{j}].t", f"a time > {last_t:g} s (increasing)",
-                          w.t)
+                self.fail(f"{where}.waypoints[{j}].t", f"a time > {last_t:g} s (increasing)", w.t)
             last_t = w.t
-        tol = self.number(tbl.get("goal_tol_m", model.goal_tol_m), f"{where}.goal_tol_m",
-                          0.0, strict=True)
-        return RobotSpec(name=name, model=model, start_xy=start, start_yaw_rad=yaw,
-                         waypoints=waypoints, goal_tol_m=tol)
+        tol = self.number(
+            tbl.get("goal_tol_m", model.goal_tol_m), f"{where}.goal_tol_m", 0.0, strict=True
+        )
+        return RobotSpec(
+            name=name,
+            model=model,
+            start_xy=start,
+            start_yaw_rad=yaw,
+            waypoints=waypoints,
+            goal_tol_m=tol,
+        )
 
     def waypoint(self, raw, where: str) -> Waypoint:
         tbl = self.table(raw, where)
@@ -743,31 +879,45 @@ class _Parser:
         seen: dict[str, int] = {}
         for i, r in enumerate(robots):
             if r.name in seen:
-                self.fail(f"robots[{i}].name", "a unique robot name",
-                          detail=f"got {r.name!r} again (also robots[{seen[r.name]}])")
+                self.fail(
+                    f"robots[{i}].name",
+                    "a unique robot name",
+                    detail=f"got {r.name!r} again (also robots[{seen[r.name]}])",
+                )
             seen[r.name] = i
         for i, r in enumerate(robots):
             for j in range(i):
                 q = robots[j]
-                gap = float(np.hypot(*(r.start_xy - q.start_xy))) - r.model.radius_m \
+                gap = (
+                    float(np.hypot(*(r.start_xy - q.start_xy)))
+                    - r.model.radius_m
                     - q.model.radius_m
+                )
                 if gap < 0:
-                    self.fail(f"robots[{i}].start", f"a start clear of robots[{j}] ({q.name})",
-                              detail=f"got discs overlapping by {-gap:.3f} m")
+                    self.fail(
+                        f"robots[{i}].start",
+                        f"a start clear of robots[{j}] ({q.name})",
+                        detail=f"got discs overlapping by {-gap:.3f} m",
+                    )
             for k, obs in enumerate(obstacles):
                 dist = obstacle_distance(obs, r.start_xy)
                 if dist < r.model.radius_m:
-                    self.fail(f"robots[{i}].start",
-                              f"a start clear of obstacles[{k}] by the robot radius "
-                              f"{r.model.radius_m:g} m", detail=_too_close(r.start_xy, dist))
+                    self.fail(
+                        f"robots[{i}].start",
+                        f"a start clear of obstacles[{k}] by the robot radius "
+                        f"{r.model.radius_m:g} m",
+                        detail=_too_close(r.start_xy, dist),
+                    )
                 for j, w in enumerate(r.waypoints):
                     dist = obstacle_distance(obs, w.p)
                     if dist < r.model.radius_m:
-                        wp = ("goal" if r.name in self.goal_shorthand
-                              else f"waypoints[{j}].p")
-                        self.fail(f"robots[{i}].{wp}",
-                                  f"a waypoint clear of obstacles[{k}] by the robot radius "
-                                  f"{r.model.radius_m:g} m", detail=_too_close(w.p, dist))
+                        wp = "goal" if r.name in self.goal_shorthand else f"waypoints[{j}].p"
+                        self.fail(
+                            f"robots[{i}].{wp}",
+                            f"a waypoint clear of obstacles[{k}] by the robot radius "
+                            f"{r.model.radius_m:g} m",
+                            detail=_too_close(w.p, dist),
+                        )
 
 
 def _too_close(p: np.ndarray, dist_m: float) -> str:

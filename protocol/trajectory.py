@@ -46,8 +46,9 @@ def basis_matrix(degree: int) -> np.ndarray:
 @lru_cache(maxsize=64)
 def _power_coefs(degree: int, derivative: int) -> np.ndarray:
     """``i!/(i-r)!`` for the powers ``i = r..d`` that survive the r-th derivative."""
-    out = np.array([factorial(i) / factorial(i - derivative)
-                    for i in range(derivative, degree + 1)], float)
+    out = np.array(
+        [factorial(i) / factorial(i - derivative) for i in range(derivative, degree + 1)], float
+    )
     out.setflags(write=False)
     return out
 

@@ -37,16 +37,38 @@ def add_transport_args(parser: argparse.ArgumentParser, hub: bool = False) -> No
     ``DEFAULT_HUB`` by default instead of connecting to it.
     """
     g = parser.add_argument_group("zenoh transport")
-    g.add_argument("--mode", choices=("peer", "client", "router"), default=None,
-                   help="Zenoh session mode (default: peer, or the --zenoh-config file's mode)")
-    g.add_argument("--listen", action="append", default=None, metavar="ENDPOINT",
-                   help=("endpoint to listen on, repeatable (default: "
-                         + (DEFAULT_HUB if hub else LOOPBACK_ANY) + ")"))
-    g.add_argument("--connect", action="append", default=None, metavar="ENDPOINT",
-                   help=("endpoint to connect to, repeatable (default: "
-                         + ("none" if hub else DEFAULT_HUB) + ")"))
-    g.add_argument("--zenoh-config", default=None, metavar="FILE",
-                   help="Zenoh JSON5 config file; the flags above override its endpoints and mode")
+    g.add_argument(
+        "--mode",
+        choices=("peer", "client", "router"),
+        default=None,
+        help="Zenoh session mode (default: peer, or the --zenoh-config file's mode)",
+    )
+    g.add_argument(
+        "--listen",
+        action="append",
+        default=None,
+        metavar="ENDPOINT",
+        help=(
+            "endpoint to listen on, repeatable (default: "
+            + (DEFAULT_HUB if hub else LOOPBACK_ANY)
+            + ")"
+        ),
+    )
+    g.add_argument(
+        "--connect",
+        action="append",
+        default=None,
+        metavar="ENDPOINT",
+        help=(
+            "endpoint to connect to, repeatable (default: " + ("none" if hub else DEFAULT_HUB) + ")"
+        ),
+    )
+    g.add_argument(
+        "--zenoh-config",
+        default=None,
+        metavar="FILE",
+        help="Zenoh JSON5 config file; the flags above override its endpoints and mode",
+    )
     parser.set_defaults(_transport_hub=hub)
 
 

@@ -45,15 +45,24 @@ class Procs:
         self.tmp = tmp
         self.items: list[tuple[subprocess.Popen, Path, Path]] = []
 
-    def start(self, *args: str, module: str = "drho_world", name: str | None = None,
-              env: dict | None = None) -> subprocess.Popen:
+    def start(
+        self,
+        *args: str,
+        module: str = "drho_world",
+        name: str | None = None,
+        env: dict | None = None,
+    ) -> subprocess.Popen:
         tag = name or f"p{len(self.items)}"
         out, err = self.tmp / f"{tag}.out", self.tmp / f"{tag}.err"
         e = dict(os.environ, PYTHONUNBUFFERED="1", **(env or {}))
         proc = subprocess.Popen(
             [sys.executable, "-m", module, *args],
-            stdout=out.open("w"), stderr=err.open("w"), stdin=subprocess.DEVNULL,
-            cwd=self.tmp, env=e, start_new_session=True,
+            stdout=out.open("w"),
+            stderr=err.open("w"),
+            stdin=subprocess.DEVNULL,
+            cwd=self.tmp,
+            env=e,
+            start_new_session=True,
         )
         self.items.append((proc, out, err))
         return proc
@@ -125,26 +134,44 @@ def clearances_needed(robot):
     0.3 m. Goals 0.2 m: 0.5 m forced two Fireflies parked side by side across a 3 m arm to
     +-0.7 m, sealing the way for a Neo bound beyond them (see drho_world.reachability)."""
     pts = [robot.start_xy] + [w.p for w in robot.waypoints]
-    return [(p, 0.5 if i == 0 else 0.2 if i == len(pts) - 1 else 0.3)
-            for i, p in enumerate(pts)]
+    return [(p, 0.5 if i == 0 else 0.2 if i == len(pts) - 1 else 0.3) for i, p in enumerate(pts)]
 
 
-def gate_toml(*, wall_y_m: float = 1.55, length_m: float = 8.0, parked: str = "firefly",
-              late: str = "neo", start_y_m: float = 0.7, gate_x_m: float = 4.0,
-              left_y_m: float = 0.7, right_goal=(4.0, -0.7), late_goal=(6.5, 0.0),
-              duration_s: float = 20.0) -> str:
+def gate_toml(
+    *,
+    wall_y_m: float = 1.55,
+    length_m: float = 8.0,
+    parked: str = "firefly",
+    late: str = "neo",
+    start_y_m: float = 0.7,
+    gate_x_m: float = 4.0,
+    left_y_m: float = 0.7,
+    right_goal=(4.0, -0.7),
+    late_goal=(6.5, 0.0),
+    duration_s: float = 20.0,
+) -> str:
     """A scenario's TOML: a corridor between two walls along x (centred at +-``wall_y_m``,
     0.1 m thick), robots "left" and "right" (model ``parked``) from x 0.5 to goals across it
     (left at ``(gate_x_m, left_y_m)``), and "late" (model ``late``) from x 1.5 to ``late_goal``
     beyond them: the layout whose goals drho_world.reachability judges."""
-    walls = "".join(f'[[obstacles]]\nkind = "wall"\nfrom = [0.0, {y}]\nto = [{length_m}, {y}]\n'
-                    for y in (wall_y_m, -wall_y_m))
-    robots = [("left", parked, (0.5, start_y_m), (gate_x_m, left_y_m)),
-              ("right", parked, (0.5, -start_y_m), right_goal),
-              ("late", late, (1.5, 0.0), late_goal)]
-    return f"duration_s = {duration_s}\n" + walls + "".join(
-        f'[[robots]]\nname = "{n}"\nmodel = "{m}"\nstart = [{s[0]}, {s[1]}]\n'
-        f"goal = [{g[0]}, {g[1]}]\n" for n, m, s, g in robots)
+    walls = "".join(
+        f'[[obstacles]]\nkind = "wall"\nfrom = [0.0, {y}]\nto = [{length_m}, {y}]\n'
+        for y in (wall_y_m, -wall_y_m)
+    )
+    robots = [
+        ("left", parked, (0.5, start_y_m), (gate_x_m, left_y_m)),
+        ("right", parked, (0.5, -start_y_m), right_goal),
+        ("late", late, (1.5, 0.0), late_goal),
+    ]
+    return (
+        f"duration_s = {duration_s}\n"
+        + walls
+        + "".join(
+            f'[[robots]]\nname = "{n}"\nmodel = "{m}"\nstart = [{s[0]}, {s[1]}]\n'
+            f"goal = [{g[0]}, {g[1]}]\n"
+            for n, m, s, g in robots
+        )
+    )
 
 
 def assert_png_drawn(png: Path) -> None:

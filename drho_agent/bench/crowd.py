@@ -44,8 +44,11 @@ class _KnownMap:
         if not self.shapes:
             return []
         near = np.hypot(*(self._c - p).T) - self._br <= radius_m
-        return [self.shapes[i] for i in np.flatnonzero(near)
-                if signed_distance(self.shapes[i], p) <= radius_m]
+        return [
+            self.shapes[i]
+            for i in np.flatnonzero(near)
+            if signed_distance(self.shapes[i], p) <= radius_m
+        ]
 
     def clearance(self, pts, radii_m) -> float:
         """Smallest distance (m) from the circles at ``pts`` (n x 2) of ``radii_m`` to a shape."""
@@ -56,8 +59,7 @@ class _KnownMap:
         before the first), from the shapes within its reach plus the sensing range."""
         cfg = step.cfg
         times = sample_times(t_s, cfg)
-        pts = (evaluate(step.last, times) if step.last is not None
-               else np.tile(p, (len(times), 1)))
+        pts = evaluate(step.last, times) if step.last is not None else np.tile(p, (len(times), 1))
         centre = pts.mean(axis=0)
         reach = float(np.max(np.linalg.norm(pts - centre, axis=1)))
         cands = self.query(centre, reach + cfg.sensing_range_m)
@@ -91,10 +93,14 @@ class CrowdResult:
         return dict(self.__dict__)
 
 
-def run_crowd(scenario, configs: list[PlannerConfig] | None = None,
-              duration_s: float | None = None, period_s: float = 0.04,
-              progress: Callable[[float, int], None] | None = None,
-              on_plan: Callable | None = None) -> CrowdResult:
+def run_crowd(
+    scenario,
+    configs: list[PlannerConfig] | None = None,
+    duration_s: float | None = None,
+    period_s: float = 0.04,
+    progress: Callable[[float, int], None] | None = None,
+    on_plan: Callable | None = None,
+) -> CrowdResult:
     """Run ``scenario`` (a loaded ``protocol.scenario.Scenario``) until every robot is at its
     final goal (within its tolerance, below 0.1 m/s) or ``duration_s`` (default: the scenario's).
     ``configs``: one ``PlannerConfig`` per robot (default: each model's, as ``drho-agent run``
@@ -108,8 +114,9 @@ def run_crowd(scenario, configs: list[PlannerConfig] | None = None,
         configs = [planner_config_for(r) for r in robots]
     if len(configs) != len(robots):
         raise CrowdError(f"{scenario.name}: {len(configs)} configs for {len(robots)} robots")
-    steps = [PlanStep(cfg, r.waypoints, r.goal_tol_m) for cfg, r in zip(configs, robots,
-                                                                            strict=True)]
+    steps = [
+        PlanStep(cfg, r.waypoints, r.goal_tol_m) for cfg, r in zip(configs, robots, strict=True)
+    ]
     trackers = [Tracker() for _ in robots]
     world = _KnownMap(scenario.obstacles)
     n = len(robots)
@@ -129,8 +136,10 @@ def run_crowd(scenario, configs: list[PlannerConfig] | None = None,
     cpu0 = time.process_time()
     t, step, next_report = 0.0, 0, 1.0
     while t < end - 1e-9 and not all(a is not None for a in arrival):
-        states = [State(stamp=t, p=P[i].copy(), v=V[i].copy(), a=A[i].copy(), size=size[i])
-                  for i in range(n)]
+        states = [
+            State(stamp=t, p=P[i].copy(), v=V[i].copy(), a=A[i].copy(), size=size[i])
+            for i in range(n)
+        ]
         trajs = []
         for i in range(n):
             heard = [s for j, s in enumerate(states) if j != i]
@@ -138,10 +147,12 @@ def run_crowd(scenario, configs: list[PlannerConfig] | None = None,
             tracks = trackers[i].tracks
             # As the runtime's preparation thread: the guide point, then the regions.
             steps[i].guide(t, P[i], world.query(P[i], steps[i].guide_window_m()), tracks)
-            times, static = (world.static_regions(steps[i], t, P[i]) if world.shapes
-                             else (None, None))
-            res = steps[i].cycle(t, P[i], V[i], A[i], tracks, static_times=times,
-                                 static_regions=static)
+            times, static = (
+                world.static_regions(steps[i], t, P[i]) if world.shapes else (None, None)
+            )
+            res = steps[i].cycle(
+                t, P[i], V[i], A[i], tracks, static_times=times, static_regions=static
+            )
             if on_plan is not None:
                 on_plan(i, t, heard, res)
             fallbacks[res.fallback] += 1
@@ -168,12 +179,16 @@ def run_crowd(scenario, configs: list[PlannerConfig] | None = None,
             next_report += 1.0
     done = [a for a in arrival if a is not None]
     return CrowdResult(
-        scenario=scenario.name, robots=n, reached=len(done),
+        scenario=scenario.name,
+        robots=n,
+        reached=len(done),
         makespan_s=max(done) if len(done) == n else None,
         mean_arrival_s=float(np.mean(done)) if done else None,
         min_separation_m=float(min_sep) if n > 1 else float("inf"),
         min_obstacle_clearance_m=float(min_obs),
-        sim_s=t, cpu_s=time.process_time() - cpu0, fallbacks=dict(fallbacks),
+        sim_s=t,
+        cpu_s=time.process_time() - cpu0,
+        fallbacks=dict(fallbacks),
         arrivals_s={r.name: a for r, a in zip(robots, arrival, strict=True)},
     )
 
@@ -207,9 +222,11 @@ def format_run_line(r: CrowdResult) -> str:
     """One run as one line (``--jitter`` prints one per run before the summary)."""
     span = "-" if r.makespan_s is None else f"{r.makespan_s:.2f} s"
     arr = "-" if r.mean_arrival_s is None else f"{r.mean_arrival_s:.2f} s"
-    return (f"{r.scenario:22s} reached {r.reached:3d}/{r.robots:<3d} makespan {span:>8s}  "
-            f"mean arrival {arr:>8s}  min separation {r.min_separation_m:6.3f} m  "
-            f"{r.cpu_s:5.1f} CPU s")
+    return (
+        f"{r.scenario:22s} reached {r.reached:3d}/{r.robots:<3d} makespan {span:>8s}  "
+        f"mean arrival {arr:>8s}  min separation {r.min_separation_m:6.3f} m  "
+        f"{r.cpu_s:5.1f} CPU s"
+    )
 
 
 def format_summary(s: dict) -> str:

@@ -1,10 +1,11 @@
 """Perception benchmark: the local map built from simulated scans, held against ground truth.
 
 A robot drives a scripted, smoothed path through a scene at its top speed. Scans are cast with the
-world's own LiDAR code (``drho_world.sim.lidar.cast_rays`` on ``drho_world.sim.physics.static_space``)
-ray by ray from the true pose at each ray's time, so they carry the motion distortion of a spinning
-scanner; range noise is Gaussian. Perception sees only the scans and an odometry history sampled
-at 50 Hz from the true trajectory (plus optional noise), as the agent does.
+world's own LiDAR code (``drho_world.sim.lidar.cast_rays`` on
+``drho_world.sim.physics.static_space``) ray by ray from the true pose at each ray's time, so
+they carry the motion distortion of a spinning scanner; range noise is Gaussian. Perception
+sees only the scans and an odometry history sampled at 50 Hz from the true trajectory (plus
+optional noise), as the agent does.
 
 Metrics (over the final map plus every shape evicted on the way; areas on a 2 cm grid):
 
@@ -64,8 +65,9 @@ class Scene:
 
 
 def _box(cx, cy, hx, hy, yaw=0.0) -> Obstacle:
-    return Obstacle("box", c=np.array([cx, cy], float), half=np.array([hx, hy], float),
-                    yaw=float(yaw))
+    return Obstacle(
+        "box", c=np.array([cx, cy], float), half=np.array([hx, hy], float), yaw=float(yaw)
+    )
 
 
 def _circle(cx, cy, r) -> Obstacle:
@@ -85,52 +87,97 @@ def _intersection() -> Scene:
             obs.append(_box(sx * 1.65, sy * 4.25, 0.15, 2.75))  # along y
     # Each arm is driven up one side, looped at its end and back down the other side.
     w = 0.6
-    path = [(-6.5, -w), (-w, -w),  # west arm to the centre
-            (-w, 6.0), (0.0, 6.6), (w, 6.0), (w, w),  # north arm loop
-            (6.0, w), (6.6, 0.0), (6.0, -w), (w, -w),  # east arm loop
-            (w, -6.0), (0.0, -6.6), (-w, -6.0), (-w, w),  # south arm loop
-            (-6.5, w)]
-    return Scene("intersection", "the paper's intersection: a cross of 3 m corridors",
-                 tuple(obs), np.array(path, float))
+    path = [
+        (-6.5, -w),
+        (-w, -w),  # west arm to the centre
+        (-w, 6.0),
+        (0.0, 6.6),
+        (w, 6.0),
+        (w, w),  # north arm loop
+        (6.0, w),
+        (6.6, 0.0),
+        (6.0, -w),
+        (w, -w),  # east arm loop
+        (w, -6.0),
+        (0.0, -6.6),
+        (-w, -6.0),
+        (-w, w),  # south arm loop
+        (-6.5, w),
+    ]
+    return Scene(
+        "intersection",
+        "the paper's intersection: a cross of 3 m corridors",
+        tuple(obs),
+        np.array(path, float),
+    )
 
 
 def _field() -> Scene:
     """An unstructured field: boxes and circles of mixed sizes, driven in a lawn-mower path."""
     obs = (
-        _box(-4.0, 2.6, 0.5, 0.3, 0.3), _circle(-1.2, 2.4, 0.35), _box(1.8, 2.8, 0.4, 0.4, -0.5),
+        _box(-4.0, 2.6, 0.5, 0.3, 0.3),
+        _circle(-1.2, 2.4, 0.35),
+        _box(1.8, 2.8, 0.4, 0.4, -0.5),
         _circle(4.5, 2.4, 0.5),
-        _circle(-4.5, -0.2, 0.25), _box(-1.8, 0.0, 0.6, 0.25, 1.2), _circle(1.0, 0.2, 0.6),
+        _circle(-4.5, -0.2, 0.25),
+        _box(-1.8, 0.0, 0.6, 0.25, 1.2),
+        _circle(1.0, 0.2, 0.6),
         _box(4.0, -0.3, 0.3, 0.5, 0.0),
-        _box(-3.6, -2.8, 0.35, 0.35, 0.8), _circle(-0.5, -2.6, 0.3),
+        _box(-3.6, -2.8, 0.35, 0.35, 0.8),
+        _circle(-0.5, -2.6, 0.3),
         _box(2.6, -2.6, 0.7, 0.3, -0.2),
     )
-    path = [(-6.5, 4.1), (6.3, 4.1), (6.3, 1.2), (-6.3, 1.2), (-6.3, -1.4), (6.3, -1.4),
-            (6.3, -4.2), (-6.5, -4.2)]
+    path = [
+        (-6.5, 4.1),
+        (6.3, 4.1),
+        (6.3, 1.2),
+        (-6.3, 1.2),
+        (-6.3, -1.4),
+        (6.3, -1.4),
+        (6.3, -4.2),
+        (-6.5, -4.2),
+    ]
     return Scene("field", "unstructured field: 11 boxes and circles", obs, np.array(path, float))
 
 
 def _clutter() -> Scene:
     """A cluttered room-sized area: circles, boxes and triangles close together."""
     obs = (
-        _tri((-4.2, 1.8), (-3.2, 1.6), (-3.8, 2.7)), _circle(-1.6, 2.2, 0.3),
-        _box(0.4, 2.3, 0.45, 0.2, 0.4), _tri((2.0, 1.7), (3.0, 2.0), (2.3, 2.8)),
+        _tri((-4.2, 1.8), (-3.2, 1.6), (-3.8, 2.7)),
+        _circle(-1.6, 2.2, 0.3),
+        _box(0.4, 2.3, 0.45, 0.2, 0.4),
+        _tri((2.0, 1.7), (3.0, 2.0), (2.3, 2.8)),
         _circle(4.3, 2.1, 0.4),
-        _box(-4.0, -0.1, 0.3, 0.3, 0.2), _tri((-2.3, -0.6), (-1.4, -0.3), (-2.1, 0.5)),
-        _circle(0.0, 0.0, 0.25), _box(1.7, -0.1, 0.5, 0.2, -0.7), _tri((3.5, -0.6), (4.6, -0.4),
-                                                                      (3.9, 0.5)),
-        _circle(-3.4, -2.4, 0.45), _box(-1.0, -2.3, 0.25, 0.5, 0.1),
-        _tri((0.9, -2.9), (2.0, -2.7), (1.2, -1.8)), _circle(3.6, -2.3, 0.3),
+        _box(-4.0, -0.1, 0.3, 0.3, 0.2),
+        _tri((-2.3, -0.6), (-1.4, -0.3), (-2.1, 0.5)),
+        _circle(0.0, 0.0, 0.25),
+        _box(1.7, -0.1, 0.5, 0.2, -0.7),
+        _tri((3.5, -0.6), (4.6, -0.4), (3.9, 0.5)),
+        _circle(-3.4, -2.4, 0.45),
+        _box(-1.0, -2.3, 0.25, 0.5, 0.1),
+        _tri((0.9, -2.9), (2.0, -2.7), (1.2, -1.8)),
+        _circle(3.6, -2.3, 0.3),
     )
-    path = [(-6.0, 3.9), (6.0, 3.9), (6.0, 1.05), (-6.0, 1.05), (-6.0, -1.3), (6.0, -1.3),
-            (6.0, -4.0), (-6.0, -4.0)]
-    return Scene("clutter", "cluttered: 14 circles, boxes and triangles", obs,
-                 np.array(path, float))
+    path = [
+        (-6.0, 3.9),
+        (6.0, 3.9),
+        (6.0, 1.05),
+        (-6.0, 1.05),
+        (-6.0, -1.3),
+        (6.0, -1.3),
+        (6.0, -4.0),
+        (-6.0, -4.0),
+    ]
+    return Scene(
+        "clutter", "cluttered: 14 circles, boxes and triangles", obs, np.array(path, float)
+    )
 
 
 SCENES = {s.name: s for s in (_intersection(), _field(), _clutter())}
 
 
 # -- the scripted drive ---------------------------------------------------------------------------
+
 
 class Drive:
     """Constant-speed motion along a smoothed polyline; heading along the path."""
@@ -163,8 +210,9 @@ class Drive:
 
     def at(self, t_s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         s = np.clip(np.asarray(t_s, float) * self.speed_mps, 0.0, self._s[-1])
-        xy = np.column_stack((np.interp(s, self._s, self._xy[:, 0]),
-                              np.interp(s, self._s, self._xy[:, 1])))
+        xy = np.column_stack(
+            (np.interp(s, self._s, self._xy[:, 0]), np.interp(s, self._s, self._xy[:, 1]))
+        )
         return xy, np.interp(s, self._s, self._yaw)
 
 
@@ -180,8 +228,14 @@ class Recording:
     robot_xy: np.ndarray  # robot position at the end of each scan (what eviction uses)
 
 
-def record(scene: Scene, sensor: Sensor, noise_m: float, odom_noise_m: float = 0.0,
-           seed: int = 0, max_scans: int | None = None) -> Recording:
+def record(
+    scene: Scene,
+    sensor: Sensor,
+    noise_m: float,
+    odom_noise_m: float = 0.0,
+    seed: int = 0,
+    max_scans: int | None = None,
+) -> Recording:
     """Drive the scene and cast every scan with the world's LiDAR code."""
     from drho_world.sim.lidar import cast_rays, ray_dt_s, sensor_angles
     from drho_world.sim.physics import static_space
@@ -213,9 +267,17 @@ def record(scene: Scene, sensor: Sensor, noise_m: float, odom_noise_m: float = 0
         if noise_m > 0:
             r = np.where(hit, r + rng.normal(0.0, noise_m, r.size), r)
             r = np.where(r >= sensor.range_max_m, np.inf, r)
-        scans.append(Scan(stamp=stamp, dt=dt, angle_min=angle_min, angle_inc=angle_inc,
-                          range_min=sensor.range_min_m, range_max=sensor.range_max_m,
-                          ranges=r.astype(np.float32)))
+        scans.append(
+            Scan(
+                stamp=stamp,
+                dt=dt,
+                angle_min=angle_min,
+                angle_inc=angle_inc,
+                range_min=sensor.range_min_m,
+                range_max=sensor.range_max_m,
+                ranges=r.astype(np.float32),
+            )
+        )
         ends.append(drive.at(np.array([stamp - 1.0 + period]))[0][0])
     odom_t = np.arange(0.0, n_scans * period + 0.2, 1.0 / ODOM_HZ)
     oxy, oyaw = drive.at(odom_t)
@@ -226,6 +288,7 @@ def record(scene: Scene, sensor: Sensor, noise_m: float, odom_noise_m: float = 0
 
 
 # -- a run ------------------------------------------------------------------------------------
+
 
 @dataclass
 class Row:
@@ -242,16 +305,23 @@ class Row:
     extra: dict = field(default_factory=dict)
 
     def as_dict(self) -> dict:
-        return {"scene": self.scene, "method": self.method, "noise_m": self.noise_m,
-                "compensation": self.compensation, "coverage": round(self.coverage, 4),
-                "excess": round(self.excess, 4), "false_obstacles": self.false_obstacles,
-                "missed_obstacles": self.missed_obstacles,
-                "scan_ms": {k: round(v, 3) for k, v in self.scan_ms.items()},
-                "map_size": self.map_size}
+        return {
+            "scene": self.scene,
+            "method": self.method,
+            "noise_m": self.noise_m,
+            "compensation": self.compensation,
+            "coverage": round(self.coverage, 4),
+            "excess": round(self.excess, 4),
+            "false_obstacles": self.false_obstacles,
+            "missed_obstacles": self.missed_obstacles,
+            "scan_ms": {k: round(v, 3) for k, v in self.scan_ms.items()},
+            "map_size": self.map_size,
+        }
 
 
-def run_map(rec: Recording, method: str, params: PerceptionParams,
-            local_map: LocalMap | None = None) -> tuple[LocalMap, list, list[float]]:
+def run_map(
+    rec: Recording, method: str, params: PerceptionParams, local_map: LocalMap | None = None
+) -> tuple[LocalMap, list, list[float]]:
     """Feed a recording through perception; returns the map, every shape it ever held that was
     evicted, and the per-scan times (ms)."""
     lm = local_map or LocalMap()
@@ -314,8 +384,14 @@ def score(scene: Scene, seen: np.ndarray, mapped: Sequence, grid_m: float = GRID
     seen_area = int(truth_seen.sum())
     cov = float((truth_seen & mapped_mask).sum() / seen_area) if seen_area else 1.0
     exc = float((mapped_mask & ~truth_all).sum() / seen_area) if seen_area else 0.0
-    return {"coverage": cov, "excess": exc, "false_obstacles": false_obs,
-            "missed_obstacles": missed, "seen": int(seen.sum()), "total": len(truth)}
+    return {
+        "coverage": cov,
+        "excess": exc,
+        "false_obstacles": false_obs,
+        "missed_obstacles": missed,
+        "seen": int(seen.sum()),
+        "total": len(truth),
+    }
 
 
 def _bbox(s) -> tuple[np.ndarray, np.ndarray]:
@@ -339,11 +415,17 @@ def _raster(s, lo, grid_m, shape_hw):
     return (r0, r1, c0, c1), (sd <= 0.0).reshape(gy.shape)
 
 
-def run_bench(scenes: Sequence[str] = tuple(SCENES), methods: Sequence[str] = METHODS,
-              noises: Sequence[float] = (0.0, 0.01), sensor: str = "disc",
-              compensation_mode: str = "ray", odom_noise_m: float = 0.0, seed: int = 0,
-              max_scans: int | None = None, params: PerceptionParams | None = None,
-              ) -> list[Row]:
+def run_bench(
+    scenes: Sequence[str] = tuple(SCENES),
+    methods: Sequence[str] = METHODS,
+    noises: Sequence[float] = (0.0, 0.01),
+    sensor: str = "disc",
+    compensation_mode: str = "ray",
+    odom_noise_m: float = 0.0,
+    seed: int = 0,
+    max_scans: int | None = None,
+    params: PerceptionParams | None = None,
+) -> list[Row]:
     """Rows for every scene x noise x method x compensation (on = ``compensation_mode``, off)."""
     sens = SENSORS[sensor]
     base = params or PerceptionParams()
@@ -355,27 +437,42 @@ def run_bench(scenes: Sequence[str] = tuple(SCENES), methods: Sequence[str] = ME
             shape_prm = replace(base.shape, noise_m=max(noise, base.shape.noise_m))
             for method in methods:
                 for comp in (True, False):
-                    prm = replace(base, compensation=compensation_mode if comp else "none",
-                                  shape=shape_prm)
+                    prm = replace(
+                        base, compensation=compensation_mode if comp else "none", shape=shape_prm
+                    )
                     lm, evicted, times = run_map(rec, method, prm)
                     sc = score(scene, rec.seen, lm.obstacles() + evicted)
-                    rows.append(Row(
-                        scene=name, method=method, noise_m=float(noise), compensation=comp,
-                        coverage=sc["coverage"], excess=sc["excess"],
-                        false_obstacles=sc["false_obstacles"],
-                        missed_obstacles=sc["missed_obstacles"],
-                        scan_ms={"p50": float(np.percentile(times, 50)),
-                                 "p95": float(np.percentile(times, 95))},
-                        map_size=len(lm),
-                        extra={"seen": sc["seen"], "total": sc["total"],
-                               "scans": len(rec.scans), **lm.counters()}))
+                    rows.append(
+                        Row(
+                            scene=name,
+                            method=method,
+                            noise_m=float(noise),
+                            compensation=comp,
+                            coverage=sc["coverage"],
+                            excess=sc["excess"],
+                            false_obstacles=sc["false_obstacles"],
+                            missed_obstacles=sc["missed_obstacles"],
+                            scan_ms={
+                                "p50": float(np.percentile(times, 50)),
+                                "p95": float(np.percentile(times, 95)),
+                            },
+                            map_size=len(lm),
+                            extra={
+                                "seen": sc["seen"],
+                                "total": sc["total"],
+                                "scans": len(rec.scans),
+                                **lm.counters(),
+                            },
+                        )
+                    )
     return rows
 
 
 def targets_met(rows: Sequence[Row], method: str = DEFAULT_METHOD) -> dict:
     """The issue's targets for ``method`` with compensation on at sigma = 1 cm."""
-    mine = [r for r in rows if r.method == method and r.compensation and
-            abs(r.noise_m - 0.01) < 1e-9]
+    mine = [
+        r for r in rows if r.method == method and r.compensation and abs(r.noise_m - 0.01) < 1e-9
+    ]
     return {
         "coverage>=0.99": all(r.coverage >= 0.99 for r in mine) if mine else None,
         "excess<=1.0": all(r.excess <= 1.0 for r in mine) if mine else None,
@@ -384,16 +481,19 @@ def targets_met(rows: Sequence[Row], method: str = DEFAULT_METHOD) -> dict:
 
 
 def format_table(rows: Sequence[Row]) -> str:
-    head = (f"{'scene':13s} {'method':6s} {'noise':>6s} {'comp':>4s} {'coverage':>8s} "
-            f"{'excess':>7s} {'false':>5s} {'missed':>6s} {'p50 ms':>7s} {'p95 ms':>7s} "
-            f"{'map':>4s} {'seen':>5s}")
+    head = (
+        f"{'scene':13s} {'method':6s} {'noise':>6s} {'comp':>4s} {'coverage':>8s} "
+        f"{'excess':>7s} {'false':>5s} {'missed':>6s} {'p50 ms':>7s} {'p95 ms':>7s} "
+        f"{'map':>4s} {'seen':>5s}"
+    )
     lines = [head, "-" * len(head)]
     for r in rows:
         lines.append(
             f"{r.scene:13s} {r.method:6s} {r.noise_m:6.3f} {'on' if r.compensation else 'off':>4s} "
             f"{r.coverage:8.4f} {r.excess:7.3f} {r.false_obstacles:5d} {r.missed_obstacles:6d} "
             f"{r.scan_ms['p50']:7.3f} {r.scan_ms['p95']:7.3f} {r.map_size:4d} "
-            f"{r.extra.get('seen', 0):>2d}/{r.extra.get('total', 0):<2d}")
+            f"{r.extra.get('seen', 0):>2d}/{r.extra.get('total', 0):<2d}"
+        )
     return "\n".join(lines)
 
 
@@ -402,5 +502,7 @@ def _fmt_targets(t: dict) -> str:
 
 
 def summary(rows: Sequence[Row]) -> str:
-    return f"default method {DEFAULT_METHOD}; targets (sigma 1 cm, compensation on): " \
-           f"{_fmt_targets(targets_met(rows))}"
+    return (
+        f"default method {DEFAULT_METHOD}; targets (sigma 1 cm, compensation on): "
+        f"{_fmt_targets(targets_met(rows))}"
+    )

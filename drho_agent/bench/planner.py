@@ -37,10 +37,12 @@ from protocol.geometry import Box, Circle, Triangle
 
 MODELS = {
     # n = 2: a holonomic disc robot; n = 4: an AscTec Firefly-like multirotor (DESIGN §4).
-    2: dict(order=2, radius_m=0.2, v_max_mps=1.0, a_max_mps2=2.0, j_max_mps3=None,
-            sensing_range_m=5.0),
-    4: dict(order=4, radius_m=0.3, v_max_mps=1.5, a_max_mps2=2.5, j_max_mps3=8.0,
-            sensing_range_m=5.0),
+    2: dict(
+        order=2, radius_m=0.2, v_max_mps=1.0, a_max_mps2=2.0, j_max_mps3=None, sensing_range_m=5.0
+    ),
+    4: dict(
+        order=4, radius_m=0.3, v_max_mps=1.5, a_max_mps2=2.5, j_max_mps3=8.0, sensing_range_m=5.0
+    ),
 }
 PLAN_PERIOD_S = 0.04
 
@@ -89,17 +91,25 @@ def make_problem(n_neighbours: int, n_obstacles: int, seed: int = 0) -> Problem:
         nb_start.append(np.array([x_cross, 0.0]) - vel * t_cross)
         nb_vel.append(vel)
         sizes.append([0.2] if i % 2 == 0 else [0.14, 0.18, 0.19])
-    return Problem(obstacles, start, goal, np.array(nb_start).reshape(-1, 2),
-                   np.array(nb_vel).reshape(-1, 2), sizes)
+    return Problem(
+        obstacles,
+        start,
+        goal,
+        np.array(nb_start).reshape(-1, 2),
+        np.array(nb_vel).reshape(-1, 2),
+        sizes,
+    )
 
 
 def _stats(xs) -> dict:
     a = np.asarray(xs, float)
     if a.size == 0:
         return {"p50": None, "p95": None, "max": None}
-    return {"p50": round(float(np.percentile(a, 50)), 4),
-            "p95": round(float(np.percentile(a, 95)), 4),
-            "max": round(float(a.max()), 4)}
+    return {
+        "p50": round(float(np.percentile(a, 50)), 4),
+        "p95": round(float(np.percentile(a, 95)), 4),
+        "max": round(float(a.max()), 4),
+    }
 
 
 def _daqp_solve(qp):
@@ -117,8 +127,16 @@ def _daqp_solve(qp):
     return (time.perf_counter() - t0) * 1e3, int(exitflag)
 
 
-def run_row(n_neighbours: int, n_obstacles: int, order: int, safety: str, cycles: int = 40,
-            seed: int = 0, other: bool = True, overrides: dict | None = None) -> dict:
+def run_row(
+    n_neighbours: int,
+    n_obstacles: int,
+    order: int,
+    safety: str,
+    cycles: int = 40,
+    seed: int = 0,
+    other: bool = True,
+    overrides: dict | None = None,
+) -> dict:
     """Closed-loop run of one problem family; per-phase statistics (wall ms). ``overrides``:
     changes to the planner config, nested as ``PlannerConfig.updated`` takes them."""
     cfg = PlannerConfig(**MODELS[order]).updated({"safety": {"mode": safety}, **(overrides or {})})
@@ -128,28 +146,45 @@ def run_row(n_neighbours: int, n_obstacles: int, order: int, safety: str, cycles
     queue = WaypointQueue([Waypoint(p=pb.goal)], tol_m=0.1)
     p, v, a = pb.start.copy(), np.zeros(2), np.zeros(2)
     t = 0.0
-    phases = {k: [] for k in ("preparation", "feedback", "feedback_cpu", "association",
-                              "prediction", "contraction", "build", "solve", "other_solve")}
+    phases = {
+        k: []
+        for k in (
+            "preparation",
+            "feedback",
+            "feedback_cpu",
+            "association",
+            "prediction",
+            "contraction",
+            "build",
+            "solve",
+            "other_solve",
+        )
+    }
     sizes, iters, fallbacks, other_status = [], [], {}, []
     n_vars = 0
     for _ in range(cycles):
         # Preparation: regions along the last plan for this cycle's sample times.
         t_p = time.perf_counter()
         times = sample_times(t, cfg)
-        pts = (evaluate(planner.last, times) if planner.last is not None
-               else np.tile(p, (len(times), 1)))
+        pts = (
+            evaluate(planner.last, times)
+            if planner.last is not None
+            else np.tile(p, (len(times), 1))
+        )
         centre = pts.mean(axis=0)
         reach = float(np.max(np.linalg.norm(pts - centre, axis=1))) + cfg.sensing_range_m
-        cand = [o for o in pb.obstacles
-                if np.hypot(*(o.centre - centre)) - o.bounding_radius <= reach]
+        cand = [
+            o for o in pb.obstacles if np.hypot(*(o.centre - centre)) - o.bounding_radius <= reach
+        ]
         regions = prepare_regions(times, pts, cand, t, cfg)
         phases["preparation"].append((time.perf_counter() - t_p) * 1e3)
         # Feedback: states of the neighbours at this time, then plan.
         t_f = time.perf_counter()
         c_f = time.process_time()
-        states = [State(stamp=t, p=s + vel * t, v=vel, a=np.zeros(2),
-                        size=np.asarray(sz, float))
-                  for s, vel, sz in zip(pb.nb_start, pb.nb_vel, pb.nb_size, strict=True)]
+        states = [
+            State(stamp=t, p=s + vel * t, v=vel, a=np.zeros(2), size=np.asarray(sz, float))
+            for s, vel, sz in zip(pb.nb_start, pb.nb_vel, pb.nb_size, strict=True)
+        ]
         tracker.update(states, t)
         t_a = time.perf_counter()
         res = planner.plan(t, p, v, a, queue, regions, tracker.tracks, static_times=times)
@@ -170,8 +205,12 @@ def run_row(n_neighbours: int, n_obstacles: int, order: int, safety: str, cycles
         t += PLAN_PERIOD_S
         p, v, a = (evaluate(res.traj, t, r) for r in range(3))
     row = {
-        "neighbours": n_neighbours, "obstacles": n_obstacles, "order": order, "safety": safety,
-        "variables": n_vars, "constraints": int(np.median(sizes)) if sizes else 0,
+        "neighbours": n_neighbours,
+        "obstacles": n_obstacles,
+        "order": order,
+        "safety": safety,
+        "variables": n_vars,
+        "constraints": int(np.median(sizes)) if sizes else 0,
         "constraints_max": int(max(sizes)) if sizes else 0,
         "iterations": int(np.median(iters)) if iters else 0,
         "iterations_max": int(max(iters)) if iters else 0,
@@ -189,27 +228,37 @@ def run_row(n_neighbours: int, n_obstacles: int, order: int, safety: str, cycles
         "fallbacks": fallbacks,
     }
     o50, s50 = row["other_solve_ms"]["p50"], row["solve_ms"]["p50"]
-    row["solve_ratio_piqp_over_other"] = (round(s50 / o50, 2) if o50 and s50 else None)
+    row["solve_ratio_piqp_over_other"] = round(s50 / o50, 2) if o50 and s50 else None
     return row
 
 
 def default_grid() -> list[tuple]:
-    return [(nb, ob, n, s) for n in (2, 4) for s in ("samples", "hull")
-            for nb in (0, 4, 8, 16) for ob in (0, 10, 30)]
+    return [
+        (nb, ob, n, s)
+        for n in (2, 4)
+        for s in ("samples", "hull")
+        for nb in (0, 4, 8, 16)
+        for ob in (0, 10, 30)
+    ]
 
 
-def run_bench(cycles: int = 25, seed: int = 0, grid=None, other: bool = True,
-              overrides: dict | None = None) -> dict:
-    rows = [run_row(nb, ob, n, s, cycles=cycles, seed=seed, other=other, overrides=overrides)
-            for nb, ob, n, s in (grid or default_grid())]
+def run_bench(
+    cycles: int = 25, seed: int = 0, grid=None, other: bool = True, overrides: dict | None = None
+) -> dict:
+    rows = [
+        run_row(nb, ob, n, s, cycles=cycles, seed=seed, other=other, overrides=overrides)
+        for nb, ob, n, s in (grid or default_grid())
+    ]
     return {"rows": rows}
 
 
 def format_table(result: dict) -> str:
-    head = (f"{'nb':>3} {'obs':>3} {'n':>2} {'safety':>7} {'vars':>4} {'rows':>4} {'it':>3} "
-            f"{'feedback p50/p95/max':>22} {'cpu50':>5} {'prep p50/p95':>13} {'pred':>5} "
-            f"{'contr':>5} "
-            f"{'build':>5} {'solve p50/p95':>13} {'daqp p50':>8} {'ratio':>5}  fallbacks")
+    head = (
+        f"{'nb':>3} {'obs':>3} {'n':>2} {'safety':>7} {'vars':>4} {'rows':>4} {'it':>3} "
+        f"{'feedback p50/p95/max':>22} {'cpu50':>5} {'prep p50/p95':>13} {'pred':>5} "
+        f"{'contr':>5} "
+        f"{'build':>5} {'solve p50/p95':>13} {'daqp p50':>8} {'ratio':>5}  fallbacks"
+    )
     lines = [head, "-" * len(head)]
     for r in result["rows"]:
         f, pr, s = r["feedback_ms"], r["preparation_ms"], r["solve_ms"]
@@ -223,5 +272,6 @@ def format_table(result: dict) -> str:
             f"{r['contraction_ms']['p50']:>5.2f} {r['build_ms']['p50']:>5.2f} "
             f"{s['p50']:>5.2f}/{s['p95']:>6.2f} "
             f"{(r['other_solve_ms']['p50'] or float('nan')):>8.3f} "
-            f"{(r['solve_ratio_piqp_over_other'] or float('nan')):>5.1f}  {fb}")
+            f"{(r['solve_ratio_piqp_over_other'] or float('nan')):>5.1f}  {fb}"
+        )
     return "\n".join(lines)

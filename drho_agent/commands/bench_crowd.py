@@ -28,24 +28,55 @@ def register(sub) -> None:
         ),
     )
     p.add_argument("scenario", metavar="SCENARIO", help="built-in name or TOML file")
-    p.add_argument("--seed", type=int, default=None,
-                   help="layout seed of a random scenario (default: the scenario's own)")
-    p.add_argument("--planner-config", default=None, metavar="FILE",
-                   help="TOML file of planner parameter overrides for every robot")
-    p.add_argument("--duration", type=float, default=None, metavar="S",
-                   help="stop after this many sim seconds (default: the scenario's duration)")
-    p.add_argument("--jitter", type=float, default=0.0, metavar="M",
-                   help="move every start by up to M metres along each axis (uniform, seeded by "
-                        "the run's index; goals stay) and run --repeats such layouts; 0: the "
-                        "scene as it is, once (default: 0)")
-    p.add_argument("--repeats", type=int, default=None, metavar="K",
-                   help="how many jittered layouts to run (seeds 0 to K-1); needs --jitter > 0, "
-                        "since runs of one layout are identical (default: 12 with --jitter)")
-    p.add_argument("--jobs", type=int, default=1, metavar="N",
-                   help="run up to N layouts at once, each in a process of its own (one core "
-                        "each; default: 1)")
-    p.add_argument("--json", action="store_true",
-                   help="print the result as one JSON object (with --jitter: {runs, summary})")
+    p.add_argument(
+        "--seed",
+        type=int,
+        default=None,
+        help="layout seed of a random scenario (default: the scenario's own)",
+    )
+    p.add_argument(
+        "--planner-config",
+        default=None,
+        metavar="FILE",
+        help="TOML file of planner parameter overrides for every robot",
+    )
+    p.add_argument(
+        "--duration",
+        type=float,
+        default=None,
+        metavar="S",
+        help="stop after this many sim seconds (default: the scenario's duration)",
+    )
+    p.add_argument(
+        "--jitter",
+        type=float,
+        default=0.0,
+        metavar="M",
+        help="move every start by up to M metres along each axis (uniform, seeded by "
+        "the run's index; goals stay) and run --repeats such layouts; 0: the "
+        "scene as it is, once (default: 0)",
+    )
+    p.add_argument(
+        "--repeats",
+        type=int,
+        default=None,
+        metavar="K",
+        help="how many jittered layouts to run (seeds 0 to K-1); needs --jitter > 0, "
+        "since runs of one layout are identical (default: 12 with --jitter)",
+    )
+    p.add_argument(
+        "--jobs",
+        type=int,
+        default=1,
+        metavar="N",
+        help="run up to N layouts at once, each in a process of its own (one core "
+        "each; default: 1)",
+    )
+    p.add_argument(
+        "--json",
+        action="store_true",
+        help="print the result as one JSON object (with --jitter: {runs, summary})",
+    )
     p.add_argument("--quiet", action="store_true", help="no progress on stderr")
     p.set_defaults(func=run)
 
@@ -84,8 +115,9 @@ def run(args) -> int:
             print(line, file=sys.stderr, flush=True)
 
     try:
-        result = run_crowd(scenario, configs, args.duration,
-                           progress=None if args.quiet else progress)
+        result = run_crowd(
+            scenario, configs, args.duration, progress=None if args.quiet else progress
+        )
     except CrowdError as exc:
         print(f"{prog}: {exc}", file=sys.stderr)
         return 2
@@ -106,8 +138,7 @@ def _flag_problem(args) -> str | None:
     if args.repeats is not None and args.repeats < 1:
         return f"--repeats: expected >= 1, got {args.repeats}"
     if args.repeats is not None and args.repeats > 1 and args.jitter == 0:
-        return ("--repeats: more than one run needs --jitter > 0 (runs of one layout are "
-                "identical)")
+        return "--repeats: more than one run needs --jitter > 0 (runs of one layout are identical)"
     if args.jobs < 1:
         return f"--jobs: expected >= 1, got {args.jobs}"
     return None
@@ -185,19 +216,28 @@ def _run_jittered(args, name: str, repeats: int, prog: str) -> int:
 
     from drho_agent.bench.crowd import format_run_line, format_summary, summarize
 
-    tasks = [(args.scenario, args.seed, args.jitter, k, args.planner_config, args.duration)
-             for k in range(repeats)]
+    tasks = [
+        (args.scenario, args.seed, args.jitter, k, args.planner_config, args.duration)
+        for k in range(repeats)
+    ]
     done: dict = {}
     stopped, failure = False, None
     previous = signal.signal(signal.SIGTERM, signal.default_int_handler)  # SIGTERM as SIGINT
-    results = (_run_parallel(tasks, args.jobs) if args.jobs > 1 and repeats > 1
-               else map(_one_layout, tasks))
+    results = (
+        _run_parallel(tasks, args.jobs)
+        if args.jobs > 1 and repeats > 1
+        else map(_one_layout, tasks)
+    )
     try:
         for k, res in results:
             done[k] = res
             if not args.quiet:
-                print(f"{prog}: {len(done)}/{repeats} runs done ({res.scenario}: "
-                      f"{res.reached}/{res.robots} reached)", file=sys.stderr, flush=True)
+                print(
+                    f"{prog}: {len(done)}/{repeats} runs done ({res.scenario}: "
+                    f"{res.reached}/{res.robots} reached)",
+                    file=sys.stderr,
+                    flush=True,
+                )
     except KeyboardInterrupt:
         stopped = True
         print(f"{prog}: stopped; {len(done)} of {repeats} runs done", file=sys.stderr)
@@ -212,9 +252,18 @@ def _run_jittered(args, name: str, repeats: int, prog: str) -> int:
     runs = [done[k] for k in sorted(done)]
     summary = summarize(runs)
     if args.json:
-        print(json.dumps({"scenario": name, "jitter_m": args.jitter, "stopped": stopped,
-                          "failure": failure, "runs": [r.as_dict() for r in runs],
-                          "summary": summary}))
+        print(
+            json.dumps(
+                {
+                    "scenario": name,
+                    "jitter_m": args.jitter,
+                    "stopped": stopped,
+                    "failure": failure,
+                    "runs": [r.as_dict() for r in runs],
+                    "summary": summary,
+                }
+            )
+        )
     else:
         print(f"{name}: starts jittered by up to {args.jitter:g} m per axis")
         for r in runs:

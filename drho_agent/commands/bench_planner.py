@@ -17,17 +17,40 @@ def register(sub) -> None:
         ),
         formatter_class=HelpFormatter,
     )
-    p.add_argument("--json", action="store_true", help="print {\"rows\": [...]} as JSON")
+    p.add_argument("--json", action="store_true", help='print {"rows": [...]} as JSON')
     p.add_argument("--cycles", type=int, default=25, help="plan cycles per problem")
     p.add_argument("--seed", type=int, default=0, help="random map / neighbour seed")
-    p.add_argument("--neighbours", type=int, nargs="*", default=None, metavar="N",
-                   help="only these neighbour counts (default 0 4 8 16)")
-    p.add_argument("--obstacles", type=int, nargs="*", default=None, metavar="N",
-                   help="only these obstacle counts (default 0 10 30)")
-    p.add_argument("--order", type=int, nargs="*", default=None, choices=(2, 4),
-                   help="only these planning orders (default 2 and 4)")
-    p.add_argument("--safety", nargs="*", default=None, choices=("samples", "hull"),
-                   help="only these safety modes (default both)")
+    p.add_argument(
+        "--neighbours",
+        type=int,
+        nargs="*",
+        default=None,
+        metavar="N",
+        help="only these neighbour counts (default 0 4 8 16)",
+    )
+    p.add_argument(
+        "--obstacles",
+        type=int,
+        nargs="*",
+        default=None,
+        metavar="N",
+        help="only these obstacle counts (default 0 10 30)",
+    )
+    p.add_argument(
+        "--order",
+        type=int,
+        nargs="*",
+        default=None,
+        choices=(2, 4),
+        help="only these planning orders (default 2 and 4)",
+    )
+    p.add_argument(
+        "--safety",
+        nargs="*",
+        default=None,
+        choices=("samples", "hull"),
+        help="only these safety modes (default both)",
+    )
     p.add_argument("--no-other", action="store_true", help="skip the daqp comparison")
     p.set_defaults(func=run)
 
@@ -40,11 +63,14 @@ def run(args) -> int:
     if args.cycles < 1:
         print("bench-planner: --cycles must be >= 1")
         return 2
-    grid = [row for row in default_grid()
-            if (args.neighbours is None or row[0] in args.neighbours)
-            and (args.obstacles is None or row[1] in args.obstacles)
-            and (args.order is None or row[2] in args.order)
-            and (args.safety is None or row[3] in args.safety)]
+    grid = [
+        row
+        for row in default_grid()
+        if (args.neighbours is None or row[0] in args.neighbours)
+        and (args.obstacles is None or row[1] in args.obstacles)
+        and (args.order is None or row[2] in args.order)
+        and (args.safety is None or row[3] in args.safety)
+    ]
     if not grid:
         print("bench-planner: the filters select no problem")
         return 2
@@ -59,7 +85,9 @@ def run(args) -> int:
         print(json.dumps(result))
     else:
         print(format_table(result))
-        print("\ntimes: wall ms; feedback = association + prediction + contraction + QP build + "
-              "solve; preparation = static regions along the last plan; ratio = PIQP p50 / "
-              "daqp p50 on the same QPs")
+        print(
+            "\ntimes: wall ms; feedback = association + prediction + contraction + QP build + "
+            "solve; preparation = static regions along the last plan; ratio = PIQP p50 / "
+            "daqp p50 on the same QPs"
+        )
     return 0

@@ -22,21 +22,43 @@ def register(sub) -> None:
         ),
     )
     p.add_argument("--robot", required=True, metavar="NAME", help="this robot's name")
-    p.add_argument("--scenario", default="default",
-                   help="built-in scenario name or TOML file the robot is described in "
-                        "(default: default)")
-    p.add_argument("--namespace", default="default",
-                   help="Zenoh key namespace, drho/<ns>/... (default: default)")
-    p.add_argument("--planner-config", default=None, metavar="FILE",
-                   help="TOML file of planner parameter overrides: top-level fields and "
-                        "one table per section of PlannerConfig (see docs/planner.md)")
-    p.add_argument("--plan-period", type=float, default=0.04, metavar="S",
-                   help="feedback cycle period in sim seconds (default: 0.04, 25 Hz as in the "
-                        "paper)")
-    p.add_argument("--perception", choices=("paper", "lsq"), default=None,
-                   help="obstacle shape method (default: the perception module's default)")
-    p.add_argument("--lost-timeout", type=float, default=1.0, metavar="S",
-                   help="wall seconds without clock/odometry before braking (default: 1)")
+    p.add_argument(
+        "--scenario",
+        default="default",
+        help="built-in scenario name or TOML file the robot is described in (default: default)",
+    )
+    p.add_argument(
+        "--namespace",
+        default="default",
+        help="Zenoh key namespace, drho/<ns>/... (default: default)",
+    )
+    p.add_argument(
+        "--planner-config",
+        default=None,
+        metavar="FILE",
+        help="TOML file of planner parameter overrides: top-level fields and "
+        "one table per section of PlannerConfig (see docs/planner.md)",
+    )
+    p.add_argument(
+        "--plan-period",
+        type=float,
+        default=0.04,
+        metavar="S",
+        help="feedback cycle period in sim seconds (default: 0.04, 25 Hz as in the paper)",
+    )
+    p.add_argument(
+        "--perception",
+        choices=("paper", "lsq"),
+        default=None,
+        help="obstacle shape method (default: the perception module's default)",
+    )
+    p.add_argument(
+        "--lost-timeout",
+        type=float,
+        default=1.0,
+        metavar="S",
+        help="wall seconds without clock/odometry before braking (default: 1)",
+    )
     add_transport_args(p)
     p.set_defaults(func=run)
 
@@ -58,8 +80,10 @@ def run(args) -> int:
         print(f"{prog}: {exc}", file=sys.stderr)
         return 2
     except KeyError:
-        print(f"{prog}: --robot: no robot named {args.robot!r} in scenario {args.scenario!r}",
-              file=sys.stderr)
+        print(
+            f"{prog}: --robot: no robot named {args.robot!r} in scenario {args.scenario!r}",
+            file=sys.stderr,
+        )
         return 2
     if args.plan_period <= 0 or args.lost_timeout <= 0:
         print(f"{prog}: --plan-period and --lost-timeout must be > 0", file=sys.stderr)
@@ -73,25 +97,35 @@ def run(args) -> int:
     except TransportError as exc:
         print(f"{prog}: {exc}", file=sys.stderr)
         return 2
-    opts = RuntimeOptions(plan_period_s=args.plan_period, lost_timeout_s=args.lost_timeout,
-                          perception_method=args.perception)
+    opts = RuntimeOptions(
+        plan_period_s=args.plan_period,
+        lost_timeout_s=args.lost_timeout,
+        perception_method=args.perception,
+    )
     agent = AgentRuntime(session, keys, robot, cfg, opts)
     try:
         agent.start()
-        print(f"{prog}: {robot.name} ({robot.model.name}) planning on namespace "
-              f"{args.namespace!r}", file=sys.stderr, flush=True)
+        print(
+            f"{prog}: {robot.name} ({robot.model.name}) planning on namespace {args.namespace!r}",
+            file=sys.stderr,
+            flush=True,
+        )
         while not stop.wait(0.5):
             pass
     finally:
         agent.stop()
         session.close()
     dropped = dict(agent.inbox.dropped)
-    print(f"{prog}: {robot.name} stopped after {agent.cycles} plan cycles; dropped "
-          f"{sum(dropped.values())} malformed messages"
-          + (f" {({f'{k}: {r}': n for (k, r), n in dropped.items()})}" if dropped else ""),
-          file=sys.stderr, flush=True)
-    print(f"{prog}: {robot.name} CPU s: {cpu_report(agent.thread_cpu_s)}", file=sys.stderr,
-          flush=True)
+    print(
+        f"{prog}: {robot.name} stopped after {agent.cycles} plan cycles; dropped "
+        f"{sum(dropped.values())} malformed messages"
+        + (f" { ({f'{k}: {r}': n for (k, r), n in dropped.items()}) }" if dropped else ""),
+        file=sys.stderr,
+        flush=True,
+    )
+    print(
+        f"{prog}: {robot.name} CPU s: {cpu_report(agent.thread_cpu_s)}", file=sys.stderr, flush=True
+    )
     return 0
 
 

@@ -80,12 +80,22 @@ def family(obstacle: Obstacle) -> str:
 class LocalMap:
     """Obstacles near the robot in a spatial hash (see module doc). Lengths in m."""
 
-    def __init__(self, cell_m: float = 1.0, evict_radius_m: float = 10.0,
-                 merge_gap_m: float = 0.15, merge_slack: float = 0.2,
-                 inflate_m: float = 0.025, rival_area_ratio: float = 3.0,
-                 grow_margin_m: float = 0.005, depth_cap_m: float = 0.35,
-                 max_evidence: int = 96, max_views: int = 48, view_spacing_m: float = 0.5,
-                 block_max_m: float = 1.5, redundant_area_ratio: float = 0.2) -> None:
+    def __init__(
+        self,
+        cell_m: float = 1.0,
+        evict_radius_m: float = 10.0,
+        merge_gap_m: float = 0.15,
+        merge_slack: float = 0.2,
+        inflate_m: float = 0.025,
+        rival_area_ratio: float = 3.0,
+        grow_margin_m: float = 0.005,
+        depth_cap_m: float = 0.35,
+        max_evidence: int = 96,
+        max_views: int = 48,
+        view_spacing_m: float = 0.5,
+        block_max_m: float = 1.5,
+        redundant_area_ratio: float = 0.2,
+    ) -> None:
         if not (cell_m > 0 and evict_radius_m > 0):
             raise LocalMapError("cell_m and evict_radius_m must be > 0")
         self.cell_m = float(cell_m)
@@ -110,8 +120,14 @@ class LocalMap:
         self._next_id = 0
         self._max_br = 0.0
         self._max_br_dirty = False
-        self._counts = {"inserted": 0, "merged": 0, "replaced": 0, "contained": 0,
-                        "evicted": 0, "cleared": 0}
+        self._counts = {
+            "inserted": 0,
+            "merged": 0,
+            "replaced": 0,
+            "contained": 0,
+            "evicted": 0,
+            "cleared": 0,
+        }
         self.last_evicted: list[Obstacle] = []
 
     # -- basic access --------------------------------------------------------------------------
@@ -150,8 +166,17 @@ class LocalMap:
         br = float(obstacle.bounding_radius)
         i = self._next_id
         self._next_id += 1
-        self._entries[i] = _Entry(obstacle, key, cx, cy, br, family(obstacle),
-                                  _thin(points, self.max_evidence), views, _aabb(obstacle))
+        self._entries[i] = _Entry(
+            obstacle,
+            key,
+            cx,
+            cy,
+            br,
+            family(obstacle),
+            _thin(points, self.max_evidence),
+            views,
+            _aabb(obstacle),
+        )
         self._cells.setdefault(key, set()).add(i)
         if br > self._max_br:
             self._max_br = br
@@ -190,9 +215,9 @@ class LocalMap:
         ``max_views`` (the newest win)."""
         out = a
         for p in b:
-            if len(out) and float(((out - p) ** 2).sum(axis=1).min()) < self.view_spacing_m ** 2:
+            if len(out) and float(((out - p) ** 2).sum(axis=1).min()) < self.view_spacing_m**2:
                 continue
-            out = np.vstack((out, p))[-self.max_views:]
+            out = np.vstack((out, p))[-self.max_views :]
         return out
 
     # -- queries -------------------------------------------------------------------------------
@@ -219,8 +244,7 @@ class LocalMap:
         reach = self.cell_m
         while True:
             ids = self._near_ids(x, y, reach + self.max_bounding_radius)
-            scored = sorted(
-                (signed_distance(self._entries[i].obstacle, p), i) for i in ids)
+            scored = sorted((signed_distance(self._entries[i].obstacle, p), i) for i in ids)
             complete = len(ids) == len(self._entries)
             # Every obstacle with signed distance <= reach has its centre within reach + br.
             sure = [s for s in scored if s[0] <= reach]
@@ -229,8 +253,7 @@ class LocalMap:
                 return [self._entries[i].obstacle for _, i in pool[:k]]
             reach *= 2.0
 
-    def explains(self, points: np.ndarray, band_m: float = math.inf, out_m: float = 0.0
-                 ) -> bool:
+    def explains(self, points: np.ndarray, band_m: float = math.inf, out_m: float = 0.0) -> bool:
         """Every point lies in some stored shape, at most ``band_m`` inside its boundary and at
         most ``out_m`` outside: the map already holds what the points say."""
         pts = np.asarray(points, dtype=float).reshape(-1, 2)
@@ -251,8 +274,9 @@ class LocalMap:
                 return True
         return False
 
-    def explained(self, clusters: list[np.ndarray], band_m: float = math.inf,
-                  out_m: float = 0.0) -> list[bool]:
+    def explained(
+        self, clusters: list[np.ndarray], band_m: float = math.inf, out_m: float = 0.0
+    ) -> list[bool]:
         """:meth:`explains` for many point sets at once (one scan's clusters): every stored
         shape near them is tested against all their points in one vectorized pass."""
         sizes = [len(c) for c in clusters]
@@ -270,8 +294,16 @@ class LocalMap:
                 continue
             o = e.obstacle
             if isinstance(o, Box):
-                boxes.append((o.box_centre[0], o.box_centre[1], math.cos(o.yaw),
-                              math.sin(o.yaw), o.half[0], o.half[1]))
+                boxes.append(
+                    (
+                        o.box_centre[0],
+                        o.box_centre[1],
+                        math.cos(o.yaw),
+                        math.sin(o.yaw),
+                        o.half[0],
+                        o.half[1],
+                    )
+                )
             elif isinstance(o, Circle):
                 circles.append((o.centre[0], o.centre[1], o.radius))
             else:
@@ -284,7 +316,8 @@ class LocalMap:
             lx = np.abs(dx * b[:, 2] + dy * b[:, 3]) - b[:, 4]
             ly = np.abs(-dx * b[:, 3] + dy * b[:, 2]) - b[:, 5]
             sd = np.hypot(np.maximum(lx, 0.0), np.maximum(ly, 0.0)) + np.minimum(
-                np.maximum(lx, ly), 0.0)
+                np.maximum(lx, ly), 0.0
+            )
             ok |= np.any((sd <= out_m) & (sd >= -band_m), axis=1)
         if circles:
             c = np.array(circles)
@@ -294,8 +327,10 @@ class LocalMap:
             sd = o.signed_distance_many(pts)
             ok |= (sd <= out_m) & (sd >= -band_m)
         bounds = np.cumsum([0] + sizes)
-        return [bool(ok[a:b].all()) if b > a else True
-                for a, b in zip(bounds[:-1], bounds[1:], strict=True)]
+        return [
+            bool(ok[a:b].all()) if b > a else True
+            for a, b in zip(bounds[:-1], bounds[1:], strict=True)
+        ]
 
     # -- updates -------------------------------------------------------------------------------
     def evict(self, robot_xy) -> int:
@@ -309,9 +344,18 @@ class LocalMap:
         self._counts["evicted"] += len(gone)
         return len(gone)
 
-    def clear_crossed(self, origins, dirs, free_len, min_rays: int, margin_m: float,
-                      min_chord_m: float, depth_m: float = 0.0, returns=None,
-                      entry_m=None) -> int:
+    def clear_crossed(
+        self,
+        origins,
+        dirs,
+        free_len,
+        min_rays: int,
+        margin_m: float,
+        min_chord_m: float,
+        depth_m: float = 0.0,
+        returns=None,
+        entry_m=None,
+    ) -> int:
         """Remove the shapes that at least ``min_rays`` rays pass completely through (see
         :func:`ray_crossings`: ``margin_m``, ``min_chord_m``, core ``depth_m``) and, if the
         scan's ``returns`` (m x 2, m) are given, none of them lies in (within ``inflate_m``;
@@ -335,10 +379,21 @@ class LocalMap:
             if math.hypot(e.cx - x, e.cy - y) - e.br < reach:
                 ids.append(i)
         near = [self._entries[i] for i in ids]
-        bounds = (np.array([(e.cx, e.cy) for e in near]).reshape(-1, 2),
-                  np.array([e.br for e in near]))
-        counts = crossing_counts([e.obstacle for e in near], o, dirs, free, margin_m,
-                                 min_chord_m, depth_m, bounds, entry_m)
+        bounds = (
+            np.array([(e.cx, e.cy) for e in near]).reshape(-1, 2),
+            np.array([e.br for e in near]),
+        )
+        counts = crossing_counts(
+            [e.obstacle for e in near],
+            o,
+            dirs,
+            free,
+            margin_m,
+            min_chord_m,
+            depth_m,
+            bounds,
+            entry_m,
+        )
         gone = [i for i, c in zip(ids, counts.tolist(), strict=True) if c >= min_rays]
         if returns is not None:
             gone = [i for i in gone if not self._holds_any(self._entries[i], returns)]
@@ -352,18 +407,26 @@ class LocalMap:
         p = np.asarray(pts, dtype=float).reshape(-1, 2)
         x0, y0, x1, y1 = e.aabb
         tol = self.inflate_m
-        p = p[(p[:, 0] >= x0 - tol) & (p[:, 0] <= x1 + tol)
-              & (p[:, 1] >= y0 - tol) & (p[:, 1] <= y1 + tol)]
+        p = p[
+            (p[:, 0] >= x0 - tol)
+            & (p[:, 0] <= x1 + tol)
+            & (p[:, 1] >= y0 - tol)
+            & (p[:, 1] <= y1 + tol)
+        ]
         return bool(len(p)) and bool((signed_distance_many(e.obstacle, p) <= tol).any())
 
-    def insert(self, obstacle: Obstacle, points: np.ndarray | None = None,
-               viewpoint_xy=None) -> None:
+    def insert(
+        self, obstacle: Obstacle, points: np.ndarray | None = None, viewpoint_xy=None
+    ) -> None:
         """Insert a new shape, the points (n x 2) it was fitted to and where they were seen
         from (2,) (see module doc)."""
         new = obstacle
         pts = np.zeros((0, 2)) if points is None else np.asarray(points, float).reshape(-1, 2)
-        views = (np.zeros((0, 2)) if viewpoint_xy is None
-                 else np.asarray(viewpoint_xy, dtype=float).reshape(1, 2))
+        views = (
+            np.zeros((0, 2))
+            if viewpoint_xy is None
+            else np.asarray(viewpoint_xy, dtype=float).reshape(1, 2)
+        )
         changed = self._sweep_redundant(new, pts, views)
         if changed:
             new, pts, views = changed
@@ -388,8 +451,9 @@ class LocalMap:
         x0, y0, x1, y1 = _aabb(new)
         small_area = self.redundant_area_ratio * new.area
         folded = None
-        for i in self._near_ids(float(c[0]), float(c[1]),
-                                new.bounding_radius + self.max_bounding_radius):
+        for i in self._near_ids(
+            float(c[0]), float(c[1]), new.bounding_radius + self.max_bounding_radius
+        ):
             e = self._entries[i]
             if not (x0 <= e.cx <= x1 and y0 <= e.cy <= y1) or len(e.points) == 0:
                 continue
@@ -423,8 +487,13 @@ class LocalMap:
             old = e.obstacle
             # Within the inflation margin counts as inside: noisy re-observations leave the
             # map alone instead of creeping it outwards. (Tested first: the common case.)
-            if (ox0 <= nx0 + tol and oy0 <= ny0 + tol and ox1 >= nx1 - tol and oy1 >= ny1 - tol
-                    and contains(old, new, tol)):
+            if (
+                ox0 <= nx0 + tol
+                and oy0 <= ny0 + tol
+                and ox1 >= nx1 - tol
+                and oy1 >= ny1 - tol
+                and contains(old, new, tol)
+            ):
                 # Points of the new view just outside (within the tolerance) still get
                 # covered: the entry grows to them (bounded: they are real surface samples).
                 grown = grow_to_cover(old, pts, self.grow_margin_m) if len(pts) else old
@@ -435,16 +504,22 @@ class LocalMap:
                 self._remove(i)  # what new absorbed lies inside this entry: keep the entry
                 self._counts["contained"] += 1
                 return grown, _stack(e.points, pts), self._merge_views(e.views, views)
-            if (nx0 <= ox0 + tol and ny0 <= oy0 + tol and nx1 >= ox1 - tol and ny1 >= oy1 - tol
-                    and contains(new, old, tol)):
+            if (
+                nx0 <= ox0 + tol
+                and ny0 <= oy0 + tol
+                and nx1 >= ox1 - tol
+                and ny1 >= oy1 - tol
+                and contains(new, old, tol)
+            ):
                 self._remove(i)
                 self._counts["merged"] += 1
                 both, both_views = _stack(e.points, pts), self._merge_views(e.views, views)
                 fit = None
                 if isinstance(old, Box) and isinstance(new, Box) and len(both):
                     # Refit rather than take the new box whole: its own tilt would stay.
-                    fit = refit_box(old, new, both, both_views, self.grow_margin_m,
-                                    self.depth_cap_m)
+                    fit = refit_box(
+                        old, new, both, both_views, self.grow_margin_m, self.depth_cap_m
+                    )
                     if fit.area > (1.0 + self.merge_slack) * new.area:
                         fit = None
                 if fit is None and len(e.points):
@@ -458,12 +533,16 @@ class LocalMap:
             both = _stack(e.points, pts)
             both_views = self._merge_views(e.views, views)
             boxes = isinstance(old, Box) and isinstance(new, Box) and len(both) > 0
-            same_object = len(both) > 0 and signed_distance(large, small.centre) <= 0.0 and (
-                e.family == fam or a_large <= self.rival_area_ratio * max(a_small, 1e-9))
+            same_object = (
+                len(both) > 0
+                and signed_distance(large, small.centre) <= 0.0
+                and (e.family == fam or a_large <= self.rival_area_ratio * max(a_small, 1e-9))
+            )
             if same_object:
                 if boxes:
-                    result = refit_box(old, new, both, both_views, self.grow_margin_m,
-                                       self.depth_cap_m)
+                    result = refit_box(
+                        old, new, both, both_views, self.grow_margin_m, self.depth_cap_m
+                    )
                 else:
                     winner = new if fit_residual(new, both) < fit_residual(old, both) else old
                     result = grow_to_cover(winner, both, self.grow_margin_m)
@@ -471,8 +550,9 @@ class LocalMap:
             elif e.family == fam:
                 # Neighbouring pieces of one surface (a wall seen bit by bit).
                 if boxes:
-                    result = refit_box(old, new, both, both_views, self.grow_margin_m,
-                                       self.depth_cap_m)
+                    result = refit_box(
+                        old, new, both, both_views, self.grow_margin_m, self.depth_cap_m
+                    )
                 else:
                     result = enclose(old, new)
                 limit = (1.0 + self.merge_slack) * (a_old + a_new)
@@ -482,8 +562,9 @@ class LocalMap:
                 continue
             if result is None or _thickens_wall(result, old, new, self.block_max_m):
                 continue
-            if result.area > limit and not (boxes and _block_sized(result, self.block_max_m,
-                                                                   2.0 * self.depth_cap_m)):
+            if result.area > limit and not (
+                boxes and _block_sized(result, self.block_max_m, 2.0 * self.depth_cap_m)
+            ):
                 # Too much bigger than the two together. (A block-sized box may grow from two
                 # faces into the whole block: the paper's growing cinder block.)
                 continue
@@ -509,8 +590,10 @@ def _thickens_wall(result: Obstacle, a: Obstacle, b: Obstacle, block_max_m: floa
     if not (isinstance(result, Box) and isinstance(a, Box) and isinstance(b, Box)):
         return False
     thick = 2.0 * float(min(result.half))
-    return (2.0 * float(max(result.half)) > block_max_m
-            and thick > 2.0 * max(float(min(a.half)), float(min(b.half))) + 0.05)
+    return (
+        2.0 * float(max(result.half)) > block_max_m
+        and thick > 2.0 * max(float(min(a.half)), float(min(b.half))) + 0.05
+    )
 
 
 def _block_sized(o: Box, long_max_m: float, short_max_m: float) -> bool:
@@ -551,8 +634,16 @@ def _stack(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return np.vstack((a, b))
 
 
-def ray_crossings(obstacle: Obstacle, origins, dirs, free_len, margin_m: float,
-                  min_chord_m: float, depth_m: float = 0.0, entry_m=None) -> int:
+def ray_crossings(
+    obstacle: Obstacle,
+    origins,
+    dirs,
+    free_len,
+    margin_m: float,
+    min_chord_m: float,
+    depth_m: float = 0.0,
+    entry_m=None,
+) -> int:
     """How many rays pass completely through ``obstacle``: rays from ``origins`` (n x 2, m)
     along unit ``dirs`` (n x 2), seen free for ``free_len`` (n,) m (their range), that enter
     it ahead of their origin (t_in > 0: a ray from inside proves nothing about the shape around
@@ -564,13 +655,24 @@ def ray_crossings(obstacle: Obstacle, origins, dirs, free_len, margin_m: float,
     ``entry_m`` (n,) m: a ray proves the space free only from there on, so it must enter the
     shape beyond it (a no-return ray may hide a hit under the sensor's minimum range).
     """
-    return int(crossing_counts([obstacle], origins, dirs, free_len, margin_m, min_chord_m,
-                               depth_m, entry_m=entry_m)[0])
+    return int(
+        crossing_counts(
+            [obstacle], origins, dirs, free_len, margin_m, min_chord_m, depth_m, entry_m=entry_m
+        )[0]
+    )
 
 
-def crossing_counts(obstacles: list[Obstacle], origins, dirs, free_len, margin_m: float,
-                    min_chord_m: float, depth_m: float = 0.0, bounds=None, entry_m=None
-                    ) -> np.ndarray:
+def crossing_counts(
+    obstacles: list[Obstacle],
+    origins,
+    dirs,
+    free_len,
+    margin_m: float,
+    min_chord_m: float,
+    depth_m: float = 0.0,
+    bounds=None,
+    entry_m=None,
+) -> np.ndarray:
     """:func:`ray_crossings` of many obstacles (k,) in one vectorized pass: circles exactly
     against every ray; polygons only against the rays that cross their bounding circle's core
     and reach it. ``bounds``: the obstacles' bounding circles ``(centres (k x 2), radii (k,))``
@@ -579,20 +681,27 @@ def crossing_counts(obstacles: list[Obstacle], origins, dirs, free_len, margin_m
     d = np.asarray(dirs, dtype=float).reshape(-1, 2)
     free = np.asarray(free_len, dtype=float).reshape(-1)
     if not len(o) == len(d) == len(free):
-        raise LocalMapError(f"origins, dirs, free_len: expected one row per ray; got "
-                            f"{len(o)}, {len(d)}, {len(free)}")
+        raise LocalMapError(
+            f"origins, dirs, free_len: expected one row per ray; got "
+            f"{len(o)}, {len(d)}, {len(free)}"
+        )
     k, n = len(obstacles), len(o)
     out = np.zeros(k, dtype=int)
     if k == 0 or n == 0:
         return out
     if bounds is None:
-        bounds = (np.array([ob.centre for ob in obstacles]),
-                  np.array([ob.bounding_radius for ob in obstacles]))
+        bounds = (
+            np.array([ob.centre for ob in obstacles]),
+            np.array([ob.bounding_radius for ob in obstacles]),
+        )
     centres = np.asarray(bounds[0], dtype=float).reshape(k, 2)
     radii = np.asarray(bounds[1], dtype=float).reshape(k)
     reach = free - margin_m  # a shape must be left before this (m along each ray)
-    entry = (np.zeros(n) if entry_m is None
-             else np.broadcast_to(np.asarray(entry_m, dtype=float).reshape(-1), (n,)))
+    entry = (
+        np.zeros(n)
+        if entry_m is None
+        else np.broadcast_to(np.asarray(entry_m, dtype=float).reshape(-1), (n,))
+    )
     # Shapes x rays (k x n): numpy reduces fast along the long, contiguous ray axis.
     along, off = _ray_frame(centres, o, d)
     circle = np.array([isinstance(ob, Circle) for ob in obstacles])
@@ -605,14 +714,18 @@ def crossing_counts(obstacles: list[Obstacle], origins, dirs, free_len, margin_m
         # crosses that core and that reach the circle can pass the test.
         r = radii[pi, None]
         a = along[pi]
-        pairs = np.flatnonzero((np.abs(off[pi]) < r - depth_m) & (a + r > 0.0)
-                               & (a - r < reach))  # polygon index * n + ray
+        pairs = np.flatnonzero(
+            (np.abs(off[pi]) < r - depth_m) & (a + r > 0.0) & (a - r < reach)
+        )  # polygon index * n + ray
         if pairs.size:
             planes = _halfplanes([obstacles[j] for j in pi])
             p_in, p_out = _polygon_chords(planes, pairs, o, d)
             # Most pairs fail here (their rays end on the shape): the core only for the rest.
-            pairs = pairs[_passes_through(p_in, p_out, p_out - p_in, reach[pairs % n],
-                                          min_chord_m, entry[pairs % n])]
+            pairs = pairs[
+                _passes_through(
+                    p_in, p_out, p_out - p_in, reach[pairs % n], min_chord_m, entry[pairs % n]
+                )
+            ]
             if pairs.size:
                 c_in, c_out = _polygon_chords(planes, pairs, o, d, depth_m)
                 ok = c_out - c_in > min_chord_m
@@ -620,16 +733,16 @@ def crossing_counts(obstacles: list[Obstacle], origins, dirs, free_len, margin_m
     return out
 
 
-def _passes_through(t_in, t_out, core_chord, reach, min_chord_m: float, entry
-                    ) -> np.ndarray:
+def _passes_through(t_in, t_out, core_chord, reach, min_chord_m: float, entry) -> np.ndarray:
     """The clearing rule (see :func:`ray_crossings`) on a shape's chord ``[t_in, t_out]`` and
     its core's chord length (m along the ray), for rays free from ``entry`` up to ``reach``
     (the margin taken off)."""
     return (t_in > entry) & (t_out < reach) & (core_chord > min_chord_m)
 
 
-def _ray_frame(centres: np.ndarray, origins: np.ndarray, dirs: np.ndarray
-               ) -> tuple[np.ndarray, np.ndarray]:
+def _ray_frame(
+    centres: np.ndarray, origins: np.ndarray, dirs: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
     """Each point (k x 2) in the frame of each ray (n, unit directions): how far along the ray
     its foot lies and how far off the line it is (left positive), both k x n, m."""
     left = np.column_stack((-dirs[:, 1], dirs[:, 0]))
@@ -638,8 +751,9 @@ def _ray_frame(centres: np.ndarray, origins: np.ndarray, dirs: np.ndarray
     return along, off
 
 
-def _circle_chords(along: np.ndarray, off: np.ndarray, radii: np.ndarray, depth_m: float
-                   ) -> tuple[np.ndarray, ...]:
+def _circle_chords(
+    along: np.ndarray, off: np.ndarray, radii: np.ndarray, depth_m: float
+) -> tuple[np.ndarray, ...]:
     """Where rays enter and leave discs whose centres lie ``along``, ``off`` the rays (m, see
     :func:`_ray_frame`): ``t_in, t_out`` (m along the ray; a line that misses gets the empty
     chord at its closest approach), and the chord length through each disc shrunk by
@@ -666,9 +780,13 @@ def _halfplanes(polygons: list[ConvexPolygon]) -> tuple[np.ndarray, np.ndarray, 
     return nx, ny, offsets
 
 
-def _polygon_chords(halfplanes: tuple[np.ndarray, np.ndarray, np.ndarray], pairs: np.ndarray,
-                    origins: np.ndarray, dirs: np.ndarray, shrink_m: float = 0.0
-                    ) -> tuple[np.ndarray, np.ndarray]:
+def _polygon_chords(
+    halfplanes: tuple[np.ndarray, np.ndarray, np.ndarray],
+    pairs: np.ndarray,
+    origins: np.ndarray,
+    dirs: np.ndarray,
+    shrink_m: float = 0.0,
+) -> tuple[np.ndarray, np.ndarray]:
     """For each pair ``polygon * n + ray`` (p,) of a convex polygon (its half-planes from
     :func:`_halfplanes`) and one of the n rays: where the ray enters and leaves the polygon
     shrunk by ``shrink_m`` (every half-plane moved inwards), ``t_in, t_out`` (p,), m along the
@@ -686,8 +804,7 @@ def _polygon_chords(halfplanes: tuple[np.ndarray, np.ndarray, np.ndarray], pairs
     entering = rate < 0.0
     with np.errstate(divide="ignore", invalid="ignore"):
         t = room / rate
-    return (np.where(entering, t, -np.inf).max(axis=0),
-            np.where(entering, np.inf, t).min(axis=0))
+    return (np.where(entering, t, -np.inf).max(axis=0), np.where(entering, np.inf, t).min(axis=0))
 
 
 def fit_residual(obstacle: Obstacle, pts: np.ndarray) -> float:
@@ -791,8 +908,14 @@ def enclose(old: Obstacle, new: Obstacle) -> Obstacle | None:
     return None
 
 
-def refit_box(a: Box, b: Box, evidence: np.ndarray, views: np.ndarray, margin_m: float,
-              depth_cap_m: float = 0.35) -> Box:
+def refit_box(
+    a: Box,
+    b: Box,
+    evidence: np.ndarray,
+    views: np.ndarray,
+    margin_m: float,
+    depth_cap_m: float = 0.35,
+) -> Box:
     """One box for two box hypotheses of one surface, from their evidence.
 
     The frame is whichever of a's, b's or the evidence's principal direction puts the evidence
@@ -826,8 +949,9 @@ def refit_box(a: Box, b: Box, evidence: np.ndarray, views: np.ndarray, margin_m:
         other = 1 - ax
         # A side was looked at if a viewpoint lies beyond it, across from the seen points (one
         # off to the side may have seen only an end, or been blocked).
-        across = ((vws[:, other] >= e_lo[other] - depth_cap_m)
-                  & (vws[:, other] <= e_hi[other] + depth_cap_m))
+        across = (vws[:, other] >= e_lo[other] - depth_cap_m) & (
+            vws[:, other] <= e_hi[other] + depth_cap_m
+        )
         seen_lo = bool(np.any(across & (vws[:, ax] < e_lo[ax])))
         seen_hi = bool(np.any(across & (vws[:, ax] > e_hi[ax])))
         # Depth counts from the face the robot saw (the far side of the evidence on that
@@ -895,8 +1019,14 @@ def convex_hull(pts: np.ndarray) -> np.ndarray:
     def half(seq):
         out: list = []
         for q in seq:
-            while len(out) >= 2 and ((out[-1][0] - out[-2][0]) * (q[1] - out[-2][1])
-                                     - (out[-1][1] - out[-2][1]) * (q[0] - out[-2][0])) <= 0:
+            while (
+                len(out) >= 2
+                and (
+                    (out[-1][0] - out[-2][0]) * (q[1] - out[-2][1])
+                    - (out[-1][1] - out[-2][1]) * (q[0] - out[-2][0])
+                )
+                <= 0
+            ):
                 out.pop()
             out.append(q)
         return out
@@ -911,9 +1041,14 @@ def _simplify(v: np.ndarray, area_tol_m2: float = 1e-4) -> np.ndarray:
     v = [tuple(q) for q in v]
     while len(v) > 3:
         n = len(v)
-        areas = [0.5 * abs((v[i][0] - v[i - 1][0]) * (v[(i + 1) % n][1] - v[i - 1][1])
-                           - (v[i][1] - v[i - 1][1]) * (v[(i + 1) % n][0] - v[i - 1][0]))
-                 for i in range(n)]
+        areas = [
+            0.5
+            * abs(
+                (v[i][0] - v[i - 1][0]) * (v[(i + 1) % n][1] - v[i - 1][1])
+                - (v[i][1] - v[i - 1][1]) * (v[(i + 1) % n][0] - v[i - 1][0])
+            )
+            for i in range(n)
+        ]
         i = int(np.argmin(areas))
         if areas[i] >= area_tol_m2:
             break

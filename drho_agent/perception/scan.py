@@ -97,22 +97,26 @@ class PerceptionParams:
         if self.compensation not in COMPENSATION_MODES:
             raise PerceptionError(
                 f"compensation: expected one of {', '.join(COMPENSATION_MODES)}; "
-                f"got {self.compensation!r}")
+                f"got {self.compensation!r}"
+            )
         self._check_clearing()
 
     def _check_clearing(self) -> None:
         if not isinstance(self.clear_free_space, bool | np.bool_):
             raise PerceptionError(
-                f"clear_free_space: expected a bool; got {self.clear_free_space!r}")
+                f"clear_free_space: expected a bool; got {self.clear_free_space!r}"
+            )
         rays = self.clear_min_rays
         if isinstance(rays, bool) or not isinstance(rays, int | np.integer) or rays < 1:
             raise PerceptionError(f"clear_min_rays: expected an integer >= 1; got {rays!r}")
         for name in ("clear_margin_m", "clear_min_chord_m", "clear_depth_m"):
             value = getattr(self, name)
-            if isinstance(value, bool) or not (isinstance(value, int | float | np.floating)
-                                               and math.isfinite(value) and value >= 0.0):
-                raise PerceptionError(f"{name}: expected a finite number >= 0 (m); "
-                                      f"got {value!r}")
+            if isinstance(value, bool) or not (
+                isinstance(value, int | float | np.floating)
+                and math.isfinite(value)
+                and value >= 0.0
+            ):
+                raise PerceptionError(f"{name}: expected a finite number >= 0 (m); got {value!r}")
 
 
 @dataclass
@@ -126,8 +130,12 @@ class Cluster:
     ends: Ends | None = None
 
 
-def extract_clusters(scan: Scan, poses: PoseHistory, neighbours: Sequence[Neighbour] = (),
-                     params: PerceptionParams | None = None) -> list[Cluster]:
+def extract_clusters(
+    scan: Scan,
+    poses: PoseHistory,
+    neighbours: Sequence[Neighbour] = (),
+    params: PerceptionParams | None = None,
+) -> list[Cluster]:
     """Clusters of a scan in the world frame, with their viewpoints (see module doc)."""
     prm = params or PerceptionParams()
     r = np.asarray(scan.ranges, dtype=float)
@@ -153,8 +161,12 @@ def extract_clusters(scan: Scan, poses: PoseHistory, neighbours: Sequence[Neighb
     runs = _runs(r, valid, scan.angle_inc, prm)
     if not runs:
         return []
-    wrap = (len(runs) > 1 and runs[0][0] == 0 and runs[-1][1] == n - 1
-            and _wraps(r, valid, scan.angle_inc, n, prm))
+    wrap = (
+        len(runs) > 1
+        and runs[0][0] == 0
+        and runs[-1][1] == n - 1
+        and _wraps(r, valid, scan.angle_inc, n, prm)
+    )
     starts = np.array([a for a, _ in runs])
     stops = np.array([b for _, b in runs])
     t_med = scan.stamp + 0.5 * (starts + stops) * scan.dt  # uniform ray times: mid = median
@@ -183,23 +195,33 @@ def extract_clusters(scan: Scan, poses: PoseHistory, neighbours: Sequence[Neighb
     rmax = float(scan.range_max)
     vps = c_xy.tolist()
     tms = t_med.tolist()
-    out = [Cluster(parts[j], np.array(vps[j]), tms[j], Ends(adj[a], adj[b + 2], rmax))
-           for j, (a, b) in enumerate(runs)]
+    out = [
+        Cluster(parts[j], np.array(vps[j]), tms[j], Ends(adj[a], adj[b + 2], rmax))
+        for j, (a, b) in enumerate(runs)
+    ]
     if wrap:
         # The last run continues into the first across the seam: one object, placed piecewise.
         last = out.pop()
         first = out[0]
         total = len(last.points) + len(first.points)
         vp = (last.viewpoint * len(last.points) + first.viewpoint * len(first.points)) / total
-        out[0] = Cluster(np.vstack((last.points, first.points)), vp, last.t_s,
-                         Ends(last.ends.before_m, first.ends.after_m, rmax))
+        out[0] = Cluster(
+            np.vstack((last.points, first.points)),
+            vp,
+            last.t_s,
+            Ends(last.ends.before_m, first.ends.after_m, rmax),
+        )
     if prm.min_points > 1:
         out = [c for c in out if len(c.points) >= prm.min_points]
     return out
 
 
-def scan_to_clusters(scan: Scan, poses: PoseHistory, neighbours: Sequence[Neighbour] = (),
-                     params: PerceptionParams | None = None) -> list[np.ndarray]:
+def scan_to_clusters(
+    scan: Scan,
+    poses: PoseHistory,
+    neighbours: Sequence[Neighbour] = (),
+    params: PerceptionParams | None = None,
+) -> list[np.ndarray]:
     """World-frame points (n x 2, m) per cluster of a scan."""
     return [c.points for c in extract_clusters(scan, poses, neighbours, params)]
 
@@ -218,8 +240,9 @@ def _pair_gap(r1: np.ndarray, r2: np.ndarray, dtheta) -> np.ndarray:
     return np.sqrt(np.maximum(r1 * r1 + r2 * r2 - 2.0 * r1 * r2 * np.cos(dtheta), 0.0))
 
 
-def _runs(r: np.ndarray, valid: np.ndarray, step: float, prm: PerceptionParams
-          ) -> list[tuple[int, int]]:
+def _runs(
+    r: np.ndarray, valid: np.ndarray, step: float, prm: PerceptionParams
+) -> list[tuple[int, int]]:
     """Inclusive index ranges of clusters."""
     vi = np.flatnonzero(valid)
     if vi.size == 0:
@@ -307,8 +330,9 @@ def _stamp_pose(scan: Scan, poses: PoseHistory, n: int) -> tuple[np.ndarray, np.
     return np.broadcast_to(xy, (n, 2)), np.broadcast_to(yaw, (n,))
 
 
-def free_rays(scan: Scan, poses: PoseHistory, params: PerceptionParams | None = None
-              ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+def free_rays(
+    scan: Scan, poses: PoseHistory, params: PerceptionParams | None = None
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """What a scan saw free, per ray that is evidence: world-frame origins (n x 2, m), unit
     directions (n x 2), free lengths (n,) m, and whether the ray returned there (n,) bool. A
     return at r is free up to r (a return on a neighbour too); no return (``range_max`` or
@@ -323,16 +347,22 @@ def free_rays(scan: Scan, poses: PoseHistory, params: PerceptionParams | None = 
     idx = np.flatnonzero(hit | np.isnan(r) | (r >= rmax))
     if idx.size == 0:
         return np.zeros((0, 2)), np.zeros((0, 2)), np.zeros(0), np.zeros(0, dtype=bool)
-    xy, yaw = (_stamp_pose(scan, poses, idx.size) if prm.compensation == "none"
-               else poses.at(scan.stamp + idx * scan.dt))
+    xy, yaw = (
+        _stamp_pose(scan, poses, idx.size)
+        if prm.compensation == "none"
+        else poses.at(scan.stamp + idx * scan.dt)
+    )
     th = yaw + scan.angle_min + idx * scan.angle_inc
     returned = hit[idx]
-    return (xy, np.column_stack((np.cos(th), np.sin(th))), np.where(returned, r[idx], rmax),
-            returned)
+    return (
+        xy,
+        np.column_stack((np.cos(th), np.sin(th))),
+        np.where(returned, r[idx], rmax),
+        returned,
+    )
 
 
-def clear_free_space(local_map, scan: Scan, poses: PoseHistory, params: PerceptionParams
-                     ) -> int:
+def clear_free_space(local_map, scan: Scan, poses: PoseHistory, params: PerceptionParams) -> int:
     """Remove the map shapes this scan saw through and did not hit (module doc); returns how
     many."""
     origins, dirs, free, returned = free_rays(scan, poses, params)
@@ -341,14 +371,28 @@ def clear_free_space(local_map, scan: Scan, poses: PoseHistory, params: Percepti
     # proves the space free only beyond range_min, and a shape the robot touches, entered
     # before that, stays.
     entry = np.where(returned, 0.0, float(scan.range_min) + params.clear_margin_m)
-    return local_map.clear_crossed(origins, dirs, free, params.clear_min_rays,
-                                   params.clear_margin_m, params.clear_min_chord_m,
-                                   params.clear_depth_m, returns, entry)
+    return local_map.clear_crossed(
+        origins,
+        dirs,
+        free,
+        params.clear_min_rays,
+        params.clear_margin_m,
+        params.clear_min_chord_m,
+        params.clear_depth_m,
+        returns,
+        entry,
+    )
 
 
-def update_map(local_map, scan: Scan, poses: PoseHistory, neighbours: Sequence[Neighbour],
-               robot_xy, params: PerceptionParams | None = None, method: str = DEFAULT_METHOD,
-               ) -> dict:
+def update_map(
+    local_map,
+    scan: Scan,
+    poses: PoseHistory,
+    neighbours: Sequence[Neighbour],
+    robot_xy,
+    params: PerceptionParams | None = None,
+    method: str = DEFAULT_METHOD,
+) -> dict:
     """The preparation-side perception step: clusters -> clear -> shapes -> insert -> evict.
 
     Returns stats ``{clusters, cleared, explained, shapes, inserted, merged, replaced, evicted,
@@ -358,9 +402,18 @@ def update_map(local_map, scan: Scan, poses: PoseHistory, neighbours: Sequence[N
     t0 = time.perf_counter()
     prm = params or PerceptionParams()
     if len(poses) == 0:  # no odometry yet: nowhere to place the scan
-        return {"clusters": 0, "cleared": 0, "explained": 0, "shapes": 0, "inserted": 0,
-                "merged": 0, "replaced": 0, "evicted": 0,
-                "ms": (time.perf_counter() - t0) * 1e3, "skipped": "no pose"}
+        return {
+            "clusters": 0,
+            "cleared": 0,
+            "explained": 0,
+            "shapes": 0,
+            "inserted": 0,
+            "merged": 0,
+            "replaced": 0,
+            "evicted": 0,
+            "ms": (time.perf_counter() - t0) * 1e3,
+            "skipped": "no pose",
+        }
     clusters = extract_clusters(scan, poses, neighbours, prm)
     cleared = 0
     if prm.clear_free_space:
@@ -371,9 +424,13 @@ def update_map(local_map, scan: Scan, poses: PoseHistory, neighbours: Sequence[N
     n_shapes = explained = 0
     step = abs(scan.angle_inc) if scan.angle_inc != 0 else None
     # Points that lie in known shapes change nothing: skip the fit (the common case).
-    skip = (local_map.explained([c.points for c in clusters], prm.explained_depth_m,
-                                prm.explained_out_m)
-            if prm.skip_explained else [False] * len(clusters))
+    skip = (
+        local_map.explained(
+            [c.points for c in clusters], prm.explained_depth_m, prm.explained_out_m
+        )
+        if prm.skip_explained
+        else [False] * len(clusters)
+    )
     for c, known in zip(clusters, skip, strict=True):
         if known:
             explained += 1
@@ -384,6 +441,12 @@ def update_map(local_map, scan: Scan, poses: PoseHistory, neighbours: Sequence[N
     evicted = local_map.evict(robot_xy)
     after = local_map.counters()
     stats = {k: after[k] - before[k] for k in ("inserted", "merged", "replaced")}
-    stats.update(clusters=len(clusters), cleared=cleared, explained=explained, shapes=n_shapes,
-                 evicted=evicted, ms=(time.perf_counter() - t0) * 1e3)
+    stats.update(
+        clusters=len(clusters),
+        cleared=cleared,
+        explained=explained,
+        shapes=n_shapes,
+        evicted=evicted,
+        ms=(time.perf_counter() - t0) * 1e3,
+    )
     return stats

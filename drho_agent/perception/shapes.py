@@ -102,9 +102,14 @@ class Ends:
     range_max_m: float
 
 
-def detect_shape(points: np.ndarray, viewpoint_xy: np.ndarray, method: str = DEFAULT_METHOD,
-                 params: ShapeParams = DEFAULT_PARAMS, ray_step_rad: float | None = None,
-                 ends: Ends | None = None) -> Obstacle | None:
+def detect_shape(
+    points: np.ndarray,
+    viewpoint_xy: np.ndarray,
+    method: str = DEFAULT_METHOD,
+    params: ShapeParams = DEFAULT_PARAMS,
+    ray_step_rad: float | None = None,
+    ends: Ends | None = None,
+) -> Obstacle | None:
     """One covering shape for a whole cluster, or None if it has no points.
 
     ``ray_step_rad``: the scan's angular step (rad); inferred from the points when omitted.
@@ -122,9 +127,14 @@ def detect_shape(points: np.ndarray, viewpoint_xy: np.ndarray, method: str = DEF
     return _shape_of(fit, pts, _View(vp, abs(step), ends, params))
 
 
-def detect_shapes(points: np.ndarray, viewpoint_xy: np.ndarray, method: str = DEFAULT_METHOD,
-                  params: ShapeParams = DEFAULT_PARAMS, ray_step_rad: float | None = None,
-                  ends: Ends | None = None) -> list[tuple[Obstacle, np.ndarray]]:
+def detect_shapes(
+    points: np.ndarray,
+    viewpoint_xy: np.ndarray,
+    method: str = DEFAULT_METHOD,
+    params: ShapeParams = DEFAULT_PARAMS,
+    ray_step_rad: float | None = None,
+    ends: Ends | None = None,
+) -> list[tuple[Obstacle, np.ndarray]]:
     """Covering shapes for a cluster, split where one shape cannot explain it.
 
     Returns ``(shape, its points)`` pairs. Splits at a corner that is not filled in (a face
@@ -149,21 +159,34 @@ def _detect_into(out, pts, vp, method, params, step, ends, depth) -> None:
     if fit.split_at is not None and depth <= params.split_max_depth:
         k = fit.split_at
         e0, e1 = _split_ends(ends)
-        _detect_into(out, _trim_tail(pts[: k + 1], params), vp, method, params, step, e0,
-                     depth + 1)
-        _detect_into(out, _trim_tail(pts[k:][::-1], params)[::-1], vp, method, params, step,
-                     e1, depth + 1)
+        _detect_into(out, _trim_tail(pts[: k + 1], params), vp, method, params, step, e0, depth + 1)
+        _detect_into(
+            out, _trim_tail(pts[k:][::-1], params)[::-1], vp, method, params, step, e1, depth + 1
+        )
         return
     floor = max(params.noise_m, 1e-3)
-    if (method == "lsq" and depth < params.split_max_depth and n >= params.split_min_points
-            and fit.rms > params.split_rms_sigmas * floor):
+    if (
+        method == "lsq"
+        and depth < params.split_max_depth
+        and n >= params.split_min_points
+        and fit.rms > params.split_rms_sigmas * floor
+    ):
         k = _split_index(pts)
         if 1 <= k <= n - 2:
             e0, e1 = _split_ends(ends)
-            _detect_into(out, _trim_tail(pts[: k + 1], params), vp, method, params, step, e0,
-                         depth + 1)
-            _detect_into(out, _trim_tail(pts[k:][::-1], params)[::-1], vp, method, params,
-                         step, e1, depth + 1)
+            _detect_into(
+                out, _trim_tail(pts[: k + 1], params), vp, method, params, step, e0, depth + 1
+            )
+            _detect_into(
+                out,
+                _trim_tail(pts[k:][::-1], params)[::-1],
+                vp,
+                method,
+                params,
+                step,
+                e1,
+                depth + 1,
+            )
             return
     if fit.shape is None:  # a corner to split, but too deep in the recursion: one face box
         shape, support = _face_box(pts, _View(vp, abs(step), ends, params))
@@ -180,8 +203,10 @@ def _split_ends(ends: Ends | None) -> tuple[Ends, Ends]:
     marked SPLIT (no extension there: the other face takes over)."""
     if ends is None:
         ends = Ends(math.inf, math.inf, math.inf)  # the whole object: its ends are edges
-    return (Ends(ends.before_m, SPLIT, ends.range_max_m),
-            Ends(SPLIT, ends.after_m, ends.range_max_m))
+    return (
+        Ends(ends.before_m, SPLIT, ends.range_max_m),
+        Ends(SPLIT, ends.after_m, ends.range_max_m),
+    )
 
 
 def _trim_tail(part: np.ndarray, params: ShapeParams) -> np.ndarray:
@@ -258,6 +283,7 @@ def _ray_step(pts: np.ndarray, vp: np.ndarray, params: ShapeParams) -> float:
 
 # -- the paper's Algorithm 2 --------------------------------------------------------------------
 
+
 def circle_through(p1, p2, p3) -> tuple[np.ndarray, float, float]:
     """The paper's three-point circle: ``(centre, radius, B)``; radius inf when B = 0."""
     (x1, y1), (x2, y2), (x3, y3) = p1, p2, p3
@@ -327,6 +353,7 @@ def _shape_of(fit: _Fit, pts: np.ndarray, view: _View) -> Obstacle:
 
 # -- least squares --------------------------------------------------------------------------------
 
+
 def _lsq(pts, view: _View) -> _Fit:
     params, vp = view.params, view.vp
     n = len(pts)
@@ -367,10 +394,12 @@ def _lsq(pts, view: _View) -> _Fit:
             # arc of a huge circle.
             half_chord = 0.5 * math.hypot(*(pts[-1] - pts[0]))
             sagitta = r - math.sqrt(max(r * r - half_chord * half_chord, 0.0))
-            if (r <= params.lsq_radius_max_m
-                    and sagitta >= max(3.0 * params.noise_m,
-                                       params.circle_min_sagitta_ratio * 2.0 * half_chord)
-                    and np.dot(c - vp, c - vp) > np.dot(centre_of_mass - vp, centre_of_mass - vp)):
+            if (
+                r <= params.lsq_radius_max_m
+                and sagitta
+                >= max(3.0 * params.noise_m, params.circle_min_sagitta_ratio * 2.0 * half_chord)
+                and np.dot(c - vp, c - vp) > np.dot(centre_of_mass - vp, centre_of_mass - vp)
+            ):
                 if bic(rss, 3) < best[1]:
                     best = ("circle", bic(rss, 3), rss)
                 circ = (c, r, rss)
@@ -405,8 +434,12 @@ def _principal_dir(q: np.ndarray) -> np.ndarray:
     return np.array([math.cos(th), math.sin(th)])
 
 
-def _circle_lsq(q: np.ndarray, iterations: int, to_beat: float = math.inf, bic=None,
-                ) -> tuple[np.ndarray, float, float] | None:
+def _circle_lsq(
+    q: np.ndarray,
+    iterations: int,
+    to_beat: float = math.inf,
+    bic=None,
+) -> tuple[np.ndarray, float, float] | None:
     """Kasa algebraic circle fit of centred points (closed form), then Gauss-Newton on the
     geometric distance: Kasa shrinks the radius of short arcs, and a too-small circle would not
     cover the obstacle. Returns ``(centre, radius, rss)`` in the centred frame. The refinement
@@ -435,9 +468,13 @@ def _circle_lsq(q: np.ndarray, iterations: int, to_beat: float = math.inf, bic=N
         ux, uy = dx / dist, dy / dist
         res = dist - r
         sux, suy = float(ux.sum()), float(uy.sum())
-        jtj = np.array([[float(ux @ ux), float(ux @ uy), sux],
-                        [float(ux @ uy), float(uy @ uy), suy],
-                        [sux, suy, float(n)]])
+        jtj = np.array(
+            [
+                [float(ux @ ux), float(ux @ uy), sux],
+                [float(ux @ uy), float(uy @ uy), suy],
+                [sux, suy, float(n)],
+            ]
+        )
         jtr = np.array([float(ux @ res), float(uy @ res), float(res.sum())])
         try:
             step = np.linalg.solve(jtj, jtr)  # J = -[ux, uy, 1]: delta = (J'J)^-1 J' r
@@ -522,6 +559,7 @@ def _split_index(pts: np.ndarray) -> int:
 
 # -- covering shapes ------------------------------------------------------------------------------
 
+
 def _unit(v: np.ndarray) -> np.ndarray:
     n = math.hypot(v[0], v[1])
     return v / n if n > 1e-12 else np.array([1.0, 0.0])
@@ -593,8 +631,9 @@ def _single_point(p, view: _View) -> Circle:
 def _cover_circle(centre, pts, params, r_fit: float = 0.0) -> Circle:
     """The fitted circle grown to cover the fit by ``inflate_sigmas`` x noise and every point."""
     d = pts - centre
-    r = max(float(np.sqrt((d * d).sum(axis=1)).max()),
-            r_fit + params.inflate_sigmas * params.noise_m)
+    r = max(
+        float(np.sqrt((d * d).sum(axis=1)).max()), r_fit + params.inflate_sigmas * params.noise_m
+    )
     return Circle(centre, r + params.inflate_min_m)
 
 
@@ -633,8 +672,9 @@ def _face_box(pts, view: _View) -> tuple[Box, np.ndarray]:
     cu, cv = 0.5 * (u_lo + u_hi), 0.5 * (v_lo + v_hi)
     centre = (mx + cu * ux - cv * uy, my + cu * uy + cv * ux)
     box = Box.fast(centre, (0.5 * (u_hi - u_lo), 0.5 * (v_hi - v_lo)), math.atan2(uy, ux))
-    ends = np.array([[pts[i0, 0] - k0 * ux, pts[i0, 1] - k0 * uy],
-                     [pts[i1, 0] + k1 * ux, pts[i1, 1] + k1 * uy]])
+    ends = np.array(
+        [[pts[i0, 0] - k0 * ux, pts[i0, 1] - k0 * uy], [pts[i1, 0] + k1 * ux, pts[i1, 1] + k1 * uy]]
+    )
     return box, np.concatenate((pts, ends))
 
 
@@ -652,8 +692,10 @@ def _corner_shape(pts, k, corner, view: _View) -> tuple[Obstacle, np.ndarray] | 
     if l0 < 1e-6 or l1 < 1e-6 or max(l0, l1) > params.corner_fill_max_m:
         return None
     u0, u1 = d0 / l0, d1 / l1
-    if view.ends is not None and not (_end_is_edge(pts[0], u0, view.ends.before_m, view)
-                                      and _end_is_edge(pts[-1], u1, view.ends.after_m, view)):
+    if view.ends is not None and not (
+        _end_is_edge(pts[0], u0, view.ends.before_m, view)
+        and _end_is_edge(pts[-1], u1, view.ends.after_m, view)
+    ):
         return None
     (g0, k0), (g1, k1) = _end_extension(pts[0], u0, view), _end_extension(pts[-1], u1, view)
     e_first, e_last = pts[0] + g0 * u0, pts[-1] + g1 * u1
@@ -664,8 +706,7 @@ def _corner_shape(pts, k, corner, view: _View) -> tuple[Obstacle, np.ndarray] | 
     if abs(angle - 0.5 * math.pi) <= params.right_angle_tol_rad:
         # The longer face sets the frame: its fitted direction, not its noisy end point.
         face = pts[: k + 1] if l0 >= l1 else pts[k:]
-        u = _principal_dir(face - face.mean(axis=0)) if len(face) >= 3 else (u0 if l0 >= l1
-                                                                             else u1)
+        u = _principal_dir(face - face.mean(axis=0)) if len(face) >= 3 else (u0 if l0 >= l1 else u1)
         v = np.array([-u[1], u[0]])
         su, sv = cloud @ u, cloud @ v
         lo_u, hi_u = su.min() - infl, su.max() + infl

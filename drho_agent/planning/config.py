@@ -250,8 +250,9 @@ class PlannerConfig:
             # ways that cleared.
             v_top = fig.get("v_max_mps", cls.v_max_mps)
             a_top = fig.get("a_max_mps2", cls.a_max_mps2)
-            sections["neighbours"] = {"horizon_s": min(NeighbourConfig.horizon_s,
-                                                       max(3.0 * v_top / a_top, 1.5 / v_top))}
+            sections["neighbours"] = {
+                "horizon_s": min(NeighbourConfig.horizon_s, max(3.0 * v_top / a_top, 1.5 / v_top))
+            }
             if getattr(model, "kind", None) == "diff":
                 # A diff-drive robot meets a short pull by turning in place; it gained nothing.
                 sections["roundabout"] = {"enabled": False}
@@ -266,8 +267,9 @@ class PlannerConfig:
         base = cls()
         return base.updated({**top, **sections}).updated(overrides)
 
-    def updated(self, changes: dict | None = None, *, source: str = "planner config",
-                **kw) -> PlannerConfig:
+    def updated(
+        self, changes: dict | None = None, *, source: str = "planner config", **kw
+    ) -> PlannerConfig:
         """A copy with ``changes`` applied: top-level fields by name, sections as dicts
         (``{"neighbours": {"share": 0.6}}``). Types are checked against the current values;
         an unknown name raises ``ConfigError`` naming ``source``."""
@@ -279,16 +281,21 @@ class PlannerConfig:
                     nested[key] = value
                     continue
                 if not isinstance(value, dict):
-                    raise ConfigError(f"{source}: {key}: expected a table of "
-                                      f"{', '.join(_names(SECTIONS[key]))}, got {value!r}")
+                    raise ConfigError(
+                        f"{source}: {key}: expected a table of "
+                        f"{', '.join(_names(SECTIONS[key]))}, got {value!r}"
+                    )
                 section = getattr(self, key)
                 nested[key] = _replace(section, value, f"{source}: {key}")
             elif key in _names(PlannerConfig):
-                top[key] = _checked(f"{source}: {key}", value, getattr(self, key),
-                                    none_ok=key == "j_max_mps3")
+                top[key] = _checked(
+                    f"{source}: {key}", value, getattr(self, key), none_ok=key == "j_max_mps3"
+                )
             else:
-                raise ConfigError(f"{source}: {key}: unknown planner parameter; expected one of "
-                                  f"{', '.join(_names(PlannerConfig))}")
+                raise ConfigError(
+                    f"{source}: {key}: unknown planner parameter; expected one of "
+                    f"{', '.join(_names(PlannerConfig))}"
+                )
         try:
             return dataclasses.replace(self, **top, **nested)
         except (TypeError, ValueError) as exc:
@@ -296,8 +303,9 @@ class PlannerConfig:
 
     @property
     def spec(self) -> SplineSpec:
-        return SplineSpec(self.order + 1, int(round(self.horizon_s / self.segment_s)),
-                          self.segment_s)
+        return SplineSpec(
+            self.order + 1, int(round(self.horizon_s / self.segment_s)), self.segment_s
+        )
 
     @property
     def limits(self) -> tuple:
@@ -320,8 +328,9 @@ def _replace(section, values: dict, where: str):
     out = {}
     for key, value in values.items():
         if key not in known:
-            raise ConfigError(f"{where}.{key}: unknown parameter; expected one of "
-                              f"{', '.join(known)}")
+            raise ConfigError(
+                f"{where}.{key}: unknown parameter; expected one of {', '.join(known)}"
+            )
         out[key] = _checked(f"{where}.{key}", value, getattr(section, key))
     return dataclasses.replace(section, **out)
 
@@ -342,8 +351,9 @@ def _checked(where: str, value, current, none_ok: bool = False):
     else:
         ok = True
     if not ok:
-        raise ConfigError(f"{where}: expected {type(current).__name__}, got "
-                          f"{type(value).__name__} {value!r}")
+        raise ConfigError(
+            f"{where}: expected {type(current).__name__}, got {type(value).__name__} {value!r}"
+        )
     return value
 
 

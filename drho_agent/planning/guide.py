@@ -51,8 +51,9 @@ def _clearance(pts: np.ndarray, obstacles: Sequence, cap_m: float = np.inf) -> n
     return d
 
 
-def line_blocked(p, goal, obstacles: Sequence, radius_m: float,
-                 cfg: GuideConfig = DEFAULT_GUIDE) -> bool:
+def line_blocked(
+    p, goal, obstacles: Sequence, radius_m: float, cfg: GuideConfig = DEFAULT_GUIDE
+) -> bool:
     """Whether the segment from ``p`` toward ``goal`` (its first ``look_m``) comes within
     ``radius_m + clearance_m`` of an obstacle, beyond the robot's own cell (a robot already
     passing close to a wall is not blocked by it)."""
@@ -72,8 +73,9 @@ def line_blocked(p, goal, obstacles: Sequence, radius_m: float,
     return bool(np.any(_clearance(pts, obstacles) < min(need, here - 1e-6)))
 
 
-def guide_point(p, goal, obstacles: Sequence, radius_m: float,
-                cfg: GuideConfig = DEFAULT_GUIDE) -> np.ndarray | None:
+def guide_point(
+    p, goal, obstacles: Sequence, radius_m: float, cfg: GuideConfig = DEFAULT_GUIDE
+) -> np.ndarray | None:
     """The point to aim at instead of ``goal`` (m, world frame), or None when the straight line
     is clear, or no free path leaves the robot's cell."""
     p = np.asarray(p, float).reshape(2)
@@ -199,8 +201,13 @@ class StallTrigger:
     20 s, its goal behind the arm's wall, never slow for a whole second.
     """
 
-    def __init__(self, speed_mps: float, after_s: float = 1.0,
-                 progress_after_s: float | None = None, gain_m: float = 0.25) -> None:
+    def __init__(
+        self,
+        speed_mps: float,
+        after_s: float = 1.0,
+        progress_after_s: float | None = None,
+        gain_m: float = 0.25,
+    ) -> None:
         self.speed_mps = float(speed_mps)
         self.after_s = float(after_s)
         self.progress_after_s = None if progress_after_s is None else float(progress_after_s)
@@ -210,8 +217,14 @@ class StallTrigger:
         self._target: tuple | None = None
         self._best: tuple[float, float] | None = None  # (distance m, since t s)
 
-    def update(self, t_s: float, speed_mps: float, at_goal: bool, target=None,
-               distance_m: float | None = None) -> bool:
+    def update(
+        self,
+        t_s: float,
+        speed_mps: float,
+        at_goal: bool,
+        target=None,
+        distance_m: float | None = None,
+    ) -> bool:
         """Feed one state (and, for the progress rule, the target point and the distance to
         it); returns whether the guide is engaged."""
         if at_goal:

@@ -6,8 +6,9 @@ phase along the last plan) with this cycle's sample times, predict every neighbo
 the waypoints into equalities and goal terms, build the QP and solve it with PIQP. It always
 returns a trajectory:
 
-1. the QP solved -> ``fallback="none"``; if its plan still goes more than ``neighbours.yield_intrusion_m``
-   inside the neighbour rows within ``neighbours.yield_horizon_s`` (it cannot keep its share of some gap),
+1. the QP solved -> ``fallback="none"``; if its plan still goes more than
+   ``neighbours.yield_intrusion_m`` inside the neighbour rows within
+   ``neighbours.yield_horizon_s`` (it cannot keep its share of some gap),
    a QP of the same kind that aims to come to rest, with the neighbour rows around the current
    position (``Planner._yield``) -> ``"yield"``;
 2. hull mode only: else the paper's form (regions and limits at the samples) -> ``"samples"``;
@@ -16,7 +17,8 @@ returns a trajectory:
    below does not;
 3. else the same problem with dynamic limits only at the knots (the paper's relaxed re-solve;
    regions at the samples) -> ``"knots"``;
-4. else the previous plan, if it still covers ``now + fallback.prev_margin_s``, starts near the current
+4. else the previous plan, if it still covers ``now + fallback.prev_margin_s``, starts near the
+   current
    state and keeps out of this cycle's regions (a new neighbour may stand on it); it is
    time-parameterised, so reusing it as is *is* the time shift -> ``"previous"``;
 5. else a braking trajectory within the limits -> ``"brake"``.
@@ -76,6 +78,7 @@ def sample_times(t_now_s: float, cfg: PlannerConfig) -> np.ndarray:
 
 # ---- waypoints -----------------------------------------------------------------------------
 
+
 class WaypointQueue:
     """The current waypoint list and which one is next. ``advance(p, v)`` moves past every
     waypoint reached within ``tol_m``, past an intermediate one the robot went by within
@@ -91,8 +94,13 @@ class WaypointQueue:
     its second waypoint by 0.6 m and then orbited it 0.6-0.9 m off for 50 s, every point of the
     orbit beyond the waypoint along the next leg."""
 
-    def __init__(self, waypoints: Sequence = (), tol_m: float = 0.1,
-                 pass_radius_m: float | None = None, ahead_radius_m: float = 1.0) -> None:
+    def __init__(
+        self,
+        waypoints: Sequence = (),
+        tol_m: float = 0.1,
+        pass_radius_m: float | None = None,
+        ahead_radius_m: float = 1.0,
+    ) -> None:
         self.tol_m = float(tol_m)
         self.pass_radius_m = 3.0 * self.tol_m if pass_radius_m is None else float(pass_radius_m)
         self.ahead_radius_m = float(ahead_radius_m)
@@ -111,7 +119,7 @@ class WaypointQueue:
             this = np.asarray(self._wps[self.index].p, float)
             off = this - p
             dist = float(np.hypot(*off))
-            passed = (v is not None and dist <= self.pass_radius_m and float(v @ off) < 0.0)
+            passed = v is not None and dist <= self.pass_radius_m and float(v @ off) < 0.0
             if not passed and dist <= self.ahead_radius_m:
                 leg = np.asarray(self._wps[self.index + 1].p, float) - this
                 passed = float(leg @ off) < 0.0  # p - this has a positive part along the leg
@@ -122,7 +130,7 @@ class WaypointQueue:
         return self.index
 
     def remaining(self) -> list:
-        return self._wps[self.index:]
+        return self._wps[self.index :]
 
     @property
     def reached_final(self) -> bool:
@@ -148,8 +156,15 @@ def speed_change_time(dv_mps: float, a_mps2: float, cfg: PlannerConfig) -> float
     return dv_mps / a_mps2 + jerk_t
 
 
-def _held_goal(out: GoalTerms, point, t_first: float, t_end: float, cfg: PlannerConfig,
-               stay: bool = True, at_end: bool = True) -> None:
+def _held_goal(
+    out: GoalTerms,
+    point,
+    t_first: float,
+    t_end: float,
+    cfg: PlannerConfig,
+    stay: bool = True,
+    at_end: bool = True,
+) -> None:
     """``point`` as a goal at ``t_first``, again every ``arrival.stay_step_s`` after (``stay``), and
     at the horizon end ``t_end`` (``at_end``): staying there is part of the cost."""
     out.goals.append((t_first, point, cfg.cost.w_final))
@@ -163,14 +178,20 @@ def _held_goal(out: GoalTerms, point, t_first: float, t_end: float, cfg: Planner
         out.goals.append((t_end, point, cfg.cost.w_final))
 
 
-def arrival_time(dist_m: float, v_toward_mps: float, cfg: PlannerConfig,
-                 v_final_mps: float = 0.0, reach: float = 1.0) -> float:
+def arrival_time(
+    dist_m: float,
+    v_toward_mps: float,
+    cfg: PlannerConfig,
+    v_final_mps: float = 0.0,
+    reach: float = 1.0,
+) -> float:
     """Time to cover ``dist_m`` and arrive at ``v_final_mps`` within the limits, s.
 
     The paper's Newton's-law estimate made consistent with the limits: a trapezoidal speed
     profile (accelerate at ``a_max`` to at most ``v_max``, cruise, brake), each change of
     acceleration taking ``a_max/j_max`` longer when jerk is limited (order >= 3). Already too fast
-    to stop in time: the stop, plus coming back over the overshoot. Times ``arrival.eta_slack`` for what
+    to stop in time: the stop, plus coming back over the overshoot. Times ``arrival.eta_slack``
+    for what
     the smoothness cost takes away. ``reach``: the fraction of the limits the per-direction limit
     rows leave along the way (``qp.limit_reach``).
     """
@@ -198,8 +219,9 @@ def arrival_time(dist_m: float, v_toward_mps: float, cfg: PlannerConfig,
     return t * cfg.arrival.eta_slack
 
 
-def reach_distance(time_s: float, v_toward_mps: float, cfg: PlannerConfig,
-                   reach: float = 1.0) -> float:
+def reach_distance(
+    time_s: float, v_toward_mps: float, cfg: PlannerConfig, reach: float = 1.0
+) -> float:
     """Distance covered in ``time_s`` accelerating from ``v_toward`` to v_max (no braking), m;
     ``reach`` as in ``arrival_time``.
 
@@ -260,7 +282,10 @@ def goal_terms(t_now: float, p, v, waypoints: Sequence, cfg: PlannerConfig) -> G
                 cur_v = wp_v if wp_v is not None else np.zeros(2)
                 if last:
                     out.goals.append((t_end, wp_p, wf))
-                    out.end_velocity = (wp_v if wp_v is not None else np.zeros(2), cfg.cost.w_end_vel)
+                    out.end_velocity = (
+                        wp_v if wp_v is not None else np.zeros(2),
+                        cfg.cost.w_end_vel,
+                    )
                     return out
                 continue
             frac = (t_end - cur_t) / (t_w - cur_t)
@@ -280,8 +305,15 @@ def goal_terms(t_now: float, p, v, waypoints: Sequence, cfg: PlannerConfig) -> G
             else:
                 # To stop there: the goal again every arrival.stay_step_s after the arrival, and at
                 # the horizon end (a final waypoint to pass at speed: the end alone, as before).
-                _held_goal(out, wp_p, t_goal, t_end, cfg,
-                           stay=wp_v is None or not np.any(wp_v), at_end=t_arr < t_end - 1e-9)
+                _held_goal(
+                    out,
+                    wp_p,
+                    t_goal,
+                    t_end,
+                    cfg,
+                    stay=wp_v is None or not np.any(wp_v),
+                    at_end=t_arr < t_end - 1e-9,
+                )
                 out.end_velocity = (wp_v if wp_v is not None else np.zeros(2), cfg.cost.w_end_vel)
                 return out
             cur_t, cur_p = t_arr, wp_p
@@ -293,24 +325,44 @@ def goal_terms(t_now: float, p, v, waypoints: Sequence, cfg: PlannerConfig) -> G
     return out
 
 
-def _add_roundabout(terms: GoalTerms, t_now: float, p: np.ndarray, target,
-                    newest: Sequence, radii: np.ndarray, cfg: PlannerConfig) -> bool:
+def _add_roundabout(
+    terms: GoalTerms,
+    t_now: float,
+    p: np.ndarray,
+    target,
+    newest: Sequence,
+    radii: np.ndarray,
+    cfg: PlannerConfig,
+) -> bool:
     """Append the roundabout pull (see ``PlannerConfig.roundabout``) to ``terms`` when the run
     to ``target`` (a waypoint) meets a crowd; True if it did. ``newest``: each neighbour's
     newest ``(t, p, v, a)`` (carried to ``t_now`` at constant velocity), ``radii`` theirs (m)."""
     goal = np.asarray(target.p, float).reshape(2)
-    if (len(newest) < cfg.roundabout.min_conflicts
-            or float(np.hypot(*(goal - p))) < cfg.roundabout.min_dist_m):
+    if (
+        len(newest) < cfg.roundabout.min_conflicts
+        or float(np.hypot(*(goal - p))) < cfg.roundabout.min_dist_m
+    ):
         return False
     t_j = np.array([st[0] for st in newest], float)
     v_j = np.array([st[2] for st in newest], float).reshape(-1, 2)
-    p_j = (np.array([st[1] for st in newest], float).reshape(-1, 2)
-           + v_j * np.maximum(0.0, t_now - t_j)[:, None])
+    p_j = (
+        np.array([st[1] for st in newest], float).reshape(-1, 2)
+        + v_j * np.maximum(0.0, t_now - t_j)[:, None]
+    )
     ok = np.all(np.isfinite(p_j), axis=1) & np.all(np.isfinite(v_j), axis=1)
-    u = roundabout_direction(p, goal, cfg.v_max_mps, cfg.radius_m, p_j[ok], v_j[ok],
-                             np.asarray(radii, float)[ok], cfg.roundabout.horizon_s,
-                             cfg.roundabout.clear_m, cfg.roundabout.gap_m,
-                             cfg.roundabout.min_conflicts)
+    u = roundabout_direction(
+        p,
+        goal,
+        cfg.v_max_mps,
+        cfg.radius_m,
+        p_j[ok],
+        v_j[ok],
+        np.asarray(radii, float)[ok],
+        cfg.roundabout.horizon_s,
+        cfg.roundabout.clear_m,
+        cfg.roundabout.gap_m,
+        cfg.roundabout.min_conflicts,
+    )
     if u is None:
         return False
     lead = cfg.roundabout.lead_s
@@ -319,6 +371,7 @@ def _add_roundabout(terms: GoalTerms, t_now: float, p: np.ndarray, target,
 
 
 # ---- results, fallbacks --------------------------------------------------------------------
+
 
 @dataclass
 class PlanResult:
@@ -353,8 +406,10 @@ def brake_trajectory(t_now: float, p, v, a, cfg: PlannerConfig) -> Trajectory:
     H = spec.horizon_s
     tt = np.linspace(0.0, H, 81)
     B = sample_matrix(spec, tt, 0)
-    E = np.vstack([sample_matrix(spec, [0.0], r) for r in range(len(init))]
-                  + [sample_matrix(spec, [H], r) for r in range(1, d)])
+    E = np.vstack(
+        [sample_matrix(spec, [0.0], r) for r in range(len(init))]
+        + [sample_matrix(spec, [H], r) for r in range(1, d)]
+    )
     e_rhs = np.vstack(init + [np.zeros(2)] * (d - 1))
     smooth = 1e-3 * (gram(spec, cfg.order) + gram(spec, max(1, cfg.order - 1)))
     H_ls = B.T @ B + smooth
@@ -381,9 +436,16 @@ def brake_trajectory(t_now: float, p, v, a, cfg: PlannerConfig) -> Trajectory:
     return traj
 
 
-def _previous_ok(prev: Trajectory | None, t_now: float, p, v, cfg: PlannerConfig,
-                 regions: RegionSet | None = None) -> bool:
-    """The previous plan still covers ``now + fallback.prev_margin_s``, starts near the current state and
+def _previous_ok(
+    prev: Trajectory | None,
+    t_now: float,
+    p,
+    v,
+    cfg: PlannerConfig,
+    regions: RegionSet | None = None,
+) -> bool:
+    """The previous plan still covers ``now + fallback.prev_margin_s``, starts near the current
+    state and
     keeps out of this cycle's regions (new neighbours included) after the guard time."""
     if prev is None or prev.t_end < t_now + cfg.fallback.prev_margin_s or prev.t0 > t_now + 1e-9:
         return False
@@ -391,8 +453,10 @@ def _previous_ok(prev: Trajectory | None, t_now: float, p, v, cfg: PlannerConfig
         return False
     pos = evaluate(prev, t_now, 0)
     vel = evaluate(prev, t_now, 1)
-    if (float(np.hypot(*(pos - p))) > cfg.fallback.prev_tol_m
-            or float(np.hypot(*(vel - v))) > cfg.fallback.prev_tol_mps):
+    if (
+        float(np.hypot(*(pos - p))) > cfg.fallback.prev_tol_m
+        or float(np.hypot(*(vel - v))) > cfg.fallback.prev_tol_mps
+    ):
         return False
     if regions is not None and len(regions):
         late = regions.t >= t_now + cfg.fallback.guard_s
@@ -401,8 +465,9 @@ def _previous_ok(prev: Trajectory | None, t_now: float, p, v, cfg: PlannerConfig
     return True
 
 
-def row_excess(traj: Trajectory, regions: RegionSet, keep: np.ndarray,
-               src: int | None = None) -> np.ndarray:
+def row_excess(
+    traj: Trajectory, regions: RegionSet, keep: np.ndarray, src: int | None = None
+) -> np.ndarray:
     """How far (m) ``traj`` goes past each valid row (of source ``src``, or any) of the regions
     selected by the mask ``keep``, at their times: (kept regions x rows), -inf where no row."""
     rs = RegionSet.from_regions(regions)
@@ -421,15 +486,21 @@ def neighbour_intrusion(traj: Trajectory, regions: RegionSet, until_s: float) ->
 
 def _plan_of(qp, x: np.ndarray, t_now: float, cfg: PlannerConfig) -> Trajectory:
     """The trajectory of a solved plan QP's solution ``x``, starting at ``t_now``."""
-    return Trajectory(stamp=t_now, t0=t_now, dt_knot=cfg.segment_s, degree=cfg.order + 1,
-                      ctrl=qp.ctrl(x))
+    return Trajectory(
+        stamp=t_now, t0=t_now, dt_knot=cfg.segment_s, degree=cfg.order + 1, ctrl=qp.ctrl(x)
+    )
 
 
 def hold_trajectory(t_now: float, p, cfg: PlannerConfig) -> Trajectory:
     """Rest at ``p`` over the whole horizon: every control point there."""
     n_ctrl = cfg.spec.n_ctrl
-    return Trajectory(stamp=t_now, t0=t_now, dt_knot=cfg.segment_s, degree=cfg.order + 1,
-                      ctrl=np.tile(np.asarray(p, float).reshape(1, 2), (n_ctrl, 1)))
+    return Trajectory(
+        stamp=t_now,
+        t0=t_now,
+        dt_knot=cfg.segment_s,
+        degree=cfg.order + 1,
+        ctrl=np.tile(np.asarray(p, float).reshape(1, 2), (n_ctrl, 1)),
+    )
 
 
 def _footprint_of(track, margin_m: float = 0.0) -> Footprint:
@@ -441,7 +512,8 @@ def _footprint_of(track, margin_m: float = 0.0) -> Footprint:
 
 def neighbour_margin(v, cfg: PlannerConfig) -> float:
     """Margin (m) added to every neighbour's footprint: ``neighbours.margin_m``, plus, for a
-    jerk-limited robot, ``neighbours.jerk_margin_factor`` times the distance it covers while its deceleration
+    jerk-limited robot, ``neighbours.jerk_margin_factor`` times the distance it covers while its
+    deceleration
     ramps up (``|v| a_max / j_max``). Rows only ask for a stop within the robot's share of the gap,
     and a jerk-limited stop needs about half that ramp distance more than the rows assume; with
     exactly that (factor 0.5) a neo at 0.6-0.8 m/s still touched a waiting burger by 1-2 mm in 2
@@ -454,8 +526,15 @@ def neighbour_margin(v, cfg: PlannerConfig) -> float:
     return cfg.neighbours.margin_m + extra
 
 
-def gap_shares(p, v, neighbour_states, base: float = 0.5, floor_mps: float = 0.1,
-               lo: float = 0.2, hi: float = 0.8) -> np.ndarray:
+def gap_shares(
+    p,
+    v,
+    neighbour_states,
+    base: float = 0.5,
+    floor_mps: float = 0.1,
+    lo: float = 0.2,
+    hi: float = 0.8,
+) -> np.ndarray:
     """The fraction of the free gap to each neighbour this robot may close, by closing speed.
 
     An even split (``base`` 0.5, buffered-Voronoi style) asks a fast robot to stop within half
@@ -469,8 +548,9 @@ def gap_shares(p, v, neighbour_states, base: float = 0.5, floor_mps: float = 0.1
     return _shares(approach_speeds(p, v, neighbour_states), base, floor_mps, lo, hi)
 
 
-def _shares(speeds: np.ndarray, base: float = 0.5, floor_mps: float = 0.1, lo: float = 0.2,
-            hi: float = 0.8) -> np.ndarray:
+def _shares(
+    speeds: np.ndarray, base: float = 0.5, floor_mps: float = 0.1, lo: float = 0.2, hi: float = 0.8
+) -> np.ndarray:
     """``gap_shares`` from ``approach_speeds`` (the planner computes those once per cycle)."""
     out = np.full(len(speeds), float(base))
     ok = ~np.isnan(speeds[:, 0])  # a neighbour at the same point keeps the even split
@@ -513,8 +593,9 @@ def _clamp_norm(x: np.ndarray, limit: float) -> np.ndarray:
     return x * (limit / n) if n > limit else x
 
 
-def prepare_regions(times: np.ndarray, points: np.ndarray, candidates: Sequence, t0_s: float,
-                    cfg: PlannerConfig) -> RegionSet:
+def prepare_regions(
+    times: np.ndarray, points: np.ndarray, candidates: Sequence, t0_s: float, cfg: PlannerConfig
+) -> RegionSet:
     """The preparation phase's static regions along the last plan (``points`` at ``times``) for a
     plan starting at ``t0_s``. ``cfg.safety.regions == "corridor"``: seeded by the last plan (see
     ``build_corridor_regions``) over each segment in hull mode, over each sample and the next two
@@ -522,24 +603,35 @@ def prepare_regions(times: np.ndarray, points: np.ndarray, candidates: Sequence,
     the paper's region around each sample."""
     cap = cfg.safety.max_obstacles
     if cfg.safety.regions == "point":
-        return build_static_regions(points, [candidates] * len(times), cfg.sensing_range_m, cap,
-                                    times_s=times)
+        return build_static_regions(
+            points, [candidates] * len(times), cfg.sensing_range_m, cap, times_s=times
+        )
     if cfg.safety.mode == "hull":
-        return build_corridor_regions(points, candidates, cfg.sensing_range_m, times, t0_s,
-                                      cfg.segment_s, cap)
-    return build_corridor_regions(points, candidates, cfg.sensing_range_m, times,
-                                  float(times[0]) if len(times) else t0_s, cfg.tau_s, cap)
+        return build_corridor_regions(
+            points, candidates, cfg.sensing_range_m, times, t0_s, cfg.segment_s, cap
+        )
+    return build_corridor_regions(
+        points,
+        candidates,
+        cfg.sensing_range_m,
+        times,
+        float(times[0]) if len(times) else t0_s,
+        cfg.tau_s,
+        cap,
+    )
 
 
-def align_regions(regions: Sequence[Region], region_times: np.ndarray | None,
-                  times: np.ndarray) -> RegionSet:
+def align_regions(
+    regions: Sequence[Region], region_times: np.ndarray | None, times: np.ndarray
+) -> RegionSet:
     """The static region for each sample time: the one built for the nearest time (the
     preparation ran for a cycle boundary that may differ from this one by a grid step)."""
     rs = RegionSet.from_regions(regions)
     rt = rs.t if region_times is None else np.asarray(region_times, float).reshape(-1)
     # (np.allclose's test, |rt - times| <= 1e-6 + 1e-5 |times|, without its ~30 us of overhead)
-    if len(rt) == len(times) and (np.isnan(rt).all() or bool(
-            (np.abs(rt - times) <= 1e-6 + 1e-5 * np.abs(times)).all())):
+    if len(rt) == len(times) and (
+        np.isnan(rt).all() or bool((np.abs(rt - times) <= 1e-6 + 1e-5 * np.abs(times)).all())
+    ):
         return rs.take(np.arange(len(times)), times)
     rt = np.nan_to_num(rt, nan=np.inf)
     idx = np.abs(rt[None, :] - times[:, None]).argmin(axis=1)
@@ -551,10 +643,18 @@ class Planner:
 
     def __init__(self, cfg: PlannerConfig) -> None:
         self.cfg = cfg
-        self.solver = QPSolver(pad_to=cfg.solver.pad_to, preconditioner_iter=cfg.solver.precond_iter)
-        self.relaxed_solver = QPSolver(pad_to=cfg.solver.pad_to, preconditioner_iter=cfg.solver.precond_iter)
-        self.samples_solver = QPSolver(pad_to=cfg.solver.pad_to, preconditioner_iter=cfg.solver.precond_iter)
-        self.yield_solver = QPSolver(pad_to=cfg.solver.pad_to, preconditioner_iter=cfg.solver.precond_iter)
+        self.solver = QPSolver(
+            pad_to=cfg.solver.pad_to, preconditioner_iter=cfg.solver.precond_iter
+        )
+        self.relaxed_solver = QPSolver(
+            pad_to=cfg.solver.pad_to, preconditioner_iter=cfg.solver.precond_iter
+        )
+        self.samples_solver = QPSolver(
+            pad_to=cfg.solver.pad_to, preconditioner_iter=cfg.solver.precond_iter
+        )
+        self.yield_solver = QPSolver(
+            pad_to=cfg.solver.pad_to, preconditioner_iter=cfg.solver.precond_iter
+        )
         self.last: Trajectory | None = None
         self.last_qp = None
 
@@ -576,30 +676,61 @@ class Planner:
         cfg = self.cfg
         if cfg.neighbours.brake_mps2 <= 0.0 or not len(centres):
             return None
-        return brake_starts(centres, times, cfg.neighbours.brake_mps2,
-                            cfg.neighbours.brake_window_s)
+        return brake_starts(
+            centres, times, cfg.neighbours.brake_mps2, cfg.neighbours.brake_window_s
+        )
 
-    def problem(self, t_now, p, v, a, terms: GoalTerms, times, regions, safety: str,
-                dyn_mode: str, ref_speed=None) -> PlanProblem:
+    def problem(
+        self,
+        t_now,
+        p,
+        v,
+        a,
+        terms: GoalTerms,
+        times,
+        regions,
+        safety: str,
+        dyn_mode: str,
+        ref_speed=None,
+    ) -> PlanProblem:
         cfg = self.cfg
         init = np.array([p, v, a][: cfg.n_init], float)
         return PlanProblem(
-            spec=cfg.spec, t0_s=t_now, init=init, limits=cfg.limits, sample_t_s=times,
-            regions=regions, region_mode=safety, dyn_mode=dyn_mode, dyn_stride=cfg.safety.dyn_stride,
+            spec=cfg.spec,
+            t0_s=t_now,
+            init=init,
+            limits=cfg.limits,
+            sample_t_s=times,
+            regions=regions,
+            region_mode=safety,
+            dyn_mode=dyn_mode,
+            dyn_stride=cfg.safety.dyn_stride,
             limit_dirs=cfg.safety.limit_dirs,
-            waypoints=terms.equalities, goals=terms.goals,
-            end_velocity=terms.end_velocity, w_lower=cfg.cost.w_lower, w_upper=cfg.cost.w_upper,
-            order=cfg.order, own_radius_m=cfg.radius_m, obs_weight=cfg.cost.w_obs,
-            obs_kp=cfg.cost.obs_kp, obs_rho_m=cfg.cost.obs_rho_m, tau_s=cfg.tau_s, guard_s=cfg.fallback.guard_s,
-            ref_speed_mps=ref_speed, hull_samples=cfg.safety.hull_samples,
-            nb_slack_weight=cfg.neighbours.slack_w, map_slack_weight=cfg.safety.map_slack_w,
+            waypoints=terms.equalities,
+            goals=terms.goals,
+            end_velocity=terms.end_velocity,
+            w_lower=cfg.cost.w_lower,
+            w_upper=cfg.cost.w_upper,
+            order=cfg.order,
+            own_radius_m=cfg.radius_m,
+            obs_weight=cfg.cost.w_obs,
+            obs_kp=cfg.cost.obs_kp,
+            obs_rho_m=cfg.cost.obs_rho_m,
+            tau_s=cfg.tau_s,
+            guard_s=cfg.fallback.guard_s,
+            ref_speed_mps=ref_speed,
+            hull_samples=cfg.safety.hull_samples,
+            nb_slack_weight=cfg.neighbours.slack_w,
+            map_slack_weight=cfg.safety.map_slack_w,
         )
 
     def _parked(self, p, v, a, wps, prev, centres, fps) -> bool:
-        """At rest on the final waypoint (an end velocity of zero; speed within ``arrival.park_speed_mps``,
-        acceleration within 5 % of the limit), the last plan a hold within ``arrival.park_tol_m`` of here,
+        """At rest on the final waypoint (an end velocity of zero; speed within
+        ``arrival.park_speed_mps``, acceleration within 5 % of the limit), the last plan a hold
+        within ``arrival.park_tol_m`` of here,
         and every neighbour's predicted footprint over the whole horizon more than
-        ``arrival.park_clearance_m`` away (see ``PlannerConfig.park``). Cheap tests first: on the 25 Hz
+        ``arrival.park_clearance_m`` away (see ``ArrivalConfig.park``). Cheap tests first: on the
+        25 Hz
         path a moving robot leaves after a few scalar tests."""
         cfg = self.cfg
         if len(wps) != 1 or prev is None:
@@ -607,20 +738,36 @@ class Planner:
         wp = wps[0]
         if wp.v is not None and float(np.hypot(*np.asarray(wp.v, float))) > 0.0:
             return False
-        if (np.hypot(*(np.asarray(wp.p, float) - p)) > cfg.arrival.park_tol_m
-                or np.hypot(*v) > cfg.arrival.park_speed_mps or np.hypot(*a) > cfg.a_max_mps2 * 0.05):
+        if (
+            np.hypot(*(np.asarray(wp.p, float) - p)) > cfg.arrival.park_tol_m
+            or np.hypot(*v) > cfg.arrival.park_speed_mps
+            or np.hypot(*a) > cfg.a_max_mps2 * 0.05
+        ):
             return False
         if float(np.max(np.abs(np.asarray(prev.ctrl, float) - p))) > cfg.arrival.park_tol_m:
             return False
         if len(fps):
-            reach = np.array([fp.radius_m for fp in fps]) + cfg.radius_m + cfg.arrival.park_clearance_m
+            reach = (
+                np.array([fp.radius_m for fp in fps]) + cfg.radius_m + cfg.arrival.park_clearance_m
+            )
             dist = np.sqrt(np.min(np.sum((centres - p) ** 2, axis=-1), axis=1))
             if np.any(dist <= reach):
                 return False
         return True
 
-    def _yield(self, t_now, p, v, a, times, static: RegionSet, neighbours: tuple, modes: tuple,
-               ref_speed, timings: dict):
+    def _yield(
+        self,
+        t_now,
+        p,
+        v,
+        a,
+        times,
+        static: RegionSet,
+        neighbours: tuple,
+        modes: tuple,
+        ref_speed,
+        timings: dict,
+    ):
         """The plan's yield (see the module docstring): ``(traj, qp, regions)``, or None if that
         QP fails too. The plan could not keep its share of some gap; pressing on to the goal, the
         penalties of opposing rows tie and the plan may end anywhere between them (measured: a
@@ -638,11 +785,31 @@ class Planner:
         # Rows over the whole horizon here (not only neighbours.horizon_s): the place to rest
         # must stay clear of the neighbours' predicted places after 2 s too. The tilt is not
         # gated by closing speed here (measured that way; resting, the tilt only picks a side).
-        regions = contract(hold, centres, fps, cfg.radius_m, cfg.neighbours.tilt_rad, shares,
-                           cfg.safety.map_margin_m, starts=starts)
+        regions = contract(
+            hold,
+            centres,
+            fps,
+            cfg.radius_m,
+            cfg.neighbours.tilt_rad,
+            shares,
+            cfg.safety.map_margin_m,
+            starts=starts,
+        )
         try:
-            qp = build_qp(self.problem(t_now, p, v, a, goal_terms(t_now, p, v, (), cfg), times,
-                                       regions, modes[0], modes[1], ref_speed))
+            qp = build_qp(
+                self.problem(
+                    t_now,
+                    p,
+                    v,
+                    a,
+                    goal_terms(t_now, p, v, (), cfg),
+                    times,
+                    regions,
+                    modes[0],
+                    modes[1],
+                    ref_speed,
+                )
+            )
         except QPBuildError:
             qp = None
         timings["build"] += (time.perf_counter() - tb) * 1e3
@@ -654,9 +821,18 @@ class Planner:
             return None
         return _plan_of(qp, res.x, t_now, cfg), qp, regions
 
-    def plan(self, t_now: float, p, v, a, waypoints, regions_static: Sequence[Region] | None,
-             tracks: Sequence = (), static_times: np.ndarray | None = None,
-             previous: Trajectory | None = None) -> PlanResult:
+    def plan(
+        self,
+        t_now: float,
+        p,
+        v,
+        a,
+        waypoints,
+        regions_static: Sequence[Region] | None,
+        tracks: Sequence = (),
+        static_times: np.ndarray | None = None,
+        previous: Trajectory | None = None,
+    ) -> PlanResult:
         """One feedback cycle (see the module docstring). ``waypoints``: a ``WaypointQueue``
         (advanced here) or a plain sequence of waypoints still to visit."""
         cfg = self.cfg
@@ -683,8 +859,11 @@ class Planner:
         fps = [_footprint_of(tr, neighbour_margin(v, cfg)) for tr in tracks]
         newest = [tr.newest_state() for tr in tracks]  # also the roundabout's
         speeds = approach_speeds(p, v, newest)
-        shares = (_shares(speeds, cfg.neighbours.share)
-                  if cfg.neighbours.share_by_speed else np.full(len(tracks), cfg.neighbours.share))
+        shares = (
+            _shares(speeds, cfg.neighbours.share)
+            if cfg.neighbours.share_by_speed
+            else np.full(len(tracks), cfg.neighbours.share)
+        )
         if len(fps):
             ok = np.all(np.isfinite(centres), axis=(1, 2))  # a broken prediction is skipped
             if not np.all(ok):
@@ -700,24 +879,48 @@ class Planner:
         t1 = time.perf_counter()
         if cfg.neighbours.hold_at_contact and len(fps):
             centres = hold_at_contact(centres, fps, static.p, cfg.radius_m)
-        tilts = np.where(closing_speeds(speeds) > cfg.neighbours.tilt_min_closing_mps,
-                         cfg.neighbours.tilt_rad, 0.0)
+        tilts = np.where(
+            closing_speeds(speeds) > cfg.neighbours.tilt_min_closing_mps,
+            cfg.neighbours.tilt_rad,
+            0.0,
+        )
         starts = self._starts(centres, times)
-        regions = contract(static, centres, fps, cfg.radius_m, tilts,
-                           shares, cfg.safety.map_margin_m, self._neighbour_until(t_now), starts)
+        regions = contract(
+            static,
+            centres,
+            fps,
+            cfg.radius_m,
+            tilts,
+            shares,
+            cfg.safety.map_margin_m,
+            self._neighbour_until(t_now),
+            starts,
+        )
         t2 = time.perf_counter()
         timings["prediction"] = (t1 - t0) * 1e3
         timings["contraction"] = (t2 - t1) * 1e3
 
         terms = goal_terms(t_now, p, v, wps, cfg)
         if cfg.roundabout.enabled and wps:
-            _add_roundabout(terms, t_now, p, wps[0], newest,
-                            np.array([tr.radius_m for tr in tracks], float), cfg)
-        ref_speed = (np.linalg.norm(evaluate(prev, times, 1), axis=1) if prev is not None
-                     else np.zeros(len(times)))
+            _add_roundabout(
+                terms,
+                t_now,
+                p,
+                wps[0],
+                newest,
+                np.array([tr.radius_m for tr in tracks], float),
+                cfg,
+            )
+        ref_speed = (
+            np.linalg.norm(evaluate(prev, times, 1), axis=1)
+            if prev is not None
+            else np.zeros(len(times))
+        )
         if cfg.safety.mode == "hull":
-            attempts = [("none", self.solver, "hull", cfg.safety.hull_dyn),
-                        ("samples", self.samples_solver, "samples", "samples")]
+            attempts = [
+                ("none", self.solver, "hull", cfg.safety.hull_dyn),
+                ("samples", self.samples_solver, "samples", "samples"),
+            ]
         else:
             attempts = [("none", self.solver, "samples", "samples")]
         attempts.append(("knots", self.relaxed_solver, "samples", "knots"))
@@ -725,8 +928,11 @@ class Planner:
         for label, solver, reg_mode, dyn_mode in attempts:
             tb = time.perf_counter()
             try:
-                qp = build_qp(self.problem(t_now, p, v, a, terms, times, regions, reg_mode,
-                                           dyn_mode, ref_speed))
+                qp = build_qp(
+                    self.problem(
+                        t_now, p, v, a, terms, times, regions, reg_mode, dyn_mode, ref_speed
+                    )
+                )
             except QPBuildError:
                 qp = None
             timings["build"] += (time.perf_counter() - tb) * 1e3
@@ -739,24 +945,35 @@ class Planner:
                 rows, nvars = qp.G.shape[0] + qp.A.shape[0], qp.n
             if res.solved:
                 traj = _plan_of(qp, res.x, t_now, cfg)
-                if (cfg.neighbours.yield_intrusion_m > 0 and terms.goals
-                        and neighbour_intrusion(traj, regions, t_now + cfg.neighbours.yield_horizon_s)
-                        > cfg.neighbours.yield_intrusion_m):
-                    yielded = self._yield(t_now, p, v, a, times, static,
-                                          (centres, fps, shares, starts), (reg_mode, dyn_mode),
-                                          ref_speed, timings)
+                if (
+                    cfg.neighbours.yield_intrusion_m > 0
+                    and terms.goals
+                    and neighbour_intrusion(traj, regions, t_now + cfg.neighbours.yield_horizon_s)
+                    > cfg.neighbours.yield_intrusion_m
+                ):
+                    yielded = self._yield(
+                        t_now,
+                        p,
+                        v,
+                        a,
+                        times,
+                        static,
+                        (centres, fps, shares, starts),
+                        (reg_mode, dyn_mode),
+                        ref_speed,
+                        timings,
+                    )
                     if yielded is not None:
                         traj, qp, regions = yielded
                         label = "yield"
                 self.last, self.last_qp = traj, qp
-                return PlanResult(traj, status, iters, label, timings, regions, times, rows,
-                                  nvars)
+                return PlanResult(traj, status, iters, label, timings, regions, times, rows, nvars)
         if _previous_ok(prev, t_now, p, v, cfg, regions):
-            traj = Trajectory(stamp=t_now, t0=prev.t0, dt_knot=prev.dt_knot, degree=prev.degree,
-                              ctrl=prev.ctrl)
+            traj = Trajectory(
+                stamp=t_now, t0=prev.t0, dt_knot=prev.dt_knot, degree=prev.degree, ctrl=prev.ctrl
+            )
             self.last = traj
-            return PlanResult(traj, status, iters, "previous", timings, regions, times, rows,
-                              nvars)
+            return PlanResult(traj, status, iters, "previous", timings, regions, times, rows, nvars)
         traj = brake_trajectory(t_now, p, v, a, cfg)
         self.last = traj
         return PlanResult(traj, status, iters, "brake", timings, regions, times, rows, nvars)

@@ -123,7 +123,7 @@ class QP:
     def ctrl(self, x: np.ndarray) -> np.ndarray:
         """Solution vector -> control points (m x 2, world frame); slack variables follow."""
         m = self.spec.n_ctrl
-        return np.c_[x[:m], x[m:2 * m]] + self.origin
+        return np.c_[x[:m], x[m : 2 * m]] + self.origin
 
 
 def _dirs(n: int) -> tuple[np.ndarray, float]:
@@ -234,8 +234,9 @@ def _dyn_rows(spec: SplineSpec, t_ns: bytes | None, r: int, limit_dirs: int) -> 
 def _dyn_rows_along(spec: SplineSpec, t_ns: bytes | None, r: int, dirs: np.ndarray) -> np.ndarray:
     """``_dyn_rows`` for any direction rows ``dirs`` (uncached: a turned polygon)."""
     B = diff_matrix(spec, r) if t_ns is None else _rows_at(spec, t_ns, r)
-    return np.vstack([_two_axis_rows(np.repeat(dirs[None, i], B.shape[0], 0), B)
-                      for i in range(len(dirs))])
+    return np.vstack(
+        [_two_axis_rows(np.repeat(dirs[None, i], B.shape[0], 0), B) for i in range(len(dirs))]
+    )
 
 
 def _with_end(t: np.ndarray, end: float) -> np.ndarray:
@@ -340,8 +341,10 @@ def build_qp(pb: PlanProblem) -> QP:
         dirs = _turned(dirs, yaw)
 
     def dyn_rows(t_ns: bytes | None, r: int) -> np.ndarray:
-        return (_dyn_rows_along(spec, t_ns, r, dirs) if yaw
-                else _dyn_rows(spec, t_ns, r, pb.limit_dirs))
+        return (
+            _dyn_rows_along(spec, t_ns, r, dirs) if yaw else _dyn_rows(spec, t_ns, r, pb.limit_dirs)
+        )
+
     lims = [None if lim is None else float(lim) for lim in pb.limits]
     v_lim = lims[0] if lims else None
     v_reach = max(_speed_bound(v_lim, pb.limit_dirs), float(np.hypot(*v0))) if v_lim else None
@@ -357,8 +360,9 @@ def build_qp(pb: PlanProblem) -> QP:
     nb_rows = map_rows = (np.zeros(0, int), np.zeros(0, int))  # (rows of G, slack groups)
     if len(regs) and pb.region_mode == "samples":
         G_r, h_r, kept = _sample_region_rows(pb, B0, dt_k, k_of, ra, rs, v0, init, v_reach)
-        nb_rows, map_rows = _slack_rows(0, rsrc[kept] == SRC_NEIGHBOUR, k_of[kept], seg_k,
-                                        nb_group, slot[kept])
+        nb_rows, map_rows = _slack_rows(
+            0, rsrc[kept] == SRC_NEIGHBOUR, k_of[kept], seg_k, nb_group, slot[kept]
+        )
         g_parts.append(G_r)
         hi_parts.append(h_r)
         lo_parts.append(-np.inf)
@@ -377,10 +381,12 @@ def build_qp(pb: PlanProblem) -> QP:
         off = ~at_samples
         G_r, h_r = _hull_region_rows(pb, dt_k, k_of[off], ra[off], rs[off], v_reach)
         k_s = k_of[at_samples]
-        G_n, h_n, kept = _sample_region_rows(pb, B0, dt_k, k_s, ra[at_samples],
-                                             rs[at_samples], v0, init, v_reach)
-        nb_rows, map_rows = _slack_rows(len(h_r), nb[at_samples][kept], k_s[kept], seg_k,
-                                        nb_group, slot[at_samples][kept])
+        G_n, h_n, kept = _sample_region_rows(
+            pb, B0, dt_k, k_s, ra[at_samples], rs[at_samples], v0, init, v_reach
+        )
+        nb_rows, map_rows = _slack_rows(
+            len(h_r), nb[at_samples][kept], k_s[kept], seg_k, nb_group, slot[at_samples][kept]
+        )
         g_parts += [G_r, G_n]
         hi_parts += [h_r, h_n]
         lo_parts += [-np.inf, -np.inf]
@@ -434,9 +440,14 @@ def build_qp(pb: PlanProblem) -> QP:
     # ---- slack variables and layout ---------------------------------------------------------
     # Soft region rows (see _slack_layout): one slack column per used group after the control
     # points, its bounds as rows after the others. Everything is written into its final place.
-    groups = [(w, rows, cap) for w, rows, cap in (
-        (pb.nb_slack_weight, nb_rows, 10.0),
-        (pb.map_slack_weight, map_rows, pb.map_slack_max_m)) if w > 0 and len(rows[0])]
+    groups = [
+        (w, rows, cap)
+        for w, rows, cap in (
+            (pb.nb_slack_weight, nb_rows, 10.0),
+            (pb.map_slack_weight, map_rows, pb.map_slack_max_m),
+        )
+        if w > 0 and len(rows[0])
+    ]
     r_i, c_i, w_s, caps = _slack_layout(groups, nv)
     n_new = len(w_s)
     n_x = nv + n_new
@@ -447,9 +458,9 @@ def build_qp(pb: PlanProblem) -> QP:
     at = 0
     for part, lo, hi in zip(g_parts, lo_parts, hi_parts, strict=True):
         k = len(hi)
-        G[at:at + k, :nv] = part
-        h_l[at:at + k] = lo
-        h_u[at:at + k] = hi
+        G[at : at + k, :nv] = part
+        h_l[at : at + k] = lo
+        h_u[at : at + k] = hi
         at += k
     A = np.zeros((2 * len(per_axis), n_x))
     A[0::2, :m] = per_axis
@@ -466,8 +477,21 @@ def build_qp(pb: PlanProblem) -> QP:
         h_l[n_g:] = 0.0
         h_u[n_g:] = caps
     meta["slack_vars"] = n_new
-    return QP(P=Pm, c=c, A=A, b=b, G=G, h_l=h_l, h_u=h_u, x_l=None, x_u=None, spec=spec,
-              t0_s=t0, origin=origin, meta=meta)
+    return QP(
+        P=Pm,
+        c=c,
+        A=A,
+        b=b,
+        G=G,
+        h_l=h_l,
+        h_u=h_u,
+        x_l=None,
+        x_u=None,
+        spec=spec,
+        t0_s=t0,
+        origin=origin,
+        meta=meta,
+    )
 
 
 def _slack_layout(groups, nv: int):
@@ -518,8 +542,14 @@ def _slack_layout(groups, nv: int):
     return tuple(np.concatenate(x) for x in (r_i, c_i, w, caps))
 
 
-def _slack_rows(first: int, is_nb: np.ndarray, k: np.ndarray, seg_k: np.ndarray,
-                nb_group: np.ndarray, col: np.ndarray) -> tuple[tuple, tuple]:
+def _slack_rows(
+    first: int,
+    is_nb: np.ndarray,
+    k: np.ndarray,
+    seg_k: np.ndarray,
+    nb_group: np.ndarray,
+    col: np.ndarray,
+) -> tuple[tuple, tuple]:
     """Slack assignments ``(rows of G, groups)`` of region rows ``first, first + 1, ...``
     (``is_nb``: a neighbour row; ``k``: its sample; ``col``: its column, one per neighbour as
     ``contract`` lays them out): every neighbour row, in its time group ``nb_group`` *and* its
@@ -534,8 +564,10 @@ def _slack_rows(first: int, is_nb: np.ndarray, k: np.ndarray, seg_k: np.ndarray,
     i = first + np.arange(len(k))
     on_map = ~is_nb & (seg_k[k] == 0)
     n_col = int(col.max()) + 1 if len(col) else 1
-    return ((i[is_nb], nb_group[k[is_nb]] * n_col + col[is_nb]),
-            (i[on_map], np.zeros(int(on_map.sum()), int)))
+    return (
+        (i[is_nb], nb_group[k[is_nb]] * n_col + col[is_nb]),
+        (i[on_map], np.zeros(int(on_map.sum()), int)),
+    )
 
 
 def _sample_region_rows(pb, B0, dt_k, k_of, ra, rs, v0, init, v_reach):
@@ -614,7 +646,7 @@ def _hull_region_rows(pb, dt_k, k_of, ra, rs, v_reach):
         if pb.hull_samples > 0:
             ks = np.flatnonzero(seg_k == j)
             if len(ks) > pb.hull_samples == 1:
-                pick = ks[len(ks) // 2:len(ks) // 2 + 1]  # the middle: robust to a shifted t0
+                pick = ks[len(ks) // 2 : len(ks) // 2 + 1]  # the middle: robust to a shifted t0
             elif len(ks) > pb.hull_samples:
                 pick = ks[np.round(np.linspace(0, len(ks) - 1, pb.hull_samples)).astype(int)]
                 in_seg &= np.isin(k_of, pick)
@@ -684,8 +716,11 @@ def _add_obstacle_cost(pb, Pm, c, B0, k_of, ra, rb, rsrc, rp) -> None:
     kp = pb.obs_kp
     # Cap the exponent so a plan already inside the threshold gets a strong, finite push.
     expo = np.minimum(-kp * (s0[sel] - pb.obs_rho_m), 4.0)
-    ds = pb.tau_s * (np.ones(len(rp)) if pb.ref_speed_mps is None
-                     else np.asarray(pb.ref_speed_mps, float).reshape(-1))
+    ds = pb.tau_s * (
+        np.ones(len(rp))
+        if pb.ref_speed_mps is None
+        else np.asarray(pb.ref_speed_mps, float).reshape(-1)
+    )
     phi = pb.obs_weight * ds[k_of[sel]] * np.exp(expo)
     d1 = -kp * phi
     # Curvature |phi'|/L instead of phi'' = K_p |phi'|: the exact Taylor model of a decreasing

@@ -135,8 +135,15 @@ class RegionSet(Sequence):
         """The regions at indices ``idx`` (optionally re-stamped with ``times``)."""
         idx = np.asarray(idx, int)
         t = self.t[idx] if times is None else times
-        return RegionSet(t, self.p[idx], self.A[idx], self.b[idx], self.src[idx],
-                         self.valid[idx], self.shrink[idx])
+        return RegionSet(
+            t,
+            self.p[idx],
+            self.A[idx],
+            self.b[idx],
+            self.src[idx],
+            self.valid[idx],
+            self.shrink[idx],
+        )
 
     def __len__(self) -> int:
         return int(self.t.size)
@@ -149,8 +156,9 @@ class RegionSet(Sequence):
         if not 0 <= k < len(self):
             raise IndexError(k)
         v = self.valid[k]
-        return Region(self.t[k], self.p[k], self.A[k][v], self.b[k][v], self.src[k][v],
-                      self.shrink[k][v])
+        return Region(
+            self.t[k], self.p[k], self.A[k][v], self.b[k][v], self.src[k][v], self.shrink[k][v]
+        )
 
     def __iter__(self):
         return (self[k] for k in range(len(self)))
@@ -233,8 +241,9 @@ def range_regions(times_s: np.ndarray, points_k: np.ndarray, range_m: float) -> 
     pts = np.asarray(points_k, float).reshape(-1, 2)
     a, b = _range_rows(pts, float(range_m))
     n_k = len(pts)
-    return RegionSet(times_s, pts, a.copy(), b, np.full((n_k, 4), SRC_RANGE, np.uint8),
-                     np.ones((n_k, 4), bool))
+    return RegionSet(
+        times_s, pts, a.copy(), b, np.full((n_k, 4), SRC_RANGE, np.uint8), np.ones((n_k, 4), bool)
+    )
 
 
 def build_static_regions(
@@ -287,8 +296,10 @@ def build_static_regions(
     lo = pts - range_m
     hi = pts + range_m
     out_of_range = (
-        (bb[None, :, 0] >= hi[:, None, 0]) | (bb[None, :, 2] <= lo[:, None, 0])
-        | (bb[None, :, 1] >= hi[:, None, 1]) | (bb[None, :, 3] <= lo[:, None, 1])
+        (bb[None, :, 0] >= hi[:, None, 0])
+        | (bb[None, :, 2] <= lo[:, None, 0])
+        | (bb[None, :, 1] >= hi[:, None, 1])
+        | (bb[None, :, 3] <= lo[:, None, 1])
     )
     cand = valid & ~out_of_range
     # sep[k, i, j]: row of obstacle i at sample k has all of obstacle j on its far side.
@@ -399,8 +410,12 @@ def build_corridor_regions(
         for j, o in enumerate(uniq):
             a[:, j], b[:, j], _ = _obstacle_rows(o, pts)
         bb = np.array([_bbox(o) for o in uniq])
-        near = ~((bb[None, :, 0] >= hi[:, None, 0]) | (bb[None, :, 2] <= lo[:, None, 0])
-                 | (bb[None, :, 1] >= hi[:, None, 1]) | (bb[None, :, 3] <= lo[:, None, 1]))
+        near = ~(
+            (bb[None, :, 0] >= hi[:, None, 0])
+            | (bb[None, :, 2] <= lo[:, None, 0])
+            | (bb[None, :, 1] >= hi[:, None, 1])
+            | (bb[None, :, 3] <= lo[:, None, 1])
+        )
         use_point = near.sum(axis=1) > max_rows
         ca, cb = a[seeds], b[seeds]  # candidates: n_j x S(c) x n_o (x 2)
         # room[j, c, o, s]: how far seed point s is inside candidate row c of obstacle o.
@@ -419,8 +434,7 @@ def build_corridor_regions(
     src_j[:, n_o:] = SRC_RANGE
     out = RegionSet(t, pts, A_j[seg_idx], B_j[seg_idx], src_j[seg_idx], ok_j[seg_idx])
     if np.any(use_point):
-        point_rs = build_static_regions(pts, [obstacles] * n_k, range_m, max_obstacles,
-                                        times_s=t)
+        point_rs = build_static_regions(pts, [obstacles] * n_k, range_m, max_obstacles, times_s=t)
         idx = np.flatnonzero(use_point[seg_idx])
         width = max(out.A.shape[1], point_rs.A.shape[1])
         out = _pad(out, width)
@@ -436,12 +450,20 @@ def _pad(rs: RegionSet, width: int) -> RegionSet:
     if extra <= 0:
         return rs
     rows = ((0, 0), (0, extra))
-    return RegionSet(rs.t, rs.p, np.pad(rs.A, (*rows, (0, 0))), np.pad(rs.b, rows),
-                     np.pad(rs.src, rows), np.pad(rs.valid, rows), np.pad(rs.shrink, rows))
+    return RegionSet(
+        rs.t,
+        rs.p,
+        np.pad(rs.A, (*rows, (0, 0))),
+        np.pad(rs.b, rows),
+        np.pad(rs.src, rows),
+        np.pad(rs.valid, rows),
+        np.pad(rs.shrink, rows),
+    )
 
 
-def hold_at_contact(centres: np.ndarray, footprints: Sequence[Footprint], points: np.ndarray,
-                    own_radius_m: float) -> np.ndarray:
+def hold_at_contact(
+    centres: np.ndarray, footprints: Sequence[Footprint], points: np.ndarray, own_radius_m: float
+) -> np.ndarray:
     """Each neighbour's predicted centres (N x K x 2, m) held, from the first sample where its
     footprint would overlap this robot's reference point (``points``, K x 2) on, at its centre
     of the sample before: a neighbour that keeps its own share of the gap stops short of this
@@ -455,12 +477,13 @@ def hold_at_contact(centres: np.ndarray, footprints: Sequence[Footprint], points
     hit = free < 0.0
     first = np.where(hit.any(axis=1), np.argmax(hit, axis=1), -1)
     for j in np.flatnonzero(first > 0):
-        C[j, first[j]:] = C[j, first[j] - 1]
+        C[j, first[j] :] = C[j, first[j] - 1]
     return C
 
 
-def _nearest_on_swept_square(P: np.ndarray, S: np.ndarray, C: np.ndarray,
-                             half: np.ndarray) -> np.ndarray:
+def _nearest_on_swept_square(
+    P: np.ndarray, S: np.ndarray, C: np.ndarray, half: np.ndarray
+) -> np.ndarray:
     """The point nearest to ``P`` (K x 1 x 2) of each axis-aligned square of half-width ``half``
     (N) swept from ``S`` to ``C`` (K x N x 2); ``P`` itself where it lies inside (as clipping to
     one square gives). The swept square is the hull of both squares' corners; its boundary lies
@@ -475,20 +498,26 @@ def _nearest_on_swept_square(P: np.ndarray, S: np.ndarray, C: np.ndarray,
     seg_b = np.concatenate([b_s, b_c, a_c], axis=2)
     e = seg_b - seg_a
     w = P[:, :, None, :] - seg_a
-    u = np.clip(np.einsum("knsd,knsd->kns", w, e)
-                / np.maximum(np.einsum("knsd,knsd->kns", e, e), 1e-18), 0.0, 1.0)
+    u = np.clip(
+        np.einsum("knsd,knsd->kns", w, e) / np.maximum(np.einsum("knsd,knsd->kns", e, e), 1e-18),
+        0.0,
+        1.0,
+    )
     q = seg_a + u[..., None] * e
     best = np.argmin(np.einsum("knsd,knsd->kns", q - P[:, :, None, :], q - P[:, :, None, :]), 2)
     q = np.take_along_axis(q, best[..., None, None], axis=2)[:, :, 0]
     n = q - P
-    lowest = np.minimum(np.einsum("kncd,knd->knc", a_s, n).min(axis=2),
-                        np.einsum("kncd,knd->knc", a_c, n).min(axis=2))
+    lowest = np.minimum(
+        np.einsum("kncd,knd->knc", a_s, n).min(axis=2),
+        np.einsum("kncd,knd->knc", a_c, n).min(axis=2),
+    )
     inside = lowest < np.einsum("knd,knd->kn", np.broadcast_to(P, n.shape), n) - 1e-12
     return np.where(inside[..., None], np.broadcast_to(P, q.shape), q)
 
 
-def brake_starts(centres: np.ndarray, times_s: np.ndarray, decel_mps2: float,
-                 window_s: float = math.inf) -> np.ndarray:
+def brake_starts(
+    centres: np.ndarray, times_s: np.ndarray, decel_mps2: float, window_s: float = math.inf
+) -> np.ndarray:
     """Where each neighbour would be at each sample time (N x K x 2, m) had it begun braking at
     ``decel_mps2`` along its predicted path (``centres``, N x K x 2, at ``times_s``) at the first
     sample: the near end of the stretch of path it can be on then, if it neither speeds up beyond
@@ -630,7 +659,8 @@ def contract(
         # frozen row (the old plan runs through the neighbour) asks the robot to stay put.
         free = gap - r_own
         nb_b = np.einsum("kjd,kd->kj", a, pts) + np.where(
-            frozen, gap, r_own + np.where(free < 0.0, 0.5, share) * free)
+            frozen, gap, r_own + np.where(free < 0.0, 0.5, share) * free
+        )
         # Enters the (unshrunk) static region: no static row separates it; and within the
         # neighbour horizon (a region without a time, NaN, counts as within).
         dots = np.einsum("krd,kjd->krj", sa, C)
@@ -670,8 +700,9 @@ def contract(
     out = RegionSet(rs.t, pts, A, b, src, valid, shrink)
     conflict = np.flatnonzero((valid & ~static & (slack < r_own)).any(axis=1))
     if conflict.size:
-        empty = conflict[~_has_point(A[conflict], (b - shrink)[conflict], valid[conflict],
-                                     pts[conflict])]
+        empty = conflict[
+            ~_has_point(A[conflict], (b - shrink)[conflict], valid[conflict], pts[conflict])
+        ]
         for k in empty:
             v = valid[k]
             if len(polygon(A[k][v], (b[k] - shrink[k])[v], pts[k], big_m=1e4)) < 3:
@@ -680,8 +711,9 @@ def contract(
     return out
 
 
-def _has_point(A: np.ndarray, b: np.ndarray, valid: np.ndarray, start: np.ndarray,
-               iters: int = 12) -> np.ndarray:
+def _has_point(
+    A: np.ndarray, b: np.ndarray, valid: np.ndarray, start: np.ndarray, iters: int = 12
+) -> np.ndarray:
     """Cheap non-emptiness witness per region (K x R rows): project the start point onto the most
     violated row a few times. True = a feasible point was found (False is inconclusive)."""
     x = start.copy()

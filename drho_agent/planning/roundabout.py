@@ -24,8 +24,9 @@ import math
 import numpy as np
 
 
-def meeting_points(p, u, speed_mps: float, radius_m: float, p_nb, v_nb, radius_nb,
-                   horizon_s: float, clear_m: float) -> np.ndarray:
+def meeting_points(
+    p, u, speed_mps: float, radius_m: float, p_nb, v_nb, radius_nb, horizon_s: float, clear_m: float
+) -> np.ndarray:
     """Where this robot (at ``p``, running straight along unit ``u`` at ``speed_mps``) and each
     neighbour (rows of ``p_nb``, ``v_nb``: N x 2 m and m/s at the same time, constant velocity;
     ``radius_nb``: N radii or one) come within ``radius_m + radius_j + clear_m`` of each other
@@ -81,9 +82,19 @@ def tangent_direction(p, target, centre, ring_m: float) -> np.ndarray | None:
     return np.array([c * w[0] - s * w[1], s * w[0] + c * w[1]])
 
 
-def roundabout_direction(p, target, speed_mps: float, radius_m: float, p_nb, v_nb, radius_nb,
-                         horizon_s: float, clear_m: float, gap_m: float,
-                         min_conflicts: int) -> np.ndarray | None:
+def roundabout_direction(
+    p,
+    target,
+    speed_mps: float,
+    radius_m: float,
+    p_nb,
+    v_nb,
+    radius_nb,
+    horizon_s: float,
+    clear_m: float,
+    gap_m: float,
+    min_conflicts: int,
+) -> np.ndarray | None:
     """The direction to head in now (unit), or None to head straight for ``target``: the
     tangent of ``tangent_direction`` around the mean meeting point when at least
     ``min_conflicts`` neighbours (``p_nb, v_nb, radius_nb`` as for ``meeting_points``) would
@@ -93,8 +104,9 @@ def roundabout_direction(p, target, speed_mps: float, radius_m: float, p_nb, v_n
     dist = float(np.hypot(*d))
     if dist < 1e-9:
         return None
-    pts = meeting_points(p, d / dist, speed_mps, radius_m, p_nb, v_nb, radius_nb, horizon_s,
-                         clear_m)
+    pts = meeting_points(
+        p, d / dist, speed_mps, radius_m, p_nb, v_nb, radius_nb, horizon_s, clear_m
+    )
     if len(pts) < max(1, min_conflicts):
         return None
     ring = ring_radius_m(len(pts) + 1, radius_m, gap_m)

@@ -70,8 +70,14 @@ def check_qp(P, c, A, b, G, h_l, h_u) -> str:
 class QPSolver:
     """``solve(qp) -> SolveResult``; keeps one PIQP workspace per structure."""
 
-    def __init__(self, pad_to: int = 1, eps_abs: float = 1e-6, eps_rel: float = 1e-7,
-                 max_iter: int = 100, preconditioner_iter: int = 10) -> None:
+    def __init__(
+        self,
+        pad_to: int = 1,
+        eps_abs: float = 1e-6,
+        eps_rel: float = 1e-7,
+        max_iter: int = 100,
+        preconditioner_iter: int = 10,
+    ) -> None:
         if pad_to < 1:
             raise SolverError("pad_to must be >= 1")
         self.pad_to = int(pad_to)
@@ -125,8 +131,11 @@ class QPSolver:
         if self.pad_to > 1:
             cap = -(-max(n_in, 1) // self.pad_to) * self.pad_to
             # Hysteresis of one block, so a count hovering at a boundary does not re-setup.
-            if (self._key is not None and self._key[:2] == (n, A.shape[0])
-                    and n_in <= self._key[2] <= cap + self.pad_to):
+            if (
+                self._key is not None
+                and self._key[:2] == (n, A.shape[0])
+                and n_in <= self._key[2] <= cap + self.pad_to
+            ):
                 cap = self._key[2]
         if cap > n_in:
             extra = cap - n_in
@@ -136,10 +145,15 @@ class QPSolver:
         key = (n, A.shape[0], cap)
         F = np.asfortranarray
         args = (
-            F(P), c,
-            F(A) if A.shape[0] else None, b if A.shape[0] else None,
-            F(G) if cap else None, h_l if cap else None, h_u if cap else None,
-            None, None,
+            F(P),
+            c,
+            F(A) if A.shape[0] else None,
+            b if A.shape[0] else None,
+            F(G) if cap else None,
+            h_l if cap else None,
+            h_u if cap else None,
+            None,
+            None,
         )
         try:
             if self._solver is None or key != self._key:

@@ -24,14 +24,19 @@ STALL_SPEED_FRACTION = 0.1
 class PlanStep:
     """One robot's planner with its waypoints, stall trigger and guide point."""
 
-    def __init__(self, cfg: PlannerConfig, waypoints: Sequence[Waypoint] = (),
-                 goal_tol_m: float | None = None) -> None:
+    def __init__(
+        self,
+        cfg: PlannerConfig,
+        waypoints: Sequence[Waypoint] = (),
+        goal_tol_m: float | None = None,
+    ) -> None:
         self.cfg = cfg
         self.planner = Planner(cfg)
         tol = cfg.goal_tol_m if goal_tol_m is None else goal_tol_m
         self.waypoints = WaypointQueue(list(waypoints), tol_m=tol)
-        self.stall = StallTrigger(STALL_SPEED_FRACTION * cfg.v_max_mps, cfg.guide.after_s,
-                                  cfg.guide.progress_s)
+        self.stall = StallTrigger(
+            STALL_SPEED_FRACTION * cfg.v_max_mps, cfg.guide.after_s, cfg.guide.progress_s
+        )
         # (sim s it was computed, guide point or None); replaced whole, so another thread may
         # read it while the guide runs.
         self.via: tuple[float, np.ndarray | None] = (-1e9, None)
@@ -71,23 +76,46 @@ class PlanStep:
         wps = self.waypoints.remaining()
         target = wps[0].p if wps else None
         dist = float(np.hypot(*(np.asarray(target) - p))) if wps else None
-        return self.stall.update(t_s, float(np.hypot(*v)),
-                                 self.waypoints.at_final(p) or not wps, target, dist)
+        return self.stall.update(
+            t_s, float(np.hypot(*v)), self.waypoints.at_final(p) or not wps, target, dist
+        )
 
     def targets(self, t_s: float) -> list[Waypoint]:
         """What this cycle plans for: the remaining waypoints, or a fresh guide point in their
         place while the guide is engaged."""
         wps = self.waypoints.remaining()
         t_via, via = self.via
-        if (self.stall.engaged and wps and via is not None
-                and t_s - t_via <= self.cfg.guide.max_age_s):
+        if (
+            self.stall.engaged
+            and wps
+            and via is not None
+            and t_s - t_via <= self.cfg.guide.max_age_s
+        ):
             return [Waypoint(p=via)]
         return wps
 
-    def cycle(self, t_s: float, p, v, a, tracks: Sequence, static_times=None,
-              static_regions=None, previous=None) -> PlanResult:
+    def cycle(
+        self,
+        t_s: float,
+        p,
+        v,
+        a,
+        tracks: Sequence,
+        static_times=None,
+        static_regions=None,
+        previous=None,
+    ) -> PlanResult:
         """One cycle from the robot's state (m, m/s, m/s^2 at ``t_s``): advance, targets, plan.
         ``static_times``/``static_regions``: the preparation phase's regions along the last plan."""
         self.advance(t_s, p, v)
-        return self.planner.plan(t_s, p, v, a, self.targets(t_s), static_regions, tracks,
-                                 static_times=static_times, previous=previous)
+        return self.planner.plan(
+            t_s,
+            p,
+            v,
+            a,
+            self.targets(t_s),
+            static_regions,
+            tracks,
+            static_times=static_times,
+            previous=previous,
+        )

@@ -144,8 +144,10 @@ class Track:
 
     def __repr__(self) -> str:
         t, p = self.newest_s, self._buf[self._n - 1, 1:3]
-        return (f"Track(newest={t:.3f}, p={p.round(3).tolist()}, n={self.n_states}, "
-                f"size={self.size.tolist()})")
+        return (
+            f"Track(newest={t:.3f}, p={p.round(3).tolist()}, n={self.n_states}, "
+            f"size={self.size.tolist()})"
+        )
 
 
 class Tracker:
@@ -158,8 +160,16 @@ class Tracker:
         # (stamp, key) of every key in _seen with a comparable stamp, to expire them in order;
         # keys stamped NaN are dropped at the end of the update that added them.
         self._seen_heap: list[tuple[float, bytes]] = []
-        self.counts = {"duplicate": 0, "stale": 0, "future": 0, "bad_size": 0, "too_many": 0,
-                       "rejected": 0, "created": 0, "expired": 0}
+        self.counts = {
+            "duplicate": 0,
+            "stale": 0,
+            "future": 0,
+            "bad_size": 0,
+            "too_many": 0,
+            "rejected": 0,
+            "created": 0,
+            "expired": 0,
+        }
 
     @property
     def tracks(self) -> list[Track]:
@@ -253,8 +263,10 @@ class Tracker:
         g_p = cfg.gate_pos_m + 0.5 * cfg.gate_acc_mps2 * dt * dt
         g_v = cfg.gate_vel_mps + cfg.gate_acc_mps2 * np.abs(dt)
         cost = (e_p / g_p) ** 2 + (e_v / g_v) ** 2
-        sizes_ok = _sizes_match_padded(np.array([_pad_size(s.size) for s in group]),
-                                       np.array([tr._size_pad for tr in self._tracks]))
+        sizes_ok = _sizes_match_padded(
+            np.array([_pad_size(s.size) for s in group]),
+            np.array([tr._size_pad for tr in self._tracks]),
+        )
         ok = (e_p <= g_p) & (e_v <= g_v) & sizes_ok
         return np.where(ok, cost, np.inf)
 
@@ -288,8 +300,10 @@ def _pad_size(size) -> np.ndarray:
 
 def _sizes_match(state_sizes: list, track_sizes: list) -> np.ndarray:
     """(states x tracks) whether the size numbers agree (a robot's size does not change)."""
-    return _sizes_match_padded(np.array([_pad_size(sz) for sz in state_sizes]).reshape(-1, 3),
-                               np.array([_pad_size(sz) for sz in track_sizes]).reshape(-1, 3))
+    return _sizes_match_padded(
+        np.array([_pad_size(sz) for sz in state_sizes]).reshape(-1, 3),
+        np.array([_pad_size(sz) for sz in track_sizes]).reshape(-1, 3),
+    )
 
 
 def _sizes_match_padded(pad: np.ndarray, tpad: np.ndarray) -> np.ndarray:
@@ -343,13 +357,20 @@ def _refit(tracks: list) -> None:
     newest = W[rows, last]
     span = newest[:, 0] - W[:, 0, 0]
     v_seen = np.sqrt(W[..., 3] * W[..., 3] + W[..., 4] * W[..., 4]).max(axis=1)
-    use = [r for r in range(len(tracks))
-           if counts[r] >= cfg.min_states and span[r] >= cfg.min_span_s]
+    use = [
+        r for r in range(len(tracks)) if counts[r] >= cfg.min_states and span[r] >= cfg.min_span_s
+    ]
     fits = [None] * len(tracks)
     if use:
         n_use = max(counts[r] for r in use)
-        fits = _fit_padded(lambda r: tracks[r].window(), len(tracks), use, W[use, :n_use],
-                           np.array([counts[r] for r in use]), cfg)
+        fits = _fit_padded(
+            lambda r: tracks[r].window(),
+            len(tracks),
+            use,
+            W[use, :n_use],
+            np.array([counts[r] for r in use]),
+            cfg,
+        )
     _set_many([tr._predictor for tr in tracks], newest, v_seen.tolist(), fits)
     for tr in tracks:
         tr._dirty = False

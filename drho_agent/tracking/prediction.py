@@ -57,8 +57,10 @@ class PolyFit:
     def evaluate(self, t_s: np.ndarray, derivative: int = 0) -> np.ndarray:
         """(n x 2) values of the ``derivative``-th time derivative at ``t_s``."""
         s = (np.asarray(t_s, float).reshape(-1) - self.t_ref_s) / self.scale_s
-        return _monomials(s, self.coef.shape[0] - 1, derivative) @ self.coef / (
-            self.scale_s**derivative
+        return (
+            _monomials(s, self.coef.shape[0] - 1, derivative)
+            @ self.coef
+            / (self.scale_s**derivative)
         )
 
 
@@ -107,8 +109,9 @@ def fit_window(
     m1[:, 1:] = j[1:] * m0[:, :-1]
     m2 = np.zeros_like(m0)
     m2[:, 2:] = (j * (j - 1))[2:] * m0[:, :-2]
-    mat = np.vstack([m0 / cfg.sigma_p_m, m1 / (span * cfg.sigma_v_mps),
-                     m2 / (span**2 * cfg.sigma_a_mps2)])
+    mat = np.vstack(
+        [m0 / cfg.sigma_p_m, m1 / (span * cfg.sigma_v_mps), m2 / (span**2 * cfg.sigma_a_mps2)]
+    )
     rhs = np.vstack([p / cfg.sigma_p_m, v / cfg.sigma_v_mps, a / cfg.sigma_a_mps2])
     # integral over the window in t of (P''')^2 = span^-5 * integral over s in [-1, 0].
     lam = 1.0 / (cfg.jerk_sigma_mps3**2 * span)
@@ -144,8 +147,11 @@ def _power_stack(s: np.ndarray, degree: int) -> np.ndarray:
 
 def fit_windows(windows, cfg: PredictionConfig) -> list[PolyFit | None]:
     """``fit_window`` for several windows ``(t, p, v, a)`` at once: one batched 6x6 solve."""
-    use = [i for i, w in enumerate(windows) if len(w[0]) >= cfg.min_states
-           and float(np.max(w[0]) - np.min(w[0])) >= cfg.min_span_s]
+    use = [
+        i
+        for i, w in enumerate(windows)
+        if len(w[0]) >= cfg.min_states and float(np.max(w[0]) - np.min(w[0])) >= cfg.min_span_s
+    ]
     if not use:
         return [None] * len(windows)
     n_max = max(len(windows[i][0]) for i in use)
@@ -154,12 +160,14 @@ def fit_windows(windows, cfg: PredictionConfig) -> list[PolyFit | None]:
         t, p, v, a = windows[i]
         k = len(t)
         W[r, :k, 0], W[r, :k, 1:3], W[r, :k, 3:5], W[r, :k, 5:7] = t, p, v, a
-    return _fit_padded(windows.__getitem__, len(windows), use, W,
-                       np.array([len(windows[i][0]) for i in use]), cfg)
+    return _fit_padded(
+        windows.__getitem__, len(windows), use, W, np.array([len(windows[i][0]) for i in use]), cfg
+    )
 
 
-def _fit_padded(window, n_all: int, use: list, W: np.ndarray, counts: np.ndarray,
-                cfg: PredictionConfig) -> list[PolyFit | None]:
+def _fit_padded(
+    window, n_all: int, use: list, W: np.ndarray, counts: np.ndarray, cfg: PredictionConfig
+) -> list[PolyFit | None]:
     """The batched fit of ``fit_windows`` for windows ``0..n_all-1``: those in ``use`` (the
     ones long enough) stacked in ``W`` (rows [t, p, v, a], zero-padded to the longest of them,
     ``counts`` rows each). ``window(i)`` gives window i as ``(t, p, v, a)``; it is only called
@@ -180,11 +188,22 @@ def _fit_padded(window, n_all: int, use: list, W: np.ndarray, counts: np.ndarray
     m2 = np.zeros_like(m0)
     m2[..., 2:] = (j * (j - 1))[2:] * m0[..., :-2]
     # Rows scaled by 1/sigma (velocity and acceleration rows in t: 1/span^r), stacked.
-    mat = np.concatenate([m0 / cfg.sigma_p_m,
-                          m1 / (span * cfg.sigma_v_mps)[:, None, None],
-                          m2 / (span**2 * cfg.sigma_a_mps2)[:, None, None]], axis=1)
-    ys = np.concatenate([W[..., 1:3] / cfg.sigma_p_m, W[..., 3:5] / cfg.sigma_v_mps,
-                         W[..., 5:7] / cfg.sigma_a_mps2], axis=1)
+    mat = np.concatenate(
+        [
+            m0 / cfg.sigma_p_m,
+            m1 / (span * cfg.sigma_v_mps)[:, None, None],
+            m2 / (span**2 * cfg.sigma_a_mps2)[:, None, None],
+        ],
+        axis=1,
+    )
+    ys = np.concatenate(
+        [
+            W[..., 1:3] / cfg.sigma_p_m,
+            W[..., 3:5] / cfg.sigma_v_mps,
+            W[..., 5:7] / cfg.sigma_a_mps2,
+        ],
+        axis=1,
+    )
     mat_t = mat.transpose(0, 2, 1)
     lam = 1.0 / (cfg.jerk_sigma_mps3**2 * span)
     jerk = _JERK_GRAM[d] if d in _JERK_GRAM else _jerk_gram(d, -1.0, 0.0)
@@ -208,7 +227,11 @@ def _fit_padded(window, n_all: int, use: list, W: np.ndarray, counts: np.ndarray
 
 
 def _cap_speed(
-    t_s: np.ndarray, pos: np.ndarray, vel: np.ndarray, t_ref_s: float, p_ref: np.ndarray,
+    t_s: np.ndarray,
+    pos: np.ndarray,
+    vel: np.ndarray,
+    t_ref_s: float,
+    p_ref: np.ndarray,
     v_cap_mps: float,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Limit position increments after ``t_ref_s`` (and velocities) to ``v_cap_mps``."""
@@ -241,7 +264,7 @@ def predict_const_accel(
     hold = float(_accel_holds(v[None], a[None], cfg)[0])
     dt = t - stamp_s
     dta = np.clip(dt, -hold, hold)[:, None]
-    rest = (dt[:, None] - dta)
+    rest = dt[:, None] - dta
     pos = p + v * dta + 0.5 * a * dta**2 + (v + a * dta) * rest
     vel = np.broadcast_to(v + a * dta, pos.shape).copy()
     cap = float(_speed_caps(np.hypot(*v), cfg))
@@ -283,17 +306,35 @@ class Predictor:
         self._v_seen = 0.0
         self._model: tuple[bool, np.ndarray] | None = None
 
-    def refit(self, t_s: np.ndarray, p: np.ndarray, v: np.ndarray, a: np.ndarray,
-              fit: PolyFit | None | bool = False) -> None:
+    def refit(
+        self,
+        t_s: np.ndarray,
+        p: np.ndarray,
+        v: np.ndarray,
+        a: np.ndarray,
+        fit: PolyFit | None | bool = False,
+    ) -> None:
         """Window arrays (n, n x 2 each), any order. ``fit``: an already computed fit of this
         window (``fit_windows``), or False to compute it here."""
         i = int(np.argmax(t_s))
-        self._set(float(t_s[i]), p[i].copy(), v[i].copy(), a[i].copy(),
-                  float(np.max(np.linalg.norm(v, axis=1))),
-                  fit_window(t_s, p, v, a, self.cfg) if fit is False else fit)
+        self._set(
+            float(t_s[i]),
+            p[i].copy(),
+            v[i].copy(),
+            a[i].copy(),
+            float(np.max(np.linalg.norm(v, axis=1))),
+            fit_window(t_s, p, v, a, self.cfg) if fit is False else fit,
+        )
 
-    def _set(self, stamp: float, p: np.ndarray, v: np.ndarray, a: np.ndarray, v_seen: float,
-             fit: PolyFit | None) -> None:
+    def _set(
+        self,
+        stamp: float,
+        p: np.ndarray,
+        v: np.ndarray,
+        a: np.ndarray,
+        v_seen: float,
+        fit: PolyFit | None,
+    ) -> None:
         """Newest state (p, v, a: (2,) each), top speed seen in the window, and the window's fit
         (None: constant acceleration)."""
         _set_many([self], np.concatenate([[stamp], p, v, a])[None], [v_seen], [fit])
@@ -335,7 +376,7 @@ def _set_many(predictors, newest: np.ndarray, v_seen: list, fits: list) -> None:
     cfg = predictors[0].cfg
     if any(pr.cfg is not cfg for pr in predictors):
         for r, pr in enumerate(predictors):
-            _set_many([pr], newest[r:r + 1], v_seen[r:r + 1], fits[r:r + 1])
+            _set_many([pr], newest[r : r + 1], v_seen[r : r + 1], fits[r : r + 1])
         return
     models: list = [None] * len(predictors)
     ca = [r for r, fit in enumerate(fits) if fit is None]
@@ -353,16 +394,18 @@ def _set_many(predictors, newest: np.ndarray, v_seen: list, fits: list) -> None:
         for r, row in zip(poly, _poly_rows(newest, v_seen, fits, poly, cfg), strict=True):
             models[r] = (True, row)
     stamps = newest[:, 0].tolist()
-    for pr, t, nw, vs, fit, model in zip(predictors, stamps, newest, v_seen, fits, models,
-                                         strict=True):
+    for pr, t, nw, vs, fit, model in zip(
+        predictors, stamps, newest, v_seen, fits, models, strict=True
+    ):
         pr._newest = (t, nw[1:3], nw[3:5], nw[5:7])
         pr._v_seen = vs
         pr._fit = fit
         pr._model = model
 
 
-def _poly_rows(newest: np.ndarray, v_seen: list, fits: list, poly: list,
-               cfg: PredictionConfig) -> np.ndarray:
+def _poly_rows(
+    newest: np.ndarray, v_seen: list, fits: list, poly: list, cfg: PredictionConfig
+) -> np.ndarray:
     """The ``_model`` rows of the polynomial predictors ``poly`` (see ``Predictor``)."""
     coef = np.stack([np.asarray(fits[r].coef, float) for r in poly])  # R x (d+1) x 2
     deg = coef.shape[1] - 1
@@ -387,8 +430,9 @@ def _speed(x: np.ndarray) -> np.ndarray:
     return np.sqrt(np.einsum("...i,...i->...", x, x))
 
 
-def _cap_speed_rows(t: np.ndarray, pos: np.ndarray, t_ref: np.ndarray, p_ref: np.ndarray,
-                    cap: np.ndarray) -> np.ndarray:
+def _cap_speed_rows(
+    t: np.ndarray, pos: np.ndarray, t_ref: np.ndarray, p_ref: np.ndarray, cap: np.ndarray
+) -> np.ndarray:
     """The positions of ``_cap_speed`` for R rows at once (pos: R x K x 2; t_ref, cap: R;
     p_ref: R x 2), the same arithmetic, for non-decreasing ``t``: the times after ``t_ref`` are
     then a suffix of ``t`` in order (no sort). Before that suffix, each row's reference point and

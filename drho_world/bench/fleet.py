@@ -63,16 +63,24 @@ def plan_runs(targets: Iterable[str], seeds: int = 1) -> list[RunSpec]:
     runs: list[RunSpec] = []
     for base in names:
         random = is_random_scenario(base)
-        for seed in (range(seeds) if random else [None]):
+        for seed in range(seeds) if random else [None]:
             try:
                 sc = load_scenario(base, seed=seed)
             except ScenarioError as exc:
                 suites = ", ".join(SUITES)
                 raise BenchError(f"{exc} (suites: {suites})") from None
-            runs.append(RunSpec(
-                index=len(runs), scenario=base, seed=sc.seed, random=random,
-                name=seeded_name(base, sc.seed) if random else base, robots=len(sc.robots),
-                lower_bound_s=round(lower_bound_s(sc), 4), duration_s=sc.duration_s))
+            runs.append(
+                RunSpec(
+                    index=len(runs),
+                    scenario=base,
+                    seed=sc.seed,
+                    random=random,
+                    name=seeded_name(base, sc.seed) if random else base,
+                    robots=len(sc.robots),
+                    lower_bound_s=round(lower_bound_s(sc), 4),
+                    duration_s=sc.duration_s,
+                )
+            )
     return runs
 
 
@@ -83,13 +91,24 @@ def _empty_report() -> Report:
     return RunMetrics().result()
 
 
-def make_row(spec: RunSpec, status: int, report: Report | None, record: str | None = None,
-             error: str | None = None) -> dict:
+def make_row(
+    spec: RunSpec,
+    status: int,
+    report: Report | None,
+    record: str | None = None,
+    error: str | None = None,
+) -> dict:
     """One run's row: the spec, the launcher's status, every inspect key, the bound and ratio."""
     rep = dict(report) if report is not None else _empty_report()
     rep.pop("scenario", None)  # the recorded name (``free-6-s2``) is ``name`` here
-    row = {"scenario": spec.scenario, "seed": spec.seed, "random": spec.random,
-           "name": spec.name, "status": int(status), "record": record}
+    row = {
+        "scenario": spec.scenario,
+        "seed": spec.seed,
+        "random": spec.random,
+        "name": spec.name,
+        "status": int(status),
+        "record": record,
+    }
     if error:
         row["error"] = error
     row.update(rep)
@@ -108,8 +127,12 @@ class BenchInterrupted(Exception):
         self.rows = rows
 
 
-def run_bench(specs: list[RunSpec], runner: Runner, progress: Progress | None = None,
-              stop: threading.Event | None = None) -> list[dict]:
+def run_bench(
+    specs: list[RunSpec],
+    runner: Runner,
+    progress: Progress | None = None,
+    stop: threading.Event | None = None,
+) -> list[dict]:
     """Run every spec through ``runner`` in order; rows in the same order. A runner that raises
     is a crashed run (status 3, the error kept in the row); the bench goes on. ``stop`` set (or
     a KeyboardInterrupt) ends it with ``BenchInterrupted``; the run it cut short is dropped."""
@@ -126,8 +149,13 @@ def run_bench(specs: list[RunSpec], runner: Runner, progress: Progress | None = 
             except KeyboardInterrupt:
                 raise BenchInterrupted(rows) from None
             except Exception as exc:  # a broken run must not lose the others' results
-                row = make_row(spec, EXIT_CRASH, None, getattr(runner, "last_record", None),
-                               error=f"{type(exc).__name__}: {exc}")
+                row = make_row(
+                    spec,
+                    EXIT_CRASH,
+                    None,
+                    getattr(runner, "last_record", None),
+                    error=f"{type(exc).__name__}: {exc}",
+                )
             if stop is not None and stop.is_set():
                 raise BenchInterrupted(rows)  # this run was cut short: not a result
             rows.append(row)
@@ -187,15 +215,17 @@ def _summary(label: str, rows: list[dict]) -> dict:
         "success": sum(bool(r.get("success")) for r in rows),
         "crashed": sum(_crashed(r) for r in rows),
         "success_rate": (sum(bool(r.get("success")) for r in rows) / len(rows)) if rows else None,
-        "collisions": sum(c for c in coll if c is not None) if any(
-            c is not None for c in coll) else None,
+        "collisions": sum(c for c in coll if c is not None)
+        if any(c is not None for c in coll)
+        else None,
         "min_clearance_m": min(clear) if clear else None,
         "makespan_s": _mean(r.get("makespan_s") for r in rows),
         # Over the runs with a makespan (if any), so that makespan / bound ~ ratio in the table.
         "lower_bound_s": _mean(r.get("lower_bound_s") for r in (timed or rows)),
         "makespan_ratio": _mean(r.get("makespan_ratio") for r in rows),
-        "makespan_ratio_max": max((r["makespan_ratio"] for r in rows
-                                   if r.get("makespan_ratio") is not None), default=None),
+        "makespan_ratio_max": max(
+            (r["makespan_ratio"] for r in rows if r.get("makespan_ratio") is not None), default=None
+        ),
         "path_length_ratio": _mean(r.get("path_length_ratio") for r in rows),
         "plan_rate_hz": _mean(_get(r, "plan", "rate_hz") for r in rows),
         "feedback_ms_p95": max(fb) if fb else None,
@@ -227,8 +257,20 @@ def _fmt(x, digits: int = 2) -> str:
     return str(x)
 
 
-TABLE_COLUMNS = ("scenario", "runs", "success", "coll", "min clr m", "makespan s", "LB s",
-                 "ratio", "path", "plan Hz", "fb p95 ms", "stalled")
+TABLE_COLUMNS = (
+    "scenario",
+    "runs",
+    "success",
+    "coll",
+    "min clr m",
+    "makespan s",
+    "LB s",
+    "ratio",
+    "path",
+    "plan Hz",
+    "fb p95 ms",
+    "stalled",
+)
 
 
 def format_table(summaries: list[dict]) -> str:
@@ -236,23 +278,37 @@ def format_table(summaries: list[dict]) -> str:
     lines = [TABLE_COLUMNS]
     for s in summaries:
         rate = s["success_rate"]
-        success = f"{s['success']}/{s['runs']}" + (f" {100 * rate:.0f}%" if rate is not None
-                                                  else "")
+        success = f"{s['success']}/{s['runs']}" + (
+            f" {100 * rate:.0f}%" if rate is not None else ""
+        )
         if s["crashed"]:
             success += f" ({s['crashed']} crashed)"
-        lines.append((
-            s["scenario"], str(s["runs"]), success, _fmt(s["collisions"]),
-            _fmt(s["min_clearance_m"], 3), _fmt(s["makespan_s"], 1), _fmt(s["lower_bound_s"], 1),
-            _fmt(s["makespan_ratio"], 2), _fmt(s["path_length_ratio"], 2),
-            _fmt(s["plan_rate_hz"], 1), _fmt(s["feedback_ms_p95"], 1), _fmt(s["stalled"]),
-        ))
+        lines.append(
+            (
+                s["scenario"],
+                str(s["runs"]),
+                success,
+                _fmt(s["collisions"]),
+                _fmt(s["min_clearance_m"], 3),
+                _fmt(s["makespan_s"], 1),
+                _fmt(s["lower_bound_s"], 1),
+                _fmt(s["makespan_ratio"], 2),
+                _fmt(s["path_length_ratio"], 2),
+                _fmt(s["plan_rate_hz"], 1),
+                _fmt(s["feedback_ms_p95"], 1),
+                _fmt(s["stalled"]),
+            )
+        )
     widths = [max(len(row[i]) for row in lines) for i in range(len(TABLE_COLUMNS))]
     text = []
     for k, row in enumerate(lines):
         if k == len(lines) - 1 and k > 1 and summaries[-1]["scenario"] == "all":
             text.append("  ".join("-" * w for w in widths))
-        text.append("  ".join(c.ljust(widths[i]) if i == 0 else c.rjust(widths[i])
-                              for i, c in enumerate(row)).rstrip())
+        text.append(
+            "  ".join(
+                c.ljust(widths[i]) if i == 0 else c.rjust(widths[i]) for i, c in enumerate(row)
+            ).rstrip()
+        )
     return "\n".join(text)
 
 
@@ -269,8 +325,13 @@ class Progress:
     """``bench [3/12] 25%  circle-16  elapsed 0:02:13``: redrawn in place every second on a
     terminal (a thread ticks the clock), one line per run start and end otherwise."""
 
-    def __init__(self, total: int, stream=None, tty: bool | None = None,
-                 clock: Callable[[], float] = time.monotonic) -> None:
+    def __init__(
+        self,
+        total: int,
+        stream=None,
+        tty: bool | None = None,
+        clock: Callable[[], float] = time.monotonic,
+    ) -> None:
         self.total = total
         self.stream = stream if stream is not None else sys.stderr
         self.tty = self.stream.isatty() if tty is None else tty
@@ -282,8 +343,7 @@ class Progress:
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         if self.tty:
-            self._thread = threading.Thread(target=self._tick, name="bench-progress",
-                                            daemon=True)
+            self._thread = threading.Thread(target=self._tick, name="bench-progress", daemon=True)
             self._thread.start()
 
     def _elapsed(self) -> str:
@@ -295,8 +355,7 @@ class Progress:
         cur = ""
         if self.current is not None:
             cur = f"  {self.current.name} ({self.current.robots} robots)"
-        return (f"bench [{self.done}/{self.total}] {pct:3.0f}%{cur}  "
-                f"elapsed {self._elapsed()}")
+        return f"bench [{self.done}/{self.total}] {pct:3.0f}%{cur}  elapsed {self._elapsed()}"
 
     def _write(self, text: str, final: bool = False) -> None:
         with self._lock:
@@ -320,8 +379,10 @@ class Progress:
         spec, self.current = self.current, None
         what = {EXIT_OK: "ok", EXIT_FAILED: "failed"}.get(row["status"], "crashed")
         name = spec.name if spec is not None else row.get("name")
-        self._write(f"bench [{self.done}/{self.total}] {name}: {what}  "
-                    f"elapsed {self._elapsed()}", final=True)
+        self._write(
+            f"bench [{self.done}/{self.total}] {name}: {what}  elapsed {self._elapsed()}",
+            final=True,
+        )
 
     def close(self) -> None:
         self._stop.set()
@@ -342,8 +403,9 @@ class LauncherRunner:
     The launcher's own lines (and the summary it prints) go to ``<run>.launch.txt``.
     """
 
-    def __init__(self, out_dir: str | Path, planner_config: str | None = None,
-                 start_timeout_s: float = 60.0) -> None:
+    def __init__(
+        self, out_dir: str | Path, planner_config: str | None = None, start_timeout_s: float = 60.0
+    ) -> None:
         self.out_dir = Path(out_dir)
         self.planner_config = planner_config
         self.start_timeout_s = start_timeout_s
@@ -352,8 +414,11 @@ class LauncherRunner:
 
     def paths(self, spec: RunSpec) -> tuple[Path, Path, Path]:
         stem = f"{spec.index:03d}-{spec.name}"
-        return (self.out_dir / f"{stem}.mcap", self.out_dir / f"{stem}.logs",
-                self.out_dir / f"{stem}.launch.txt")
+        return (
+            self.out_dir / f"{stem}.mcap",
+            self.out_dir / f"{stem}.logs",
+            self.out_dir / f"{stem}.launch.txt",
+        )
 
     def __call__(self, spec: RunSpec) -> tuple[int, Report | None]:
         from drho_world.launcher import Launcher, LaunchOptions
@@ -362,9 +427,16 @@ class LauncherRunner:
         self.out_dir.mkdir(parents=True, exist_ok=True)
         self.last_record = str(record)
         opts = LaunchOptions(
-            scenario=spec.name, record=str(record), namespace=f"{self._tag}-{spec.index}",
-            lockstep=True, rtf=0.0, seed=spec.seed, quiet=True, log_dir=str(log_dir),
-            planner_config=self.planner_config, start_timeout_s=self.start_timeout_s,
+            scenario=spec.name,
+            record=str(record),
+            namespace=f"{self._tag}-{spec.index}",
+            lockstep=True,
+            rtf=0.0,
+            seed=spec.seed,
+            quiet=True,
+            log_dir=str(log_dir),
+            planner_config=self.planner_config,
+            start_timeout_s=self.start_timeout_s,
         )
         with launch_log.open("w") as out, contextlib.redirect_stdout(out):
             launcher = Launcher(opts, out=out)

@@ -19,9 +19,15 @@ import numpy as np
 from protocol.scenario import Scenario
 
 PAPER = (
-    "free-2", "free-6", "free-10", "free-dense-10", "free-mixed-10",
-    "intersection-10", "intersection-aerial-13",
-    "unstructured-7", "unstructured-aerial-8",
+    "free-2",
+    "free-6",
+    "free-10",
+    "free-dense-10",
+    "free-mixed-10",
+    "intersection-10",
+    "intersection-aerial-13",
+    "unstructured-7",
+    "unstructured-aerial-8",
 )
 # circle-32-r4: the literature's 4 m circle (the generator alone would widen it to 4.6 m so that
 # neighbours start 0.5 m apart; at 4 m they start 0.38 m apart, still clear).

@@ -24,8 +24,9 @@ PLAN_PERIOD_S = 0.04
 PUBLISH_PERIOD_S = 0.02
 
 
-def straight_trajectory(p0: np.ndarray, p1: np.ndarray, speed_mps: float, t0_s: float,
-                        stamp_s: float, degree: int = 3) -> Trajectory:
+def straight_trajectory(
+    p0: np.ndarray, p1: np.ndarray, speed_mps: float, t0_s: float, stamp_s: float, degree: int = 3
+) -> Trajectory:
     """A uniform B-spline moving from ``p0`` at ``t0_s`` to ``p1`` at constant speed.
 
     Control points on the line at the knots' Greville abscissae reproduce linear motion exactly
@@ -38,14 +39,19 @@ def straight_trajectory(p0: np.ndarray, p1: np.ndarray, speed_mps: float, t0_s: 
     dt_knot = duration / n_seg
     m = n_seg + degree
     knots = t0_s + (np.arange(m + degree + 1) - degree) * dt_knot
-    grev = np.array([knots[i + 1: i + degree + 1].mean() for i in range(m)])
+    grev = np.array([knots[i + 1 : i + degree + 1].mean() for i in range(m)])
     frac = (grev - t0_s) / duration
     ctrl = p0[None, :] + frac[:, None] * (p1 - p0)[None, :]
     return Trajectory(stamp=stamp_s, t0=t0_s, dt_knot=dt_knot, degree=degree, ctrl=ctrl)
 
 
-def fit_trajectory(t_s: np.ndarray, xy_m: np.ndarray, degree: int = 5,
-                   dt_knot_s: float = 0.25, stamp_s: float = 0.0) -> Trajectory:
+def fit_trajectory(
+    t_s: np.ndarray,
+    xy_m: np.ndarray,
+    degree: int = 5,
+    dt_knot_s: float = 0.25,
+    stamp_s: float = 0.0,
+) -> Trajectory:
     """Least-squares uniform B-spline through samples ``xy_m`` (k x 2) at times ``t_s`` (k,).
 
     The valid span starts at ``t_s[0]`` and covers the samples; used to script test and
@@ -56,8 +62,7 @@ def fit_trajectory(t_s: np.ndarray, xy_m: np.ndarray, degree: int = 5,
     m = n_seg + degree
     b = collocation(t, t[0], dt_knot_s, m, degree)
     ctrl = np.linalg.lstsq(b, np.asarray(xy_m, float), rcond=None)[0]
-    return Trajectory(stamp=stamp_s, t0=float(t[0]), dt_knot=dt_knot_s, degree=degree,
-                      ctrl=ctrl)
+    return Trajectory(stamp=stamp_s, t0=float(t[0]), dt_knot=dt_knot_s, degree=degree, ctrl=ctrl)
 
 
 @dataclass
@@ -85,18 +90,28 @@ class BenchRow:
 
     def as_dict(self) -> dict:
         d = asdict(self)
-        d.update(step_s_per_sim_s=self.step_s_per_sim_s,
-                 total_s_per_sim_s=self.total_s_per_sim_s, rtf_max=self.rtf_max)
+        d.update(
+            step_s_per_sim_s=self.step_s_per_sim_s,
+            total_s_per_sim_s=self.total_s_per_sim_s,
+            rtf_max=self.rtf_max,
+        )
         return d
 
 
-def bench_one(n_robots: int, lidar: bool, sim_seconds: float, physics_dt_s: float = 0.005,
-              speed_mps: float = 0.9) -> BenchRow:
+def bench_one(
+    n_robots: int,
+    lidar: bool,
+    sim_seconds: float,
+    physics_dt_s: float = 0.005,
+    speed_mps: float = 0.9,
+) -> BenchRow:
     """Run ``circle-N`` for ``sim_seconds`` and time it."""
     sc = circle_scenario(n_robots)
     world = SimWorld(sc, lidar=lidar, physics_dt_s=physics_dt_s)
-    lines = {r.name: straight_trajectory(r.start_xy, r.final_goal, speed_mps, 0.0, 0.0)
-             for r in sc.robots}
+    lines = {
+        r.name: straight_trajectory(r.start_xy, r.final_goal, speed_mps, 0.0, 0.0)
+        for r in sc.robots
+    }
     steps = int(round(sim_seconds / physics_dt_s))
     plan_every = max(1, int(round(PLAN_PERIOD_S / physics_dt_s)))
     pub_every = max(1, int(round(PUBLISH_PERIOD_S / physics_dt_s)))
@@ -107,9 +122,12 @@ def bench_one(n_robots: int, lidar: bool, sim_seconds: float, physics_dt_s: floa
         if k % plan_every == 0:
             t0 = time.perf_counter()
             # Agents re-plan from "now": the same line, re-stamped (as a fresh plan would be).
-            fresh = {name: Trajectory(stamp=world.t, t0=tr.t0, dt_knot=tr.dt_knot,
-                                      degree=tr.degree, ctrl=tr.ctrl)
-                     for name, tr in lines.items()}
+            fresh = {
+                name: Trajectory(
+                    stamp=world.t, t0=tr.t0, dt_knot=tr.dt_knot, degree=tr.degree, ctrl=tr.ctrl
+                )
+                for name, tr in lines.items()
+            }
             wall_script += time.perf_counter() - t0  # the agents' part: not the world's cost
             for name, tr in fresh.items():
                 world.set_trajectory(name, tr)
@@ -128,28 +146,42 @@ def bench_one(n_robots: int, lidar: bool, sim_seconds: float, physics_dt_s: floa
             contacts += ev.kind == "collision_begin"
     wall_total = time.perf_counter() - t_begin - wall_script
     rays = scans * sc.robots[0].model.lidar.n_rays
-    return BenchRow(robots=n_robots, lidar=lidar, sim_s=steps * physics_dt_s,
-                    wall_step_s=wall_step, wall_total_s=wall_total, rays=rays, scans=scans,
-                    contacts=contacts)
+    return BenchRow(
+        robots=n_robots,
+        lidar=lidar,
+        sim_s=steps * physics_dt_s,
+        wall_step_s=wall_step,
+        wall_total_s=wall_total,
+        rays=rays,
+        scans=scans,
+        contacts=contacts,
+    )
 
 
-def run_bench(sim_seconds: float = 5.0, sizes: tuple[int, ...] = (8, 32),
-              physics_dt_s: float = 0.005) -> list[BenchRow]:
-    return [bench_one(n, lidar, sim_seconds, physics_dt_s)
-            for n in sizes for lidar in (False, True)]
+def run_bench(
+    sim_seconds: float = 5.0, sizes: tuple[int, ...] = (8, 32), physics_dt_s: float = 0.005
+) -> list[BenchRow]:
+    return [
+        bench_one(n, lidar, sim_seconds, physics_dt_s) for n in sizes for lidar in (False, True)
+    ]
 
 
 def format_table(rows: list[BenchRow], physics_dt_s: float) -> str:
-    head = (f"world cost per simulated second (physics {1 / physics_dt_s:.0f} Hz, "
-            f"circle-N discs, scripted straight trajectories, one core)\n"
-            f"{'robots':>6} {'lidar':>5} {'sim s':>6} {'step s/sim s':>13} "
-            f"{'total s/sim s':>14} {'max RTF':>8} {'rays/sim s':>11} {'contacts':>8}")
+    head = (
+        f"world cost per simulated second (physics {1 / physics_dt_s:.0f} Hz, "
+        f"circle-N discs, scripted straight trajectories, one core)\n"
+        f"{'robots':>6} {'lidar':>5} {'sim s':>6} {'step s/sim s':>13} "
+        f"{'total s/sim s':>14} {'max RTF':>8} {'rays/sim s':>11} {'contacts':>8}"
+    )
     lines = [head]
     for r in rows:
         lines.append(
             f"{r.robots:>6} {'on' if r.lidar else 'off':>5} {r.sim_s:>6.1f} "
             f"{r.step_s_per_sim_s:>13.3f} {r.total_s_per_sim_s:>14.3f} {r.rtf_max:>8.2f} "
-            f"{r.rays / r.sim_s:>11.0f} {r.contacts:>8d}")
-    lines.append("total = steps + taking 25 Hz plans + building and encoding odom/truth (50 Hz), "
-                 "scans and events; max RTF = 1 / total")
+            f"{r.rays / r.sim_s:>11.0f} {r.contacts:>8d}"
+        )
+    lines.append(
+        "total = steps + taking 25 Hz plans + building and encoding odom/truth (50 Hz), "
+        "scans and events; max RTF = 1 / total"
+    )
     return "\n".join(lines)

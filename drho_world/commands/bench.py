@@ -27,7 +27,8 @@ def register(sub) -> None:
 
     suites = "; ".join(f"{k}: {', '.join(v)}" for k, v in SUITES.items() if k != "all")
     p = sub.add_parser(
-        "bench", help="run suites of scenarios as fleets (lockstep) and print their metrics",
+        "bench",
+        help="run suites of scenarios as fleets (lockstep) and print their metrics",
         description=(
             "Run each scenario (once per seed 0..K-1 where it is random, once where it is fixed) "
             "as a fleet in lockstep as fast as the machine allows, through `launch`; show "
@@ -35,21 +36,48 @@ def register(sub) -> None:
             "clearance, makespan and its ratio to the straight-line lower bound (longest route "
             "over v_max), path length ratio, plan rate, feedback p95, stalled robots. "
             f"Suites: {suites}; all: paper + literature. Exit status: 0 when it ran (even if "
-            "runs failed: the table says so), 2 bad arguments, 3 a run crashed."),
+            "runs failed: the table says so), 2 bad arguments, 3 a run crashed."
+        ),
     )
-    p.add_argument("targets", nargs="*", metavar="SUITE|SCENARIO",
-                   help="suite names and/or scenario names or files (default: literature)")
-    p.add_argument("--seeds", type=_seeds, default=1, metavar="K",
-                   help="run random scenarios with seeds 0..K-1 (default: 1)")
-    p.add_argument("--json", default=None, metavar="FILE",
-                   help='write {"runs": [...], "summary": [...]} to FILE')
-    p.add_argument("--out-dir", default=None, metavar="DIR",
-                   help="keep every run's recording and logs in DIR (default: a temporary "
-                        "directory, removed when every run succeeded)")
-    p.add_argument("--planner-config", default=None, metavar="FILE",
-                   help="TOML file of planner parameter overrides passed to every agent")
-    p.add_argument("--start-timeout", type=float, default=60.0, metavar="S",
-                   help="wall seconds to wait for each fleet to come up (default: 60)")
+    p.add_argument(
+        "targets",
+        nargs="*",
+        metavar="SUITE|SCENARIO",
+        help="suite names and/or scenario names or files (default: literature)",
+    )
+    p.add_argument(
+        "--seeds",
+        type=_seeds,
+        default=1,
+        metavar="K",
+        help="run random scenarios with seeds 0..K-1 (default: 1)",
+    )
+    p.add_argument(
+        "--json",
+        default=None,
+        metavar="FILE",
+        help='write {"runs": [...], "summary": [...]} to FILE',
+    )
+    p.add_argument(
+        "--out-dir",
+        default=None,
+        metavar="DIR",
+        help="keep every run's recording and logs in DIR (default: a temporary "
+        "directory, removed when every run succeeded)",
+    )
+    p.add_argument(
+        "--planner-config",
+        default=None,
+        metavar="FILE",
+        help="TOML file of planner parameter overrides passed to every agent",
+    )
+    p.add_argument(
+        "--start-timeout",
+        type=float,
+        default=60.0,
+        metavar="S",
+        help="wall seconds to wait for each fleet to come up (default: 60)",
+    )
     p.add_argument("--list", action="store_true", help="list the runs and exit")
     p.add_argument("--quiet", action="store_true", help="no progress on stderr")
     p.set_defaults(func=run)
@@ -91,8 +119,10 @@ def run(args: argparse.Namespace, runner=None) -> int:
         return EXIT_USAGE
     if args.list:
         for s in specs:
-            print(f"{s.name:<28} {s.robots:>3} robots  lower bound {s.lower_bound_s:6.1f} s  "
-                  f"duration {s.duration_s:6.1f} s")
+            print(
+                f"{s.name:<28} {s.robots:>3} robots  lower bound {s.lower_bound_s:6.1f} s  "
+                f"duration {s.duration_s:6.1f} s"
+            )
         return 0
 
     temp = args.out_dir is None
@@ -103,8 +133,9 @@ def run(args: argparse.Namespace, runner=None) -> int:
         _err(f"--out-dir: {exc}")
         return EXIT_USAGE
     if runner is None:
-        runner = LauncherRunner(out_dir, planner_config=args.planner_config,
-                                start_timeout_s=args.start_timeout)
+        runner = LauncherRunner(
+            out_dir, planner_config=args.planner_config, start_timeout_s=args.start_timeout
+        )
 
     stop = threading.Event()
 
@@ -132,8 +163,9 @@ def run(args: argparse.Namespace, runner=None) -> int:
         _err(f"interrupted after {len(rows)} of {len(specs)} runs")
     if args.json:
         try:
-            Path(args.json).write_text(json.dumps(bench_json(rows), indent=1, default=_jsonable)
-                                       + "\n")
+            Path(args.json).write_text(
+                json.dumps(bench_json(rows), indent=1, default=_jsonable) + "\n"
+            )
         except OSError as exc:
             _err(f"--json: {exc}")
             status = status or EXIT_USAGE

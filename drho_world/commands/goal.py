@@ -24,24 +24,43 @@ def _finite(text: str) -> float:
 
 def register(sub) -> None:
     p = sub.add_parser(
-        "goal", help="send a robot a new goal (one waypoint) while a run is going",
+        "goal",
+        help="send a robot a new goal (one waypoint) while a run is going",
         description=(
             "Publish one Goal with a single waypoint on drho/<NS>/robot/NAME/goal; it replaces "
             "the robot's waypoint list (its agent replans, the world judges 'reached' against "
             "it). Stamped with the world's current sim time when a clock is heard. Exit 0 once "
-            "delivered to a subscriber, 1 if nobody subscribed within --wait."),
+            "delivered to a subscriber, 1 if nobody subscribed within --wait."
+        ),
     )
     p.add_argument("name", help="robot name")
     p.add_argument("x", type=_finite, help="goal x, m (world frame)")
     p.add_argument("y", type=_finite, help="goal y, m (world frame)")
-    p.add_argument("--t", type=_finite, default=None, metavar="T",
-                   help="desired arrival sim time, s (default: none, as soon as possible)")
-    p.add_argument("--v", type=_finite, nargs=2, default=None, metavar=("VX", "VY"),
-                   help="velocity at the goal, m/s (default: none, i.e. stop there)")
-    p.add_argument("--namespace", default="default",
-                   help="key namespace of the run (default: default)")
-    p.add_argument("--wait", type=_finite, default=3.0, metavar="S",
-                   help="wall seconds to wait for a subscriber to the goal key (default: 3)")
+    p.add_argument(
+        "--t",
+        type=_finite,
+        default=None,
+        metavar="T",
+        help="desired arrival sim time, s (default: none, as soon as possible)",
+    )
+    p.add_argument(
+        "--v",
+        type=_finite,
+        nargs=2,
+        default=None,
+        metavar=("VX", "VY"),
+        help="velocity at the goal, m/s (default: none, i.e. stop there)",
+    )
+    p.add_argument(
+        "--namespace", default="default", help="key namespace of the run (default: default)"
+    )
+    p.add_argument(
+        "--wait",
+        type=_finite,
+        default=3.0,
+        metavar="S",
+        help="wall seconds to wait for a subscriber to the goal key (default: 3)",
+    )
     add_transport_args(p, hub=False)
     p.set_defaults(func=run)
 
@@ -91,8 +110,9 @@ def run(args: argparse.Namespace) -> int:
             if time.monotonic() >= clock_deadline:
                 break
             time.sleep(0.01)
-        wp = Waypoint(p=np.array([args.x, args.y]), t=args.t,
-                      v=None if args.v is None else np.array(args.v))
+        wp = Waypoint(
+            p=np.array([args.x, args.y]), t=args.t, v=None if args.v is None else np.array(args.v)
+        )
         pub.put(encode(Goal(stamp=stamp, waypoints=(wp,))))
         time.sleep(0.2)  # let the put leave before the session closes
         pub.undeclare()
@@ -101,8 +121,10 @@ def run(args: argparse.Namespace) -> int:
         session.close()
     where = f"({args.x:g}, {args.y:g})" + (f" at t={args.t:g}s" if args.t is not None else "")
     if not matched:
-        _err(f"published goal {where} on {key}, but nobody subscribed within {args.wait:g} s "
-             "(is the run going, with this namespace and transport?)")
+        _err(
+            f"published goal {where} on {key}, but nobody subscribed within {args.wait:g} s "
+            "(is the run going, with this namespace and transport?)"
+        )
         return EXIT_FAILED
     print(f"goal {where} sent to {args.name} (sim t={stamp:.2f}s)")
     return EXIT_OK

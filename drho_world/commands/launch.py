@@ -17,43 +17,100 @@ def register(sub) -> None:
             "3 a process crashed."
         ),
     )
-    p.add_argument("scenario", nargs="?", default="default",
-                   help="built-in scenario name (see `drho-world scenarios`) or a TOML file "
-                        "(default: default)")
-    p.add_argument("--record", default="run.mcap", metavar="FILE",
-                   help="MCAP file to record every message of the run to (default: run.mcap)")
-    p.add_argument("--namespace", default="default",
-                   help="Zenoh key namespace of the run, drho/<ns>/... (default: default)")
-    p.add_argument("--lockstep", action=argparse.BooleanOptionalAction, default=True,
-                   help="the world waits for every live agent's plan each period, so results do "
-                        "not depend on machine load; with --rtf 1 it runs at real time when the "
-                        "machine keeps up and slower when it does not. --no-lockstep runs free "
-                        "(real time; on a small machine late plans then degrade the run) "
-                        "(default: --lockstep)")
-    p.add_argument("--lockstep-timeout", type=float, default=2.0, metavar="S",
-                   help="wall-clock seconds the world waits for a plan in lockstep (default: 2)")
-    p.add_argument("--lockstep-lag", type=int, choices=(0, 1), default=0, metavar="N",
-                   help="plan periods between the odometry a plan answers and the plan taking "
-                        "effect: 0 none; 1 the world simulates the next period while the agents "
-                        "plan (a deterministic 40 ms plan latency, to test the planner against "
-                        "it) (default: 0)")
-    p.add_argument("--rtf", type=float, default=1.0, metavar="X",
-                   help="real-time factor: sim time runs at X times wall time (0 = as fast as "
-                        "possible; with --lockstep the agents set the pace) (default: 1)")
-    p.add_argument("--duration", type=float, default=None, metavar="S",
-                   help="sim seconds before the run is ended (default: the scenario's)")
-    p.add_argument("--seed", type=int, default=None,
-                   help="seed for noise and random scenarios (default: the scenario's)")
-    p.add_argument("--planner-config", default=None, metavar="FILE",
-                   help="TOML file of planner parameter overrides passed to every agent")
-    p.add_argument("--log-dir", default=None, metavar="DIR",
-                   help="where each process's stdout/stderr go (default: RECORD with .logs)")
-    p.add_argument("--start-timeout", type=float, default=60.0, metavar="S",
-                   help="wall seconds to wait for the recorder and every agent to come up "
-                        "(default: 60)")
-    p.add_argument("--port", type=int, default=None, metavar="P",
-                   help="loopback TCP port the world listens on, for tools such as "
-                        "`drho-world goal --connect tcp/127.0.0.1:P` (default: a free port)")
+    p.add_argument(
+        "scenario",
+        nargs="?",
+        default="default",
+        help="built-in scenario name (see `drho-world scenarios`) or a TOML file "
+        "(default: default)",
+    )
+    p.add_argument(
+        "--record",
+        default="run.mcap",
+        metavar="FILE",
+        help="MCAP file to record every message of the run to (default: run.mcap)",
+    )
+    p.add_argument(
+        "--namespace",
+        default="default",
+        help="Zenoh key namespace of the run, drho/<ns>/... (default: default)",
+    )
+    p.add_argument(
+        "--lockstep",
+        action=argparse.BooleanOptionalAction,
+        default=True,
+        help="the world waits for every live agent's plan each period, so results do "
+        "not depend on machine load; with --rtf 1 it runs at real time when the "
+        "machine keeps up and slower when it does not. --no-lockstep runs free "
+        "(real time; on a small machine late plans then degrade the run) "
+        "(default: --lockstep)",
+    )
+    p.add_argument(
+        "--lockstep-timeout",
+        type=float,
+        default=2.0,
+        metavar="S",
+        help="wall-clock seconds the world waits for a plan in lockstep (default: 2)",
+    )
+    p.add_argument(
+        "--lockstep-lag",
+        type=int,
+        choices=(0, 1),
+        default=0,
+        metavar="N",
+        help="plan periods between the odometry a plan answers and the plan taking "
+        "effect: 0 none; 1 the world simulates the next period while the agents "
+        "plan (a deterministic 40 ms plan latency, to test the planner against "
+        "it) (default: 0)",
+    )
+    p.add_argument(
+        "--rtf",
+        type=float,
+        default=1.0,
+        metavar="X",
+        help="real-time factor: sim time runs at X times wall time (0 = as fast as "
+        "possible; with --lockstep the agents set the pace) (default: 1)",
+    )
+    p.add_argument(
+        "--duration",
+        type=float,
+        default=None,
+        metavar="S",
+        help="sim seconds before the run is ended (default: the scenario's)",
+    )
+    p.add_argument(
+        "--seed",
+        type=int,
+        default=None,
+        help="seed for noise and random scenarios (default: the scenario's)",
+    )
+    p.add_argument(
+        "--planner-config",
+        default=None,
+        metavar="FILE",
+        help="TOML file of planner parameter overrides passed to every agent",
+    )
+    p.add_argument(
+        "--log-dir",
+        default=None,
+        metavar="DIR",
+        help="where each process's stdout/stderr go (default: RECORD with .logs)",
+    )
+    p.add_argument(
+        "--start-timeout",
+        type=float,
+        default=60.0,
+        metavar="S",
+        help="wall seconds to wait for the recorder and every agent to come up (default: 60)",
+    )
+    p.add_argument(
+        "--port",
+        type=int,
+        default=None,
+        metavar="P",
+        help="loopback TCP port the world listens on, for tools such as "
+        "`drho-world goal --connect tcp/127.0.0.1:P` (default: a free port)",
+    )
     p.add_argument("--quiet", action="store_true", help="no progress lines")
     p.set_defaults(func=run)
 
@@ -65,10 +122,19 @@ def run(args) -> int:
         print("drho-world launch: --rtf: expected a number >= 0")
         return EXIT_USAGE
     opts = LaunchOptions(
-        scenario=args.scenario, record=args.record, namespace=args.namespace,
-        lockstep=args.lockstep, rtf=args.rtf, duration_s=args.duration, seed=args.seed,
-        quiet=args.quiet, planner_config=args.planner_config, log_dir=args.log_dir,
-        start_timeout_s=args.start_timeout, lockstep_timeout_s=args.lockstep_timeout,
-        lockstep_lag=args.lockstep_lag, port=args.port,
+        scenario=args.scenario,
+        record=args.record,
+        namespace=args.namespace,
+        lockstep=args.lockstep,
+        rtf=args.rtf,
+        duration_s=args.duration,
+        seed=args.seed,
+        quiet=args.quiet,
+        planner_config=args.planner_config,
+        log_dir=args.log_dir,
+        start_timeout_s=args.start_timeout,
+        lockstep_timeout_s=args.lockstep_timeout,
+        lockstep_lag=args.lockstep_lag,
+        port=args.port,
     )
     return Launcher(opts).run()

@@ -10,23 +10,36 @@ KIND_CHOICES = ("paths", "xyt", "velocity", "regions", "all")
 
 def register(sub) -> None:
     p = sub.add_parser(
-        "plot", help="draw a recorded run: paths, x-y-t, velocity, safe regions",
-        description=("Draw figures from a run recording: paths in the plane with obstacles "
-                     "(starts as circles, goals as triangles), x-y against time in 3D, velocity "
-                     "per axis, or one plan cycle's safe regions (--kind regions --robot NAME "
-                     "--at T). --kind all writes OUT-<kind>.png for each. Needs matplotlib "
-                     "(pip install 'drho[plot]')."),
+        "plot",
+        help="draw a recorded run: paths, x-y-t, velocity, safe regions",
+        description=(
+            "Draw figures from a run recording: paths in the plane with obstacles "
+            "(starts as circles, goals as triangles), x-y against time in 3D, velocity "
+            "per axis, or one plan cycle's safe regions (--kind regions --robot NAME "
+            "--at T). --kind all writes OUT-<kind>.png for each. Needs matplotlib "
+            "(pip install 'drho[plot]')."
+        ),
     )
     p.add_argument("file", metavar="FILE.mcap", help="run recording")
     p.add_argument("-o", "--out", required=True, metavar="OUT.png", help="image to write")
-    p.add_argument("--kind", choices=KIND_CHOICES, default="paths",
-                   help="figure type (default: paths)")
-    p.add_argument("--robot", default=None, metavar="NAME",
-                   help="robot for --kind regions (default: the first with diag)")
-    p.add_argument("--at", type=float, default=None, metavar="T",
-                   help="sim time (s) of the plan cycle for --kind regions (default: of the "
-                        "cycles with obstacle halfspaces, the one with the most neighbour "
-                        "halfspaces)")
+    p.add_argument(
+        "--kind", choices=KIND_CHOICES, default="paths", help="figure type (default: paths)"
+    )
+    p.add_argument(
+        "--robot",
+        default=None,
+        metavar="NAME",
+        help="robot for --kind regions (default: the first with diag)",
+    )
+    p.add_argument(
+        "--at",
+        type=float,
+        default=None,
+        metavar="T",
+        help="sim time (s) of the plan cycle for --kind regions (default: of the "
+        "cycles with obstacle halfspaces, the one with the most neighbour "
+        "halfspaces)",
+    )
     p.set_defaults(func=run)
 
 
@@ -35,8 +48,7 @@ def run(args: argparse.Namespace) -> int:
     from drho_world.recording.plot import plot_file
 
     try:
-        written, skipped = plot_file(args.file, args.out, args.kind, robot=args.robot,
-                                     at_s=args.at)
+        written, skipped = plot_file(args.file, args.out, args.kind, robot=args.robot, at_s=args.at)
     except RecordingError as exc:  # PlotError, NotMcapError
         print(f"plot: {exc}", file=sys.stderr)
         return 2

@@ -12,17 +12,30 @@ def register(sub) -> None:
     from protocol.transport import add_transport_args
 
     p = sub.add_parser(
-        "record", help="record every message under drho/<ns>/** to an MCAP file",
-        description=("Subscribe to drho/<ns>/** and stream every message to an MCAP file "
-                     "(one channel per key, raw msgpack payloads, zstd chunks) until SIGINT or "
-                     "SIGTERM, then finish the file and print per-key counts."),
+        "record",
+        help="record every message under drho/<ns>/** to an MCAP file",
+        description=(
+            "Subscribe to drho/<ns>/** and stream every message to an MCAP file "
+            "(one channel per key, raw msgpack payloads, zstd chunks) until SIGINT or "
+            "SIGTERM, then finish the file and print per-key counts."
+        ),
     )
     p.add_argument("--out", required=True, metavar="FILE", help="MCAP file to write")
     p.add_argument("--namespace", default="default", help="run namespace (default: default)")
-    p.add_argument("--chunk-size", type=int, default=256 * 1024, metavar="BYTES",
-                   help="uncompressed bytes per chunk (default: 262144)")
-    p.add_argument("--flush-interval", type=float, default=1.0, metavar="S",
-                   help="flush a partial chunk after this many wall seconds (default: 1)")
+    p.add_argument(
+        "--chunk-size",
+        type=int,
+        default=256 * 1024,
+        metavar="BYTES",
+        help="uncompressed bytes per chunk (default: 262144)",
+    )
+    p.add_argument(
+        "--flush-interval",
+        type=float,
+        default=1.0,
+        metavar="S",
+        help="flush a partial chunk after this many wall seconds (default: 1)",
+    )
     p.add_argument("--quiet", action="store_true", help="print only errors")
     add_transport_args(p)
     p.set_defaults(func=run)
@@ -60,8 +73,9 @@ def run(args: argparse.Namespace) -> int:
     except TransportError as exc:
         print(f"record: {exc}", file=sys.stderr)
         return 2
-    rec = Recorder(session, keys, args.out, chunk_size=args.chunk_size,
-                   flush_interval_s=args.flush_interval)
+    rec = Recorder(
+        session, keys, args.out, chunk_size=args.chunk_size, flush_interval_s=args.flush_interval
+    )
     try:
         try:
             rec.start()
@@ -85,8 +99,9 @@ def run(args: argparse.Namespace) -> int:
     return 1 if rec.error else 0
 
 
-def format_counts(counts: dict[str, int], malformed: dict[str, int], overflow: int,
-                  path: str) -> str:
+def format_counts(
+    counts: dict[str, int], malformed: dict[str, int], overflow: int, path: str
+) -> str:
     total = sum(counts.values())
     lines = [f"record: {total} messages on {len(counts)} keys -> {path}"]
     width = max((len(k) for k in counts), default=3)

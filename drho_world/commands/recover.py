@@ -13,9 +13,12 @@ from pathlib import Path
 
 def register(sub) -> None:
     p = sub.add_parser(
-        "recover", help="rewrite a truncated run file (recorder killed) into a valid MCAP",
-        description=("Rewrite IN, whose recorder was killed before finishing it, into OUT: "
-                     "every complete chunk's schemas, channels and messages are kept."),
+        "recover",
+        help="rewrite a truncated run file (recorder killed) into a valid MCAP",
+        description=(
+            "Rewrite IN, whose recorder was killed before finishing it, into OUT: "
+            "every complete chunk's schemas, channels and messages are kept."
+        ),
     )
     p.add_argument("input", metavar="IN", help="truncated MCAP file")
     p.add_argument("output", metavar="OUT", help="MCAP file to write")
@@ -65,8 +68,9 @@ def recover(src: str | Path, dst: str | Path) -> RecoverResult:
                 started = True
             if isinstance(record, Schema):
                 if record.id not in schema_ids:
-                    schema_ids[record.id] = w.register_schema(record.name, record.encoding,
-                                                              record.data)
+                    schema_ids[record.id] = w.register_schema(
+                        record.name, record.encoding, record.data
+                    )
                     res.schemas += 1
             elif isinstance(record, Channel):
                 if record.id not in channel_ids:
@@ -75,22 +79,29 @@ def recover(src: str | Path, dst: str | Path) -> RecoverResult:
                     else:
                         schema = schema_ids.get(record.schema_id, 0)
                     channel_ids[record.id] = w.register_channel(
-                        record.topic, record.message_encoding, schema, dict(record.metadata))
+                        record.topic, record.message_encoding, schema, dict(record.metadata)
+                    )
                     res.channels += 1
             elif isinstance(record, Message):
                 cid = channel_ids.get(record.channel_id)
                 if cid is None:
                     res.orphans += 1
                     continue
-                w.add_message(cid, log_time=record.log_time, data=record.data,
-                              publish_time=record.publish_time, sequence=record.sequence)
+                w.add_message(
+                    cid,
+                    log_time=record.log_time,
+                    data=record.data,
+                    publish_time=record.publish_time,
+                    sequence=record.sequence,
+                )
                 res.messages += 1
             elif isinstance(record, Metadata):
                 w.add_metadata(record.name, dict(record.metadata))
                 res.metadata += 1
             elif isinstance(record, Attachment):
-                w.add_attachment(record.create_time, record.log_time, record.name,
-                                 record.media_type, record.data)
+                w.add_attachment(
+                    record.create_time, record.log_time, record.name, record.media_type, record.data
+                )
         if not started:
             w.start(profile="", library="drho-recover")
         w.finish()
@@ -117,8 +128,10 @@ def run(args: argparse.Namespace) -> int:
         print(f"recover: {exc}", file=sys.stderr)
         return 2
     state = f"input stopped: {res.truncated}" if res.truncated else "input was complete"
-    print(f"recover: recovered {res.messages} messages on {res.channels} channels "
-          f"({res.schemas} schemas) -> {dst}; {state}")
+    print(
+        f"recover: recovered {res.messages} messages on {res.channels} channels "
+        f"({res.schemas} schemas) -> {dst}; {state}"
+    )
     if res.orphans:
         print(f"recover: skipped {res.orphans} messages whose channel record was lost")
     return 0

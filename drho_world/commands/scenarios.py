@@ -8,14 +8,21 @@ import sys
 
 def register(sub) -> None:
     p = sub.add_parser(
-        "scenarios", help="list the built-in scenarios, or check goals are reachable",
+        "scenarios",
+        help="list the built-in scenarios, or check goals are reachable",
         description="List the built-in scenarios (names usable with `run` and `launch`) with "
-                    "their descriptions. With --check, report every robot whose goal the other "
-                    "robots, parked at theirs, would seal off (success would then depend on who "
-                    "arrives first); exit status 1 if there is one.")
-    p.add_argument("--check", nargs="*", metavar="SCENARIO", default=None,
-                   help="check these scenarios (names or TOML files; none: every built-in, "
-                        "random ones at seeds 0-2) instead of listing")
+        "their descriptions. With --check, report every robot whose goal the other "
+        "robots, parked at theirs, would seal off (success would then depend on who "
+        "arrives first); exit status 1 if there is one.",
+    )
+    p.add_argument(
+        "--check",
+        nargs="*",
+        metavar="SCENARIO",
+        default=None,
+        help="check these scenarios (names or TOML files; none: every built-in, "
+        "random ones at seeds 0-2) instead of listing",
+    )
     p.set_defaults(func=run)
 
 

@@ -157,12 +157,22 @@ class RunFile:
                     continue
                 topic, rel, type_name, wanted = ch
                 if wanted:
-                    yield RawMessage(topic, rel, type_name, record.log_time,
-                                     record.publish_time, bytes(record.data))
+                    yield RawMessage(
+                        topic,
+                        rel,
+                        type_name,
+                        record.log_time,
+                        record.publish_time,
+                        bytes(record.data),
+                    )
             elif isinstance(record, Channel):
                 rel = relative_key(record.topic)
-                channels[record.id] = (record.topic, rel, message_type_for_relative(rel),
-                                       bool(want(rel)))
+                channels[record.id] = (
+                    record.topic,
+                    rel,
+                    message_type_for_relative(rel),
+                    bool(want(rel)),
+                )
             elif isinstance(record, Schema):
                 pass  # types come from the key contract, not from the schema name
 

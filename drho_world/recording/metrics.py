@@ -178,8 +178,12 @@ class RunMetrics:
 
     def _add_truth(self, t: Truth) -> None:
         self._world_seen = True
-        if len(t.names) != len(t.p) or len(t.p) != len(t.v) or len(t.goal) != len(t.p) \
-                or len(t.reached) != len(t.p):
+        if (
+            len(t.names) != len(t.p)
+            or len(t.p) != len(t.v)
+            or len(t.goal) != len(t.p)
+            or len(t.reached) != len(t.p)
+        ):
             self.malformed += 1  # decodes, but its arrays disagree: unusable
             return
         if self._t_last is not None and t.stamp <= self._t_last:
@@ -191,7 +195,8 @@ class RunMetrics:
             self._note_robot(n)
         self._pending.append(t)
         if len(self._pending) >= BLOCK_SAMPLES and (
-                self.map is not None or len(self._pending) >= MAX_PENDING_WITHOUT_MAP):
+            self.map is not None or len(self._pending) >= MAX_PENDING_WITHOUT_MAP
+        ):
             self._flush()
 
     def _add_diag(self, name: str, d: Diag) -> None:
@@ -219,23 +224,27 @@ class RunMetrics:
             while j < len(pending) and tuple(pending[j].names) == names:
                 j += 1
             block = pending[i:j]
-            self._fold(names,
-                       np.array([m.stamp for m in block]),
-                       np.stack([m.p for m in block]),
-                       np.stack([m.goal for m in block]),
-                       np.stack([m.reached for m in block]).astype(bool))
+            self._fold(
+                names,
+                np.array([m.stamp for m in block]),
+                np.stack([m.p for m in block]),
+                np.stack([m.goal for m in block]),
+                np.stack([m.reached for m in block]).astype(bool),
+            )
             i = j
 
-    def _fold(self, names: tuple, t: np.ndarray, p: np.ndarray, goal: np.ndarray,
-              flag: np.ndarray) -> None:
+    def _fold(
+        self, names: tuple, t: np.ndarray, p: np.ndarray, goal: np.ndarray, flag: np.ndarray
+    ) -> None:
         """One block: ``t`` (T,), ``p`` and ``goal`` (T, n, 2), ``flag`` truth's reached (T, n)."""
         n = len(names)
         if n == 0:
             return
         self._fold_clearance(names, p)
         for j, name in enumerate(names):
-            self._fold_robot(self._robots[name], self._tol.get(name), t, p[:, j], goal[:, j],
-                             flag[:, j])
+            self._fold_robot(
+                self._robots[name], self._tol.get(name), t, p[:, j], goal[:, j], flag[:, j]
+            )
 
     def _fold_clearance(self, names: tuple, p: np.ndarray) -> None:
         r = np.array([self._radius.get(nm, np.nan) for nm in names])
@@ -257,8 +266,14 @@ class RunMetrics:
                     self._clearance = min(self._clearance, float((sd - rr).min()))
 
     @staticmethod
-    def _fold_robot(rb: _Robot, tol: float | None, t: np.ndarray, p: np.ndarray,
-                    goal: np.ndarray, flag: np.ndarray) -> None:
+    def _fold_robot(
+        rb: _Robot,
+        tol: float | None,
+        t: np.ndarray,
+        p: np.ndarray,
+        goal: np.ndarray,
+        flag: np.ndarray,
+    ) -> None:
         if rb.first_p is None:
             rb.first_p = p[0].copy()
         seq = p if rb.last_p is None else np.vstack([rb.last_p[None], p])
@@ -338,8 +353,9 @@ class RunMetrics:
         collisions, max_depth = self._collisions()
         success = None
         if truth and collisions is not None:
-            success = bool(all_reached and collisions["robot_robot"] == 0
-                           and collisions["robot_obstacle"] == 0)
+            success = bool(
+                all_reached and collisions["robot_robot"] == 0 and collisions["robot_obstacle"] == 0
+            )
 
         duration = None
         if truth:
@@ -358,12 +374,14 @@ class RunMetrics:
             "min_clearance_m": _num(self._clearance) if math.isfinite(self._clearance) else None,
             "makespan_s": _num(max(reach_times)) if all_reached and reach_times else None,
             "mean_time_to_goal_s": _num(np.mean(reach_times)) if reach_times else None,
-            "path_length_ratio": (_num(path_total / straight_total)
-                                  if straight_total > 1e-9 else None),
+            "path_length_ratio": (
+                _num(path_total / straight_total) if straight_total > 1e-9 else None
+            ),
             "plan": self._plan(),
             "messages": dict(sorted(self.counts.items())),
-            "malformed_dropped": (self.malformed if self.malformed_override is None
-                                  else self.malformed_override),
+            "malformed_dropped": (
+                self.malformed if self.malformed_override is None else self.malformed_override
+            ),
             "stalled": [n for n in names if self._robots[n].stalled] if truth else None,
             "latency_ms": self._latency(),
             "per_robot": per_robot,
@@ -455,8 +473,11 @@ def format_summary(m: dict) -> str:
         ("duration", _f(m["duration_s"], " s", 2)),
         ("robots reached", f"{_f(m['reached'])} / {_f(m['robots'])}"),
         ("success", _f(m["success"])),
-        ("collisions", f"robot-robot {_f(col.get('robot_robot'))}, "
-                       f"robot-obstacle {_f(col.get('robot_obstacle'))}"),
+        (
+            "collisions",
+            f"robot-robot {_f(col.get('robot_robot'))}, "
+            f"robot-obstacle {_f(col.get('robot_obstacle'))}",
+        ),
         ("max penetration", _f(m["max_penetration_m"], " m", 4)),
         ("min clearance", _f(m["min_clearance_m"], " m", 3)),
         ("makespan", _f(m["makespan_s"], " s", 2)),
@@ -464,10 +485,14 @@ def format_summary(m: dict) -> str:
         ("path length ratio", _f(m["path_length_ratio"], "", 3)),
         ("stalled", "-" if m["stalled"] is None else (", ".join(m["stalled"]) or "none")),
         ("plan cycles", f"{plan['cycles']} at {_f(plan['rate_hz'], ' Hz', 1)} per robot"),
-        ("feedback ms", f"p50 {_f(fb['p50'])}  p95 {_f(fb['p95'])}  p99 {_f(fb['p99'])}  "
-                        f"max {_f(fb['max'])}"),
-        ("solve ms", f"p50 {_f(sv['p50'])}  p95 {_f(sv['p95'])}  p99 {_f(sv['p99'])}  "
-                     f"max {_f(sv['max'])}"),
+        (
+            "feedback ms",
+            f"p50 {_f(fb['p50'])}  p95 {_f(fb['p95'])}  p99 {_f(fb['p99'])}  max {_f(fb['max'])}",
+        ),
+        (
+            "solve ms",
+            f"p50 {_f(sv['p50'])}  p95 {_f(sv['p95'])}  p99 {_f(sv['p99'])}  max {_f(sv['max'])}",
+        ),
         ("latency ms", f"p50 {_f(lat['p50'])}  p95 {_f(lat['p95'])}  max {_f(lat['max'])}"),
         ("infeasible / fallbacks", f"{_f(plan['infeasible'])} / {_f(plan['fallbacks'])}"),
         ("yields", _f(plan.get("yields"))),
@@ -478,18 +503,37 @@ def format_summary(m: dict) -> str:
     lines = [f"{k:<{w}}  {v}" for k, v in rows]
     if m["per_robot"]:
         lines.append("")
-        hdr = ("robot", "reached", "t_goal s", "path m", "straight m", "fb p95 ms", "lat p95 ms",
-               "rate Hz")
+        hdr = (
+            "robot",
+            "reached",
+            "t_goal s",
+            "path m",
+            "straight m",
+            "fb p95 ms",
+            "lat p95 ms",
+            "rate Hz",
+        )
         table = [hdr]
         for name, r in m["per_robot"].items():
-            table.append((name, _f(r["reached"]), _f(r["time_to_goal_s"], "", 2),
-                          _f(r["path_length_m"], "", 2), _f(r["straight_m"], "", 2),
-                          _f(r["feedback_ms_p95"], "", 2), _f(r["latency_ms_p95"], "", 2),
-                          _f(r["rate_hz"], "", 1)))
+            table.append(
+                (
+                    name,
+                    _f(r["reached"]),
+                    _f(r["time_to_goal_s"], "", 2),
+                    _f(r["path_length_m"], "", 2),
+                    _f(r["straight_m"], "", 2),
+                    _f(r["feedback_ms_p95"], "", 2),
+                    _f(r["latency_ms_p95"], "", 2),
+                    _f(r["rate_hz"], "", 1),
+                )
+            )
         widths = [max(len(row[i]) for row in table) for i in range(len(hdr))]
         for row in table:
-            lines.append("  ".join(c.ljust(widths[i]) if i == 0 else c.rjust(widths[i])
-                                   for i, c in enumerate(row)))
+            lines.append(
+                "  ".join(
+                    c.ljust(widths[i]) if i == 0 else c.rjust(widths[i]) for i, c in enumerate(row)
+                )
+            )
     if m["messages"]:
         lines.append("")
         lines.append("messages")

@@ -84,8 +84,9 @@ def _has_obstacle_rows(d) -> bool:
     return bool(np.any(np.asarray(d.region_src) == SRC_OBSTACLE))
 
 
-def load_run(path: str | Path, *, regions: bool = False, robot: str | None = None,
-             at_s: float | None = None) -> RunData:
+def load_run(
+    path: str | Path, *, regions: bool = False, robot: str | None = None, at_s: float | None = None
+) -> RunData:
     """Read map and truth (and, with ``regions``, one diag cycle) from a recording.
 
     The cycle is ``robot``'s diag nearest to ``at_s``; without ``at_s``, the cycle with the most
@@ -101,8 +102,12 @@ def load_run(path: str | Path, *, regions: bool = False, robot: str | None = Non
         if not regions:
             return False
         parts = key.split("/")
-        return (len(parts) == 3 and parts[0] == "robot" and parts[2] in ("diag", "traj")
-                and (robot is None or parts[1] == robot))
+        return (
+            len(parts) == 3
+            and parts[0] == "robot"
+            and parts[2] in ("diag", "traj")
+            and (robot is None or parts[1] == robot)
+        )
 
     data = RunData(robot=robot)
     samples = []
@@ -135,8 +140,11 @@ def load_run(path: str | Path, *, regions: bool = False, robot: str | None = Non
             if leaf == "traj":
                 trajs.setdefault(name, []).append(msg)
             elif len(msg.region_counts):
-                score = ((abs(msg.stamp - at_s), 0) if at_s is not None
-                         else (0 if _has_obstacle_rows(msg) else 1, -_neighbour_rows(msg)))
+                score = (
+                    (abs(msg.stamp - at_s), 0)
+                    if at_s is not None
+                    else (0 if _has_obstacle_rows(msg) else 1, -_neighbour_rows(msg))
+                )
                 if name not in best or score < best[name][0]:
                     best[name] = (score, msg)
 
@@ -173,8 +181,9 @@ def _align_truth(data: RunData, samples: list) -> None:
 # Geometry
 
 
-def clip_halfplanes(a: np.ndarray, b: np.ndarray, src: np.ndarray, window: tuple
-                    ) -> tuple[np.ndarray, np.ndarray]:
+def clip_halfplanes(
+    a: np.ndarray, b: np.ndarray, src: np.ndarray, window: tuple
+) -> tuple[np.ndarray, np.ndarray]:
     """The convex polygon ``{x : a_i . x <= b_i} ∩ window`` and each edge's source.
 
     ``a`` (k, 2), ``b`` (k,), ``src`` (k,); ``window`` = (xmin, xmax, ymin, ymax) in m. Returns
@@ -246,7 +255,7 @@ def _draw_obstacles(ax, obstacles) -> None:
         if shape is None:
             continue
         kind, geom, r = shape
-        patch = (Circle(geom, r) if kind == "circle" else Polygon(geom, closed=True))
+        patch = Circle(geom, r) if kind == "circle" else Polygon(geom, closed=True)
         patch.set(facecolor="0.75", edgecolor="0.35", lw=0.8, zorder=1)
         ax.add_patch(patch)
 
@@ -282,12 +291,16 @@ def draw_paths(data: RunData, out: Path) -> None:
         ax.plot(data.p[:, j, 0], data.p[:, j, 1], color=c, lw=1.4, label=name, zorder=3)
         s = _start(data, j)
         if s is not None:
-            ax.add_patch(Circle(s, data.radius.get(name, 0.1), facecolor="none", edgecolor=c,
-                                lw=1.4, zorder=4))
+            ax.add_patch(
+                Circle(
+                    s, data.radius.get(name, 0.1), facecolor="none", edgecolor=c, lw=1.4, zorder=4
+                )
+            )
         g = _final_goal(data, j)
         if g is not None:
-            ax.plot(*g, marker="^", ms=9, color=c, markeredgecolor="black", mew=0.6,
-                    ls="none", zorder=5)
+            ax.plot(
+                *g, marker="^", ms=9, color=c, markeredgecolor="black", mew=0.6, ls="none", zorder=5
+            )
     ax.set_aspect("equal", adjustable="datalim")
     ax.autoscale_view()
     ax.set_xlabel("x [m]")
@@ -360,8 +373,12 @@ def draw_regions(data: RunData, out: Path) -> None:
     if centres is not None:
         pts.extend(centres)
     centre = np.mean(pts, axis=0) if pts else np.zeros(2)
-    window = (centre[0] - REGION_WINDOW_M, centre[0] + REGION_WINDOW_M,
-              centre[1] - REGION_WINDOW_M, centre[1] + REGION_WINDOW_M)
+    window = (
+        centre[0] - REGION_WINDOW_M,
+        centre[0] + REGION_WINDOW_M,
+        centre[1] - REGION_WINDOW_M,
+        centre[1] + REGION_WINDOW_M,
+    )
     regions = []
     for k in range(k_n):
         a, b, src = region_rows(d, k)
@@ -377,37 +394,64 @@ def draw_regions(data: RunData, out: Path) -> None:
     for k, a, b, src, poly, lab in regions:
         first = k == regions[0][0]
         if first:
-            ax.add_patch(Polygon(poly, closed=True, facecolor=cmap(0.2), alpha=0.18, lw=0,
-                                 zorder=2))
+            ax.add_patch(
+                Polygon(poly, closed=True, facecolor=cmap(0.2), alpha=0.18, lw=0, zorder=2)
+            )
             keep = src != SRC_NEIGHBOUR
             if not np.all(keep):
                 free, _ = clip_halfplanes(a[keep], b[keep], src[keep], window)
                 if len(free):
-                    ax.add_patch(Polygon(free, closed=True, fill=False, ls="--", lw=1.0,
-                                         edgecolor=cmap(0.2), zorder=3))
+                    ax.add_patch(
+                        Polygon(
+                            free,
+                            closed=True,
+                            fill=False,
+                            ls="--",
+                            lw=1.0,
+                            edgecolor=cmap(0.2),
+                            zorder=3,
+                        )
+                    )
         for i in range(len(poly)):
             segments.setdefault((int(lab[i]), first), []).append([poly[i - 1], poly[i]])
     for (label, first), segs in segments.items():
         style = _EDGE_STYLE.get(label, _EDGE_STYLE[SRC_OBSTACLE])
-        ax.add_collection(LineCollection(
-            segs, colors=style["color"], linewidths=style["lw"] * (1.0 if first else 0.6),
-            linestyles=style.get("ls", "-"), alpha=1.0 if first else 0.35, zorder=3))
+        ax.add_collection(
+            LineCollection(
+                segs,
+                colors=style["color"],
+                linewidths=style["lw"] * (1.0 if first else 0.6),
+                linestyles=style.get("ls", "-"),
+                alpha=1.0 if first else 0.35,
+                zorder=3,
+            )
+        )
     if centres is not None:
         tt = np.linspace(data.traj.t0, data.traj.t_end, 100)
         ax.plot(*evaluate(data.traj, tt).T, color="tab:blue", lw=1.5, zorder=4)
-        ax.scatter(centres[:, 0], centres[:, 1], c=np.arange(len(centres)), cmap=cmap, s=14,
-                   zorder=5)
+        ax.scatter(
+            centres[:, 0], centres[:, 1], c=np.arange(len(centres)), cmap=cmap, s=14, zorder=5
+        )
     for jj, name in enumerate(data.names):
         q = _position_at(data, jj, d.stamp)
         if q is None:
             continue
         me = name == data.robot
-        ax.add_patch(Circle(q, data.radius.get(name, 0.1), zorder=6,
-                            facecolor="tab:blue" if me else "0.5", alpha=0.8 if me else 0.5,
-                            edgecolor="black", lw=0.6))
+        ax.add_patch(
+            Circle(
+                q,
+                data.radius.get(name, 0.1),
+                zorder=6,
+                facecolor="tab:blue" if me else "0.5",
+                alpha=0.8 if me else 0.5,
+                edgecolor="black",
+                lw=0.6,
+            )
+        )
         pts.append(q)
-    seen = np.vstack([r[4] for r in regions] + [np.atleast_2d(p) for p in pts]
-                     or [np.zeros((1, 2))])
+    seen = np.vstack(
+        [r[4] for r in regions] + [np.atleast_2d(p) for p in pts] or [np.zeros((1, 2))]
+    )
     lo, hi = seen.min(axis=0), seen.max(axis=0)
     pad = 0.08 * float((hi - lo).max()) + 0.3
     ax.set_xlim(lo[0] - pad, hi[0] + pad)
@@ -416,15 +460,23 @@ def draw_regions(data: RunData, out: Path) -> None:
     ax.set_xlabel("x [m]")
     ax.set_ylabel("y [m]")
     n_nb = _neighbour_rows(d)
-    ax.set_title(_title(data, f"regions of {data.robot} at t={d.stamp:.2f} s "
-                              f"({k_n} samples, {n_nb} neighbour rows)"))
-    ax.legend(handles=[
-        Line2D([], [], **_EDGE_STYLE[SRC_OBSTACLE], label="obstacle halfspace"),
-        Line2D([], [], **_EDGE_STYLE[SRC_NEIGHBOUR], label="neighbour halfspace"),
-        Line2D([], [], **_EDGE_STYLE[SRC_RANGE], label="sensing range"),
-        Line2D([], [], color=cmap(0.2), ls="--", label="first region without neighbours"),
-        Line2D([], [], color="tab:blue", label="planned trajectory"),
-    ], fontsize=7, loc="upper right")
+    ax.set_title(
+        _title(
+            data,
+            f"regions of {data.robot} at t={d.stamp:.2f} s ({k_n} samples, {n_nb} neighbour rows)",
+        )
+    )
+    ax.legend(
+        handles=[
+            Line2D([], [], **_EDGE_STYLE[SRC_OBSTACLE], label="obstacle halfspace"),
+            Line2D([], [], **_EDGE_STYLE[SRC_NEIGHBOUR], label="neighbour halfspace"),
+            Line2D([], [], **_EDGE_STYLE[SRC_RANGE], label="sensing range"),
+            Line2D([], [], color=cmap(0.2), ls="--", label="first region without neighbours"),
+            Line2D([], [], color="tab:blue", label="planned trajectory"),
+        ],
+        fontsize=7,
+        loc="upper right",
+    )
     fig.savefig(out)
 
 
@@ -443,8 +495,7 @@ def _need_truth(data: RunData, kind: str) -> None:
         raise PlotError(f"{kind}: the recording has no world/truth samples")
 
 
-DRAW = {"paths": draw_paths, "xyt": draw_xyt, "velocity": draw_velocity,
-        "regions": draw_regions}
+DRAW = {"paths": draw_paths, "xyt": draw_xyt, "velocity": draw_velocity, "regions": draw_regions}
 
 
 def output_paths(out: str | Path, kinds) -> dict[str, Path]:
@@ -456,8 +507,14 @@ def output_paths(out: str | Path, kinds) -> dict[str, Path]:
     return {k: stem.with_name(f"{stem.name}-{k}{suffix}") for k in kinds}
 
 
-def plot_file(path: str | Path, out: str | Path, kind: str = "paths", *,
-              robot: str | None = None, at_s: float | None = None) -> tuple[list[Path], dict]:
+def plot_file(
+    path: str | Path,
+    out: str | Path,
+    kind: str = "paths",
+    *,
+    robot: str | None = None,
+    at_s: float | None = None,
+) -> tuple[list[Path], dict]:
     """Draw ``kind`` (one of ``KINDS`` or ``all``) from a recording.
 
     Returns (files written, {kind: reason} for kinds skipped under ``all``). Raises PlotError
@@ -470,8 +527,9 @@ def plot_file(path: str | Path, out: str | Path, kind: str = "paths", *,
             raise PlotError(f"--kind: expected one of {', '.join(KINDS)} or all, got {k!r}")
     data = load_run(path, regions="regions" in kinds, robot=robot, at_s=at_s)
     if robot is not None and data.names and robot not in data.names:
-        raise PlotError(f"--robot: no robot {robot!r} in the recording "
-                        f"(robots: {', '.join(data.names)})")
+        raise PlotError(
+            f"--robot: no robot {robot!r} in the recording (robots: {', '.join(data.names)})"
+        )
     written, skipped = [], {}
     for k, dst in output_paths(out, kinds).items():
         try:

@@ -47,8 +47,15 @@ def drho_version() -> str:
 class RunWriter:
     """Writes one run's messages to an MCAP file (``write`` from a single thread only)."""
 
-    def __init__(self, path: str | Path, keys: Keys, *, chunk_size: int = 256 * 1024,
-                 flush_interval_s: float = 1.0, start_wall_ns: int | None = None) -> None:
+    def __init__(
+        self,
+        path: str | Path,
+        keys: Keys,
+        *,
+        chunk_size: int = 256 * 1024,
+        flush_interval_s: float = 1.0,
+        start_wall_ns: int | None = None,
+    ) -> None:
         from mcap.writer import CompressionType, IndexType, Writer
 
         if chunk_size < 1:
@@ -64,18 +71,24 @@ class RunWriter:
         # The library's own chunk cut is a backstop only: ours (below) also flushes the stream.
         # No per-chunk message indexes: the writer keeps them all in memory until finish (per
         # chunk x channel), which grows without bound over a long run; chunk indexes suffice.
-        self._w = Writer(self._stream, chunk_size=2 * self.chunk_size + 1024,
-                         compression=CompressionType.ZSTD,
-                         index_types=IndexType.ALL & ~IndexType.MESSAGE)
+        self._w = Writer(
+            self._stream,
+            chunk_size=2 * self.chunk_size + 1024,
+            compression=CompressionType.ZSTD,
+            index_types=IndexType.ALL & ~IndexType.MESSAGE,
+        )
         self._w.start(profile="", library=f"drho-recorder/{drho_version()}")
         start_ns = time.time_ns() if start_wall_ns is None else int(start_wall_ns)
-        self._w.add_metadata(DRHO_METADATA, {
-            "namespace": keys.ns,
-            "start_wall_time": datetime.fromtimestamp(start_ns / 1e9, UTC).isoformat(),
-            "start_wall_time_ns": str(start_ns),
-            "drho_version": drho_version(),
-            "protocol_version": str(PROTOCOL_VERSION),
-        })
+        self._w.add_metadata(
+            DRHO_METADATA,
+            {
+                "namespace": keys.ns,
+                "start_wall_time": datetime.fromtimestamp(start_ns / 1e9, UTC).isoformat(),
+                "start_wall_time_ns": str(start_ns),
+                "drho_version": drho_version(),
+                "protocol_version": str(PROTOCOL_VERSION),
+            },
+        )
         self._stream.flush()
         self._schemas: dict[str, int] = {}
         self._channels: dict[str, tuple[int, str, str | None]] = {}  # key -> id, rel, type
@@ -100,7 +113,8 @@ class RunWriter:
             schema_id = self._schemas.get(type_name, 0)
             if not schema_id:
                 schema_id = self._w.register_schema(
-                    type_name, SCHEMA_ENCODING, schemas.json_schema_bytes(type_name))
+                    type_name, SCHEMA_ENCODING, schemas.json_schema_bytes(type_name)
+                )
                 self._schemas[type_name] = schema_id
         cid = self._w.register_channel(key, MESSAGE_ENCODING, schema_id)
         self._channels[key] = ch = (cid, rel, type_name)
@@ -122,8 +136,9 @@ class RunWriter:
                 self.malformed[rel] = self.malformed.get(rel, 0) + 1
         seq = self._seq.get(cid, 0)
         self._seq[cid] = (seq + 1) & 0xFFFFFFFF
-        self._w.add_message(cid, log_time=log_time_ns, data=data, publish_time=publish_ns,
-                            sequence=seq)
+        self._w.add_message(
+            cid, log_time=log_time_ns, data=data, publish_time=publish_ns, sequence=seq
+        )
         self.counts[rel] = self.counts.get(rel, 0) + 1
         self._pending += len(data) + _MESSAGE_OVERHEAD + len(key)
         if self._pending >= self.chunk_size:
@@ -146,11 +161,14 @@ class RunWriter:
             return
         self._closed = True
         try:
-            self._w.add_metadata(STATS_METADATA, {
-                "counts": json.dumps(self.counts, sort_keys=True),
-                "malformed": json.dumps(self.malformed, sort_keys=True),
-                "overflow": str(int(overflow)),
-            })
+            self._w.add_metadata(
+                STATS_METADATA,
+                {
+                    "counts": json.dumps(self.counts, sort_keys=True),
+                    "malformed": json.dumps(self.malformed, sort_keys=True),
+                    "overflow": str(int(overflow)),
+                },
+            )
             self._w.finish()
         finally:
             self._stream.close()
@@ -162,8 +180,16 @@ _STOP = object()
 class Recorder:
     """Records every key of ``keys``' namespace heard on ``session`` to ``path``."""
 
-    def __init__(self, session, keys: Keys, path: str, *, chunk_size: int = 256 * 1024,
-                 queue_size: int = 65536, flush_interval_s: float = 1.0) -> None:
+    def __init__(
+        self,
+        session,
+        keys: Keys,
+        path: str,
+        *,
+        chunk_size: int = 256 * 1024,
+        queue_size: int = 65536,
+        flush_interval_s: float = 1.0,
+    ) -> None:
         self.session = session
         self.keys = keys
         self.path = str(path)
@@ -192,8 +218,9 @@ class Recorder:
     def start(self) -> None:
         import zenoh
 
-        self._writer = RunWriter(self.path, self.keys, chunk_size=self.chunk_size,
-                                 flush_interval_s=self.flush_interval_s)
+        self._writer = RunWriter(
+            self.path, self.keys, chunk_size=self.chunk_size, flush_interval_s=self.flush_interval_s
+        )
         self._thread = threading.Thread(target=self._run, name="recorder-writer", daemon=True)
         self._thread.start()
         self._sub = self.session.declare_subscriber(self.keys.all(), self._on_sample)

@@ -104,7 +104,7 @@ class PlanReference:
     def _segment(self, j: int) -> tuple:
         """Per derivative r (0..min(3, d)): the x and y power coefficients on segment ``j``."""
         d = self.degree
-        xs, ys = self._xs[j: j + d + 1], self._ys[j: j + d + 1]
+        xs, ys = self._xs[j : j + d + 1], self._ys[j : j + d + 1]
         cx, cy = [], []
         for row in self._m:  # coef[i] = sum_k M[i, k] P[j + k] (same order as numpy's einsum)
             ax = ay = 0.0
@@ -116,8 +116,12 @@ class PlanReference:
         seg = []
         for r, fall in enumerate(self._fall):
             dtr = self._dt_pow[r]
-            seg.append(([c * f / dtr for c, f in zip(cx[r:], fall, strict=True)],
-                        [c * f / dtr for c, f in zip(cy[r:], fall, strict=True)]))
+            seg.append(
+                (
+                    [c * f / dtr for c, f in zip(cx[r:], fall, strict=True)],
+                    [c * f / dtr for c, f in zip(cy[r:], fall, strict=True)],
+                )
+            )
         seg = tuple(seg)
         self._segs[j] = seg
         return seg
@@ -142,8 +146,7 @@ class PlanReference:
 
     def at(self, t_s: float) -> Ref:
         px, py, vx, vy, ax, ay, jx, jy = self.at_xy(t_s)
-        return Ref(np.array([px, py]), np.array([vx, vy]), np.array([ax, ay]),
-                   np.array([jx, jy]))
+        return Ref(np.array([px, py]), np.array([vx, vy]), np.array([ax, ay]), np.array([jx, jy]))
 
 
 @lru_cache(maxsize=16)
@@ -151,8 +154,9 @@ def _segment_constants(d: int) -> tuple[tuple, tuple]:
     """The degree's basis matrix rows and, per derivative r <= min(3, d), the falling factorials
     ``i!/(i-r)!`` of the powers i = r..d."""
     m = tuple(tuple(row) for row in basis_matrix(d).tolist())
-    fall = tuple(tuple(float(math.perm(i, r)) for i in range(r, d + 1))
-                 for r in range(min(3, d) + 1))
+    fall = tuple(
+        tuple(float(math.perm(i, r)) for i in range(r, d + 1)) for r in range(min(3, d) + 1)
+    )
     return m, fall
 
 
@@ -225,8 +229,16 @@ def _toward(current: float, target: float, max_step: float) -> float:
 def _ref_xy(ref: Ref | None) -> tuple | None:
     if ref is None:
         return None
-    return (float(ref.p[0]), float(ref.p[1]), float(ref.v[0]), float(ref.v[1]),
-            float(ref.a[0]), float(ref.a[1]), float(ref.j[0]), float(ref.j[1]))
+    return (
+        float(ref.p[0]),
+        float(ref.p[1]),
+        float(ref.v[0]),
+        float(ref.v[1]),
+        float(ref.a[0]),
+        float(ref.a[1]),
+        float(ref.j[0]),
+        float(ref.j[1]),
+    )
 
 
 # The controllers' arithmetic, on plain floats; ``ref`` is ``PlanReference.at_xy``'s 8-tuple
@@ -234,9 +246,17 @@ def _ref_xy(ref: Ref | None) -> tuple | None:
 # functions below are the same laws on arrays and dataclasses.
 
 
-def diff_step(model: ModelSpec, v_mps: float, w_rps: float, ref_yaw_rad: float, px: float,
-              py: float, yaw_rad: float, ref: tuple | None,
-              dt_s: float) -> tuple[float, float, float]:
+def diff_step(
+    model: ModelSpec,
+    v_mps: float,
+    w_rps: float,
+    ref_yaw_rad: float,
+    px: float,
+    py: float,
+    yaw_rad: float,
+    ref: tuple | None,
+    dt_s: float,
+) -> tuple[float, float, float]:
     """One Kanayama step (see ``track_diff``): the new (speed, yaw rate, reference heading)."""
     if ref is None:
         v_target, w_target, ref_yaw = 0.0, 0.0, ref_yaw_rad
@@ -282,9 +302,17 @@ def diff_step(model: ModelSpec, v_mps: float, w_rps: float, ref_yaw_rad: float, 
     return v, w, ref_yaw
 
 
-def aerial_step(model: ModelSpec, ax: float, ay: float, px: float, py: float, vx: float,
-                vy: float, ref: tuple | None,
-                dt_s: float) -> tuple[float, float, float, float]:
+def aerial_step(
+    model: ModelSpec,
+    ax: float,
+    ay: float,
+    px: float,
+    py: float,
+    vx: float,
+    vy: float,
+    ref: tuple | None,
+    dt_s: float,
+) -> tuple[float, float, float, float]:
     """One multirotor step (see ``track_aerial``): the new achieved acceleration and the
     velocity command, ``(ax, ay, vx_cmd, vy_cmd)``."""
     tau = model.attitude_tau_s
@@ -310,8 +338,9 @@ def aerial_step(model: ModelSpec, ax: float, ay: float, px: float, py: float, vx
     return ax, ay, nx, ny
 
 
-def holonomic_step(model: ModelSpec, px: float, py: float, vx: float, vy: float,
-                   ref: tuple | None, dt_s: float) -> tuple[float, float]:
+def holonomic_step(
+    model: ModelSpec, px: float, py: float, vx: float, vy: float, ref: tuple | None, dt_s: float
+) -> tuple[float, float]:
     """One disc step (see ``track_holonomic``): the velocity command."""
     if ref is None:
         cx, cy = -vx / dt_s, -vy / dt_s  # stop in one step if the limit allows; clipped below
@@ -324,20 +353,31 @@ def holonomic_step(model: ModelSpec, px: float, py: float, vx: float, vy: float,
     return _clip_norm_xy(vx + ax * dt_s, vy + ay * dt_s, model.v_max_mps)
 
 
-def track_diff(model: ModelSpec, state: DiffState, p: np.ndarray, yaw_rad: float,
-               ref: Ref | None, dt_s: float) -> tuple[DiffState, Command]:
+def track_diff(
+    model: ModelSpec, state: DiffState, p: np.ndarray, yaw_rad: float, ref: Ref | None, dt_s: float
+) -> tuple[DiffState, Command]:
     """Unicycle tracking (Kanayama) for a diff-drive robot at ``p`` (m) heading ``yaw_rad``."""
     yaw = float(yaw_rad)
-    v, w, ref_yaw = diff_step(model, float(state.v_mps), float(state.w_rps),
-                              float(state.ref_yaw_rad), float(p[0]), float(p[1]), yaw,
-                              _ref_xy(ref), dt_s)
+    v, w, ref_yaw = diff_step(
+        model,
+        float(state.v_mps),
+        float(state.w_rps),
+        float(state.ref_yaw_rad),
+        float(p[0]),
+        float(p[1]),
+        yaw,
+        _ref_xy(ref),
+        dt_s,
+    )
     new = DiffState(v_mps=v, w_rps=w, ref_yaw_rad=ref_yaw)
-    return new, Command(v_xy=np.array([v * math.cos(yaw), v * math.sin(yaw)]),
-                        yaw_rate_rps=w, speed_mps=v)
+    return new, Command(
+        v_xy=np.array([v * math.cos(yaw), v * math.sin(yaw)]), yaw_rate_rps=w, speed_mps=v
+    )
 
 
-def track_aerial(model: ModelSpec, state: AerialState, p: np.ndarray, v: np.ndarray,
-                 ref: Ref | None, dt_s: float) -> tuple[AerialState, Command]:
+def track_aerial(
+    model: ModelSpec, state: AerialState, p: np.ndarray, v: np.ndarray, ref: Ref | None, dt_s: float
+) -> tuple[AerialState, Command]:
     """PD + feed-forward through a first-order attitude lag, for a multirotor at ``p``, ``v``.
 
     Brake (``ref`` None): state feedback on (v, a) through the lag, u = -k1 v - k2 a, places a
@@ -347,14 +387,25 @@ def track_aerial(model: ModelSpec, state: AerialState, p: np.ndarray, v: np.ndar
     ``v_max``.
     """
     a = np.asarray(state.a_mps2, float)
-    ax, ay, vx, vy = aerial_step(model, float(a[0]), float(a[1]), float(p[0]), float(p[1]),
-                                 float(v[0]), float(v[1]), _ref_xy(ref), dt_s)
+    ax, ay, vx, vy = aerial_step(
+        model,
+        float(a[0]),
+        float(a[1]),
+        float(p[0]),
+        float(p[1]),
+        float(v[0]),
+        float(v[1]),
+        _ref_xy(ref),
+        dt_s,
+    )
     return AerialState(a_mps2=np.array([ax, ay])), Command(v_xy=np.array([vx, vy]))
 
 
-def track_holonomic(model: ModelSpec, p: np.ndarray, v: np.ndarray, ref: Ref | None,
-                    dt_s: float) -> Command:
+def track_holonomic(
+    model: ModelSpec, p: np.ndarray, v: np.ndarray, ref: Ref | None, dt_s: float
+) -> Command:
     """PD + feed-forward for a holonomic disc at ``p`` (m), ``v`` (m/s)."""
-    vx, vy = holonomic_step(model, float(p[0]), float(p[1]), float(v[0]), float(v[1]),
-                            _ref_xy(ref), dt_s)
+    vx, vy = holonomic_step(
+        model, float(p[0]), float(p[1]), float(v[0]), float(v[1]), _ref_xy(ref), dt_s
+    )
     return Command(v_xy=np.array([vx, vy]))

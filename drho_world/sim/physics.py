@@ -22,15 +22,24 @@ try:  # pymunk 7.x: the cffi module its wrappers use (the same calls, minus the 
     from pymunk._chipmunk import ffi as _ffi
     from pymunk._chipmunk import lib as _lib
 
-    _LOW_LEVEL = all(hasattr(_lib, f) for f in (
-        "cpBodyGetPosition", "cpBodyGetVelocity", "cpBodyGetAngle", "cpBodyGetMass",
-        "cpBodySetForce", "cpBodySetAngularVelocity")) and hasattr(pymunk.Body(1.0, 1.0), "_body")
+    _LOW_LEVEL = all(
+        hasattr(_lib, f)
+        for f in (
+            "cpBodyGetPosition",
+            "cpBodyGetVelocity",
+            "cpBodyGetAngle",
+            "cpBodyGetMass",
+            "cpBodySetForce",
+            "cpBodySetAngularVelocity",
+        )
+    ) and hasattr(pymunk.Body(1.0, 1.0), "_body")
     if _LOW_LEVEL:
         _get_position, _get_velocity = _lib.cpBodyGetPosition, _lib.cpBodyGetVelocity
         _get_angle, _get_mass = _lib.cpBodyGetAngle, _lib.cpBodyGetMass
         _set_force, _set_angular_velocity = _lib.cpBodySetForce, _lib.cpBodySetAngularVelocity
-    _LOW_LEVEL_ARBITER = all(hasattr(_lib, f) for f in (
-        "cpArbiterGetContactPointSet", "cpArbiterGetShapes"))
+    _LOW_LEVEL_ARBITER = all(
+        hasattr(_lib, f) for f in ("cpArbiterGetContactPointSet", "cpArbiterGetShapes")
+    )
 except ImportError:  # pragma: no cover
     _LOW_LEVEL = _LOW_LEVEL_ARBITER = False
 
@@ -122,8 +131,9 @@ class RobotBody:
         (x, y), (vx, vy) = body.position, body.velocity  # pragma: no cover
         return x, y, body.angle, vx, vy  # pragma: no cover
 
-    def command(self, vx_cmd: float, vy_cmd: float, yaw_rate_rps: float, dt_s: float,
-                vx: float, vy: float) -> None:
+    def command(
+        self, vx_cmd: float, vy_cmd: float, yaw_rate_rps: float, dt_s: float, vx: float, vy: float
+    ) -> None:
         """``drive`` for a body whose current velocity ``(vx, vy)`` the caller has just read."""
         b = self._cbody
         if b is not None:
@@ -137,8 +147,15 @@ class RobotBody:
         body.angular_velocity = yaw_rate_rps  # pragma: no cover
 
 
-def add_robot(space: pymunk.Space, name: str, radius_m: float, mass_kg: float,
-              xy: Sequence[float], yaw_rad: float, group: int) -> RobotBody:
+def add_robot(
+    space: pymunk.Space,
+    name: str,
+    radius_m: float,
+    mass_kg: float,
+    xy: Sequence[float],
+    yaw_rad: float,
+    group: int,
+) -> RobotBody:
     """A dynamic disc robot at ``xy`` (m) heading ``yaw_rad``; it never spins from contacts."""
     if not (radius_m > 0 and mass_kg > 0):
         raise PhysicsError(f"robot {name}: radius and mass must be > 0")
@@ -195,8 +212,13 @@ class ContactTracker:
         if _LOW_LEVEL_ARBITER:  # out-parameters for cpArbiterGetShapes, allocated once
             self._shape_a, self._shape_b = _ffi.new("cpShape *[1]"), _ffi.new("cpShape *[1]")
         for other in (ROBOT_TYPE, OBSTACLE_TYPE):
-            space.on_collision(ROBOT_TYPE, other, begin=self._begin,
-                               pre_solve=self._pre_solve, separate=self._separate)
+            space.on_collision(
+                ROBOT_TYPE,
+                other,
+                begin=self._begin,
+                pre_solve=self._pre_solve,
+                separate=self._separate,
+            )
 
     def _parties(self, arbiter: pymunk.Arbiter) -> tuple[str, str, tuple[int, int]]:
         s1, s2 = arbiter.shapes

@@ -87,8 +87,14 @@ class _Robot:
 class SimWorld:
     """The simulated world of one scenario. All times are sim seconds from 0.0."""
 
-    def __init__(self, scenario: Scenario, *, seed: int | None = None, lidar: bool = True,
-                 physics_dt_s: float = 0.005) -> None:
+    def __init__(
+        self,
+        scenario: Scenario,
+        *,
+        seed: int | None = None,
+        lidar: bool = True,
+        physics_dt_s: float = 0.005,
+    ) -> None:
         if not (0.0 < physics_dt_s <= 0.05):
             raise SimError(f"physics_dt_s: expected 0 < dt <= 0.05 s, got {physics_dt_s}")
         self.scenario = scenario
@@ -102,17 +108,37 @@ class SimWorld:
         self.contacts.install(self.space)
         self._robots: dict[str, _Robot] = {}
         for i, spec in enumerate(scenario.robots):
-            rb = add_robot(self.space, spec.name, spec.model.radius_m, spec.model.mass_kg,
-                           spec.start_xy, spec.start_yaw_rad, group=i + 1)
+            rb = add_robot(
+                self.space,
+                spec.name,
+                spec.model.radius_m,
+                spec.model.mass_kg,
+                spec.start_xy,
+                spec.start_yaw_rad,
+                group=i + 1,
+            )
             ls = spec.model.lidar
             angle_min, angle_inc = lidar_mod.sensor_angles(ls.n_rays, ls.fov_rad)
             idx = np.arange(ls.n_rays)
-            lid = _Lidar(n=ls.n_rays, ray_dt=ls.ray_dt_s, angle_min=angle_min,
-                         angle_inc=angle_inc, range_min=ls.range_min_m, range_max=ls.range_max_m,
-                         off=np.stack([idx * ls.ray_dt_s, idx * angle_inc], axis=1),
-                         flt=lidar_mod.ray_filter(rb.lidar_filter))
-            r = _Robot(spec=spec, rb=rb, kind=spec.model.kind, waypoints=tuple(spec.waypoints),
-                       goal=spec.final_goal, lid=lid, ctrl_ref_yaw=float(spec.start_yaw_rad))
+            lid = _Lidar(
+                n=ls.n_rays,
+                ray_dt=ls.ray_dt_s,
+                angle_min=angle_min,
+                angle_inc=angle_inc,
+                range_min=ls.range_min_m,
+                range_max=ls.range_max_m,
+                off=np.stack([idx * ls.ray_dt_s, idx * angle_inc], axis=1),
+                flt=lidar_mod.ray_filter(rb.lidar_filter),
+            )
+            r = _Robot(
+                spec=spec,
+                rb=rb,
+                kind=spec.model.kind,
+                waypoints=tuple(spec.waypoints),
+                goal=spec.final_goal,
+                lid=lid,
+                ctrl_ref_yaw=float(spec.start_yaw_rad),
+            )
             r.goal_x, r.goal_y = float(r.goal[0]), float(r.goal[1])
             r.scan_ranges = np.full(ls.n_rays, np.inf)
             # Real scanners are not synchronised: stagger the first revolution by the robot's
@@ -145,11 +171,13 @@ class SimWorld:
         t_new = self.t
         began, ended = self.contacts.drain()
         for ep in began:
-            self._events.append(Event(stamp=t_new, kind="collision_begin", a=ep.a, b=ep.b,
-                                      depth=ep.depth_m))
+            self._events.append(
+                Event(stamp=t_new, kind="collision_begin", a=ep.a, b=ep.b, depth=ep.depth_m)
+            )
         for ep in ended:
-            self._events.append(Event(stamp=t_new, kind="collision_end", a=ep.a, b=ep.b,
-                                      depth=ep.depth_m))
+            self._events.append(
+                Event(stamp=t_new, kind="collision_end", a=ep.a, b=ep.b, depth=ep.depth_m)
+            )
         alpha = 1.0 - math.exp(-dt / ODOM_ACC_TAU_S)
         rays: list[tuple] = []
         for r in self._robot_list:
@@ -175,16 +203,18 @@ class SimWorld:
         x, y, yaw, vx, vy = state
         model = r.spec.model
         if r.kind == "diff":
-            v, w, r.ctrl_ref_yaw = diff_step(model, r.ctrl_v, r.ctrl_w, r.ctrl_ref_yaw, x, y,
-                                             yaw, ref, dt_s)
+            v, w, r.ctrl_ref_yaw = diff_step(
+                model, r.ctrl_v, r.ctrl_w, r.ctrl_ref_yaw, x, y, yaw, ref, dt_s
+            )
             r.ctrl_v, r.ctrl_w = v, w
             # pymunk moves the body with this velocity during the *next* step, while the heading
             # turns at the commanded rate: aim along the heading at the middle of that step.
             aim = yaw + 1.5 * w * dt_s
             r.rb.command(v * math.cos(aim), v * math.sin(aim), w, dt_s, vx, vy)
         elif r.kind == "aerial":
-            r.ctrl_ax, r.ctrl_ay, cvx, cvy = aerial_step(model, r.ctrl_ax, r.ctrl_ay, x, y, vx,
-                                                         vy, ref, dt_s)
+            r.ctrl_ax, r.ctrl_ay, cvx, cvy = aerial_step(
+                model, r.ctrl_ax, r.ctrl_ay, x, y, vx, vy, ref, dt_s
+            )
             r.rb.command(cvx, cvy, 0.0, dt_s, vx, vy)
         else:
             cvx, cvy = holonomic_step(model, x, y, vx, vy, ref, dt_s)
@@ -222,8 +252,20 @@ class SimWorld:
             x0, y0, yaw0 = r.prev[:3]
             offs.append(lid.off[i0:i1])
             # x0, y0, x1 - x0, y1 - y0 first: the columns the origins are computed from.
-            par.append((x0, y0, x1 - x0, y1 - y0, stamp, yaw0, yaw1 - yaw0, lid.angle_min,
-                        lid.range_max, lid.range_min))
+            par.append(
+                (
+                    x0,
+                    y0,
+                    x1 - x0,
+                    y1 - y0,
+                    stamp,
+                    yaw0,
+                    yaw1 - yaw0,
+                    lid.angle_min,
+                    lid.range_max,
+                    lid.range_min,
+                )
+            )
             filters.append((lid.flt, i1 - i0))
         counts = [c for _, c in filters]
         off = np.concatenate(offs)  # (m, 2): i * ray_dt, i * angle_inc
@@ -248,16 +290,27 @@ class SimWorld:
             ranges[hit] = np.maximum(ranges[hit], rmin[hit])
         k = 0
         for (_, i0, i1, _, buf, _), c in zip(rays, counts, strict=True):
-            buf[i0:i1] = ranges[k: k + c]
+            buf[i0:i1] = ranges[k : k + c]
             k += c
 
     def _finish_scan(self, r: _Robot) -> None:
         lid = r.lid
         # The ranges array is handed over (a fresh one takes its place): rays of it still queued
         # in this step are written into it by ``_cast``.
-        self._scans.append((r.spec.name, Scan(
-            stamp=r.scan_stamp, dt=lid.ray_dt, angle_min=lid.angle_min, angle_inc=lid.angle_inc,
-            range_min=lid.range_min, range_max=lid.range_max, ranges=r.scan_ranges)))
+        self._scans.append(
+            (
+                r.spec.name,
+                Scan(
+                    stamp=r.scan_stamp,
+                    dt=lid.ray_dt,
+                    angle_min=lid.angle_min,
+                    angle_inc=lid.angle_inc,
+                    range_min=lid.range_min,
+                    range_max=lid.range_max,
+                    ranges=r.scan_ranges,
+                ),
+            )
+        )
         # The next revolution starts exactly one period later (no drift from float sums).
         r.scan_stamp = r.scan_stamp + lid.n * lid.ray_dt
         r.scan_next = 0
@@ -307,8 +360,14 @@ class SimWorld:
         sigma = self.scenario.odom_noise_m
         if sigma > 0:
             p = p + self.rng.normal(0.0, sigma, 2)
-        return Odom(stamp=self.t, p=p, v=np.array((vx, vy)), a=np.array((r.acc_x, r.acc_y)),
-                    yaw=wrap_angle(yaw), yaw_rate=float(r.rb.body.angular_velocity))
+        return Odom(
+            stamp=self.t,
+            p=p,
+            v=np.array((vx, vy)),
+            a=np.array((r.acc_x, r.acc_y)),
+            yaw=wrap_angle(yaw),
+            yaw_rate=float(r.rb.body.angular_velocity),
+        )
 
     def pop_scans(self) -> list[tuple[str, Scan]]:
         """LiDAR revolutions completed since the last call, as (robot name, scan)."""
@@ -329,19 +388,33 @@ class SimWorld:
             v=np.array([s[3:] for s in st], float).reshape(-1, 2),
             yaw=np.array([wrap_angle(s[2]) for s in st], float),
             goal=np.array([r.goal for r in rs], float).reshape(-1, 2),
-            reached=np.array([math.hypot(s[0] - r.goal_x, s[1] - r.goal_y) <= r.spec.goal_tol_m
-                              for r, s in zip(rs, st, strict=True)], np.uint8),
+            reached=np.array(
+                [
+                    math.hypot(s[0] - r.goal_x, s[1] - r.goal_y) <= r.spec.goal_tol_m
+                    for r, s in zip(rs, st, strict=True)
+                ],
+                np.uint8,
+            ),
         )
 
     def map_message(self) -> Map:
         infos = tuple(
-            RobotInfo(name=r.spec.name, model=r.spec.model.name, radius=r.spec.model.radius_m,
-                      goal_tol=r.spec.goal_tol_m, v_max=r.spec.model.v_max_mps,
-                      start=np.array(r.spec.start_xy, float))
+            RobotInfo(
+                name=r.spec.name,
+                model=r.spec.model.name,
+                radius=r.spec.model.radius_m,
+                goal_tol=r.spec.goal_tol_m,
+                v_max=r.spec.model.v_max_mps,
+                start=np.array(r.spec.start_xy, float),
+            )
             for r in self._robots.values()
         )
-        return Map(stamp=self.t, scenario=self.scenario.name,
-                   obstacles=tuple(self.scenario.obstacles), robots=infos)
+        return Map(
+            stamp=self.t,
+            scenario=self.scenario.name,
+            obstacles=tuple(self.scenario.obstacles),
+            robots=infos,
+        )
 
     def all_reached(self) -> bool:
         """Every robot within its tolerance of its final goal right now."""
@@ -371,8 +444,10 @@ def check_trajectory(traj: Trajectory) -> None:
     if degree != traj.degree or not 1 <= degree <= 9:
         raise SimError(f"trajectory.degree: expected an integer in 1..9, got {traj.degree!r}")
     if ctrl.ndim != 2 or ctrl.shape[1] != 2 or ctrl.shape[0] < degree + 1:
-        raise SimError(f"trajectory.ctrl: expected at least {degree + 1} x 2 control points, "
-                       f"got shape {ctrl.shape}")
+        raise SimError(
+            f"trajectory.ctrl: expected at least {degree + 1} x 2 control points, "
+            f"got shape {ctrl.shape}"
+        )
     if not np.abs(ctrl).max() <= MAX_COORD_M:  # also false for NaN or inf (max propagates NaN)
         raise SimError(f"trajectory.ctrl: expected finite points within {MAX_COORD_M:g} m")
     if not (math.isfinite(t0) and math.isfinite(stamp) and math.isfinite(dt) and dt > 0):

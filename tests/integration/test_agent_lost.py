@@ -38,23 +38,38 @@ class _FakeWorld:
                 self.clock_pub.put(encode(Clock(stamp=self.t)))
             if self.odom_on and i % 2 == 0:
                 z = np.zeros(2)
-                self.odom_pub.put(encode(Odom(stamp=self.t, p=self.p, v=z, a=z, yaw=0.0,
-                                              yaw_rate=0.0)))
+                self.odom_pub.put(
+                    encode(Odom(stamp=self.t, p=self.p, v=z, a=z, yaw=0.0, yaw_rate=0.0))
+                )
             i += 1
 
     def close(self) -> None:
         self._loop.close()
 
 
-def test_agent_brakes_when_the_world_is_lost_but_not_when_it_pauses(procs, ns, port,
-                                                                   zsession_factory):
+def test_agent_brakes_when_the_world_is_lost_but_not_when_it_pauses(
+    procs, ns, port, zsession_factory
+):
     keys = Keys(ns)
     s = zsession_factory(listen_port=port)
     trajs: list[tuple[float, Trajectory]] = []
-    s.declare_subscriber(keys.traj("a"), lambda smp: trajs.append(
-        (time.monotonic(), decode(Trajectory, smp.payload.to_bytes()))))
-    agent = procs.start("run", "--robot", "a", "--scenario", "empty-swap-2", "--namespace", ns,
-                        "--connect", f"tcp/127.0.0.1:{port}", module="drho_agent", name="agent")
+    s.declare_subscriber(
+        keys.traj("a"),
+        lambda smp: trajs.append((time.monotonic(), decode(Trajectory, smp.payload.to_bytes()))),
+    )
+    agent = procs.start(
+        "run",
+        "--robot",
+        "a",
+        "--scenario",
+        "empty-swap-2",
+        "--namespace",
+        ns,
+        "--connect",
+        f"tcp/127.0.0.1:{port}",
+        module="drho_agent",
+        name="agent",
+    )
     from protocol.scenario import load_scenario
 
     start = load_scenario("empty-swap-2").robot("a").start_xy

@@ -30,8 +30,15 @@ def _scan_of_disc(t_s: float, origin, centre, radius_m: float) -> Scan:
     hit = (disc >= 0.0) & (along > 0.0)
     ranges = np.full(N_RAYS, np.inf)
     ranges[hit] = along[hit] - np.sqrt(disc[hit])
-    return Scan(stamp=t_s, dt=0.1 / N_RAYS, angle_min=-math.pi, angle_inc=inc, range_min=0.05,
-                range_max=5.0, ranges=ranges.astype(np.float32))
+    return Scan(
+        stamp=t_s,
+        dt=0.1 / N_RAYS,
+        angle_min=-math.pi,
+        angle_inc=inc,
+        range_min=0.05,
+        range_max=5.0,
+        ranges=ranges.astype(np.float32),
+    )
 
 
 class _FakeWorld:
@@ -42,9 +49,15 @@ class _FakeWorld:
     0.04 s on, as a neighbour process that starts a moment later would send it."""
 
     def __init__(self, session, keys: Keys, start_p, neighbour_p) -> None:
-        self.pubs = {k: session.declare_publisher(key) for k, key in (
-            ("clock", keys.clock()), ("odom", keys.odom("a")), ("scan", keys.scan("a")),
-            ("state", keys.fleet_state()))}
+        self.pubs = {
+            k: session.declare_publisher(key)
+            for k, key in (
+                ("clock", keys.clock()),
+                ("odom", keys.odom("a")),
+                ("scan", keys.scan("a")),
+                ("state", keys.fleet_state()),
+            )
+        }
         self.p, self.nb = np.asarray(start_p, float), np.asarray(neighbour_p, float)
         self.heard = threading.Event()
         self._loop = Background(self._run)
@@ -56,8 +69,9 @@ class _FakeWorld:
             self.pubs["scan"].put(encode(_scan_of_disc(t, self.p, self.nb, NEIGHBOUR_R_M)))
         self.pubs["odom"].put(encode(Odom(stamp=t, p=self.p, v=z, a=z, yaw=0.0, yaw_rate=0.0)))
         if state:
-            self.pubs["state"].put(encode(State(stamp=t, p=self.nb, v=z, a=z,
-                                                size=np.array([NEIGHBOUR_R_M]))))
+            self.pubs["state"].put(
+                encode(State(stamp=t, p=self.nb, v=z, a=z, size=np.array([NEIGHBOUR_R_M])))
+            )
 
     def _run(self, stop: threading.Event) -> None:
         while not self.heard.is_set() and not stop.wait(0.01):
@@ -72,17 +86,28 @@ class _FakeWorld:
         self._loop.close()
 
 
-def test_a_neighbour_seen_before_its_first_state_is_not_mapped(procs, ns, port,
-                                                                zsession_factory):
+def test_a_neighbour_seen_before_its_first_state_is_not_mapped(procs, ns, port, zsession_factory):
     from protocol.scenario import load_scenario
 
     keys = Keys(ns)
     s = zsession_factory(listen_port=port)
     diags: list[Diag] = []
-    s.declare_subscriber(keys.diag("a"),
-                         lambda smp: diags.append(decode(Diag, smp.payload.to_bytes())))
-    agent = procs.start("run", "--robot", "a", "--scenario", "empty-swap-2", "--namespace", ns,
-                        "--connect", f"tcp/127.0.0.1:{port}", module="drho_agent", name="agent")
+    s.declare_subscriber(
+        keys.diag("a"), lambda smp: diags.append(decode(Diag, smp.payload.to_bytes()))
+    )
+    agent = procs.start(
+        "run",
+        "--robot",
+        "a",
+        "--scenario",
+        "empty-swap-2",
+        "--namespace",
+        ns,
+        "--connect",
+        f"tcp/127.0.0.1:{port}",
+        module="drho_agent",
+        name="agent",
+    )
     start = load_scenario("empty-swap-2").robot("a").start_xy
     world = _FakeWorld(s, keys, start, np.asarray(start, float) + [1.0, 0.0])
     try:

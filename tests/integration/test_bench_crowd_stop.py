@@ -53,10 +53,23 @@ def procs(tmp_path):
 def _mid_run(procs: Procs):
     """bench-crowd with two workers, both mid-run (circle-16 runs take ~30 CPU s each): the
     process and the workers' pids."""
-    p = procs.start("bench-crowd", "circle-16", "--jitter", "0.03", "--repeats", "4",
-                    "--jobs", "2", "--json", module="drho_agent")
-    workers = wait_for(lambda: len(_workers(p.pid)) == 2 and _workers(p.pid), timeout=30,
-                       what="two worker processes")
+    p = procs.start(
+        "bench-crowd",
+        "circle-16",
+        "--jitter",
+        "0.03",
+        "--repeats",
+        "4",
+        "--jobs",
+        "2",
+        "--json",
+        module="drho_agent",
+    )
+    workers = wait_for(
+        lambda: len(_workers(p.pid)) == 2 and _workers(p.pid),
+        timeout=30,
+        what="two worker processes",
+    )
     time.sleep(3.0)  # past the workers' imports and initialiser
     return p, workers
 

@@ -48,15 +48,21 @@ def copy_with(name: str, tmp_path: Path, replace: dict[str, str]) -> Path:
 
 def start_router(procs, config: Path, endpoint: str, name: str = "router"):
     """A ``drho-agent router`` process; returns (process, its zid) once it says it listens."""
-    proc = procs.start("router", "--zenoh-config", str(config), "--listen", endpoint,
-                       module="drho_agent", name=name)
+    proc = procs.start(
+        "router",
+        "--zenoh-config",
+        str(config),
+        "--listen",
+        endpoint,
+        module="drho_agent",
+        name=name,
+    )
 
     def listening():
         if proc.poll() is not None:
             out, err = procs.output(proc)
             pytest.fail(f"router exited with {proc.returncode}: {out}{err}")
-        line = next((ln for ln in procs.output(proc)[0].splitlines() if "listening on" in ln),
-                    None)
+        line = next((ln for ln in procs.output(proc)[0].splitlines() if "listening on" in ln), None)
         return line
 
     line = wait_for(listening, timeout=20, what="the router to listen")
@@ -124,8 +130,9 @@ def test_every_deploy_config_loads_with_the_expected_mode_and_takes_endpoint_ove
         cfg.insert_json5("listen/endpoints", json.dumps(["tcp/127.0.0.1:0"]))
         cfg.insert_json5("connect/endpoints", json.dumps(["tcp/127.0.0.1:7447"]))
         assert json.loads(cfg.get_json("connect/endpoints")) == ["tcp/127.0.0.1:7447"], name
-    acl = json.loads(zenoh.Config.from_file(str(DEPLOY / "acl-router.json5"))
-                     .get_json("access_control"))
+    acl = json.loads(
+        zenoh.Config.from_file(str(DEPLOY / "acl-router.json5")).get_json("access_control")
+    )
     assert acl["enabled"] is True and acl["default_permission"] == "deny"
     rule_ids = {r["id"] for r in acl["rules"]}
     for policy in acl["policies"]:  # every policy names rules and subjects that exist
@@ -137,8 +144,9 @@ def test_every_deploy_config_loads_with_the_expected_mode_and_takes_endpoint_ove
 
 
 @pytest.mark.parametrize("layout", ["client", "peer"])
-def test_three_robots_connected_to_a_router_each_hear_the_other_two(layout, procs, port, ns,
-                                                                    sessions):
+def test_three_robots_connected_to_a_router_each_hear_the_other_two(
+    layout, procs, port, ns, sessions
+):
     import zenoh
 
     endpoint = f"tcp/127.0.0.1:{port}"
@@ -164,8 +172,12 @@ def test_three_robots_connected_to_a_router_each_hear_the_other_two(layout, proc
             pub.put(tag)
         return all(len(h.payloads()) >= 2 for h in heard)
 
-    wait_for(everyone_heard_the_others, timeout=20, interval=0.05,
-             what="each robot to hear the other two")
+    wait_for(
+        everyone_heard_the_others,
+        timeout=20,
+        interval=0.05,
+        what="each robot to hear the other two",
+    )
     for i, h in enumerate(heard):
         assert h.payloads() == set(tags) - {tags[i]}, (i, h.payloads())  # others, never itself
     if layout == "peer":  # the router introduced them; the data went over direct links
@@ -181,8 +193,9 @@ def test_three_robots_connected_to_a_router_each_hear_the_other_two(layout, proc
 # -- 3. access control --------------------------------------------------------------------------
 
 
-def test_acl_router_delivers_what_a_robot_may_send_and_drops_the_rest(procs, port, ns, tmp_path,
-                                                                      sessions):
+def test_acl_router_delivers_what_a_robot_may_send_and_drops_the_rest(
+    procs, port, ns, tmp_path, sessions
+):
     import zenoh
 
     users = tmp_path / "users.txt"
@@ -194,8 +207,12 @@ def test_acl_router_delivers_what_a_robot_may_send_and_drops_the_rest(procs, por
     client = DEPLOY / "robot-client.json5"
 
     def login(user: str, password: str):
-        s = open_from(client, endpoint, transport__auth__usrpwd__user=user,
-                      transport__auth__usrpwd__password=password)
+        s = open_from(
+            client,
+            endpoint,
+            transport__auth__usrpwd__user=user,
+            transport__auth__usrpwd__password=password,
+        )
         sessions.append(s)
         return s
 
@@ -207,7 +224,8 @@ def test_acl_router_delivers_what_a_robot_may_send_and_drops_the_rest(procs, por
     trajs, tokens = Heard(), []
     world.declare_subscriber(f"{k}/robot/*/traj", trajs)
     world.liveliness().declare_subscriber(
-        f"{k}/alive/*", lambda s: tokens.append((str(s.key_expr), s.kind)), history=True)
+        f"{k}/alive/*", lambda s: tokens.append((str(s.key_expr), s.kind)), history=True
+    )
     # b asks for a's odometry (denied), then for the clock (allowed): the router handles b's
     # declarations in order, so once b hears the clock its odom request has been decided.
     b_odom, b_clock = Heard(), Heard()
@@ -231,8 +249,11 @@ def test_acl_router_delivers_what_a_robot_may_send_and_drops_the_rest(procs, por
     # A client sends a publication only while it knows of a matching subscriber: a must learn
     # of the world's wildcard subscription (or its trajectories would stop), and the spoof is
     # then really sent by a and dropped by the router.
-    wait_for(lambda: all(p.matching_status.matching for p in (spoof, own, state, steer, goal)),
-             timeout=20, what="a's publishers to see their subscribers")
+    wait_for(
+        lambda: all(p.matching_status.matching for p in (spoof, own, state, steer, goal)),
+        timeout=20,
+        what="a's publishers to see their subscribers",
+    )
 
     def all_allowed_arrived():
         spoof.put(b"spoofed")
@@ -242,8 +263,14 @@ def test_acl_router_delivers_what_a_robot_may_send_and_drops_the_rest(procs, por
         clock_pub.put(b"clock")
         steer.put(b"steered")
         goal.put(b"goal")
-        return (trajs.items and a_odom.items and b_clock.items and b_state.items and a_goal.items
-                and any(key.endswith("/alive/a") for key, _ in tokens))
+        return (
+            trajs.items
+            and a_odom.items
+            and b_clock.items
+            and b_state.items
+            and a_goal.items
+            and any(key.endswith("/alive/a") for key, _ in tokens)
+        )
 
     wait_for(all_allowed_arrived, timeout=20, interval=0.05, what="the allowed messages")
     # Each denied message was sent before an allowed one on the same link, so it would have
@@ -260,14 +287,24 @@ def test_acl_router_delivers_what_a_robot_may_send_and_drops_the_rest(procs, por
 
 
 def make_certs(out: Path, *clients: str) -> None:
-    subprocess.run(["bash", str(DEPLOY / "tls" / "make-certs.sh"), str(out),
-                    "IP:127.0.0.1,DNS:localhost", *clients],
-                   check=True, capture_output=True, timeout=30)
+    subprocess.run(
+        [
+            "bash",
+            str(DEPLOY / "tls" / "make-certs.sh"),
+            str(out),
+            "IP:127.0.0.1,DNS:localhost",
+            *clients,
+        ],
+        check=True,
+        capture_output=True,
+        timeout=30,
+    )
 
 
 @pytest.mark.skipif(shutil.which("openssl") is None, reason="openssl is not installed")
 def test_tls_router_carries_a_put_between_certificate_holders_and_refuses_a_stranger(
-        procs, port, ns, tmp_path, sessions):
+    procs, port, ns, tmp_path, sessions
+):
     import zenoh
 
     certs, rogue = tmp_path / "certs", tmp_path / "rogue"
@@ -281,18 +318,23 @@ def test_tls_router_carries_a_put_between_certificate_holders_and_refuses_a_stra
         """robot-tls.json5 trusting the fleet CA, showing ``cert_dir``'s certificate ``name``."""
         d = tmp_path / f"{name}-{cert_dir.name}"
         d.mkdir()
-        return copy_with("robot-tls.json5", d, {
-            "/etc/drho/tls/ca.pem": str(certs / "ca.pem"),
-            "/etc/drho/tls/robot.pem": str(cert_dir / f"{name}.pem"),
-            "/etc/drho/tls/robot.key": str(cert_dir / f"{name}.key"),
-        })
+        return copy_with(
+            "robot-tls.json5",
+            d,
+            {
+                "/etc/drho/tls/ca.pem": str(certs / "ca.pem"),
+                "/etc/drho/tls/robot.pem": str(cert_dir / f"{name}.pem"),
+                "/etc/drho/tls/robot.key": str(cert_dir / f"{name}.key"),
+            },
+        )
 
     a = open_from(robot_config("a", certs), endpoint)
     sessions.append(a)
     b = open_from(robot_config("b", certs), endpoint)
     sessions.append(b)
-    assert all(lk.dst.startswith("tls/") for lk in a.info.links()), [lk.dst for lk in
-                                                                     a.info.links()]
+    assert all(lk.dst.startswith("tls/") for lk in a.info.links()), [
+        lk.dst for lk in a.info.links()
+    ]
     got = Heard()
     b.declare_subscriber(f"drho/{ns}/fleet/state", got)
     pub = a.declare_publisher(f"drho/{ns}/fleet/state")
@@ -307,15 +349,17 @@ def test_tls_router_carries_a_put_between_certificate_holders_and_refuses_a_stra
     # A client that trusts the router but shows a certificate of another CA is refused by the
     # router (mutual TLS), at the handshake; no retries, so it fails at once.
     with pytest.raises(zenoh.ZError):
-        sessions.append(open_from(robot_config("a", rogue), endpoint,
-                                  connect__timeout_ms={"client": 0}))
+        sessions.append(
+            open_from(robot_config("a", rogue), endpoint, connect__timeout_ms={"client": 0})
+        )
 
 
 # -- 5. a real run through the ACL router -------------------------------------------------------
 
 
-def test_world_and_two_agents_run_through_the_acl_router_unchanged(procs, port, ns, tmp_path,
-                                                                   sessions):
+def test_world_and_two_agents_run_through_the_acl_router_unchanged(
+    procs, port, ns, tmp_path, sessions
+):
     """drho-world and two drho-agent processes, each a client logged in under its own name:
     the ACL lets a real run through (clock, odom, liveliness, traj, fleet/state), and each
     agent tracks the other, which only the router could have told it about."""
@@ -323,29 +367,57 @@ def test_world_and_two_agents_run_through_the_acl_router_unchanged(procs, port, 
 
     users = tmp_path / "users.txt"
     users.write_text("world:w-pw\noperator:o-pw\na:a-pw\nb:b-pw\n")
-    router_cfg = copy_with("acl-router.json5", tmp_path,
-                           {"/etc/drho/zenoh-users.txt": str(users)})
+    router_cfg = copy_with("acl-router.json5", tmp_path, {"/etc/drho/zenoh-users.txt": str(users)})
     endpoint = f"tcp/127.0.0.1:{port}"
     router, _ = start_router(procs, router_cfg, endpoint)
 
     def client_config(user: str) -> Path:
         d = tmp_path / user
         d.mkdir()
-        return copy_with("robot-client.json5", d, {
-            '// transport: { auth: { usrpwd: { user: "a", password: "CHANGE-ME" } } },':
-            f'transport: {{ auth: {{ usrpwd: {{ user: "{user}", password: "{user[0]}-pw" }} }} }},',
-        })
+        return copy_with(
+            "robot-client.json5",
+            d,
+            {
+                '// transport: { auth: { usrpwd: { user: "a", password: "CHANGE-ME" } } },': (
+                    f'transport: {{ auth: {{ usrpwd: {{ user: "{user}", '
+                    f'password: "{user[0]}-pw" }} }} }},'
+                ),
+            },
+        )
 
     flags = ["--namespace", ns, "--mode", "client", "--connect", endpoint]
-    world = procs.start("run", "empty-swap-2", *flags, "--zenoh-config",
-                        str(client_config("world")), "--lockstep", "--quiet", name="world")
-    agents = [procs.start("run", "--robot", r, "--scenario", "empty-swap-2", *flags,
-                          "--zenoh-config", str(client_config(r)), module="drho_agent",
-                          name=f"agent-{r}") for r in ("a", "b")]
+    world = procs.start(
+        "run",
+        "empty-swap-2",
+        *flags,
+        "--zenoh-config",
+        str(client_config("world")),
+        "--lockstep",
+        "--quiet",
+        name="world",
+    )
+    agents = [
+        procs.start(
+            "run",
+            "--robot",
+            r,
+            "--scenario",
+            "empty-swap-2",
+            *flags,
+            "--zenoh-config",
+            str(client_config(r)),
+            module="drho_agent",
+            name=f"agent-{r}",
+        )
+        for r in ("a", "b")
+    ]
 
-    operator = open_from(DEPLOY / "robot-client.json5", endpoint,
-                         transport__auth__usrpwd__user="operator",
-                         transport__auth__usrpwd__password="o-pw")
+    operator = open_from(
+        DEPLOY / "robot-client.json5",
+        endpoint,
+        transport__auth__usrpwd__user="operator",
+        transport__auth__usrpwd__password="o-pw",
+    )
     sessions.append(operator)
     tracks: dict[str, int] = {}
 
@@ -365,8 +437,11 @@ def test_world_and_two_agents_run_through_the_acl_router_unchanged(procs, port, 
         return tracks.get("a", 0) >= 1 and tracks.get("b", 0) >= 1
 
     wait_for(both_track_the_other, timeout=25, what="each agent to track the other robot")
-    wait_for(lambda: {"a", "b"} <= {k.split("/")[-2] for k in trajs.keys()}, timeout=10,
-             what="both agents' trajectories")
+    wait_for(
+        lambda: {"a", "b"} <= {k.split("/")[-2] for k in trajs.keys()},
+        timeout=10,
+        what="both agents' trajectories",
+    )
     for p in (*agents, world, router):
         assert procs.stop(p) == 0, procs.output(p)
 

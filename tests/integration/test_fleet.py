@@ -18,8 +18,19 @@ pytestmark = pytest.mark.integration
 
 
 def launch(procs, tmp_path, ns, scenario, *extra, port=None, name="launch"):
-    args = ["launch", scenario, "--lockstep", "--rtf", "0", "--quiet", "--namespace", ns,
-            "--record", str(tmp_path / "run.mcap"), *extra]
+    args = [
+        "launch",
+        scenario,
+        "--lockstep",
+        "--rtf",
+        "0",
+        "--quiet",
+        "--namespace",
+        ns,
+        "--record",
+        str(tmp_path / "run.mcap"),
+        *extra,
+    ]
     if port is not None:
         args += ["--port", str(port)]
     return procs.start(*args, name=name)
@@ -45,11 +56,14 @@ def assert_clean_success(report, out, err):
     assert report["plan"]["cycles"] > 0, context
 
 
-@pytest.mark.parametrize("scenario", [
-    "empty-swap-2",            # two robots swapping head-on in the open
-    "circle-4",                # four discs in a circle swap
-    "intersection-4",          # four turtlebots through the paper's intersection
-])
+@pytest.mark.parametrize(
+    "scenario",
+    [
+        "empty-swap-2",  # two robots swapping head-on in the open
+        "circle-4",  # four discs in a circle swap
+        "intersection-4",  # four turtlebots through the paper's intersection
+    ],
+)
 def test_scenario_reaches_without_collision(procs, tmp_path, ns, scenario):
     proc = launch(procs, tmp_path, ns, scenario)
     rc, out, err = finish(procs, proc)
@@ -93,9 +107,20 @@ def test_firefly_through_the_field_along_three_waypoints(procs, tmp_path, ns):
 def test_launch_warns_of_a_goal_that_parked_robots_seal_off_and_still_runs(procs, tmp_path, ns):
     # Two discs parked across a 1.6 m corridor leave no way through for the third.
     scenario = tmp_path / "gate.toml"
-    scenario.write_text(gate_toml(wall_y_m=0.85, length_m=6.0, parked="disc", late="disc",
-                                  start_y_m=0.4, gate_x_m=3.0, left_y_m=0.35,
-                                  right_goal=(3.0, -0.35), late_goal=(5.0, 0.0), duration_s=1.0))
+    scenario.write_text(
+        gate_toml(
+            wall_y_m=0.85,
+            length_m=6.0,
+            parked="disc",
+            late="disc",
+            start_y_m=0.4,
+            gate_x_m=3.0,
+            left_y_m=0.35,
+            right_goal=(3.0, -0.35),
+            late_goal=(5.0, 0.0),
+            duration_s=1.0,
+        )
+    )
     rc, out, err = finish(procs, launch(procs, tmp_path, ns, str(scenario)))
     assert rc in (0, 1), f"launch exit {rc}\n{out[-2000:]}\n{err[-2000:]}"  # 1: not reached
     warnings = [ln for ln in err.splitlines() if ln.startswith("launch: warning:")]
@@ -122,8 +147,9 @@ def start_swap_with_session(procs, tmp_path, ns, port, zsession_factory, after_s
 
     s = _connect(zsession_factory, port)
     clock = {"t": 0.0}
-    s.declare_subscriber(keys.clock(), lambda smp: clock.update(
-        t=decode(Clock, smp.payload.to_bytes()).stamp))
+    s.declare_subscriber(
+        keys.clock(), lambda smp: clock.update(t=decode(Clock, smp.payload.to_bytes()).stamp)
+    )
     wait_for(lambda: launch_running() and clock["t"] > after_s, 90, what="the run to start")
     return proc, s, clock
 

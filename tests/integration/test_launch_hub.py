@@ -18,8 +18,17 @@ def test_launch_with_its_port_in_use_says_so_and_exits(procs, tmp_path, ns):
         held.bind(("127.0.0.1", 0))
         held.listen()
         port = held.getsockname()[1]
-        proc = procs.start("launch", "empty-swap-2", "--quiet", "--namespace", ns, "--port",
-                           str(port), "--record", str(tmp_path / "run.mcap"))
+        proc = procs.start(
+            "launch",
+            "empty-swap-2",
+            "--quiet",
+            "--namespace",
+            ns,
+            "--port",
+            str(port),
+            "--record",
+            str(tmp_path / "run.mcap"),
+        )
         rc = proc.wait(60)
     out, err = procs.output(proc)
     assert rc == 3, f"{out}\n{err}"
@@ -33,9 +42,15 @@ def test_hub_picks_another_port_when_the_world_finds_its_own_taken(tmp_path, ns)
         held.bind(("127.0.0.1", 0))
         taken = held.getsockname()[1]
         said = io.StringIO()
-        launcher = Launcher(LaunchOptions(scenario="empty-swap-2", namespace=ns,
-                                          record=str(tmp_path / "run.mcap"),
-                                          start_timeout_s=30.0), out=said)
+        launcher = Launcher(
+            LaunchOptions(
+                scenario="empty-swap-2",
+                namespace=ns,
+                record=str(tmp_path / "run.mcap"),
+                start_timeout_s=30.0,
+            ),
+            out=said,
+        )
         launcher.port = taken
         try:
             world = launcher._start_hub(2)
@@ -49,8 +64,12 @@ def test_hub_picks_another_port_when_the_world_finds_its_own_taken(tmp_path, ns)
 
 def test_hub_gives_up_on_a_world_that_fails_for_another_reason(tmp_path, ns):
     said = io.StringIO()
-    launcher = Launcher(LaunchOptions(scenario=str(tmp_path / "missing.toml"), namespace=ns,
-                                      record=str(tmp_path / "run.mcap")), out=said)
+    launcher = Launcher(
+        LaunchOptions(
+            scenario=str(tmp_path / "missing.toml"), namespace=ns, record=str(tmp_path / "run.mcap")
+        ),
+        out=said,
+    )
     with pytest.raises(LaunchError, match="exited with status .* before listening"):
         launcher._start_hub(1)
     assert launcher.children == [] and "instead" not in said.getvalue()

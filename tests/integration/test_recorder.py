@@ -38,17 +38,32 @@ def _publish(session, items) -> None:
 
 
 def _drho(*args, cwd) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "drho_world", *args], capture_output=True,
-                          text=True, timeout=60, cwd=cwd)
+    return subprocess.run(
+        [sys.executable, "-m", "drho_world", *args],
+        capture_output=True,
+        text=True,
+        timeout=60,
+        cwd=cwd,
+    )
 
 
 def _start_recorder(procs, out, ns, port, *extra):
-    return procs.start("record", "--out", str(out), "--namespace", ns,
-                       "--connect", f"tcp/127.0.0.1:{port}", *extra, name="recorder")
+    return procs.start(
+        "record",
+        "--out",
+        str(out),
+        "--namespace",
+        ns,
+        "--connect",
+        f"tcp/127.0.0.1:{port}",
+        *extra,
+        name="recorder",
+    )
 
 
-def test_sigterm_leaves_a_complete_file_with_every_channel(procs, port, ns, zsession_factory,
-                                                           tmp_path):
+def test_sigterm_leaves_a_complete_file_with_every_channel(
+    procs, port, ns, zsession_factory, tmp_path
+):
     session = zsession_factory(listen_port=port)
     keys = Keys(ns)
     out = tmp_path / "run.mcap"
@@ -95,20 +110,22 @@ def test_sigterm_leaves_a_complete_file_with_every_channel(procs, port, ns, zses
     assert table.returncode == 0 and "min clearance" in table.stdout
 
 
-def test_sigkilled_recording_reads_back_after_recover(procs, port, ns, zsession_factory,
-                                                     tmp_path):
+def test_sigkilled_recording_reads_back_after_recover(procs, port, ns, zsession_factory, tmp_path):
     session = zsession_factory(listen_port=port)
     keys = Keys(ns)
     out = tmp_path / "killed.mcap"
     chunk = 4096
     # A long flush interval: only full chunks reach the disk before the kill.
-    proc = _start_recorder(procs, out, ns, port, "--chunk-size", str(chunk),
-                           "--flush-interval", "600")
+    proc = _start_recorder(
+        procs, out, ns, port, "--chunk-size", str(chunk), "--flush-interval", "600"
+    )
     wait_for(lambda: _ready(session, keys), what="the recorder's ready token")
     items = synthetic_run(keys, duration_s=2.0)
     _publish(session, items)
-    wait_for(lambda: out.exists() and out.stat().st_size > 3 * chunk and _on_disk(out) > 0,
-             what="several chunks on disk")
+    wait_for(
+        lambda: out.exists() and out.stat().st_size > 3 * chunk and _on_disk(out) > 0,
+        what="several chunks on disk",
+    )
     procs.stop(proc, signal.SIGKILL)
 
     partial = RunFile(out)

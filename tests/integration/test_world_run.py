@@ -25,8 +25,9 @@ pytestmark = pytest.mark.integration
 # -- helpers ------------------------------------------------------------------------------------
 
 
-def write_scenario(tmp_path: Path, robots: str, obstacles: str = "", duration_s: float = 30.0,
-                   name: str = "t") -> Path:
+def write_scenario(
+    tmp_path: Path, robots: str, obstacles: str = "", duration_s: float = 30.0, name: str = "t"
+) -> Path:
     path = tmp_path / f"{name}.toml"
     path.write_text(f'name = "{name}"\nduration_s = {duration_s}\n{obstacles}\n{robots}\n')
     return path
@@ -44,8 +45,16 @@ def box(cx: float, cy: float, w: float, h: float) -> str:
 
 
 def start_world(procs, scenario, port: int, ns: str, *extra: str, name: str = "world"):
-    return procs.start("run", str(scenario), "--namespace", ns,
-                       "--listen", f"tcp/127.0.0.1:{port}", *extra, name=name)
+    return procs.start(
+        "run",
+        str(scenario),
+        "--namespace",
+        ns,
+        "--listen",
+        f"tcp/127.0.0.1:{port}",
+        *extra,
+        name=name,
+    )
 
 
 def line_traj(p0, p1, t0_s: float, speed_mps: float = 0.5, degree: int = 2):
@@ -91,7 +100,8 @@ class Agent:
         self.sent = 0
         self._q: queue.Queue = queue.Queue()
         self._pub = session.declare_publisher(
-            keys.traj(name), congestion_control=zenoh.CongestionControl.BLOCK)
+            keys.traj(name), congestion_control=zenoh.CongestionControl.BLOCK
+        )
         self._sub = session.declare_subscriber(keys.odom(name), self._on_odom)
         self._token = session.liveliness().declare_token(keys.alive(name)) if alive else None
         self._thread = threading.Thread(target=self._work, daemon=True)
@@ -145,14 +155,18 @@ def test_straight_line_trajectory_is_followed(procs, port, ns, zsession_factory,
         if "t" not in fixed:  # one plan from the first state heard, re-sent with fresh stamps
             fixed["t"] = line_traj(odom.p, (2.0, 0.0), odom.stamp)
         tr = fixed["t"]
-        return protocol.Trajectory(stamp=odom.stamp, t0=tr.t0, dt_knot=tr.dt_knot,
-                                   degree=tr.degree, ctrl=tr.ctrl)
+        return protocol.Trajectory(
+            stamp=odom.stamp, t0=tr.t0, dt_knot=tr.dt_knot, degree=tr.degree, ctrl=tr.ctrl
+        )
 
     agent = Agent(s, keys, "a", plan)
     wait_for(lambda: fixed, what="the first odom")
     t_end = fixed["t"].t_end
-    wait_for(lambda: agent.odoms and agent.odoms[-1].stamp > t_end + 2.0, timeout=25,
-             what="odom past the end of the trajectory")
+    wait_for(
+        lambda: agent.odoms and agent.odoms[-1].stamp > t_end + 2.0,
+        timeout=25,
+        what="odom past the end of the trajectory",
+    )
     last = agent.odoms[-1]
     assert np.linalg.norm(last.p - [2.0, 0.0]) < 0.05
     assert np.linalg.norm(last.v) < 0.05
@@ -198,8 +212,9 @@ def test_wall_is_seen_at_its_range(procs, port, ns, zsession_factory, tmp_path):
     assert procs.stop(world) == 0
 
 
-def test_forced_collision_produces_begin_and_end_events(procs, port, ns, zsession_factory,
-                                                        tmp_path):
+def test_forced_collision_produces_begin_and_end_events(
+    procs, port, ns, zsession_factory, tmp_path
+):
     # The box's face is at x = 1.3; a 0.2 m disc told to go to x = 3 must hit it.
     scen = write_scenario(tmp_path, disc("a", 0.0, 0.0), box(1.5, 0.0, 0.4, 3.0))
     world = start_world(procs, scen, port, ns, "--rtf", "2", "--quiet")
@@ -215,12 +230,16 @@ def test_forced_collision_produces_begin_and_end_events(procs, port, ns, zsessio
             state["phase"] = "in" if not begun else "out"
             state["traj"] = line_traj(odom.p, target, odom.stamp, speed_mps=0.6)
         tr = state["traj"]
-        return protocol.Trajectory(stamp=odom.stamp, t0=tr.t0, dt_knot=tr.dt_knot,
-                                   degree=tr.degree, ctrl=tr.ctrl)
+        return protocol.Trajectory(
+            stamp=odom.stamp, t0=tr.t0, dt_knot=tr.dt_knot, degree=tr.degree, ctrl=tr.ctrl
+        )
 
     agent = Agent(s, keys, "a", plan)
-    wait_for(lambda: any(e.kind == "collision_end" for e in events.items), timeout=25,
-             what="collision_end")
+    wait_for(
+        lambda: any(e.kind == "collision_end" for e in events.items),
+        timeout=25,
+        what="collision_end",
+    )
     begin = next(e for e in events.items if e.kind == "collision_begin")
     end = next(e for e in events.items if e.kind == "collision_end")
     assert begin.a == "a" and begin.b == "obstacle:0"
@@ -250,7 +269,8 @@ def test_garbage_on_traj_is_counted_and_dropped(procs, port, ns, zsession_factor
     nan.ctrl[2, 0] = np.nan
     pub.put(protocol.encode(nan))  # well-formed msgpack, but a NaN control point
     s.declare_publisher(keys.traj("ghost"), congestion_control=cc).put(
-        protocol.encode(line_traj((0, 0), (1, 0), 0.0)))
+        protocol.encode(line_traj((0, 0), (1, 0), 0.0))
+    )
     t_after = clock.last.stamp
     wait_for(lambda: clock.last.stamp > t_after + 1.0, what="clock still advancing")
     assert procs.stop(world) == 0
@@ -275,21 +295,42 @@ def test_lockstep_waits_for_answering_agents(procs, port, ns, zsession_factory, 
             if name not in fixed:
                 fixed[name] = line_traj(odom.p, target, odom.stamp)
             tr = fixed[name]
-            return protocol.Trajectory(stamp=odom.stamp, t0=tr.t0, dt_knot=tr.dt_knot,
-                                       degree=tr.degree, ctrl=tr.ctrl)
+            return protocol.Trajectory(
+                stamp=odom.stamp, t0=tr.t0, dt_knot=tr.dt_knot, degree=tr.degree, ctrl=tr.ctrl
+            )
+
         return plan
 
-    agents = [Agent(s, keys, "a", plan_for("a", (1.0, 0.0)), alive=True),
-              Agent(s, keys, "b", plan_for("b", (0.0, 2.0)), alive=True)]
-    world = start_world(procs, scen, port, ns, "--lockstep", "--rtf", "0", "--duration", "6",
-                        "--lockstep-timeout", "10", "--wait-agents", "20", "--quiet")
+    agents = [
+        Agent(s, keys, "a", plan_for("a", (1.0, 0.0)), alive=True),
+        Agent(s, keys, "b", plan_for("b", (0.0, 2.0)), alive=True),
+    ]
+    world = start_world(
+        procs,
+        scen,
+        port,
+        ns,
+        "--lockstep",
+        "--rtf",
+        "0",
+        "--duration",
+        "6",
+        "--lockstep-timeout",
+        "10",
+        "--wait-agents",
+        "20",
+        "--quiet",
+    )
     assert world.wait(28) == 0  # ends by itself at the duration
     wait_for(lambda: agents[0].odoms and agents[0].odoms[-1].stamp > 5.97, what="last odom")
     line = summary_line(procs, world)
     assert "ended by duration" in line and "lockstep timeouts 0" in line
     # Every plan-period boundary's odom was answered before the world stepped on.
-    stamps = {round(o.stamp / 0.04) for o in agents[0].odoms if abs(o.stamp / 0.04 -
-                                                                     round(o.stamp / 0.04)) < 1e-3}
+    stamps = {
+        round(o.stamp / 0.04)
+        for o in agents[0].odoms
+        if abs(o.stamp / 0.04 - round(o.stamp / 0.04)) < 1e-3
+    }
     assert stamps >= set(range(0, 150))
     a_end = agents[0].odoms[-1]
     assert a_end.stamp == pytest.approx(6.0, abs=0.03)
@@ -298,15 +339,30 @@ def test_lockstep_waits_for_answering_agents(procs, port, ns, zsession_factory, 
         a.stop()
 
 
-def test_lockstep_without_answers_moves_at_the_timeout_pace(procs, port, ns, zsession_factory,
-                                                             tmp_path):
+def test_lockstep_without_answers_moves_at_the_timeout_pace(
+    procs, port, ns, zsession_factory, tmp_path
+):
     scen = write_scenario(tmp_path, disc("a", 0.0, 0.0))
     s = zsession_factory(connect_port=port)
     keys = Keys(ns)
     clock = Stream(s, keys.clock(), protocol.Clock)
     agent = Agent(s, keys, "a", plan=None, alive=True)  # live but silent
-    world = start_world(procs, scen, port, ns, "--lockstep", "--rtf", "0", "--duration", "5",
-                        "--lockstep-timeout", "0.3", "--wait-agents", "20", "--quiet")
+    world = start_world(
+        procs,
+        scen,
+        port,
+        ns,
+        "--lockstep",
+        "--rtf",
+        "0",
+        "--duration",
+        "5",
+        "--lockstep-timeout",
+        "0.3",
+        "--wait-agents",
+        "20",
+        "--quiet",
+    )
     wait_for(lambda: clock.last and clock.last.stamp >= 0.08, what="two timeouts' worth")
     agent.gone()  # the agent's token goes: the world stops waiting and runs to the end
     assert world.wait(25) == 0
@@ -326,8 +382,20 @@ def test_lockstep_timeouts_bound_sim_time(procs, port, ns, zsession_factory, tmp
     keys = Keys(ns)
     clock = Stream(s, keys.clock(), protocol.Clock)
     agent = Agent(s, keys, "a", plan=None, alive=True)
-    world = start_world(procs, scen, port, ns, "--lockstep", "--rtf", "0",
-                        "--lockstep-timeout", "0.2", "--wait-agents", "20", "--quiet")
+    world = start_world(
+        procs,
+        scen,
+        port,
+        ns,
+        "--lockstep",
+        "--rtf",
+        "0",
+        "--lockstep-timeout",
+        "0.2",
+        "--wait-agents",
+        "20",
+        "--quiet",
+    )
     wait_for(lambda: clock.last and clock.last.stamp >= 0.16, what="four timeouts' worth")
     assert procs.stop(world, signal.SIGINT) == 0
     line = summary_line(procs, world)
@@ -338,8 +406,9 @@ def test_lockstep_timeouts_bound_sim_time(procs, port, ns, zsession_factory, tmp
     agent.stop()
 
 
-def test_sigterm_exits_cleanly_and_record_holds_every_channel(procs, port, ns, zsession_factory,
-                                                              tmp_path):
+def test_sigterm_exits_cleanly_and_record_holds_every_channel(
+    procs, port, ns, zsession_factory, tmp_path
+):
     pytest.importorskip("drho_world.recording.recorder")
     from mcap.reader import make_reader
 
@@ -356,13 +425,21 @@ def test_sigterm_exits_cleanly_and_record_holds_every_channel(procs, port, ns, z
     with rec.open("rb") as f:
         reader = make_reader(f)
         topics = {c.topic for c in reader.get_summary().channels.values()}
-    want = ["clock", "world/truth", "world/map", "robot/a/odom", "robot/b/odom", "robot/a/scan",
-            "robot/b/scan"]
+    want = [
+        "clock",
+        "world/truth",
+        "world/map",
+        "robot/a/odom",
+        "robot/b/odom",
+        "robot/a/scan",
+        "robot/b/scan",
+    ]
     assert {f"{keys.prefix}/{rel}" for rel in want} <= topics
 
 
-def test_goal_command_changes_the_goal_the_world_judges(procs, port, ns, zsession_factory,
-                                                        tmp_path):
+def test_goal_command_changes_the_goal_the_world_judges(
+    procs, port, ns, zsession_factory, tmp_path
+):
     scen = write_scenario(tmp_path, disc("a", 0.0, 0.0, goal=(1.0, 0.0)))
     world = start_world(procs, scen, port, ns, "--rtf", "1", "--quiet")
     s = zsession_factory(connect_port=port)
@@ -371,8 +448,20 @@ def test_goal_command_changes_the_goal_the_world_judges(procs, port, ns, zsessio
     goals = Stream(s, keys.goal("a"), protocol.Goal)
     wait_for(lambda: truth.last, what="truth")
     assert np.allclose(truth.last.goal[0], [1.0, 0.0])
-    g = procs.start("goal", "a", "1.5", "-0.5", "--v", "0.1", "0", "--namespace", ns,
-                    "--connect", f"tcp/127.0.0.1:{port}", name="goal")
+    g = procs.start(
+        "goal",
+        "a",
+        "1.5",
+        "-0.5",
+        "--v",
+        "0.1",
+        "0",
+        "--namespace",
+        ns,
+        "--connect",
+        f"tcp/127.0.0.1:{port}",
+        name="goal",
+    )
     assert g.wait(20) == 0, procs.output(g)
     wait_for(lambda: goals.items, what="the goal message")
     wp = goals.items[0].waypoints
@@ -408,16 +497,28 @@ def test_scenarios_check_names_a_sealed_goal_and_its_blockers_and_exits_1(procs,
     out, err = procs.output(p)
     assert "Traceback" not in err
     lines = out.splitlines()
-    assert any(ln.startswith(f"{gate}: late's goal is sealed") and "left, right" in ln
-               for ln in lines), out
+    assert any(
+        ln.startswith(f"{gate}: late's goal is sealed") and "left, right" in ln for ln in lines
+    ), out
     assert "circle-8: every goal reachable" in lines
     p = procs.start("scenarios", "--check", "circle-8", name="check-ok")
     assert p.wait(60) == 0
 
 
 def test_goal_command_without_a_subscriber_exits_1(procs, ns, port):
-    g = procs.start("goal", "a", "1", "2", "--namespace", ns, "--wait", "0.5",
-                    "--connect", f"tcp/127.0.0.1:{port}", name="goal")  # nothing listens there
+    g = procs.start(
+        "goal",
+        "a",
+        "1",
+        "2",
+        "--namespace",
+        ns,
+        "--wait",
+        "0.5",
+        "--connect",
+        f"tcp/127.0.0.1:{port}",
+        name="goal",
+    )  # nothing listens there
     assert g.wait(20) == 1
     _, err = procs.output(g)
     assert "nobody subscribed" in err and "Traceback" not in err

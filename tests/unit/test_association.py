@@ -34,8 +34,9 @@ def robot_c(t):
 def test_the_scene_is_physical():
     t = np.arange(0.0, 4.0, 0.01)
     paths = [robot_a(t)[0], robot_b(t)[0], robot_c(t)[0]]
-    gaps = [np.linalg.norm(paths[i] - paths[j], axis=1).min()
-            for i in range(3) for j in range(i + 1, 3)]
+    gaps = [
+        np.linalg.norm(paths[i] - paths[j], axis=1).min() for i in range(3) for j in range(i + 1, 3)
+    ]
     assert 0.2 < min(gaps) < 0.32  # close, but never overlapping (radius 0.1 each at least)
 
 
@@ -118,8 +119,7 @@ def test_tracks_expire():
 def test_sizes_separate_robots_at_the_same_place():
     tracker = Tracker()
     tracker.update([state(robot_a, 0.0, (0.2,)), state(robot_a, 0.0, (0.14, 0.18, 0.19))], 0.0)
-    tracker.update([state(robot_a, 0.04, (0.14, 0.18, 0.19)), state(robot_a, 0.04, (0.2,))],
-                   0.04)
+    tracker.update([state(robot_a, 0.04, (0.14, 0.18, 0.19)), state(robot_a, 0.04, (0.2,))], 0.04)
     sizes = sorted(len(tr.size) for tr in tracker.tracks)
     assert sizes == [1, 3]
     assert all(tr.n_states == 2 for tr in tracker.tracks)
@@ -148,8 +148,16 @@ def test_states_from_the_future_or_the_past_are_rejected():
 
 def test_a_flood_of_strangers_is_bounded():
     tracker = Tracker(TrackerConfig(max_tracks=10))
-    states = [State(stamp=0.0, p=np.array([10.0 * i, 0.0]), v=np.zeros(2), a=np.zeros(2),
-                    size=np.array([0.2])) for i in range(50)]
+    states = [
+        State(
+            stamp=0.0,
+            p=np.array([10.0 * i, 0.0]),
+            v=np.zeros(2),
+            a=np.zeros(2),
+            size=np.array([0.2]),
+        )
+        for i in range(50)
+    ]
     tracker.update(states, 0.0)
     assert len(tracker.tracks) == 10
     assert tracker.counts["too_many"] == 40

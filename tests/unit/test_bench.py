@@ -30,18 +30,36 @@ from protocol.scenario import load_scenario
 INSPECT_KEYS = set(RunMetrics().result())
 
 
-def canned(success=True, makespan=None, clearance=0.1, rr=0, ro=0, stalled=(), fb_p95=2.0,
-           rate=25.0, path_ratio=1.1, robots=2):
+def canned(
+    success=True,
+    makespan=None,
+    clearance=0.1,
+    rr=0,
+    ro=0,
+    stalled=(),
+    fb_p95=2.0,
+    rate=25.0,
+    path_ratio=1.1,
+    robots=2,
+):
     """An inspect report as the launcher would return it (every key, figures chosen)."""
     rep = RunMetrics().result()
     rep.update(
-        scenario="recorded-name", duration_s=20.0, robots=robots,
-        reached=robots if success else robots - 1, success=success,
-        collisions={"robot_robot": rr, "robot_obstacle": ro}, min_clearance_m=clearance,
-        makespan_s=makespan, path_length_ratio=path_ratio, stalled=list(stalled), wall_s=3.0,
+        scenario="recorded-name",
+        duration_s=20.0,
+        robots=robots,
+        reached=robots if success else robots - 1,
+        success=success,
+        collisions={"robot_robot": rr, "robot_obstacle": ro},
+        min_clearance_m=clearance,
+        makespan_s=makespan,
+        path_length_ratio=path_ratio,
+        stalled=list(stalled),
+        wall_s=3.0,
     )
-    rep["plan"] = dict(rep["plan"], rate_hz=rate, feedback_ms=dict(rep["plan"]["feedback_ms"],
-                                                                    p95=fb_p95))
+    rep["plan"] = dict(
+        rep["plan"], rate_hz=rate, feedback_ms=dict(rep["plan"]["feedback_ms"], p95=fb_p95)
+    )
     return rep
 
 
@@ -64,8 +82,13 @@ def test_plan_runs_seeds_random_scenarios_and_runs_fixed_ones_once():
     runs = plan_runs(["random-swap-10", "empty-swap-2", "smoke"], seeds=3)
     names = [r.name for r in runs]
     # smoke = empty-swap-2 (already listed: once) + circle-4
-    assert names == ["random-swap-10-s0", "random-swap-10-s1", "random-swap-10-s2",
-                     "empty-swap-2", "circle-4"]
+    assert names == [
+        "random-swap-10-s0",
+        "random-swap-10-s1",
+        "random-swap-10-s2",
+        "empty-swap-2",
+        "circle-4",
+    ]
     assert [r.index for r in runs] == list(range(5))
     assert [r.seed for r in runs[:3]] == [0, 1, 2] and all(r.random for r in runs[:3])
     assert not runs[3].random and runs[3].seed == load_scenario("empty-swap-2").seed
@@ -74,8 +97,11 @@ def test_plan_runs_seeds_random_scenarios_and_runs_fixed_ones_once():
         assert r.robots == len(load_scenario(r.name).robots)
     # The bounds follow the seed's layout.
     assert len({r.lower_bound_s for r in runs[:3]}) == 3
-    for bad, msg in [((["nope"], 1), "nope: scenario"), ((["circle-4"], 0), "--seeds"),
-                     (([], 1), "at least one")]:
+    for bad, msg in [
+        ((["nope"], 1), "nope: scenario"),
+        ((["circle-4"], 0), "--seeds"),
+        (([], 1), "at least one"),
+    ]:
         with pytest.raises(BenchError, match=msg):
             plan_runs(*bad)
 
@@ -97,14 +123,29 @@ def test_rows_carry_every_inspect_key_the_bound_and_the_ratio():
 def _bench_rows():
     specs = plan_runs(["random-swap-10", "circle-4"], seeds=2)
     lb0, lb1 = specs[0].lower_bound_s, specs[1].lower_bound_s
-    runner = FakeRunner({
-        "random-swap-10-s0": (0, canned(makespan=1.5 * lb0, clearance=0.05, fb_p95=3.0,
-                                        rate=24.0, path_ratio=1.2)),
-        "random-swap-10-s1": (1, canned(success=False, makespan=None, clearance=-0.02, rr=1,
-                                        ro=2, stalled=["r3", "r7"], fb_p95=9.0, rate=20.0,
-                                        path_ratio=1.4)),
-        "circle-4": (0, canned(makespan=12.0, clearance=0.3)),
-    })
+    runner = FakeRunner(
+        {
+            "random-swap-10-s0": (
+                0,
+                canned(makespan=1.5 * lb0, clearance=0.05, fb_p95=3.0, rate=24.0, path_ratio=1.2),
+            ),
+            "random-swap-10-s1": (
+                1,
+                canned(
+                    success=False,
+                    makespan=None,
+                    clearance=-0.02,
+                    rr=1,
+                    ro=2,
+                    stalled=["r3", "r7"],
+                    fb_p95=9.0,
+                    rate=20.0,
+                    path_ratio=1.4,
+                ),
+            ),
+            "circle-4": (0, canned(makespan=12.0, clearance=0.3)),
+        }
+    )
     rows = run_bench(specs, runner)
     return specs, runner, rows, (lb0, lb1)
 
@@ -149,8 +190,13 @@ def test_json_has_every_run_with_the_issue_keys():
 
 def test_a_crashing_run_is_recorded_and_the_bench_goes_on():
     specs = plan_runs(["empty-swap-2", "circle-4", "circle-3"])
-    runner = FakeRunner({"empty-swap-2": (3, None), "circle-4": RuntimeError("no zenoh"),
-                         "circle-3": (0, canned(makespan=9.0))})
+    runner = FakeRunner(
+        {
+            "empty-swap-2": (3, None),
+            "circle-4": RuntimeError("no zenoh"),
+            "circle-3": (0, canned(makespan=9.0)),
+        }
+    )
     rows = run_bench(specs, runner)
     assert [r["status"] for r in rows] == [3, 3, 0]
     assert "RuntimeError: no zenoh" in rows[1]["error"]
@@ -195,10 +241,23 @@ def _args(argv):
 
 def test_cli_with_a_fake_runner_prints_the_table_and_writes_json(tmp_path, capsys):
     out = tmp_path / "bench.json"
-    runner = FakeRunner({"circle-3": (0, canned(makespan=9.0)),
-                         "circle-4": (1, canned(success=False, rr=1))})
-    status = bench_cmd.run(_args(["circle-3", "circle-4", "--json", str(out), "--quiet",
-                                  "--out-dir", str(tmp_path / "runs")]), runner=runner)
+    runner = FakeRunner(
+        {"circle-3": (0, canned(makespan=9.0)), "circle-4": (1, canned(success=False, rr=1))}
+    )
+    status = bench_cmd.run(
+        _args(
+            [
+                "circle-3",
+                "circle-4",
+                "--json",
+                str(out),
+                "--quiet",
+                "--out-dir",
+                str(tmp_path / "runs"),
+            ]
+        ),
+        runner=runner,
+    )
     assert status == 0
     text = capsys.readouterr().out
     assert "circle-3" in text and "circle-4" in text and "1/2 50%" in text
@@ -216,10 +275,16 @@ def test_cli_argument_errors_exit_2(tmp_path, capsys):
         assert e.value.code == 2
     never = FakeRunner({})
     assert bench_cmd.run(_args(["no-such-scenario"]), runner=never) == 2
-    assert bench_cmd.run(_args(["circle-3", "--json", str(tmp_path / "no" / "x.json")]),
-                         runner=never) == 2
-    assert bench_cmd.run(_args(["circle-3", "--planner-config", str(tmp_path / "none.toml")]),
-                         runner=never) == 2
+    assert (
+        bench_cmd.run(_args(["circle-3", "--json", str(tmp_path / "no" / "x.json")]), runner=never)
+        == 2
+    )
+    assert (
+        bench_cmd.run(
+            _args(["circle-3", "--planner-config", str(tmp_path / "none.toml")]), runner=never
+        )
+        == 2
+    )
     assert bench_cmd.run(_args(["circle-3", "--start-timeout", "0"]), runner=never) == 2
     assert never.calls == []
     err = capsys.readouterr().err

@@ -56,8 +56,10 @@ def test_obstacles_are_known_and_kept_clear_of():
 
 
 def test_obstacle_free_scenes_report_no_obstacle_gap():
-    assert run_crowd(load_scenario("empty-swap-2"), duration_s=0.2).min_obstacle_clearance_m \
+    assert (
+        run_crowd(load_scenario("empty-swap-2"), duration_s=0.2).min_obstacle_clearance_m
         == math.inf
+    )
 
 
 def test_a_config_per_robot_is_required():
@@ -109,14 +111,28 @@ def test_a_stalled_robot_is_guided_round_a_neighbour_standing_on_its_line():
 
 
 def _result(makespan, arrival, sep, reached=2):
-    return CrowdResult(scenario="s", robots=2, reached=reached, makespan_s=makespan,
-                       mean_arrival_s=arrival, min_separation_m=sep,
-                       min_obstacle_clearance_m=math.inf, sim_s=10.0, cpu_s=1.0)
+    return CrowdResult(
+        scenario="s",
+        robots=2,
+        reached=reached,
+        makespan_s=makespan,
+        mean_arrival_s=arrival,
+        min_separation_m=sep,
+        min_obstacle_clearance_m=math.inf,
+        sim_s=10.0,
+        cpu_s=1.0,
+    )
 
 
 def test_the_summary_over_runs_counts_unfinished_runs_and_keeps_the_smallest_separation():
-    s = summarize([_result(10.0, 8.0, 0.2), _result(14.0, 9.0, 0.05),
-                   _result(None, 11.0, -0.01, reached=1), _result(12.0, 10.0, 0.3)])
+    s = summarize(
+        [
+            _result(10.0, 8.0, 0.2),
+            _result(14.0, 9.0, 0.05),
+            _result(None, 11.0, -0.01, reached=1),
+            _result(12.0, 10.0, 0.3),
+        ]
+    )
     assert (s["runs"], s["all_reached"], s["makespan_unfinished"]) == (4, 3, 1)
     assert (s["makespan_mean_s"], s["makespan_median_s"]) == pytest.approx((12.0, 12.0))
     assert (s["makespan_min_s"], s["makespan_max_s"]) == (10.0, 14.0)
@@ -130,8 +146,18 @@ def _runs(out: str) -> list:
 
 
 def test_jittered_layouts_each_run_once_and_alike_in_parallel(capsys):
-    args = ["bench-crowd", "empty-swap-2", "--jitter", "0.05", "--repeats", "2",
-            "--duration", "3", "--json", "--quiet"]
+    args = [
+        "bench-crowd",
+        "empty-swap-2",
+        "--jitter",
+        "0.05",
+        "--repeats",
+        "2",
+        "--duration",
+        "3",
+        "--json",
+        "--quiet",
+    ]
     assert main(args) == 0
     out = capsys.readouterr().out
     doc = json.loads(out)
@@ -145,12 +171,15 @@ def test_jittered_layouts_each_run_once_and_alike_in_parallel(capsys):
     assert "empty-swap-2-j1" in text and "every robot reached in" in text
 
 
-@pytest.mark.parametrize("flags, said", [
-    (["--repeats", "3"], "needs --jitter"),
-    (["--jitter", "-1"], "--jitter"),
-    (["--jitter", "0.01", "--repeats", "0"], "--repeats"),
-    (["--jitter", "0.01", "--jobs", "0"], "--jobs"),
-])
+@pytest.mark.parametrize(
+    "flags, said",
+    [
+        (["--repeats", "3"], "needs --jitter"),
+        (["--jitter", "-1"], "--jitter"),
+        (["--jitter", "0.01", "--repeats", "0"], "--repeats"),
+        (["--jitter", "0.01", "--jobs", "0"], "--jobs"),
+    ],
+)
 def test_bad_jitter_flags_are_refused(capsys, flags, said):
     assert main(["bench-crowd", "empty-swap-2", *flags]) == 2
     assert said in capsys.readouterr().err
@@ -158,9 +187,11 @@ def test_bad_jitter_flags_are_refused(capsys, flags, said):
 
 def test_a_jittered_layout_with_overlapping_starts_is_refused_before_any_run(tmp_path, capsys):
     close = tmp_path / "close.toml"
-    close.write_text("[[robots]]\nname = 'a'\nmodel = 'disc'\nstart = [0.0, 0.0]\n"
-                     "goal = [3.0, 0.0]\n[[robots]]\nname = 'b'\nmodel = 'disc'\n"
-                     "start = [0.41, 0.0]\ngoal = [-3.0, 0.0]\n")
+    close.write_text(
+        "[[robots]]\nname = 'a'\nmodel = 'disc'\nstart = [0.0, 0.0]\n"
+        "goal = [3.0, 0.0]\n[[robots]]\nname = 'b'\nmodel = 'disc'\n"
+        "start = [0.41, 0.0]\ngoal = [-3.0, 0.0]\n"
+    )
     assert main(["bench-crowd", str(close), "--jitter", "0.05", "--repeats", "20"]) == 2
     captured = capsys.readouterr()
     assert "robots[1].start" in captured.err and captured.out == ""  # nothing ran

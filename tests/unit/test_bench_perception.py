@@ -27,8 +27,18 @@ def test_smoke_run_on_one_scene():
     assert [(r.method, r.compensation) for r in rows] == [("lsq", True), ("lsq", False)]
     for r in rows:
         d = r.as_dict()
-        assert set(d) == {"scene", "method", "noise_m", "compensation", "coverage", "excess",
-                          "false_obstacles", "missed_obstacles", "scan_ms", "map_size"}
+        assert set(d) == {
+            "scene",
+            "method",
+            "noise_m",
+            "compensation",
+            "coverage",
+            "excess",
+            "false_obstacles",
+            "missed_obstacles",
+            "scan_ms",
+            "map_size",
+        }
         assert 0.0 <= d["coverage"] <= 1.0 and d["excess"] >= 0.0
         assert set(d["scan_ms"]) == {"p50", "p95"} and d["scan_ms"]["p50"] > 0
         assert d["map_size"] >= 1
@@ -56,8 +66,20 @@ def test_record_marks_only_obstacles_hit():
 
 
 def test_cli_json(capsys):
-    code = cli.main(["bench-perception", "--scenario", "intersection", "--method", "lsq",
-                     "--noise", "0.01", "--max-scans", "8", "--json"])
+    code = cli.main(
+        [
+            "bench-perception",
+            "--scenario",
+            "intersection",
+            "--method",
+            "lsq",
+            "--noise",
+            "0.01",
+            "--max-scans",
+            "8",
+            "--json",
+        ]
+    )
     assert code == 0
     out = json.loads(capsys.readouterr().out)
     assert out["default_method"] in ("paper", "lsq")

@@ -9,9 +9,23 @@ import pytest
 from drho_agent.bench.planner import format_table, make_problem, run_bench
 from drho_agent.cli import main
 
-KEYS = {"neighbours", "obstacles", "order", "safety", "variables", "constraints", "iterations",
-        "feedback_ms", "preparation_ms", "solve_ms", "other_solver", "other_solve_ms",
-        "prediction_ms", "contraction_ms", "build_ms"}
+KEYS = {
+    "neighbours",
+    "obstacles",
+    "order",
+    "safety",
+    "variables",
+    "constraints",
+    "iterations",
+    "feedback_ms",
+    "preparation_ms",
+    "solve_ms",
+    "other_solver",
+    "other_solve_ms",
+    "prediction_ms",
+    "contraction_ms",
+    "build_ms",
+}
 
 
 def test_problem_generator_keeps_start_and_goal_free():
@@ -35,8 +49,22 @@ def test_run_bench_rows_have_the_issue_format():
 
 
 def test_cli_json(capsys):
-    rc = main(["bench-planner", "--json", "--cycles", "2", "--neighbours", "0",
-               "--obstacles", "0", "--order", "2", "--safety", "samples"])
+    rc = main(
+        [
+            "bench-planner",
+            "--json",
+            "--cycles",
+            "2",
+            "--neighbours",
+            "0",
+            "--obstacles",
+            "0",
+            "--order",
+            "2",
+            "--safety",
+            "samples",
+        ]
+    )
     assert rc == 0
     out = json.loads(capsys.readouterr().out)
     assert [r["neighbours"] for r in out["rows"]] == [0]

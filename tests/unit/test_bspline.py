@@ -58,8 +58,9 @@ def test_bezier_points_reproduce_each_segment(degree):
     u = np.linspace(0.0, 1.0, 51)
     from math import comb
 
-    bern = np.array([[comb(degree, i) * x**i * (1 - x) ** (degree - i) for i in range(degree + 1)]
-                     for x in u])
+    bern = np.array(
+        [[comb(degree, i) * x**i * (1 - x) ** (degree - i) for i in range(degree + 1)] for x in u]
+    )
     for j in range(spec.n_seg):
         q = C @ ctrl[list(segment_ctrl(spec, j))]
         t = np.minimum((j + u) * spec.dt_s, spec.horizon_s - 1e-12)
@@ -81,4 +82,11 @@ def test_segment_bookkeeping():
         for j in ctrl_segments(spec, i):
             assert i in segment_ctrl(spec, j)
     assert segment_of(spec, np.array([-0.1, 0.0, 0.99, 1.0, 3.5, 4.0, 9.0])).tolist() == [
-        0, 0, 0, 1, 3, 3, 3]
+        0,
+        0,
+        0,
+        1,
+        3,
+        3,
+        3,
+    ]

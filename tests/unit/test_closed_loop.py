@@ -19,21 +19,24 @@ from protocol.geometry import Box
 PERIOD = 0.04
 MODELS = {
     2: dict(order=2, radius_m=0.2, v_max_mps=1.0, a_max_mps2=2.0, sensing_range_m=5.0),
-    4: dict(order=4, radius_m=0.3, v_max_mps=1.5, a_max_mps2=2.5, j_max_mps3=8.0,
-            sensing_range_m=5.0),
+    4: dict(
+        order=4, radius_m=0.3, v_max_mps=1.5, a_max_mps2=2.5, j_max_mps3=8.0, sensing_range_m=5.0
+    ),
 }
 
 
 def static_regions(planner: Planner, t: float, p: np.ndarray, obstacles: list):
     cfg = planner.cfg
     times = sample_times(t, cfg)
-    pts = evaluate(planner.last, times) if planner.last is not None else np.tile(p, (len(times),
-                                                                                     1))
-    near = [o for o in obstacles
-            if np.min(np.hypot(*(pts - o.centre).T)) - o.bounding_radius < cfg.sensing_range_m]
-    return times, build_static_regions(pts, [near] * len(times), cfg.sensing_range_m,
-                                       cfg.safety.max_obstacles,
-                                       times_s=times)
+    pts = evaluate(planner.last, times) if planner.last is not None else np.tile(p, (len(times), 1))
+    near = [
+        o
+        for o in obstacles
+        if np.min(np.hypot(*(pts - o.centre).T)) - o.bounding_radius < cfg.sensing_range_m
+    ]
+    return times, build_static_regions(
+        pts, [near] * len(times), cfg.sensing_range_m, cfg.safety.max_obstacles, times_s=times
+    )
 
 
 @pytest.mark.parametrize("order,safety", [(2, "samples"), (4, "hull")])
@@ -68,21 +71,39 @@ def test_two_planners_swapping_head_on_do_not_collide(order, offset):
     cfg = PlannerConfig(**MODELS[order])
     starts = [np.array([0.0, 0.0]), np.array([4.0, offset])]
     goals = [starts[1].copy(), starts[0].copy()]
-    robots = [dict(planner=Planner(cfg), queue=WaypointQueue([Waypoint(p=g)], tol_m=0.1),
-                   tracker=Tracker(), p=s.copy(), v=np.zeros(2), a=np.zeros(2))
-              for s, g in zip(starts, goals, strict=True)]
+    robots = [
+        dict(
+            planner=Planner(cfg),
+            queue=WaypointQueue([Waypoint(p=g)], tol_m=0.1),
+            tracker=Tracker(),
+            p=s.copy(),
+            v=np.zeros(2),
+            a=np.zeros(2),
+        )
+        for s, g in zip(starts, goals, strict=True)
+    ]
     size = np.array([cfg.radius_m])
     t = 0.0
     closest = np.inf
     for _ in range(int(20.0 / PERIOD)):
-        states = [State(stamp=t, p=r["p"].copy(), v=r["v"].copy(), a=r["a"].copy(), size=size)
-                  for r in robots]
+        states = [
+            State(stamp=t, p=r["p"].copy(), v=r["v"].copy(), a=r["a"].copy(), size=size)
+            for r in robots
+        ]
         trajs = []
         for i, r in enumerate(robots):
             r["tracker"].update([states[1 - i]], t)  # each hears only the other's State
             times, regions = static_regions(r["planner"], t, r["p"], [])
-            res = r["planner"].plan(t, r["p"], r["v"], r["a"], r["queue"], regions,
-                                    r["tracker"].tracks, static_times=times)
+            res = r["planner"].plan(
+                t,
+                r["p"],
+                r["v"],
+                r["a"],
+                r["queue"],
+                regions,
+                r["tracker"].tracks,
+                static_times=times,
+            )
             trajs.append(res.traj)
         dense = t + np.linspace(0.0, PERIOD, 9)
         gap = np.linalg.norm(evaluate(trajs[0], dense) - evaluate(trajs[1], dense), axis=1)
@@ -99,7 +120,8 @@ def test_two_planners_swapping_head_on_do_not_collide(order, offset):
 
 @pytest.mark.parametrize("stay_step_s,overshoots", [(0.0, True), (0.5, False)])
 def test_holding_the_goal_after_the_arrival_keeps_a_fast_approach_from_overshooting(
-        stay_step_s, overshoots):
+    stay_step_s, overshoots
+):
     # A disc 8 m from rest to rest along the x axis with an unpadded arrival estimate
     # (eta_slack 1): with the goal only at the estimated arrival and the horizon end it runs
     # past the goal tolerance and comes back (measured: 0.11 m past a 0.1 m tolerance); with the

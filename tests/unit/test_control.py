@@ -36,8 +36,14 @@ from protocol.models import MODELS
 DT = 0.005
 
 
-def ramp_path(shape: str, v0: float, duration_s: float, radius_m: float = 1.5,
-              t_ramp_s: float = 2.0, heading_rad: float = 0.0):
+def ramp_path(
+    shape: str,
+    v0: float,
+    duration_s: float,
+    radius_m: float = 1.5,
+    t_ramp_s: float = 2.0,
+    heading_rad: float = 0.0,
+):
     """Samples of a path starting at rest at the origin, speed ramping (smoothstep) to ``v0``."""
     t = np.linspace(0.0, duration_s, int(duration_s * 100) + 1)
     x = np.clip(t / t_ramp_s, 0.0, 1.0)
@@ -55,8 +61,13 @@ def simulate(model, traj, duration_s, p0=(0.0, 0.0), yaw0=0.0, v0=(0.0, 0.0), st
     """Ideal plant + controller. Returns times, positions, velocities, yaw rates, refs."""
     plan = PlanReference(traj)
     p, v, yaw = np.array(p0, float), np.array(v0, float), float(yaw0)
-    state = (DiffState(v_mps=float(np.hypot(*v)), ref_yaw_rad=yaw0) if model.kind == "diff"
-             else AerialState() if model.kind == "aerial" else None)
+    state = (
+        DiffState(v_mps=float(np.hypot(*v)), ref_yaw_rad=yaw0)
+        if model.kind == "diff"
+        else AerialState()
+        if model.kind == "aerial"
+        else None
+    )
     ts, ps, vs, ws, refs = [], [], [], [], []
     for k in range(int(round(duration_s / DT))):
         t = k * DT
@@ -123,8 +134,9 @@ def test_feed_forward_tracks_from_rest(name, shape, speed, radius, settle):
 @pytest.mark.parametrize("name", list(MODELS))
 def test_limits_hold_for_a_far_reference(name):
     model = MODELS[name]
-    far = Trajectory(stamp=0.0, t0=0.0, dt_knot=1.0, degree=1,
-                     ctrl=np.array([[20.0, 5.0], [20.0, 5.0]]))
+    far = Trajectory(
+        stamp=0.0, t0=0.0, dt_knot=1.0, degree=1, ctrl=np.array([[20.0, 5.0], [20.0, 5.0]])
+    )
     ts, ps, vs, ws, _ = simulate(model, far, 6.0)
     speed = np.hypot(*vs.T)
     acc = np.hypot(*np.diff(np.vstack([[0, 0], vs]), axis=0).T) / DT
@@ -198,8 +210,7 @@ def test_diff_drive_keeps_its_direction_within_the_hysteresis():
     # one driving backward (the same reference is 85 deg off its rear) keeps backing.
     model = MODELS["burger"]
     ang = math.radians(95.0)
-    ref = Ref(np.zeros(2), 0.1 * np.array([math.cos(ang), math.sin(ang)]), np.zeros(2),
-              np.zeros(2))
+    ref = Ref(np.zeros(2), 0.1 * np.array([math.cos(ang), math.sin(ang)]), np.zeros(2), np.zeros(2))
     fwd, _ = track_diff(model, DiffState(v_mps=0.05), np.zeros(2), 0.0, ref, DT)
     rev, _ = track_diff(model, DiffState(v_mps=-0.05), np.zeros(2), 0.0, ref, DT)
     assert fwd.w_rps > 0.0  # turning left, toward the reference
@@ -210,8 +221,9 @@ def test_diff_drive_keeps_its_direction_within_the_hysteresis():
 def test_plan_reference_matches_protocol_evaluate_and_rests_outside_span():
     rng = np.random.default_rng(4)
     for degree in (1, 2, 3, 5):
-        traj = Trajectory(stamp=0.0, t0=0.7, dt_knot=0.3, degree=degree,
-                          ctrl=rng.normal(size=(degree + 6, 2)))
+        traj = Trajectory(
+            stamp=0.0, t0=0.7, dt_knot=0.3, degree=degree, ctrl=rng.normal(size=(degree + 6, 2))
+        )
         plan = PlanReference(traj)
         for t in np.linspace(traj.t0, traj.t_end, 41):
             ref = plan.at(float(t))

@@ -36,8 +36,9 @@ def test_fast_box_distance_matches_the_polygon_path(yaw):
     rng = np.random.default_rng(1)
     box = Box([0.3, -0.2], [0.8, 0.3], yaw)
     pts = rng.uniform(-2, 2, (200, 2))
-    np.testing.assert_allclose(signed_distance_many(box, pts),
-                               box.signed_distance_many(pts), atol=1e-12)
+    np.testing.assert_allclose(
+        signed_distance_many(box, pts), box.signed_distance_many(pts), atol=1e-12
+    )
     assert signed_distance(box, pts[0]) == pytest.approx(box.signed_distance(pts[0]))
 
 
@@ -53,8 +54,9 @@ def test_message_helpers_agree_with_the_shapes():
     assert np.dot(x, np.roll(y, -1)) - np.dot(y, np.roll(x, -1)) > 0  # re-wound CCW
     assert obstacle_vertices(circ) is None
     pts = np.array([[0.5, 0.5], [3.0, 3.0]])
-    np.testing.assert_allclose(obstacle_distances(tri, pts),
-                               from_message(tri).signed_distance_many(pts))
+    np.testing.assert_allclose(
+        obstacle_distances(tri, pts), from_message(tri).signed_distance_many(pts)
+    )
 
 
 def test_world_and_metrics_use_the_same_outline():
@@ -70,8 +72,9 @@ def test_world_and_metrics_use_the_same_outline():
 
 
 def test_incomplete_records_are_refused_not_crashed_on():
-    assert obstacle_signed_distance(Obstacle("box", c=np.array([0.0, 0.0])), np.zeros((1, 2))) \
-        is None
+    assert (
+        obstacle_signed_distance(Obstacle("box", c=np.array([0.0, 0.0])), np.zeros((1, 2))) is None
+    )
     assert obstacle_outline(Obstacle("circle", c=np.array([0.0, 0.0]))) is None
     with pytest.raises(ValueError, match="obstacle kind"):
         from_message(Obstacle("blob"))

@@ -68,8 +68,10 @@ def test_a_robot_standing_inside_the_margin_of_a_wall_still_gets_a_guide_point_a
     # face (inside radius + clearance, 0.4) with its goal in the east arm: its way goes down
     # past the corner. Judged by the full margin, every cell between it and the way was blocked
     # and the guide point came out one cell away (measured in a fleet: it stood there 15 s).
-    walls = [Box(np.array([4.75, 1.55]), np.array([3.25, 0.05])),  # y face 1.5, x from 1.5
-             Box(np.array([1.55, 4.8]), np.array([0.05, 3.2]))]  # x face 1.5, y from 1.6
+    walls = [
+        Box(np.array([4.75, 1.55]), np.array([3.25, 0.05])),  # y face 1.5, x from 1.5
+        Box(np.array([1.55, 4.8]), np.array([0.05, 3.2])),
+    ]  # x face 1.5, y from 1.6
     r = 0.3
     p, goal = np.array([1.12, 1.92]), np.array([4.6, 1.0])
     q = guide_point(p, goal, walls, r)
@@ -81,8 +83,10 @@ def test_a_robot_standing_inside_the_margin_of_a_wall_still_gets_a_guide_point_a
 def test_round_a_corner_the_guide_point_is_a_metre_along_the_way_not_a_cell_ahead():
     # intersection-aerial-13's south-east corner, a neo (r 0.4) on the margin's arc round it,
     # its goal up the east arm: the farthest node visible in a straight line was 0.14 m ahead.
-    walls = [Box(np.array([4.75, -1.55]), np.array([3.25, 0.05])),
-             Box(np.array([1.55, -4.8]), np.array([0.05, 3.2]))]
+    walls = [
+        Box(np.array([4.75, -1.55]), np.array([3.25, 0.05])),
+        Box(np.array([1.55, -4.8]), np.array([0.05, 3.2])),
+    ]
     r = 0.4
     p, goal = np.array([0.98, -1.23]), np.array([7.6, 0.0])
     q = guide_point(p, goal, walls, r)
@@ -94,10 +98,12 @@ def test_round_a_corner_the_guide_point_is_a_metre_along_the_way_not_a_cell_ahea
 
 
 def test_an_enclosed_robot_gets_no_guide():
-    walls = [Box(np.array([0.0, 1.0]), np.array([1.2, 0.1])),
-             Box(np.array([0.0, -1.0]), np.array([1.2, 0.1])),
-             Box(np.array([1.0, 0.0]), np.array([0.1, 1.2])),
-             Box(np.array([-1.0, 0.0]), np.array([0.1, 1.2]))]
+    walls = [
+        Box(np.array([0.0, 1.0]), np.array([1.2, 0.1])),
+        Box(np.array([0.0, -1.0]), np.array([1.2, 0.1])),
+        Box(np.array([1.0, 0.0]), np.array([0.1, 1.2])),
+        Box(np.array([-1.0, 0.0]), np.array([0.1, 1.2])),
+    ]
     assert guide_point(np.zeros(2), np.array([5.0, 0.0]), walls, R) is None
 
 
@@ -119,8 +125,7 @@ def _track(p0, v, t0: float, t1: float, radius_m: float = 0.3, v_before=None, t_
 def test_standing_discs_are_the_neighbours_slow_through_their_last_second():
     parked = _track([1.0, 2.0], [0.01, 0.0], 0.0, 1.4, radius_m=0.4)
     moving = _track([3.0, 0.0], [0.5, 0.0], 0.0, 1.4)
-    stopped_just_now = _track([0.0, 3.0], [0.0, 0.0], 0.0, 1.4, v_before=[0.6, 0.0],
-                              t_switch=0.9)
+    stopped_just_now = _track([0.0, 3.0], [0.0, 0.0], 0.0, 1.4, v_before=[0.6, 0.0], t_switch=0.9)
     just_seen = _track([0.0, -3.0], [0.0, 0.0], 0.9, 1.4)  # standing, but only for 0.5 s
     discs = standing_discs([parked, moving, stopped_just_now, just_seen])
     assert len(discs) == 1
@@ -150,8 +155,10 @@ SCENES = {
     "wall across the line": [Box(np.array([2.0, 0.0]), np.array([0.15, 0.6]))],
     "box across the line": [Box(np.array([2.0, 0.0]), np.array([0.4, 0.4]))],
     "long wall, off centre": [Box(np.array([2.5, 0.3]), np.array([0.1, 1.5]))],
-    "two boxes": [Box(np.array([1.8, 0.5]), np.array([0.3, 0.3])),
-                  Box(np.array([3.2, -0.5]), np.array([0.3, 0.3]))],
+    "two boxes": [
+        Box(np.array([1.8, 0.5]), np.array([0.3, 0.3])),
+        Box(np.array([3.2, -0.5]), np.array([0.3, 0.3])),
+    ],
     "circle": [Circle(np.array([2.0, 0.0]), 0.6)],
 }
 GOAL = np.array([5.0, 0.0])
@@ -161,15 +168,19 @@ def _run(order: int, obstacles: list, use_guide: bool, seconds: float = 20.0):
     """Planner + ideal integrator from the origin to GOAL, as the runtime drives it: corridor
     regions along the last plan, and the guide point (when there is one) as the only waypoint."""
     cfg = PlannerConfig(**MODELS[order]).updated(
-        safety={"mode": "samples" if order == 2 else "hull"})
+        safety={"mode": "samples" if order == 2 else "hull"}
+    )
     planner = Planner(cfg)
     queue = WaypointQueue([Waypoint(p=GOAL)], tol_m=0.1)
     p, v, a = np.zeros(2), np.zeros(2), np.zeros(2)
     t, clearance = 0.0, np.inf
     for _ in range(int(seconds / PERIOD)):
         times = sample_times(t, cfg)
-        pts = (evaluate(planner.last, times) if planner.last is not None
-               else np.tile(p, (len(times), 1)))
+        pts = (
+            evaluate(planner.last, times)
+            if planner.last is not None
+            else np.tile(p, (len(times), 1))
+        )
         regions = prepare_regions(times, pts, obstacles, t, cfg)
         queue.advance(p, v)
         wps = queue.remaining()
@@ -178,8 +189,10 @@ def _run(order: int, obstacles: list, use_guide: bool, seconds: float = 20.0):
             wps = [Waypoint(p=via)]
         res = planner.plan(t, p, v, a, wps, regions, [], static_times=times)
         executed = evaluate(res.traj, t + np.linspace(0.0, PERIOD, 9))
-        clearance = min(clearance, min(float(o.signed_distance_many(executed).min())
-                                       for o in obstacles) - cfg.radius_m)
+        clearance = min(
+            clearance,
+            min(float(o.signed_distance_many(executed).min()) for o in obstacles) - cfg.radius_m,
+        )
         t += PERIOD
         p, v, a = (evaluate(res.traj, t, r) for r in range(3))
         if np.hypot(*(p - GOAL)) < 0.1 and np.hypot(*v) < 0.05:

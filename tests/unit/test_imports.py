@@ -16,8 +16,18 @@ ALLOWED_CROSSINGS = {
     ("drho_agent.bench.perception", "drho_world.sim.physics"),
 }
 # Wire-format modules stay free of the transport and the file format.
-PURE_PROTOCOL = ("codec", "errors", "fields", "keys", "messages", "schemas", "trajectory",
-                 "geometry", "models", "scenario")
+PURE_PROTOCOL = (
+    "codec",
+    "errors",
+    "fields",
+    "keys",
+    "messages",
+    "schemas",
+    "trajectory",
+    "geometry",
+    "models",
+    "scenario",
+)
 
 
 def _modules() -> dict[str, Path]:
@@ -67,15 +77,24 @@ def _side(name: str) -> str:
 
 
 def test_world_and_agent_do_not_import_each_other():
-    crossings = {(a, b) for a, deps in GRAPH.items() for b in deps
-                 if {_side(a), _side(b)} == {"drho_world", "drho_agent"}}
+    crossings = {
+        (a, b)
+        for a, deps in GRAPH.items()
+        for b in deps
+        if {_side(a), _side(b)} == {"drho_world", "drho_agent"}
+    }
     assert crossings - ALLOWED_CROSSINGS == set()
     assert ALLOWED_CROSSINGS <= crossings, "an allowed crossing is gone: drop it from the list"
 
 
 def test_protocol_imports_neither_side():
-    bad = {(a, b) for a, deps in GRAPH.items() if _side(a) == "protocol" for b in deps
-           if _side(b) in ("drho_world", "drho_agent")}
+    bad = {
+        (a, b)
+        for a, deps in GRAPH.items()
+        if _side(a) == "protocol"
+        for b in deps
+        if _side(b) in ("drho_world", "drho_agent")
+    }
     assert bad == set()
 
 
@@ -103,7 +122,7 @@ def test_no_import_cycles():
             if dep not in MODULES or MODULES[dep].name == "__init__.py":
                 continue
             if state.get(dep) == 1:
-                cycles.append(stack[stack.index(dep):] + [dep])
+                cycles.append(stack[stack.index(dep) :] + [dep])
             elif dep not in state:
                 visit(dep, stack)
         stack.pop()

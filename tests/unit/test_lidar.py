@@ -68,8 +68,12 @@ def test_ray_circle_matches_analytic():
     keep = np.hypot(*(origins - c).T) > r + 1e-3
     origins, angles = origins[keep], angles[keep]
     got = cast_rays(space, origins, angles, 20.0)
-    want = np.array([ray_circle(o, np.array([math.cos(a), math.sin(a)]), c, r)
-                     for o, a in zip(origins, angles, strict=True)])
+    want = np.array(
+        [
+            ray_circle(o, np.array([math.cos(a), math.sin(a)]), c, r)
+            for o, a in zip(origins, angles, strict=True)
+        ]
+    )
     assert np.isfinite(want).sum() > 100 and np.isinf(want).sum() > 10
     np.testing.assert_array_equal(np.isinf(got), np.isinf(want))
     hit = np.isfinite(want)
@@ -86,8 +90,12 @@ def test_ray_box_matches_analytic(yaw):
     inside = np.array([ray_convex(o, np.array([1.0, 0.0]), verts) == 0.0 for o in origins])
     origins, angles = origins[~inside], angles[~inside]
     got = cast_rays(space, origins, angles, 20.0)
-    want = np.array([ray_convex(o, np.array([math.cos(a), math.sin(a)]), verts)
-                     for o, a in zip(origins, angles, strict=True)])
+    want = np.array(
+        [
+            ray_convex(o, np.array([math.cos(a), math.sin(a)]), verts)
+            for o, a in zip(origins, angles, strict=True)
+        ]
+    )
     assert np.isfinite(want).sum() > 100 and np.isinf(want).sum() > 10
     np.testing.assert_array_equal(np.isinf(got), np.isinf(want))
     hit = np.isfinite(want)
@@ -102,8 +110,12 @@ def test_ray_polygon_clockwise_input_matches_analytic():
     inside = np.array([ray_convex(o, np.array([1.0, 0.0]), tri_ccw) == 0.0 for o in origins])
     origins, angles = origins[~inside], angles[~inside]
     got = cast_rays(space, origins, angles, 20.0)
-    want = np.array([ray_convex(o, np.array([math.cos(a), math.sin(a)]), tri_ccw)
-                     for o, a in zip(origins, angles, strict=True)])
+    want = np.array(
+        [
+            ray_convex(o, np.array([math.cos(a), math.sin(a)]), tri_ccw)
+            for o, a in zip(origins, angles, strict=True)
+        ]
+    )
     hit = np.isfinite(want)
     assert hit.sum() > 80
     np.testing.assert_array_equal(np.isinf(got), ~hit)
@@ -111,11 +123,13 @@ def test_ray_polygon_clockwise_input_matches_analytic():
 
 
 def test_nearest_of_several_obstacles_and_range_limits():
-    space = static_space([
-        Obstacle("circle", c=np.array([3.0, 0.0]), r=0.5),
-        Obstacle("circle", c=np.array([6.0, 0.0]), r=0.5),  # hidden behind the first
-        Obstacle("box", c=np.array([0.0, 1.0]), half=np.array([0.5, 0.05]), yaw=0.0),
-    ])
+    space = static_space(
+        [
+            Obstacle("circle", c=np.array([3.0, 0.0]), r=0.5),
+            Obstacle("circle", c=np.array([6.0, 0.0]), r=0.5),  # hidden behind the first
+            Obstacle("box", c=np.array([0.0, 1.0]), half=np.array([0.5, 0.05]), yaw=0.0),
+        ]
+    )
     got = cast_rays(space, np.zeros(2), np.array([0.0, math.pi / 2, math.pi]), 5.0)
     assert got[0] == pytest.approx(2.5, abs=TOL_M)
     assert got[1] == pytest.approx(0.95, abs=TOL_M)

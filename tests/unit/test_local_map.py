@@ -37,8 +37,9 @@ def face_points(x0, x1, y, n=30, noise=0.0, seed=0):
 
 def wall_piece(x0, x1, face_y=1.5, depth=0.3):
     """The box a face seen from below (robot at y < face_y) becomes: extruded upwards."""
-    return Box(((x0 + x1) / 2, face_y + depth / 2 - 0.0125), ((x1 - x0) / 2, depth / 2 + 0.0125),
-               0.0)
+    return Box(
+        ((x0 + x1) / 2, face_y + depth / 2 - 0.0125), ((x1 - x0) / 2, depth / 2 + 0.0125), 0.0
+    )
 
 
 def covered(lm: LocalMap, pts: np.ndarray, tol: float = 1e-9) -> bool:
@@ -83,8 +84,7 @@ def test_the_two_walls_of_a_corner_stay_two():
     horizontal = Box((3.5, 1.65), (2.0, 0.15), 0.0)
     vertical = Box((1.65, 3.5), (0.15, 2.0), 0.0)
     lm.insert(horizontal, face_points(1.5, 5.5, 1.5), (0.0, 0.0))
-    lm.insert(vertical, np.column_stack((np.full(30, 1.5), np.linspace(1.5, 5.5, 30))),
-              (0.0, 0.0))
+    lm.insert(vertical, np.column_stack((np.full(30, 1.5), np.linspace(1.5, 5.5, 30))), (0.0, 0.0))
     assert len(lm) == 2
     free = np.array([4.0, 4.0])  # the inside of the L, behind both walls
     assert all(o.signed_distance(free) > 1.0 for o in lm.obstacles())
@@ -96,8 +96,7 @@ def test_faces_of_one_block_grow_into_the_block():
     south = Box((1.0, -0.15), (0.5, 0.15), 0.0)  # face y = -0.3 seen from below
     east = Box((1.35, 0.0), (0.15, 0.3), 0.0)  # face x = 1.5 seen from the right
     lm.insert(south, face_points(0.5, 1.5, -0.3), (1.0, -2.0))
-    lm.insert(east, np.column_stack((np.full(20, 1.5), np.linspace(-0.3, 0.3, 20))),
-              (3.0, 0.0))
+    lm.insert(east, np.column_stack((np.full(20, 1.5), np.linspace(-0.3, 0.3, 20))), (3.0, 0.0))
     assert len(lm) == 1
     block = lm.obstacles()[0]
     corners = np.array([[0.5, -0.3], [1.5, -0.3], [1.5, 0.3]])
@@ -206,8 +205,15 @@ MARGIN, CHORD = 0.1, 0.02  # the perception defaults
 def crossings(shape, origin, direction, free_m, depth_m=0.0, chord_m=CHORD) -> int:
     """ray_crossings of one ray (unit ``direction``) free for ``free_m``."""
     d = np.asarray(direction, float)
-    return ray_crossings(shape, np.array([origin], float), np.array([d / np.hypot(*d)]),
-                         np.array([free_m]), MARGIN, chord_m, depth_m)
+    return ray_crossings(
+        shape,
+        np.array([origin], float),
+        np.array([d / np.hypot(*d)]),
+        np.array([free_m]),
+        MARGIN,
+        chord_m,
+        depth_m,
+    )
 
 
 def test_ray_crossings_box():
@@ -240,8 +246,7 @@ def test_ray_crossings_only_count_rays_through_the_core():
     assert crossings(box, (3.45, -2.0), north, 5.0, depth_m=0.1) == 0
     assert crossings(box, (3.0, -2.0), north, 5.0, depth_m=0.1) == 1  # through the middle
     # A shape thinner than twice the depth has no core.
-    assert crossings(Box((3.0, 0.0), (0.5, 0.05), 0.0), (3.0, -2.0), north, 5.0,
-                     depth_m=0.1) == 0
+    assert crossings(Box((3.0, 0.0), (0.5, 0.05), 0.0), (3.0, -2.0), north, 5.0, depth_m=0.1) == 0
 
 
 def test_ray_crossings_circle():
@@ -275,10 +280,13 @@ def test_crossing_counts_of_many_shapes_equal_one_by_one():
     # Mixed kinds and edge counts (padded together), rays from all sides including exactly
     # axis-parallel ones (whose zero components have either sign).
     rng = np.random.default_rng(3)
-    shapes = [Circle((1.0, 1.0), 0.4), Box((-1.0, 0.5), (0.6, 0.2), 0.3),
-              Box((0.0, -1.5), (1.0, 0.3), 0.0),
-              Triangle(np.array([[1.5, -1.0], [2.5, -0.8], [2.0, 0.0]])),
-              ConvexPolygon(convex_hull(rng.normal(0.0, 0.6, (12, 2)) + [-1.5, -1.0]))]
+    shapes = [
+        Circle((1.0, 1.0), 0.4),
+        Box((-1.0, 0.5), (0.6, 0.2), 0.3),
+        Box((0.0, -1.5), (1.0, 0.3), 0.0),
+        Triangle(np.array([[1.5, -1.0], [2.5, -0.8], [2.0, 0.0]])),
+        ConvexPolygon(convex_hull(rng.normal(0.0, 0.6, (12, 2)) + [-1.5, -1.0])),
+    ]
     ang = rng.uniform(-math.pi, math.pi, 300)
     dirs = np.column_stack((np.cos(ang), np.sin(ang)))
     dirs[:40] = [[-1.0, -0.0], [0.0, -1.0], [1.0, 0.0], [-0.0, 1.0]] * 10
@@ -309,8 +317,18 @@ def test_clear_crossed_removes_what_rays_see_through():
     # Far things are untouched by rays that cannot reach them; a removal keeps the largest
     # bounding radius right.
     up = np.array([[0.0, 1.0]] * 3)
-    assert lm.clear_crossed(np.array([[0.0, 26.0], [0.1, 26.0], [-0.1, 26.0]]), up,
-                            np.full(3, 7.0), 2, MARGIN, CHORD, 0.1) == 1  # out at 6
+    assert (
+        lm.clear_crossed(
+            np.array([[0.0, 26.0], [0.1, 26.0], [-0.1, 26.0]]),
+            up,
+            np.full(3, 7.0),
+            2,
+            MARGIN,
+            CHORD,
+            0.1,
+        )
+        == 1
+    )  # out at 6
     assert lm.obstacles() == [wall] and lm.max_bounding_radius == wall.bounding_radius
     assert lm.clear_crossed(*args) == 0
 
@@ -338,14 +356,26 @@ def test_clear_crossed_keeps_a_shape_the_scan_also_hit():
 coord = st.floats(-20.0, 20.0, allow_nan=False)
 shape_st = st.one_of(
     st.builds(lambda x, y, r: Circle((x, y), r), coord, coord, st.floats(0.05, 2.0)),
-    st.builds(lambda x, y, hx, hy, yaw: Box((x, y), (hx, hy), yaw), coord, coord,
-              st.floats(0.05, 4.0), st.floats(0.05, 1.0), st.floats(-math.pi, math.pi)),
+    st.builds(
+        lambda x, y, hx, hy, yaw: Box((x, y), (hx, hy), yaw),
+        coord,
+        coord,
+        st.floats(0.05, 4.0),
+        st.floats(0.05, 1.0),
+        st.floats(-math.pi, math.pi),
+    ),
 )
 
 
 @settings(max_examples=60, deadline=None)
-@given(shapes=st.lists(shape_st, min_size=0, max_size=25), px=coord, py=coord,
-       radius=st.floats(0.0, 15.0), k=st.integers(1, 8), cell=st.sampled_from([0.5, 1.0, 3.0]))
+@given(
+    shapes=st.lists(shape_st, min_size=0, max_size=25),
+    px=coord,
+    py=coord,
+    radius=st.floats(0.0, 15.0),
+    k=st.integers(1, 8),
+    cell=st.sampled_from([0.5, 1.0, 3.0]),
+)
 def test_query_and_nearest_equal_brute_force(shapes, px, py, radius, k, cell):
     lm = LocalMap(cell_m=cell)
     for s in shapes:

@@ -43,11 +43,18 @@ def synthetic_run(keys: Keys, duration_s: float = 4.0, dt_s: float = 0.02):
         data = msg_or_bytes if isinstance(msg_or_bytes, bytes) else encode(msg_or_bytes)
         out.append((key, data, wall))
 
-    m = Map(stamp=0.0, scenario="synthetic-swap", obstacles=(
-        Obstacle(kind="circle", c=np.array([2.0, 2.0]), r=0.5),
-        Obstacle(kind="box", c=np.array([2.0, -2.0]), half=np.array([1.0, 0.3]), yaw=0.2),
-    ), robots=tuple(RobotInfo(name=n, model="disc", radius=0.2, goal_tol=0.1, v_max=1.0,
-                              start=starts[i]) for i, n in enumerate(names)))
+    m = Map(
+        stamp=0.0,
+        scenario="synthetic-swap",
+        obstacles=(
+            Obstacle(kind="circle", c=np.array([2.0, 2.0]), r=0.5),
+            Obstacle(kind="box", c=np.array([2.0, -2.0]), half=np.array([1.0, 0.3]), yaw=0.2),
+        ),
+        robots=tuple(
+            RobotInfo(name=n, model="disc", radius=0.2, goal_tol=0.1, v_max=1.0, start=starts[i])
+            for i, n in enumerate(names)
+        ),
+    )
     put(keys.world_map(), m, 0.0)
     n_steps = int(round(duration_s / dt_s))
     for k in range(n_steps + 1):
@@ -56,17 +63,29 @@ def synthetic_run(keys: Keys, duration_s: float = 4.0, dt_s: float = 0.02):
         p = (1 - s) * starts + s * goals
         p[:, 1] += 0.4 * np.sin(np.pi * s) * np.array([1, -1])
         v = (goals - starts) / (0.8 * duration_s) * (s < 1.0)
-        put(keys.truth(), Truth(stamp=t, names=names, p=p, v=v, yaw=np.zeros(2), goal=goals,
-                                reached=(np.linalg.norm(p - goals, axis=1) < 0.1).astype(
-                                    np.uint8)), t)
+        put(
+            keys.truth(),
+            Truth(
+                stamp=t,
+                names=names,
+                p=p,
+                v=v,
+                yaw=np.zeros(2),
+                goal=goals,
+                reached=(np.linalg.norm(p - goals, axis=1) < 0.1).astype(np.uint8),
+            ),
+            t,
+        )
         put(keys.clock(), Clock(stamp=t), t)
         if k % 2 == 0:
             for i, n in enumerate(names):
-                put(keys.odom(n), Odom(stamp=t, p=p[i], v=v[i], a=np.zeros(2), yaw=0.0,
-                                       yaw_rate=0.0), t)
+                put(
+                    keys.odom(n),
+                    Odom(stamp=t, p=p[i], v=v[i], a=np.zeros(2), yaw=0.0, yaw_rate=0.0),
+                    t,
+                )
                 ctrl = p[i] + np.outer(np.arange(6) * 0.25, v[i] + 1e-3)
-                put(keys.traj(n), Trajectory(stamp=t, t0=t, dt_knot=1.0, degree=3, ctrl=ctrl),
-                    t)
+                put(keys.traj(n), Trajectory(stamp=t, t0=t, dt_knot=1.0, degree=3, ctrl=ctrl), t)
                 put(keys.diag(n), _diag(t, p[i], p[1 - i]), t)
     put(keys.traj("a"), GARBAGE, 1.0)
     put(keys.prefix + "/custom/thing", b"\x01\x02\x03", 1.0)
@@ -88,11 +107,23 @@ def _diag(t, me, other, k_regions=4):
         u = (other - me) / max(np.linalg.norm(other - me), 1e-9)
         rows.append([*u, float(u @ (me + other) / 2)])
         src.append(1)
-    return Diag(stamp=t, feedback_ms=1.5, preparation_ms=2.0, solve_ms=0.7, latency_ms=2.5,
-                qp_status=1, iterations=7, fallback="none", tracks=1, obstacles=1, dropped=0,
-                region_t=t + 0.1 * np.arange(k_regions),
-                region_counts=np.full(k_regions, 6, np.int32),
-                region_ab=np.asarray(rows, np.float32), region_src=np.asarray(src, np.uint8))
+    return Diag(
+        stamp=t,
+        feedback_ms=1.5,
+        preparation_ms=2.0,
+        solve_ms=0.7,
+        latency_ms=2.5,
+        qp_status=1,
+        iterations=7,
+        fallback="none",
+        tracks=1,
+        obstacles=1,
+        dropped=0,
+        region_t=t + 0.1 * np.arange(k_regions),
+        region_counts=np.full(k_regions, 6, np.int32),
+        region_ab=np.asarray(rows, np.float32),
+        region_src=np.asarray(src, np.uint8),
+    )
 
 
 def write_run(path, keys, items, **kw):

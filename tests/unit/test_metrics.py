@@ -15,8 +15,14 @@ DT = 0.02  # truth period, s
 
 
 def robot(name, start, radius=0.2, tol=0.1):
-    return RobotInfo(name=name, model="disc", radius=radius, goal_tol=tol, v_max=1.0,
-                     start=np.asarray(start, float))
+    return RobotInfo(
+        name=name,
+        model="disc",
+        radius=radius,
+        goal_tol=tol,
+        v_max=1.0,
+        start=np.asarray(start, float),
+    )
 
 
 def world_map(robots, obstacles=(), scenario="synthetic"):
@@ -29,8 +35,15 @@ def truth(t, names, p, goal, reached=None):
     n = len(names)
     if reached is None:
         reached = np.zeros(n, np.uint8)
-    return Truth(stamp=t, names=tuple(names), p=p, v=np.zeros((n, 2)), yaw=np.zeros(n),
-                 goal=goal, reached=np.asarray(reached, np.uint8))
+    return Truth(
+        stamp=t,
+        names=tuple(names),
+        p=p,
+        v=np.zeros((n, 2)),
+        yaw=np.zeros(n),
+        goal=goal,
+        reached=np.asarray(reached, np.uint8),
+    )
 
 
 def track(names, positions, goals, t0=0.0, dt=DT):
@@ -39,8 +52,10 @@ def track(names, positions, goals, t0=0.0, dt=DT):
     goals = np.asarray(goals, float)
     if goals.ndim == 2:
         goals = np.broadcast_to(goals, positions.shape)
-    return [("world/truth", truth(t0 + k * dt, names, positions[k], goals[k]))
-            for k in range(len(positions))]
+    return [
+        ("world/truth", truth(t0 + k * dt, names, positions[k], goals[k]))
+        for k in range(len(positions))
+    ]
 
 
 def event(t, kind, a, b=None, depth=None):
@@ -48,9 +63,19 @@ def event(t, kind, a, b=None, depth=None):
 
 
 def diag(t, feedback=1.0, solve=0.5, latency=2.0, status=1, fallback="none"):
-    return Diag(stamp=t, feedback_ms=feedback, preparation_ms=1.0, solve_ms=solve,
-                latency_ms=latency, qp_status=status, iterations=5, fallback=fallback,
-                tracks=0, obstacles=0, dropped=0)
+    return Diag(
+        stamp=t,
+        feedback_ms=feedback,
+        preparation_ms=1.0,
+        solve_ms=solve,
+        latency_ms=latency,
+        qp_status=status,
+        iterations=5,
+        fallback=fallback,
+        tracks=0,
+        obstacles=0,
+        dropped=0,
+    )
 
 
 def line(p0, p1, n):
@@ -75,9 +100,11 @@ def test_clearance_of_two_discs_is_centre_distance_minus_radii():
 
 def test_overlapping_discs_give_negative_clearance():
     m = world_map([robot("a", (0, 0), 0.2), robot("b", (1, 0), 0.2)])
-    items = [("world/map", m),
-             ("world/truth", truth(0.0, "ab", [[0, 0], [1, 0]], [[5, 5], [6, 6]])),
-             ("world/truth", truth(DT, "ab", [[0, 0], [0.3, 0.0]], [[5, 5], [6, 6]]))]
+    items = [
+        ("world/map", m),
+        ("world/truth", truth(0.0, "ab", [[0, 0], [1, 0]], [[5, 5], [6, 6]])),
+        ("world/truth", truth(DT, "ab", [[0, 0], [0.3, 0.0]], [[5, 5], [6, 6]])),
+    ]
     out = compute(items)
     assert out["min_clearance_m"] == pytest.approx(0.3 - 0.4)
     assert out["min_clearance_m"] < 0
@@ -110,8 +137,10 @@ def test_clearance_to_an_obstacle_subtracts_the_radius():
 
 def test_map_after_truth_still_gives_clearance():
     m = world_map([robot("a", (0, 0), 0.2), robot("b", (1, 0), 0.2)])
-    items = [("world/truth", truth(0.0, "ab", [[0, 0], [1, 0]], [[5, 5], [6, 6]])),
-             ("world/map", m)]
+    items = [
+        ("world/truth", truth(0.0, "ab", [[0, 0], [1, 0]], [[5, 5], [6, 6]])),
+        ("world/map", m),
+    ]
     assert compute(items)["min_clearance_m"] == pytest.approx(0.6)
 
 
@@ -155,8 +184,14 @@ def test_makespan_uses_the_final_stay_at_the_goal():
     n = 201  # 4 s at 50 Hz
     pa = np.vstack([line((0, 0), ga, 101), np.tile(ga, (n - 101, 1))])  # there at k=100
     # b reaches its goal at k=50, leaves, and comes back to stay from k=150.
-    pb = np.vstack([line((0, 0.5), gb, 51), line(gb, (0, 1.0), 50), line((0, 1.0), gb, 50),
-                    np.tile(gb, (n - 151, 1))])
+    pb = np.vstack(
+        [
+            line((0, 0.5), gb, 51),
+            line(gb, (0, 1.0), 50),
+            line((0, 1.0), gb, 50),
+            np.tile(gb, (n - 151, 1)),
+        ]
+    )
     pos = np.stack([pa, pb], axis=1)
     t0 = 1.0  # the recording starts late: times stay the world's sim times
     out = compute([("world/map", m), *track("ab", pos, [ga, gb], t0=t0)])
@@ -198,8 +233,11 @@ def test_not_reached_gives_null_makespan_and_no_success():
 
 def test_collision_spoils_success():
     m = world_map([robot("a", (0, 0))])
-    items = [("world/map", m), *track("a", line((0, 0), (1, 0), 5)[:, None], [[1, 0]]),
-             event(0.05, "collision_begin", "a", "obstacle:3", 0.0)]
+    items = [
+        ("world/map", m),
+        *track("a", line((0, 0), (1, 0), 5)[:, None], [[1, 0]]),
+        event(0.05, "collision_begin", "a", "obstacle:3", 0.0),
+    ]
     out = compute(items)
     assert out["reached"] == 1 and out["success"] is False
 
@@ -280,8 +318,15 @@ def test_plan_figures_from_diag():
         for k in range(101):
             fb, sv, lat = rng.uniform(0.5, 5.0, 3)
             status = -2 if k % 25 == 0 else 0 if k % 10 == 7 else 1
-            fallback = ("brake" if k % 50 == 0 else "yield" if k % 10 == 5
-                        else "hold" if k % 10 == 7 else "none")
+            fallback = (
+                "brake"
+                if k % 50 == 0
+                else "yield"
+                if k % 10 == 5
+                else "hold"
+                if k % 10 == 7
+                else "none"
+            )
             items.append((f"robot/{name}/diag", diag(k / hz, fb, sv, lat, status, fallback)))
             fb_all.append(fb)
             solve_all.append(sv)
@@ -316,17 +361,30 @@ def test_malformed_and_message_counts():
 
 
 EXPECTED_KEYS = {
-    "scenario", "duration_s", "robots", "reached", "success", "collisions", "max_penetration_m",
-    "min_clearance_m", "makespan_s", "mean_time_to_goal_s", "path_length_ratio", "plan",
-    "messages", "malformed_dropped", "stalled", "latency_ms", "per_robot",
+    "scenario",
+    "duration_s",
+    "robots",
+    "reached",
+    "success",
+    "collisions",
+    "max_penetration_m",
+    "min_clearance_m",
+    "makespan_s",
+    "mean_time_to_goal_s",
+    "path_length_ratio",
+    "plan",
+    "messages",
+    "malformed_dropped",
+    "stalled",
+    "latency_ms",
+    "per_robot",
 }
 
 
 def test_nulls_without_data():
     out = compute([])
     assert set(out) == EXPECTED_KEYS
-    for k in EXPECTED_KEYS - {"plan", "messages", "malformed_dropped", "per_robot",
-                              "latency_ms"}:
+    for k in EXPECTED_KEYS - {"plan", "messages", "malformed_dropped", "per_robot", "latency_ms"}:
         assert out[k] is None, k
     assert out["plan"]["cycles"] == 0
     assert out["plan"]["rate_hz"] is None
@@ -336,9 +394,11 @@ def test_nulls_without_data():
 
 
 def test_truth_without_map_uses_the_reached_flag_and_skips_clearance():
-    items = [("world/truth", truth(0.0, "a", [[0, 0]], [[1, 0]], [0])),
-             ("world/truth", truth(0.5, "a", [[0.98, 0]], [[1, 0]], [1])),
-             ("world/truth", truth(1.0, "a", [[1, 0]], [[1, 0]], [1]))]
+    items = [
+        ("world/truth", truth(0.0, "a", [[0, 0]], [[1, 0]], [0])),
+        ("world/truth", truth(0.5, "a", [[0.98, 0]], [[1, 0]], [1])),
+        ("world/truth", truth(1.0, "a", [[1, 0]], [[1, 0]], [1])),
+    ]
     out = compute(items)
     assert out["reached"] == 1
     assert out["per_robot"]["a"]["time_to_goal_s"] == pytest.approx(0.5)

@@ -21,7 +21,11 @@ def test_paper_hardware_figures():
     for m in (b, w):
         assert len(m.size) == 3 and m.j_max_mps3 is None
         assert (m.lidar.n_rays, m.lidar.range_min_m, m.lidar.range_max_m, m.lidar.rate_hz) == (
-            360, 0.12, 3.5, 5.0)
+            360,
+            0.12,
+            3.5,
+            5.0,
+        )
     for name, r in (("firefly", 0.3), ("neo", 0.4)):
         m = MODELS[name]
         assert (m.kind, m.order, m.radius_m, len(m.size)) == ("aerial", 4, r, 2)
@@ -29,7 +33,13 @@ def test_paper_hardware_figures():
         assert m.lidar.range_max_m == 5.0
     d = MODELS["disc"]
     assert (d.kind, d.order, d.radius_m, d.v_max_mps, d.a_max_mps2, d.size) == (
-        "holonomic", 2, 0.2, 1.0, 2.0, (0.2,))
+        "holonomic",
+        2,
+        0.2,
+        1.0,
+        2.0,
+        (0.2,),
+    )
     assert (d.lidar.n_rays, d.lidar.range_max_m, d.lidar.rate_hz) == (360, 5.0, 10.0)
 
 
@@ -46,26 +56,36 @@ def test_lidar_ray_period():
 
 def test_overrides_apply_and_leave_the_builtin_alone():
     base = get_model("burger")
-    m = with_overrides(base, {"v_max_mps": 0.1, "lidar": {"n_rays": 90, "rate_hz": 2},
-                              "gains": {"kx": 1.0}, "size": [0.2, 0.2, 0.2]})
+    m = with_overrides(
+        base,
+        {
+            "v_max_mps": 0.1,
+            "lidar": {"n_rays": 90, "rate_hz": 2},
+            "gains": {"kx": 1.0},
+            "size": [0.2, 0.2, 0.2],
+        },
+    )
     assert (m.v_max_mps, m.lidar.n_rays, m.lidar.rate_hz, m.gains.kx) == (0.1, 90, 2.0, 1.0)
     assert m.lidar.range_max_m == base.lidar.range_max_m and m.size == (0.2, 0.2, 0.2)
     assert MODELS["burger"].v_max_mps == 0.22
 
 
-@pytest.mark.parametrize("overrides,field", [
-    ({"v_maxx": 1.0}, "v_maxx"),
-    ({"v_max_mps": -1.0}, "v_max_mps"),
-    ({"v_max_mps": "fast"}, "v_max_mps"),
-    ({"radius_m": 0}, "radius_m"),
-    ({"j_max_mps3": 3.0}, "j_max_mps3"),  # burger is 2nd order
-    ({"lidar": {"n_rays": 0}}, "lidar.n_rays"),
-    ({"lidar": {"beams": 10}}, "lidar.beams"),
-    ({"lidar": {"range_min_m": 9.0}}, "lidar.range_min_m"),
-    ({"lidar": 5}, "lidar"),
-    ({"size": [1, 2, 3, 4]}, "size"),
-    ({"gains": {"kz": 1.0}}, "gains.kz"),
-])
+@pytest.mark.parametrize(
+    "overrides,field",
+    [
+        ({"v_maxx": 1.0}, "v_maxx"),
+        ({"v_max_mps": -1.0}, "v_max_mps"),
+        ({"v_max_mps": "fast"}, "v_max_mps"),
+        ({"radius_m": 0}, "radius_m"),
+        ({"j_max_mps3": 3.0}, "j_max_mps3"),  # burger is 2nd order
+        ({"lidar": {"n_rays": 0}}, "lidar.n_rays"),
+        ({"lidar": {"beams": 10}}, "lidar.beams"),
+        ({"lidar": {"range_min_m": 9.0}}, "lidar.range_min_m"),
+        ({"lidar": 5}, "lidar"),
+        ({"size": [1, 2, 3, 4]}, "size"),
+        ({"gains": {"kz": 1.0}}, "gains.kz"),
+    ],
+)
 def test_bad_overrides_name_the_field(overrides, field):
     with pytest.raises(ModelError) as e:
         with_overrides(get_model("burger"), overrides)
@@ -79,8 +99,10 @@ def test_unknown_model_lists_the_choices():
 
 
 def test_scenario_and_models_import_neither_pymunk_nor_zenoh():
-    code = ("import sys, protocol.scenario, protocol.models, drho_world.sim.control; "
-            "bad = [m for m in ('pymunk', 'zenoh') if m in sys.modules]; "
-            "print(bad); sys.exit(1 if bad else 0)")
+    code = (
+        "import sys, protocol.scenario, protocol.models, drho_world.sim.control; "
+        "bad = [m for m in ('pymunk', 'zenoh') if m in sys.modules]; "
+        "print(bad); sys.exit(1 if bad else 0)"
+    )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
     assert out.returncode == 0, out.stdout + out.stderr

@@ -228,12 +228,26 @@ class FakeSim:
         self.t = self._steps * self.physics_dt_s
         if self._steps % 20 == 0:
             for n in self.robot_names:
-                self._scans.append((n, protocol.Scan(
-                    stamp=self.t - 0.1, dt=0.1 / 4, angle_min=0.0, angle_inc=math.pi / 2,
-                    range_min=0.1, range_max=5.0, ranges=np.full(4, np.inf, np.float32))))
+                self._scans.append(
+                    (
+                        n,
+                        protocol.Scan(
+                            stamp=self.t - 0.1,
+                            dt=0.1 / 4,
+                            angle_min=0.0,
+                            angle_inc=math.pi / 2,
+                            range_min=0.1,
+                            range_max=5.0,
+                            ranges=np.full(4, np.inf, np.float32),
+                        ),
+                    )
+                )
         if self._steps == 10:
-            self._events.append(protocol.Event(stamp=self.t, kind="collision_begin", a="a",
-                                               b="obstacle:0", depth=0.01))
+            self._events.append(
+                protocol.Event(
+                    stamp=self.t, kind="collision_begin", a="a", b="obstacle:0", depth=0.01
+                )
+            )
 
     def set_trajectory(self, name, traj):
         if traj.degree > 5:
@@ -261,9 +275,15 @@ class FakeSim:
 
     def truth(self):
         n = len(self.robot_names)
-        return protocol.Truth(stamp=self.t, names=tuple(self.robot_names), p=np.zeros((n, 2)),
-                              v=np.zeros((n, 2)), yaw=np.zeros(n), goal=np.zeros((n, 2)),
-                              reached=np.full(n, int(self.all_reached()), np.uint8))
+        return protocol.Truth(
+            stamp=self.t,
+            names=tuple(self.robot_names),
+            p=np.zeros((n, 2)),
+            v=np.zeros((n, 2)),
+            yaw=np.zeros(n),
+            goal=np.zeros((n, 2)),
+            reached=np.full(n, int(self.all_reached()), np.uint8),
+        )
 
     def map_message(self):
         return protocol.Map(stamp=self.t, scenario="fake", obstacles=(), robots=())
@@ -330,6 +350,7 @@ class FakeSession:
             def declare_subscriber(self, key, cb, history=False):
                 session.alive_cb = cb
                 return _Decl(session.undeclared, key)
+
         return L()
 
     # test side
@@ -419,8 +440,9 @@ def test_map_queryable_replies_with_the_map():
 
 
 def test_stop_when_reached_ends_after_the_hold_time():
-    node, sim, s, k, _ = make_node(FakeSim(reached_after_s=0.3), duration_s=10.0,
-                                   stop_when_reached=True, reached_hold_s=1.0)
+    node, sim, s, k, _ = make_node(
+        FakeSim(reached_after_s=0.3), duration_s=10.0, stop_when_reached=True, reached_hold_s=1.0
+    )
     summary = node.run()
     assert summary.ended_by == "reached"
     assert sim.t == pytest.approx(1.3)
@@ -441,6 +463,7 @@ def test_stop_from_another_thread_ends_the_run():
 def _answering_agent(s, k, names, period_s=None):
     """Answer every odom of ``names`` (only those on a ``period_s`` boundary, like a real agent,
     when given) with a trajectory stamped at the odom's stamp."""
+
     def hook(key, data):
         for n in names:
             if key == k.odom(n):
@@ -448,13 +471,15 @@ def _answering_agent(s, k, names, period_s=None):
                 if period_s and abs(stamp / period_s - round(stamp / period_s)) > 1e-6:
                     continue
                 s.send(k.traj(n), protocol.encode(_traj(stamp)))
+
     s.on_put.append(hook)
 
 
 @pytest.mark.parametrize("lag", [0, 1])
 def test_lockstep_applies_each_answer_lag_periods_after_its_boundary(lag):
-    node, sim, s, k, _ = make_node(duration_s=0.4, lockstep=True, lockstep_timeout_s=5.0,
-                                   plan_period_s=0.04, lockstep_lag=lag)
+    node, sim, s, k, _ = make_node(
+        duration_s=0.4, lockstep=True, lockstep_timeout_s=5.0, plan_period_s=0.04, lockstep_lag=lag
+    )
     for n in ("a", "b"):
         s.alive_cb(FakeSample(k.alive(n)))
     _answering_agent(s, k, ["a", "b"], period_s=0.04)
@@ -470,8 +495,9 @@ def test_lockstep_applies_each_answer_lag_periods_after_its_boundary(lag):
 
 
 def test_lockstep_with_answering_agents_never_times_out():
-    node, sim, s, k, _ = make_node(duration_s=0.4, lockstep=True, lockstep_timeout_s=5.0,
-                                   lockstep_lag=0)
+    node, sim, s, k, _ = make_node(
+        duration_s=0.4, lockstep=True, lockstep_timeout_s=5.0, lockstep_lag=0
+    )
     for n in ("a", "b"):
         s.alive_cb(FakeSample(k.alive(n)))
     _answering_agent(s, k, ["a", "b"])
@@ -483,8 +509,9 @@ def test_lockstep_with_answering_agents_never_times_out():
 
 
 def test_lockstep_without_answers_times_out_at_every_boundary():
-    node, sim, s, k, errs = make_node(duration_s=0.2, lockstep=True, lockstep_timeout_s=0.02,
-                                      plan_period_s=0.04)
+    node, sim, s, k, errs = make_node(
+        duration_s=0.2, lockstep=True, lockstep_timeout_s=0.02, plan_period_s=0.04
+    )
     s.alive_cb(FakeSample(k.alive("a")))
     _answering_agent(s, k, ["b"])  # b answers but is not live: irrelevant either way
     summary = node.run()
@@ -501,6 +528,7 @@ def test_lockstep_stops_waiting_for_an_agent_that_is_gone():
     def hook(key, data):  # the agent dies as soon as it gets its first odom
         if key == k.odom("a"):
             s.alive_cb(FakeSample(k.alive("a"), kind=zenoh.SampleKind.DELETE))
+
     s.on_put.append(hook)
     summary = node.run()
     assert summary.lockstep_timeouts == 0 and sim.t == pytest.approx(0.2)
@@ -512,6 +540,7 @@ def test_start_hold_waits_for_every_agent_then_starts():
     def later():
         for n in ("a", "b"):
             s.alive_cb(FakeSample(k.alive(n)))
+
     threading.Timer(0.3, later).start()
     _answering_agent(s, k, ["a", "b"])
     summary = node.run()
@@ -531,10 +560,20 @@ def test_start_hold_gives_up_after_wait_agents():
 def test_run_summary_gives_the_real_time_factor_after_the_wait_for_agents_too():
     from drho_world.node import RunSummary
 
-    base = dict(sim_s=30.0, wall_s=34.0, ended_by="reached", reached=2, robots=2, drops={},
-                dropped=0, lockstep_timeouts=0, published={})
-    assert "(rtf 0.88; 1.00 after 4.0 s waiting for agents)" in RunSummary(
-        **base, hold_s=4.0).line()
+    base = dict(
+        sim_s=30.0,
+        wall_s=34.0,
+        ended_by="reached",
+        reached=2,
+        robots=2,
+        drops={},
+        dropped=0,
+        lockstep_timeouts=0,
+        published={},
+    )
+    assert (
+        "(rtf 0.88; 1.00 after 4.0 s waiting for agents)" in RunSummary(**base, hold_s=4.0).line()
+    )
     assert "(rtf 0.88)" in RunSummary(**base).line()
 
 
@@ -543,7 +582,11 @@ def test_the_process_table_gives_the_real_time_factor_over_the_running_time():
 
     procs = {"world": {"role": "world", "cpu_s": 6.0, "cpu_s_per_sim_s": 0.2, "peak_rss_mb": 57.0}}
     head = format_processes(procs, 30.0, 36.0, 31.0).splitlines()[0]
-    assert head == ("processes (sim 30.0 s in 36.0 s wall: 31.0 s running at 0.97 x real time, "
-                    "5.0 s starting and stopping):")
-    assert format_processes(procs, 30.0, 36.0).splitlines()[0] == \
-        "processes (sim 30.0 s in 36.0 s wall):"
+    assert head == (
+        "processes (sim 30.0 s in 36.0 s wall: 31.0 s running at 0.97 x real time, "
+        "5.0 s starting and stopping):"
+    )
+    assert (
+        format_processes(procs, 30.0, 36.0).splitlines()[0]
+        == "processes (sim 30.0 s in 36.0 s wall):"
+    )

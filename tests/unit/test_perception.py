@@ -28,8 +28,15 @@ INC = 2 * math.pi / N
 
 
 def make_scan(ranges, stamp=1.0, dt=0.1 / N) -> Scan:
-    return Scan(stamp=stamp, dt=dt, angle_min=-math.pi, angle_inc=INC, range_min=0.05,
-                range_max=5.0, ranges=np.asarray(ranges, dtype=np.float32))
+    return Scan(
+        stamp=stamp,
+        dt=dt,
+        angle_min=-math.pi,
+        angle_inc=INC,
+        range_min=0.05,
+        range_max=5.0,
+        ranges=np.asarray(ranges, dtype=np.float32),
+    )
 
 
 def still(xy=(0.0, 0.0), yaw=0.0) -> PoseHistory:
@@ -144,8 +151,10 @@ class Disc:
 
 
 def test_points_on_a_neighbour_are_dropped():
-    scene = [Obstacle("circle", c=np.array([2.0, 0.0]), r=0.2),
-             Obstacle("box", c=np.array([4.0, 0.0]), half=np.array([0.1, 2.0]), yaw=0.0)]
+    scene = [
+        Obstacle("circle", c=np.array([2.0, 0.0]), r=0.2),
+        Obstacle("box", c=np.array([4.0, 0.0]), half=np.array([0.1, 2.0]), yaw=0.0),
+    ]
     ang = -math.pi + INC * np.arange(N)
     r = cast_rays(static_space(scene), np.zeros(2), ang, 5.0)
     scan = make_scan(r)
@@ -182,14 +191,25 @@ def test_neighbour_prediction_is_evaluated_at_ray_times():
 
 
 def test_update_map_builds_the_map_and_reports():
-    scene = [Obstacle("box", c=np.array([2.5, 0.0]), half=np.array([0.3, 0.3]), yaw=0.3),
-             Obstacle("circle", c=np.array([-2.0, 1.0]), r=0.3)]
+    scene = [
+        Obstacle("box", c=np.array([2.5, 0.0]), half=np.array([0.3, 0.3]), yaw=0.3),
+        Obstacle("circle", c=np.array([-2.0, 1.0]), r=0.3),
+    ]
     ang = -math.pi + INC * np.arange(N)
     scan = make_scan(cast_rays(static_space(scene), np.zeros(2), ang, 5.0))
     lm = LocalMap()
     stats = update_map(lm, scan, still(), [], np.zeros(2), PerceptionParams())
-    assert set(stats) >= {"clusters", "shapes", "inserted", "merged", "replaced", "evicted",
-                          "ms", "explained", "cleared"}
+    assert set(stats) >= {
+        "clusters",
+        "shapes",
+        "inserted",
+        "merged",
+        "replaced",
+        "evicted",
+        "ms",
+        "explained",
+        "cleared",
+    }
     assert stats["cleared"] == 0  # rays beside the box graze the rim its fit guesses
     assert stats["clusters"] == 2 and stats["inserted"] == 2 and len(lm) == 2
     kinds = sorted(o.kind for o in lm.obstacles())
@@ -213,9 +233,14 @@ def test_update_map_without_odometry_skips_the_scan():
 def test_bad_params():
     with pytest.raises(PerceptionError):
         PerceptionParams(compensation="magic")
-    for bad in ({"clear_min_rays": 0}, {"clear_min_rays": 1.5}, {"clear_margin_m": -0.1},
-                {"clear_min_chord_m": math.nan}, {"clear_depth_m": math.inf},
-                {"clear_free_space": "yes"}):
+    for bad in (
+        {"clear_min_rays": 0},
+        {"clear_min_rays": 1.5},
+        {"clear_margin_m": -0.1},
+        {"clear_min_chord_m": math.nan},
+        {"clear_depth_m": math.inf},
+        {"clear_free_space": "yes"},
+    ):
         with pytest.raises(PerceptionError):
             PerceptionParams(**bad)
     assert scan_to_clusters(make_scan(np.full(N, np.inf)), still()) == []
@@ -275,18 +300,18 @@ def test_one_ray_through_a_shape_is_not_enough_by_default():
     # Rays around +x end 0.5 m out; only the one along +x passes the circle at 2.5 m.
     r = np.full(N, np.inf)
     k = ray_index(0.0)
-    r[k - 10:k + 11] = 0.5
+    r[k - 10 : k + 11] = 0.5
     r[k] = 4.0
     for min_rays, cleared in ((2, 0), (1, 1)):
         lm = phantom_map(Circle((2.5, 0.0), 0.3))
-        stats = update_map(lm, make_scan(r), still(), [], np.zeros(2),
-                           PerceptionParams(clear_min_rays=min_rays))
+        stats = update_map(
+            lm, make_scan(r), still(), [], np.zeros(2), PerceptionParams(clear_min_rays=min_rays)
+        )
         assert stats["cleared"] == cleared
         assert bool(lm.query((2.5, 0.0), 0.0)) == (not cleared)
 
 
-@pytest.mark.parametrize("fill,cleared", [(np.inf, 1), (5.0, 1), (7.0, 1), (np.nan, 1),
-                                          (0.01, 0)])
+@pytest.mark.parametrize("fill,cleared", [(np.inf, 1), (5.0, 1), (7.0, 1), (np.nan, 1), (0.01, 0)])
 def test_no_return_rays_clear_but_returns_under_range_min_do_not(fill, cleared):
     # No return (inf, at or past range_max; nan): free up to range_max. Under range_min:
     # nothing was measured, no evidence.
@@ -306,8 +331,14 @@ def test_a_shape_the_robot_stands_in_is_not_cleared():
 def test_clearing_can_be_switched_off():
     lm = phantom_map(Circle((2.0, 0.0), 0.25))
     before = lm.obstacles()
-    stats = update_map(lm, make_scan(np.full(N, np.inf)), still(), [], np.zeros(2),
-                       PerceptionParams(clear_free_space=False))
+    stats = update_map(
+        lm,
+        make_scan(np.full(N, np.inf)),
+        still(),
+        [],
+        np.zeros(2),
+        PerceptionParams(clear_free_space=False),
+    )
     assert stats["cleared"] == 0 and lm.obstacles() == before
     assert lm.counters()["cleared"] == 0
 
@@ -340,8 +371,9 @@ def test_free_rays_per_ray_pose_and_length():
     o2, d2, _, _ = free_rays(scan, h, PerceptionParams(compensation="none"))
     xy0, yaw0 = h.at(np.array([scan.stamp]))
     np.testing.assert_allclose(o2, np.broadcast_to(xy0, o2.shape))
-    np.testing.assert_allclose(np.arctan2(d2[:, 1], d2[:, 0]),
-                               np.angle(np.exp(1j * (yaw0 + scan.angle_min + idx * INC))))
+    np.testing.assert_allclose(
+        np.arctan2(d2[:, 1], d2[:, 0]), np.angle(np.exp(1j * (yaw0 + scan.angle_min + idx * INC)))
+    )
 
 
 def test_no_return_rays_prove_the_space_free_only_beyond_the_minimum_range():

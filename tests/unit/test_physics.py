@@ -65,8 +65,9 @@ def _run_into(space, rb, v_xy, steps, tracker, t0=0.0):
 
 
 def test_robot_driven_into_a_wall_is_stopped_and_one_episode_has_depth():
-    space = static_space([Obstacle("box", c=np.array([1.0, 0.0]), half=np.array([0.1, 2.0]),
-                                   yaw=0.0)])
+    space = static_space(
+        [Obstacle("box", c=np.array([1.0, 0.0]), half=np.array([0.1, 2.0]), yaw=0.0)]
+    )
     tracker = ContactTracker()
     tracker.install(space)
     # 2 s at 1 m/s toward a face 0.9 m away; the start is off the 5 mm step grid so the step that

@@ -25,14 +25,17 @@ from protocol import Trajectory, Waypoint, evaluate
 from protocol.geometry import Box
 
 CFG2 = PlannerConfig(order=2, radius_m=0.2, v_max_mps=1.0, a_max_mps2=2.0, sensing_range_m=5.0)
-CFG4 = PlannerConfig(order=4, radius_m=0.3, v_max_mps=1.5, a_max_mps2=2.5, j_max_mps3=8.0,
-                     sensing_range_m=5.0)
+CFG4 = PlannerConfig(
+    order=4, radius_m=0.3, v_max_mps=1.5, a_max_mps2=2.5, j_max_mps3=8.0, sensing_range_m=5.0
+)
 
 
 def speed_acc(traj: Trajectory, t0: float):
     t = t0 + np.linspace(0.0, traj.t_end - t0, 401)
-    return (np.linalg.norm(evaluate(traj, t, 1), axis=1),
-            np.linalg.norm(evaluate(traj, t, 2), axis=1))
+    return (
+        np.linalg.norm(evaluate(traj, t, 1), axis=1),
+        np.linalg.norm(evaluate(traj, t, 2), axis=1),
+    )
 
 
 def test_sample_times_are_on_an_absolute_grid():
@@ -51,38 +54,53 @@ def test_config_from_models():
     assert burger.order == 2 and burger.j_max_mps3 is None and burger.limits == (0.22, 1.0)
     assert burger.sensing_range_m == 3.5 and burger.radius_m == models.MODELS["burger"].radius_m
     firefly = PlannerConfig.from_model(models.MODELS["firefly"], {"safety": {"mode": "hull"}})
-    assert firefly.order == 4 and firefly.limits == (1.5, 2.5, 8.0) and firefly.safety.mode == "hull"
+    assert (
+        firefly.order == 4 and firefly.limits == (1.5, 2.5, 8.0) and firefly.safety.mode == "hull"
+    )
     assert firefly.spec.degree == 5 and firefly.spec.n_ctrl == 9
     # Neighbour rows over 1.5 m at top speed, at least three stops, at most 2 s; 2 s when
     # jerk-limited.
     disc = PlannerConfig.from_model(models.MODELS["disc"])
     assert disc.neighbours.horizon_s == pytest.approx(1.5)
     assert burger.neighbours.horizon_s == 2.0 and firefly.neighbours.horizon_s == 2.0
-    slow_to_stop = PlannerConfig.from_model(SimpleNamespace(order=2, radius_m=0.2, v_max_mps=2.0,
-                                                            a_max_mps2=4.0))
+    slow_to_stop = PlannerConfig.from_model(
+        SimpleNamespace(order=2, radius_m=0.2, v_max_mps=2.0, a_max_mps2=4.0)
+    )
     assert slow_to_stop.neighbours.horizon_s == pytest.approx(1.5)  # three stops of 0.5 s
-    assert PlannerConfig.from_model(SimpleNamespace(order=2, radius_m=0.2, v_max_mps=2.0,
-                                                    a_max_mps2=2.0)).neighbours.horizon_s == 2.0
-    assert PlannerConfig.from_model(models.MODELS["disc"], {"neighbours": {"horizon_s": 3.0}}
-                                    ).neighbours.horizon_s == 3.0  # an override wins
+    assert (
+        PlannerConfig.from_model(
+            SimpleNamespace(order=2, radius_m=0.2, v_max_mps=2.0, a_max_mps2=2.0)
+        ).neighbours.horizon_s
+        == 2.0
+    )
+    assert (
+        PlannerConfig.from_model(
+            models.MODELS["disc"], {"neighbours": {"horizon_s": 3.0}}
+        ).neighbours.horizon_s
+        == 3.0
+    )  # an override wins
     # Jerk-limited robots tilt their neighbour rows half as far; an override wins.
     neo = PlannerConfig.from_model(models.MODELS["neo"])
     assert neo.neighbours.tilt_rad == firefly.neighbours.tilt_rad == pytest.approx(0.25)
     assert disc.neighbours.tilt_rad == burger.neighbours.tilt_rad == pytest.approx(0.5)
-    assert PlannerConfig.from_model(models.MODELS["neo"], {"neighbours": {"tilt_rad": 0.5}}
-                                    ).neighbours.tilt_rad == pytest.approx(0.5)
-    assert PlannerConfig.from_model(None, {"order": 4, "j_max_mps3": 6.0}
-                                    ).neighbours.tilt_rad == 0.25
+    assert PlannerConfig.from_model(
+        models.MODELS["neo"], {"neighbours": {"tilt_rad": 0.5}}
+    ).neighbours.tilt_rad == pytest.approx(0.5)
+    assert (
+        PlannerConfig.from_model(None, {"order": 4, "j_max_mps3": 6.0}).neighbours.tilt_rad == 0.25
+    )
     # Roundabouts for holonomic 2nd-order robots only; an override wins.
     assert disc.roundabout.enabled
     waffle = PlannerConfig.from_model(models.MODELS["waffle"])
     assert not burger.roundabout.enabled and not waffle.roundabout.enabled
     assert not neo.roundabout.enabled and not firefly.roundabout.enabled
     assert PlannerConfig.from_model(None).roundabout.enabled  # no model: the dataclass default
-    assert PlannerConfig.from_model(models.MODELS["neo"], {"roundabout": {"enabled": True}}
-                                    ).roundabout.enabled
-    plain = PlannerConfig.from_model(SimpleNamespace(order=2, radius_m=0.1, v_max_mps=0.5,
-                                                     a_max_mps2=1.0, j_max_mps3=None))
+    assert PlannerConfig.from_model(
+        models.MODELS["neo"], {"roundabout": {"enabled": True}}
+    ).roundabout.enabled
+    plain = PlannerConfig.from_model(
+        SimpleNamespace(order=2, radius_m=0.1, v_max_mps=0.5, a_max_mps2=1.0, j_max_mps3=None)
+    )
     assert plain.v_max_mps == 0.5
     with pytest.raises(ConfigError, match="no_such_thing"):
         PlannerConfig.from_model(None, {"no_such_thing": 1})
@@ -95,8 +113,11 @@ def test_config_from_models():
 
 
 def test_waypoint_queue_advances_and_holds_the_last():
-    wps = [Waypoint(p=np.array([1.0, 0.0])), Waypoint(p=np.array([2.0, 0.0])),
-           Waypoint(p=np.array([3.0, 0.0]))]
+    wps = [
+        Waypoint(p=np.array([1.0, 0.0])),
+        Waypoint(p=np.array([2.0, 0.0])),
+        Waypoint(p=np.array([3.0, 0.0])),
+    ]
     q = WaypointQueue(wps, tol_m=0.1)
     assert q.advance([0.0, 0.0]) == 0 and len(q) == 3
     assert q.advance([0.95, 0.0]) == 1
@@ -115,8 +136,9 @@ def test_waypoint_queue_moves_past_an_intermediate_waypoint_it_is_already_beyond
     # 0.15 m tolerance), the robot is already beyond the waypoint along the leg to the next one.
     wps = [Waypoint(p=np.array([4.5, -1.0])), Waypoint(p=np.array([4.8, 4.8]))]
     assert WaypointQueue(wps, tol_m=0.15).advance([4.73, -0.44], [0.51, 0.14]) == 1
-    assert WaypointQueue(wps, tol_m=0.15, ahead_radius_m=0.0).advance(
-        [4.73, -0.44], [0.51, 0.14]) == 0  # the pass radius alone: orbits
+    assert (
+        WaypointQueue(wps, tol_m=0.15, ahead_radius_m=0.0).advance([4.73, -0.44], [0.51, 0.14]) == 0
+    )  # the pass radius alone: orbits
     assert WaypointQueue(wps, tol_m=0.15).advance([5.5, 0.5], [0.0, 1.0]) == 0  # 1.8 m off
     assert WaypointQueue(wps, tol_m=0.15).advance([4.3, -1.4], [1.0, 1.0]) == 0  # before it
     # Beside it and only just beyond along the leg (0.8 m to the side, 0.1 m on): passed.
@@ -187,7 +209,7 @@ def test_goal_terms():
     assert not gt.equalities
     # Untimed and far: a point on the way, no farther than the robot can get.
     gt = goal_terms(10.0, p, v, [Waypoint(p=np.array([30.0, 40.0]))], CFG2)
-    (t_g, g, _), = gt.goals
+    ((t_g, g, _),) = gt.goals
     assert t_g == pytest.approx(14.0)
     assert np.allclose(g / np.hypot(*g), [0.6, 0.8]) and np.hypot(*g) <= 4.0 + 1e-9
     # Untimed and near: at its arrival time and held to the end, at rest.
@@ -224,15 +246,21 @@ def test_a_robot_with_nothing_to_do_stops_by_braking_not_by_drifting(cfg, within
 def _plan_once(cfg, monkeypatch=None, fail=(), previous=None, tracks=(), wps=None):
     planner = Planner(cfg)
     for name in fail:
-        monkeypatch.setattr(getattr(planner, name), "solve",
-                            lambda qp: SolveResult(None, -2, 3, 0.1))
+        monkeypatch.setattr(
+            getattr(planner, name), "solve", lambda qp: SolveResult(None, -2, 3, 0.1)
+        )
     t = 5.0
     p, v = np.array([0.0, 0.0]), np.array([0.5, 0.0])
     a = np.zeros(2)
     times = sample_times(t, cfg)
     pts = p + v * (times - t)[:, None]
-    regions = build_static_regions(pts, [[Box([3.0, 0.0], [0.2, 1.0])]] * len(times),
-                                   cfg.sensing_range_m, cfg.safety.max_obstacles, times_s=times)
+    regions = build_static_regions(
+        pts,
+        [[Box([3.0, 0.0], [0.2, 1.0])]] * len(times),
+        cfg.sensing_range_m,
+        cfg.safety.max_obstacles,
+        times_s=times,
+    )
     wq = wps if wps is not None else [Waypoint(p=np.array([6.0, 1.5]))]
     res = planner.plan(t, p, v, a, wq, regions, tracks, static_times=times, previous=previous)
     return res, (t, p, v, a)
@@ -282,16 +310,19 @@ def test_hull_mode_falls_back_to_the_sampled_qp_then_to_the_knots():
 @pytest.mark.parametrize("cfg", [CFG2, CFG4])
 def test_fallback_previous(monkeypatch, cfg):
     first, (t, p, v, a) = _plan_once(cfg)
-    prev = Trajectory(stamp=t - 0.04, t0=t - 0.04, dt_knot=1.0, degree=cfg.order + 1,
-                      ctrl=first.traj.ctrl)
+    prev = Trajectory(
+        stamp=t - 0.04, t0=t - 0.04, dt_knot=1.0, degree=cfg.order + 1, ctrl=first.traj.ctrl
+    )
     # Make its state at t the one we plan from.
     p, v = evaluate(prev, t), evaluate(prev, t, 1)
     planner = Planner(cfg)
     for name in ("solver", "relaxed_solver"):
-        monkeypatch.setattr(getattr(planner, name), "solve",
-                            lambda qp: SolveResult(None, -2, 3, 0.1))
-    res = planner.plan(t, p, v, evaluate(prev, t, 2), [Waypoint(p=np.array([6.0, 1.5]))], None,
-                       (), previous=prev)
+        monkeypatch.setattr(
+            getattr(planner, name), "solve", lambda qp: SolveResult(None, -2, 3, 0.1)
+        )
+    res = planner.plan(
+        t, p, v, evaluate(prev, t, 2), [Waypoint(p=np.array([6.0, 1.5]))], None, (), previous=prev
+    )
     assert res.fallback == "previous"
     assert res.traj.stamp == t and res.traj.t0 == prev.t0
     assert np.allclose(res.traj.ctrl, prev.ctrl)
@@ -325,10 +356,12 @@ def test_previous_that_runs_into_a_new_neighbour_is_not_reused(monkeypatch):
 
     planner = Planner(CFG2)
     for name in ("solver", "relaxed_solver"):
-        monkeypatch.setattr(getattr(planner, name), "solve",
-                            lambda qp: SolveResult(None, -2, 3, 0.1))
-    res = planner.plan(t, p, v, a, [Waypoint(p=np.array([6.0, 1.5]))], None, [Parked()],
-                       previous=prev)
+        monkeypatch.setattr(
+            getattr(planner, name), "solve", lambda qp: SolveResult(None, -2, 3, 0.1)
+        )
+    res = planner.plan(
+        t, p, v, a, [Waypoint(p=np.array([6.0, 1.5]))], None, [Parked()], previous=prev
+    )
     assert res.fallback == "brake"
 
 
@@ -369,13 +402,15 @@ def test_an_impact_sized_acceleration_is_clamped_to_the_limit():
     # exactly is infeasible under the jerk limit; the planner plans from the clamped value.
     planner = Planner(CFG4)
     t, p, v = 3.0, np.zeros(2), np.array([-0.38, -0.07])
-    res = planner.plan(t, p, v, np.array([12.17, -0.2]), [Waypoint(p=np.array([-3.0, 0.0]))],
-                       None, ())
+    res = planner.plan(
+        t, p, v, np.array([12.17, -0.2]), [Waypoint(p=np.array([-3.0, 0.0]))], None, ()
+    )
     assert res.fallback == "none"
     a0 = evaluate(res.traj, t, 2)
     assert np.hypot(*a0) == pytest.approx(CFG4.a_max_mps2, rel=1e-4)
-    assert np.allclose(a0 / np.hypot(*a0), np.array([12.17, -0.2]) / np.hypot(12.17, -0.2),
-                       atol=1e-4)
+    assert np.allclose(
+        a0 / np.hypot(*a0), np.array([12.17, -0.2]) / np.hypot(12.17, -0.2), atol=1e-4
+    )
 
 
 def test_gap_shares_split_by_closing_speed_and_add_up_to_the_whole_gap():
@@ -402,8 +437,12 @@ def test_jerk_limited_robots_keep_more_margin_the_faster_they_go():
     assert neighbour_margin([1.0, 0.0], CFG2) == pytest.approx(CFG2.neighbours.margin_m)
     assert neighbour_margin([0.0, 0.0], CFG4) == pytest.approx(CFG4.neighbours.margin_m)
     m = neighbour_margin([0.6, 0.8], CFG4)  # 1 m/s, a_max 2.5, j_max 8
-    assert m == pytest.approx(CFG4.neighbours.margin_m + CFG4.neighbours.jerk_margin_factor * 2.5 / 8.0)
-    assert CFG4.neighbours.jerk_margin_factor == pytest.approx(1.0)  # the default (see neighbour_margin)
+    assert m == pytest.approx(
+        CFG4.neighbours.margin_m + CFG4.neighbours.jerk_margin_factor * 2.5 / 8.0
+    )
+    assert CFG4.neighbours.jerk_margin_factor == pytest.approx(
+        1.0
+    )  # the default (see neighbour_margin)
 
 
 class _Standing:
@@ -426,10 +465,19 @@ def test_a_jerk_limited_robot_at_speed_brakes_for_a_robot_standing_ahead(hull_dy
     # within its 1 s knot spans and runs into it at full speed (measured: min plan separation
     # 0.22 m for 0.6 m of radii); with the limits at the samples it slows to ~0.6 m/s and keeps
     # clear.
-    cfg = PlannerConfig.from_model(None, {
-        "order": 4, "radius_m": 0.3, "v_max_mps": 1.5, "a_max_mps2": 2.5, "j_max_mps3": 8.0,
-        "sensing_range_m": 5.0, "safety": {"mode": "hull", "hull_dyn": hull_dyn},
-        "neighbours": {"yield_intrusion_m": 0.0}})
+    cfg = PlannerConfig.from_model(
+        None,
+        {
+            "order": 4,
+            "radius_m": 0.3,
+            "v_max_mps": 1.5,
+            "a_max_mps2": 2.5,
+            "j_max_mps3": 8.0,
+            "sensing_range_m": 5.0,
+            "safety": {"mode": "hull", "hull_dyn": hull_dyn},
+            "neighbours": {"yield_intrusion_m": 0.0},
+        },
+    )
     planner = Planner(cfg)
     p, v, a = np.zeros(2), np.array([1.36, 0.0]), np.zeros(2)
     wps = [Waypoint(p=np.array([6.0, 0.0]))]
@@ -451,8 +499,9 @@ def test_a_plan_that_cannot_keep_its_share_of_a_gap_stops_pressing_on(yield_m):
     # 0.4 m disc cannot keep its share of either gap. Pressing on, the opposing rows' penalties
     # tie and the plan heads for the goal at speed; yielding, with rows around where it is and a
     # rest goal, it stops short of them.
-    cfg = PlannerConfig(order=2, radius_m=0.2, v_max_mps=1.0, a_max_mps2=2.0,
-                        sensing_range_m=5.0).updated(neighbours={"yield_intrusion_m": yield_m})
+    cfg = PlannerConfig(
+        order=2, radius_m=0.2, v_max_mps=1.0, a_max_mps2=2.0, sensing_range_m=5.0
+    ).updated(neighbours={"yield_intrusion_m": yield_m})
     planner = Planner(cfg)
     p, v, a = np.zeros(2), np.array([0.8, 0.0]), np.zeros(2)
     wps = [Waypoint(p=np.array([6.0, 0.0]))]
@@ -480,8 +529,9 @@ def test_a_plan_that_cannot_keep_its_share_of_a_gap_stops_pressing_on(yield_m):
 def test_neighbour_rows_reach_only_the_neighbour_horizon(horizon_s):
     # A robot standing 1.5 m ahead: its rows are in the regions of the first 2 s only (or of
     # the whole 4 s with the paper's setting, 0), and the plan stays clear of it while they hold.
-    cfg = PlannerConfig(order=2, radius_m=0.2, v_max_mps=1.0, a_max_mps2=2.0,
-                        sensing_range_m=5.0).updated(neighbours={"horizon_s": horizon_s})
+    cfg = PlannerConfig(
+        order=2, radius_m=0.2, v_max_mps=1.0, a_max_mps2=2.0, sensing_range_m=5.0
+    ).updated(neighbours={"horizon_s": horizon_s})
     planner = Planner(cfg)
     p, v, a = np.zeros(2), np.zeros(2), np.zeros(2)
     wps = [Waypoint(p=np.array([6.0, 0.0]))]
@@ -500,17 +550,26 @@ def test_closing_speeds_are_signed_along_the_line_between_the_robots():
     from drho_agent.planning.planner import approach_speeds, closing_speeds
 
     st = lambda p, v: (0.0, np.asarray(p, float), np.asarray(v, float), np.zeros(2))  # noqa: E731
-    out = closing_speeds(approach_speeds(
-        [0.0, 0.0], [1.0, 0.0],
-        [st([2.0, 0.0], [-0.5, 0.0]), st([2.0, 0.0], [2.0, 0.0]),
-         st([0.0, 3.0], [1.0, 0.0]), st([0.0, 0.0], [0.0, 0.0])]))
+    out = closing_speeds(
+        approach_speeds(
+            [0.0, 0.0],
+            [1.0, 0.0],
+            [
+                st([2.0, 0.0], [-0.5, 0.0]),
+                st([2.0, 0.0], [2.0, 0.0]),
+                st([0.0, 3.0], [1.0, 0.0]),
+                st([0.0, 0.0], [0.0, 0.0]),
+            ],
+        )
+    )
     assert out == pytest.approx([1.5, -1.0, 0.0, 0.0])
 
 
 def test_rows_are_tilted_only_toward_neighbours_closing_in():
     # One neighbour comes head-on (its row tilted), one drives away ahead (its row plain).
-    cfg = PlannerConfig(order=2, radius_m=0.2, v_max_mps=1.0, a_max_mps2=2.0,
-                        sensing_range_m=5.0).updated(neighbours={"yield_intrusion_m": 0.0})
+    cfg = PlannerConfig(
+        order=2, radius_m=0.2, v_max_mps=1.0, a_max_mps2=2.0, sensing_range_m=5.0
+    ).updated(neighbours={"yield_intrusion_m": 0.0})
 
     class _Moving(_Standing):
         def __init__(self, p, v):
@@ -526,8 +585,10 @@ def test_rows_are_tilted_only_toward_neighbours_closing_in():
     planner = Planner(cfg)
     p, v = np.zeros(2), np.array([0.5, 0.0])
     wps = [Waypoint(p=np.array([6.0, 0.0]))]
-    for nb, tilted in ((_Moving([1.5, 0.0], [-0.5, 0.0]), True),
-                       (_Moving([1.0, 0.0], [1.0, 0.0]), False)):
+    for nb, tilted in (
+        (_Moving([1.5, 0.0], [-0.5, 0.0]), True),
+        (_Moving([1.0, 0.0], [1.0, 0.0]), False),
+    ):
         res = planner.plan(0.0, p, v, np.zeros(2), wps, None, [nb])
         k0 = res.regions.src[0] == SRC_NEIGHBOUR
         a = res.regions.A[0][k0 & res.regions.valid[0]][0]
@@ -544,29 +605,37 @@ def test_a_robot_parked_on_its_goal_holds_without_a_qp_and_the_qp_agrees(cfg):
     wps = [Waypoint(p=goal)]
     t = 8.0
     times = sample_times(t, cfg)
-    regions = build_static_regions(np.tile(goal, (len(times), 1)),
-                                   [[Box([2.5, 0.5], [0.2, 1.0])]] * len(times),
-                                   cfg.sensing_range_m, cfg.safety.max_obstacles, times_s=times)
+    regions = build_static_regions(
+        np.tile(goal, (len(times), 1)),
+        [[Box([2.5, 0.5], [0.2, 1.0])]] * len(times),
+        cfg.sensing_range_m,
+        cfg.safety.max_obstacles,
+        times_s=times,
+    )
     nb = _Standing([3.0, -1.5], 0.2)
     from drho_agent.planning.planner import hold_trajectory
 
     prev = hold_trajectory(t - 0.04, goal, cfg)
     zero = np.zeros(2)
-    parked = Planner(cfg).plan(t, goal, zero, zero, wps, regions, [nb], static_times=times,
-                               previous=prev)
+    parked = Planner(cfg).plan(
+        t, goal, zero, zero, wps, regions, [nb], static_times=times, previous=prev
+    )
     assert parked.fallback == "hold" and parked.status == 0
     assert parked.traj.stamp == t and np.allclose(parked.traj.ctrl, goal)
     assert len(parked.regions) == len(times)  # the static regions, for Diag
     off = cfg.updated(arrival={"park": False})
-    qp = Planner(off).plan(t, goal, zero, zero, wps, regions, [nb], static_times=times,
-                           previous=prev)
+    qp = Planner(off).plan(
+        t, goal, zero, zero, wps, regions, [nb], static_times=times, previous=prev
+    )
     assert qp.fallback == "none" and qp.status == 1
     tt = np.linspace(t, t + cfg.horizon_s, 201)
     assert np.abs(evaluate(qp.traj, tt) - goal).max() < cfg.arrival.park_tol_m
 
 
-@pytest.mark.parametrize("case", ["moving", "off_goal", "neighbour_near", "old_plan_moves",
-                                  "timed_end_velocity", "not_final"])
+@pytest.mark.parametrize(
+    "case",
+    ["moving", "off_goal", "neighbour_near", "old_plan_moves", "timed_end_velocity", "not_final"],
+)
 def test_a_robot_is_parked_only_at_rest_on_its_goal_with_no_neighbour_near(case):
     from drho_agent.planning.planner import hold_trajectory
 
@@ -584,15 +653,27 @@ def test_a_robot_is_parked_only_at_rest_on_its_goal_with_no_neighbour_near(case)
     elif case == "neighbour_near":
         tracks = [_Standing([0.55, 0.0], 0.2)]  # 0.15 m of free gap, inside the clearance
     elif case == "old_plan_moves":
-        prev = Trajectory(stamp=4.96, t0=4.96, dt_knot=prev.dt_knot, degree=prev.degree,
-                          ctrl=prev.ctrl + np.linspace(0.0, 0.5, len(prev.ctrl))[:, None])
+        prev = Trajectory(
+            stamp=4.96,
+            t0=4.96,
+            dt_knot=prev.dt_knot,
+            degree=prev.degree,
+            ctrl=prev.ctrl + np.linspace(0.0, 0.5, len(prev.ctrl))[:, None],
+        )
     elif case == "timed_end_velocity":
         wps = [Waypoint(p=goal, v=np.array([0.5, 0.0]))]
     elif case == "not_final":
         wps = [Waypoint(p=goal), Waypoint(p=np.array([3.0, 0.0]))]
-    hold = Planner(cfg).plan(5.0, goal, np.zeros(2), np.zeros(2), [Waypoint(p=goal)], None,
-                             [_Standing([1.0, 0.0], 0.2)],
-                             previous=hold_trajectory(4.96, goal, cfg))
+    hold = Planner(cfg).plan(
+        5.0,
+        goal,
+        np.zeros(2),
+        np.zeros(2),
+        [Waypoint(p=goal)],
+        None,
+        [_Standing([1.0, 0.0], 0.2)],
+        previous=hold_trajectory(4.96, goal, cfg),
+    )
     assert hold.fallback == "hold"  # the reference case parks
     res = Planner(cfg).plan(5.0, p, v, np.zeros(2), wps, None, tracks, previous=prev)
     assert res.fallback != "hold"
@@ -618,11 +699,20 @@ def test_a_robot_at_its_goal_is_not_pushed_by_a_neighbour_predicted_through_it(h
     # extrapolated path runs through the robot; held where it would first touch (the neighbour
     # plans too and keeps its share of the gap), the robot stays put instead of backing away.
     cfg = PlannerConfig(radius_m=0.2).updated(
-        neighbours={"hold_at_contact": hold, "yield_intrusion_m": 0.0})
+        neighbours={"hold_at_contact": hold, "yield_intrusion_m": 0.0}
+    )
     t, p = 5.0, np.zeros(2)
     nb = _Driving([1.5, 0.0], [-1.0, 0.0], 0.2, t)
-    res = Planner(cfg).plan(t, p, np.zeros(2), np.zeros(2), [Waypoint(p=p.copy())], None, [nb],
-                            previous=hold_trajectory(t - 0.04, p, cfg))
+    res = Planner(cfg).plan(
+        t,
+        p,
+        np.zeros(2),
+        np.zeros(2),
+        [Waypoint(p=p.copy())],
+        None,
+        [nb],
+        previous=hold_trajectory(t - 0.04, p, cfg),
+    )
     assert res.fallback == "none"  # no park: the neighbour is predicted within its clearance
     moved = np.max(np.linalg.norm(evaluate(res.traj, t + np.linspace(0.0, 2.0, 21)) - p, axis=1))
     if hold:
@@ -642,7 +732,8 @@ def test_a_follower_keeps_clear_of_where_the_robot_ahead_would_be_if_it_braked()
     ahead = {}
     for brake in (0.0, 2.5):
         cfg = PlannerConfig(radius_m=0.2).updated(
-            neighbours={"brake_mps2": brake, "yield_intrusion_m": 0.0})
+            neighbours={"brake_mps2": brake, "yield_intrusion_m": 0.0}
+        )
         res = Planner(cfg).plan(t, p, v, np.zeros(2), wps, None, [nb])  # rows from here
         assert res.fallback == "none"
         ahead[brake] = float(evaluate(res.traj, t + 0.5)[0])

@@ -54,8 +54,9 @@ def test_regions_default_prefers_cycles_with_a_map(tmp_path):
     items = synthetic_run(keys, duration_s=3.0)
     early = _diag(0.5, np.zeros(2), np.ones(2), k_regions=10)
     src = np.asarray(early.region_src)
-    early = dataclasses.replace(early, obstacles=0,
-                                region_src=np.where(src == 0, 2, src).astype(np.uint8))
+    early = dataclasses.replace(
+        early, obstacles=0, region_src=np.where(src == 0, 2, src).astype(np.uint8)
+    )
     items.append((keys.diag("a"), encode(early), items[-1][2] + 1))
     path = tmp_path / "run.mcap"
     write_run(path, keys, items)
@@ -68,8 +69,23 @@ def test_regions_default_prefers_cycles_with_a_map(tmp_path):
 
 def test_regions_cli(recording, tmp_path):
     out = tmp_path / "reg.png"
-    assert main(["plot", str(recording), "-o", str(out), "--kind", "regions", "--robot", "a",
-                 "--at", "2.0"]) == 0
+    assert (
+        main(
+            [
+                "plot",
+                str(recording),
+                "-o",
+                str(out),
+                "--kind",
+                "regions",
+                "--robot",
+                "a",
+                "--at",
+                "2.0",
+            ]
+        )
+        == 0
+    )
     assert_png_drawn(out)
 
 
@@ -78,8 +94,11 @@ def test_unknown_robot_and_missing_data_are_clear_errors(recording, tmp_path):
         plot.plot_file(recording, tmp_path / "x.png", "regions", robot="zed")
     keys = Keys("nodiag")
     bare = tmp_path / "bare.mcap"
-    write_run(bare, keys, [it for it in synthetic_run(keys, duration_s=0.5)
-                           if not it[0].endswith("/diag")])
+    write_run(
+        bare,
+        keys,
+        [it for it in synthetic_run(keys, duration_s=0.5) if not it[0].endswith("/diag")],
+    )
     written, skipped = plot.plot_file(bare, tmp_path / "b.png", "all")
     assert len(written) == 3 and "regions" in skipped
     with pytest.raises(plot.PlotError, match="no diag"):
@@ -106,8 +125,9 @@ def test_clip_halfplanes_square_and_edge_sources():
         on = np.isclose(a @ mid, b)
         assert set(src[on]) == {lab[i]}
     # An empty intersection.
-    empty, _ = plot.clip_halfplanes(np.array([[1.0, 0], [-1.0, 0]]), np.array([-1.0, -1.0]),
-                                    np.array([0, 0]), (-5, 5, -5, 5))
+    empty, _ = plot.clip_halfplanes(
+        np.array([[1.0, 0], [-1.0, 0]]), np.array([-1.0, -1.0]), np.array([0, 0]), (-5, 5, -5, 5)
+    )
     assert empty.shape == (0, 2)
     # Unbounded rows are closed by the window.
     half, lab2 = plot.clip_halfplanes(a[:1], b[:1], src[:1], (-5, 5, -5, 5))

@@ -13,8 +13,9 @@ from drho_agent.tracking.prediction import (
 )
 
 # A known quintic per axis (m, s), gentle enough to be a robot: |v| < 1 m/s over [0, 2.5] s.
-COEF = np.array([[0.5, -1.0], [0.4, 0.2], [0.1, -0.15], [-0.02, 0.03], [0.004, -0.002],
-                 [-0.0006, 0.0004]])
+COEF = np.array(
+    [[0.5, -1.0], [0.4, 0.2], [0.1, -0.15], [-0.02, 0.03], [0.004, -0.002], [-0.0006, 0.0004]]
+)
 
 
 def quintic(t, r=0):
@@ -128,8 +129,9 @@ def test_batched_fit_and_evaluation_match_one_by_one():
     windows = []
     for n in (30, 12, 2, 38):  # one too short for a fit
         t = np.sort(rng.uniform(0.0, 1.4, n))
-        windows.append((t, quintic(t) + 0.01 * rng.normal(size=(n, 2)), quintic(t, 1),
-                        quintic(t, 2)))
+        windows.append(
+            (t, quintic(t) + 0.01 * rng.normal(size=(n, 2)), quintic(t, 1), quintic(t, 2))
+        )
     fits = fit_windows(windows, cfg)
     assert fits[2] is None
     preds = []
@@ -159,8 +161,12 @@ def _mixed_predictors(rng, cfg):
         (t, quintic(t), quintic(t, 1), quintic(t, 2)),
         (t[-1:], np.array([[1.0, 2.0]]), np.array([[0.5, 0.0]]), np.array([[0.0, 3.0]])),
         (t[-2:], np.zeros((2, 2)), np.tile([1.0, 0.0], (2, 1)), np.tile([-2.0, 0.0], (2, 1))),
-        (t, rng.normal(0, 0.02, (n, 2)) + 3.0, rng.normal(0, 0.1, (n, 2)),
-         rng.normal(0, 2, (n, 2))),
+        (
+            t,
+            rng.normal(0, 0.02, (n, 2)) + 3.0,
+            rng.normal(0, 0.1, (n, 2)),
+            rng.normal(0, 2, (n, 2)),
+        ),
     ]
     for w in windows:
         pr = Predictor(cfg)

@@ -27,8 +27,9 @@ def test_evaluate_matches_scipy_for_every_derivative(degree):
 
 
 def test_scalar_time_gives_a_2_vector_and_clamps_outside_the_span():
-    traj = P.Trajectory(stamp=0.0, t0=0.0, dt_knot=1.0, degree=3,
-                        ctrl=np.c_[np.arange(6.0), np.zeros(6)])
+    traj = P.Trajectory(
+        stamp=0.0, t0=0.0, dt_knot=1.0, degree=3, ctrl=np.c_[np.arange(6.0), np.zeros(6)]
+    )
     assert P.evaluate(traj, 1.0).shape == (2,)
     np.testing.assert_allclose(P.evaluate(traj, -5.0), P.evaluate(traj, 0.0))
     np.testing.assert_allclose(P.evaluate(traj, 99.0), P.evaluate(traj, traj.t_end))
@@ -75,5 +76,5 @@ def test_collocation_powers_are_the_plain_formula(degree):
         rows = pw @ basis_matrix(degree) / dt**r
         ref = np.zeros((t.size, m))
         for k in range(t.size):
-            ref[k, j[k]: j[k] + degree + 1] = rows[k]
+            ref[k, j[k] : j[k] + degree + 1] = rows[k]
         assert np.array_equal(collocation(t, t0, dt, m, degree, r), ref)

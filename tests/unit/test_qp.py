@@ -14,21 +14,30 @@ from protocol import Trajectory, evaluate
 from protocol.geometry import Box, Circle, Triangle
 
 OCT = np.cos(np.pi / 8)
-DIRS = np.array([[1.0, 0.0], [0.0, 1.0], [np.sqrt(0.5), np.sqrt(0.5)],
-                 [np.sqrt(0.5), -np.sqrt(0.5)]])
+DIRS = np.array(
+    [[1.0, 0.0], [0.0, 1.0], [np.sqrt(0.5), np.sqrt(0.5)], [np.sqrt(0.5), -np.sqrt(0.5)]]
+)
 
 
 def scene(order: int):
     """A robot at the origin moving right, a cluttered map, two neighbours, a goal ahead."""
-    obstacles = [Box([2.2, 1.2], [0.6, 0.3], 0.2), Circle([1.8, -1.0], 0.4),
-                 Triangle([[3.5, -0.2], [4.2, 0.4], [3.6, 0.8]]), Circle([-1.0, 1.0], 0.3)]
+    obstacles = [
+        Box([2.2, 1.2], [0.6, 0.3], 0.2),
+        Circle([1.8, -1.0], 0.4),
+        Triangle([[3.5, -0.2], [4.2, 0.4], [3.6, 0.8]]),
+        Circle([-1.0, 1.0], 0.3),
+    ]
     t0 = 10.02
     times = np.ceil(t0 / 0.1 - 1e-9) * 0.1 + 0.1 * np.arange(41)
     v0 = np.array([0.4, 0.1])
     pts = np.zeros((41, 2)) + v0 * np.minimum(times - t0, 1.5)[:, None]  # a plausible previous plan
     static = build_static_regions(pts, [obstacles] * 41, 5.0, times_s=times)
-    nb_c = np.stack([np.array([2.5, -2.0]) + np.outer(times - t0, [0.0, 0.5]),
-                     np.array([-1.5, -1.5]) + np.outer(times - t0, [0.2, 0.0])])
+    nb_c = np.stack(
+        [
+            np.array([2.5, -2.0]) + np.outer(times - t0, [0.0, 0.5]),
+            np.array([-1.5, -1.5]) + np.outer(times - t0, [0.2, 0.0]),
+        ]
+    )
     regions = contract(static, nb_c, [footprint([0.2]), footprint([0.14, 0.18, 0.19])], 0.2)
     init = np.array([[0.0, 0.0], v0, [0.1, 0.0]])[: min(order, 3)]
     lims = (1.0, 2.0) + ((8.0,) if order >= 3 else ())
@@ -38,10 +47,20 @@ def scene(order: int):
 def problem(order, region_mode="samples", dyn_mode="samples", **kw):
     obstacles, times, regions, init, lims, t0 = scene(order)
     pb = PlanProblem(
-        spec=SplineSpec(order + 1, 4, 1.0), t0_s=t0, init=init, limits=lims, sample_t_s=times,
-        regions=regions, region_mode=region_mode, dyn_mode=dyn_mode, order=order,
-        goals=[(t0 + 4.0, np.array([6.0, 0.5]), 10.0)], obs_weight=1.0,
-        ref_speed_mps=np.full(41, 0.4), **kw)
+        spec=SplineSpec(order + 1, 4, 1.0),
+        t0_s=t0,
+        init=init,
+        limits=lims,
+        sample_t_s=times,
+        regions=regions,
+        region_mode=region_mode,
+        dyn_mode=dyn_mode,
+        order=order,
+        goals=[(t0 + 4.0, np.array([6.0, 0.5]), 10.0)],
+        obs_weight=1.0,
+        ref_speed_mps=np.full(41, 0.4),
+        **kw,
+    )
     return pb, obstacles
 
 
@@ -49,8 +68,9 @@ def solve(pb: PlanProblem) -> tuple[Trajectory, QP]:
     qp = build_qp(pb)
     res = QPSolver().solve(qp)
     assert res.status == STATUS_SOLVED, res
-    traj = Trajectory(stamp=pb.t0_s, t0=pb.t0_s, dt_knot=pb.spec.dt_s, degree=pb.spec.degree,
-                      ctrl=qp.ctrl(res.x))
+    traj = Trajectory(
+        stamp=pb.t0_s, t0=pb.t0_s, dt_knot=pb.spec.dt_s, degree=pb.spec.degree, ctrl=qp.ctrl(res.x)
+    )
     return traj, qp
 
 
@@ -83,8 +103,7 @@ def test_samples_mode_meets_every_constraint_at_the_samples(order):
 @pytest.mark.parametrize("order", [2, 4])
 @pytest.mark.parametrize("hull_samples", [0, 1])
 def test_hull_mode_is_safe_and_within_limits_on_a_dense_grid(order, hull_samples):
-    pb, obstacles = problem(order, region_mode="hull", dyn_mode="hull",
-                            hull_samples=hull_samples)
+    pb, obstacles = problem(order, region_mode="hull", dyn_mode="hull", hull_samples=hull_samples)
     traj, _ = solve(pb)
     spec = pb.spec
     dense = pb.t0_s + np.linspace(0.0, spec.horizon_s, 801)
@@ -101,7 +120,7 @@ def test_hull_mode_is_safe_and_within_limits_on_a_dense_grid(order, hull_samples
                 static = reg.src != SRC_NEIGHBOUR
                 assert np.all(reg.A[static] @ xk <= reg.b_safe[static] + 1e-5)
             continue
-        for k in ks if hull_samples == 0 else ks[len(ks) // 2:len(ks) // 2 + 1]:
+        for k in ks if hull_samples == 0 else ks[len(ks) // 2 : len(ks) // 2 + 1]:
             reg = pb.regions[k]
             static = reg.src != SRC_NEIGHBOUR
             assert np.all(xs @ reg.A[static].T <= reg.b_safe[static] + 1e-5)
@@ -131,9 +150,15 @@ def test_knots_mode_limits_only_at_the_knots():
 
 def test_goal_and_end_velocity_terms_pull_the_plan():
     spec = SplineSpec(3, 4, 1.0)
-    pb = PlanProblem(spec=spec, t0_s=0.0, init=np.zeros((2, 2)), limits=(1.0, 2.0),
-                     goals=[(2.0, np.array([1.0, 0.5]), 50.0), (4.0, np.array([1.0, 0.5]), 50.0)],
-                     end_velocity=(np.zeros(2), 10.0), region_mode="none")
+    pb = PlanProblem(
+        spec=spec,
+        t0_s=0.0,
+        init=np.zeros((2, 2)),
+        limits=(1.0, 2.0),
+        goals=[(2.0, np.array([1.0, 0.5]), 50.0), (4.0, np.array([1.0, 0.5]), 50.0)],
+        end_velocity=(np.zeros(2), 10.0),
+        region_mode="none",
+    )
     traj, _ = solve(pb)
     assert np.allclose(evaluate(traj, 2.0), [1.0, 0.5], atol=0.05)
     assert np.allclose(evaluate(traj, 4.0), [1.0, 0.5], atol=0.02)
@@ -143,9 +168,15 @@ def test_goal_and_end_velocity_terms_pull_the_plan():
 def test_state_above_the_limit_is_allowed_to_come_down():
     # Moving at 1.3 m/s with a 1 m/s limit (pushed): still solvable, and decelerating.
     spec = SplineSpec(3, 4, 1.0)
-    pb = PlanProblem(spec=spec, t0_s=0.0, init=np.array([[0.0, 0.0], [1.3, 0.0]]),
-                     limits=(1.0, 2.0), sample_t_s=0.1 * np.arange(41),
-                     goals=[(4.0, np.array([8.0, 0.0]), 10.0)], region_mode="none")
+    pb = PlanProblem(
+        spec=spec,
+        t0_s=0.0,
+        init=np.array([[0.0, 0.0], [1.3, 0.0]]),
+        limits=(1.0, 2.0),
+        sample_t_s=0.1 * np.arange(41),
+        goals=[(4.0, np.array([8.0, 0.0]), 10.0)],
+        region_mode="none",
+    )
     traj, _ = solve(pb)
     speed = np.linalg.norm(evaluate(traj, np.linspace(0.2, 4.0, 20), 1), axis=1)
     assert speed[0] < 1.3 and speed[-1] <= 1.0 + 1e-3
@@ -153,12 +184,24 @@ def test_state_above_the_limit_is_allowed_to_come_down():
 
 # ---- the adapter --------------------------------------------------------------------------
 
+
 def tiny_qp(n_rows: int = 3, shift: float = 0.0) -> QP:
     spec = SplineSpec(1, 1, 1.0)
     G = np.vstack([np.eye(4)[: min(n_rows, 4)], np.ones((max(0, n_rows - 4), 4))])
-    return QP(P=np.eye(4), c=np.array([-1.0, -2.0, 0.5, shift]), A=np.zeros((0, 4)),
-              b=np.zeros(0), G=G, h_l=np.full(n_rows, -np.inf), h_u=np.full(n_rows, 1.5),
-              x_l=None, x_u=None, spec=spec, t0_s=0.0, origin=np.zeros(2))
+    return QP(
+        P=np.eye(4),
+        c=np.array([-1.0, -2.0, 0.5, shift]),
+        A=np.zeros((0, 4)),
+        b=np.zeros(0),
+        G=G,
+        h_l=np.full(n_rows, -np.inf),
+        h_u=np.full(n_rows, 1.5),
+        x_l=None,
+        x_u=None,
+        spec=spec,
+        t0_s=0.0,
+        origin=np.zeros(2),
+    )
 
 
 def test_adapter_sets_up_once_and_updates_on_the_same_structure():
@@ -211,8 +254,11 @@ def test_adapter_reports_infeasible_problems():
 def test_soft_rows_return_the_hard_solution_when_it_exists(order, mode):
     dyn = "hull" if mode == "hull" else "samples"
     hard, _ = solve(problem(order, region_mode=mode, dyn_mode=dyn)[0])
-    soft, qp = solve(problem(order, region_mode=mode, dyn_mode=dyn, nb_slack_weight=1000.0,
-                             map_slack_weight=10000.0)[0])
+    soft, qp = solve(
+        problem(
+            order, region_mode=mode, dyn_mode=dyn, nb_slack_weight=1000.0, map_slack_weight=10000.0
+        )[0]
+    )
     assert 1 <= qp.meta["slack_vars"] <= 2 * qp.spec.n_seg
     dense = hard.t0 + np.linspace(0.0, 4.0, 81)
     assert np.max(np.abs(evaluate(hard, dense) - evaluate(soft, dense))) < 1e-3
@@ -235,12 +281,12 @@ def test_soft_map_rows_turn_an_infeasible_start_into_the_least_intrusion(order, 
     traj, qp = solve(pb)
     assert qp.meta["slack_vars"] == 1  # map rows are soft on the first segment only
     x = evaluate(traj, pb.sample_t_s)
-    viol = np.array([np.max(reg.A @ xk - reg.b_safe) for reg, xk in zip(pb.regions, x,
-                                                                         strict=True)])
+    viol = np.array(
+        [np.max(reg.A @ xk - reg.b_safe) for reg, xk in zip(pb.regions, x, strict=True)]
+    )
     assert np.all(viol[:8] <= pb.map_slack_max_m + 1e-4)
     assert np.all(viol[10:] <= 1e-4)  # the next segments meet every row
     assert viol[7] < np.max(viol[:8])  # it turns back
-
 
 
 def test_an_impossible_neighbour_row_does_not_loosen_the_others_of_the_first_second():
@@ -265,8 +311,9 @@ def test_an_impossible_neighbour_row_does_not_loosen_the_others_of_the_first_sec
 def test_cached_blocks_do_not_leak_into_the_qp(modes):
     """build_qp returns fresh arrays: changing one QP in place changes neither the caches nor the
     next build of the same problem."""
-    pb, _ = problem(4, *modes, nb_slack_weight=1000.0, map_slack_weight=1e4,
-                    end_velocity=(np.zeros(2), 2.0))
+    pb, _ = problem(
+        4, *modes, nb_slack_weight=1000.0, map_slack_weight=1e4, end_velocity=(np.zeros(2), 2.0)
+    )
     first = build_qp(pb)
     assert first.meta["slack_vars"] > 0
     ref = {k: getattr(first, k).copy() for k in ("P", "c", "A", "b", "G", "h_l", "h_u")}
@@ -296,12 +343,14 @@ def test_slack_layout_numbers_groups_like_unique():
     for _ in range(100):
         g1 = rng.integers(0, 12, int(rng.integers(1, 20)))
         g2 = np.zeros(int(rng.integers(1, 5)), int)
-        groups = [(1000.0, (np.arange(len(g1)), g1), 10.0),
-                  (1e4, (100 + np.arange(len(g2)), g2), 0.1)]
+        groups = [
+            (1000.0, (np.arange(len(g1)), g1), 10.0),
+            (1e4, (100 + np.arange(len(g2)), g2), 0.1),
+        ]
         r_i, c_i, w, caps = _slack_layout(groups, 20)
         u1, inv1 = np.unique(g1, return_inverse=True)
         assert np.array_equal(c_i[: len(g1)], 20 + inv1)
-        assert np.array_equal(c_i[len(g1):], np.full(len(g2), 20 + len(u1)))
+        assert np.array_equal(c_i[len(g1) :], np.full(len(g2), 20 + len(u1)))
         assert np.array_equal(w, np.r_[np.full(len(u1), 1000.0), 1e4])
         assert np.array_equal(caps, np.r_[np.full(len(u1), 10.0), 0.1])
         assert np.array_equal(r_i, np.r_[np.arange(len(g1)), 100 + np.arange(len(g2))])
@@ -383,10 +432,12 @@ def test_a_sixteen_gon_limit_lets_a_run_along_an_octagon_face_go_faster():
 
     top = {}
     for n_dirs in (4, 8):
-        cfg = PlannerConfig(order=2, radius_m=0.2, v_max_mps=1.0, a_max_mps2=2.0,
-                            sensing_range_m=5.0).updated(safety={"limit_dirs": n_dirs})
-        res = Planner(cfg).plan(0.0, np.zeros(2), np.zeros(2), np.zeros(2),
-                                [Waypoint(p=np.array([6.0, 0.0]))], None, [])
+        cfg = PlannerConfig(
+            order=2, radius_m=0.2, v_max_mps=1.0, a_max_mps2=2.0, sensing_range_m=5.0
+        ).updated(safety={"limit_dirs": n_dirs})
+        res = Planner(cfg).plan(
+            0.0, np.zeros(2), np.zeros(2), np.zeros(2), [Waypoint(p=np.array([6.0, 0.0]))], None, []
+        )
         speed = np.linalg.norm(evaluate(res.traj, np.linspace(0.0, 4.0, 801), 1), axis=1)
         assert speed.max() <= 1.0 + 1e-6
         top[n_dirs] = float(speed.max())

@@ -40,8 +40,9 @@ def test_the_arena_edge_is_a_wall_so_no_way_leads_round_an_open_corridor_end():
     assert [s.robot for s in sealed_goals(parse_scenario(text))] == ["late"]
 
 
-@pytest.mark.parametrize("name", sorted(set(SUITES["all"]) | {n for n, _ in list_scenarios()
-                                                               if not n.endswith("-N")}))
+@pytest.mark.parametrize(
+    "name", sorted(set(SUITES["all"]) | {n for n, _ in list_scenarios() if not n.endswith("-N")})
+)
 def test_no_built_in_scenario_has_a_goal_that_parked_robots_seal_off(name):
     # intersection-aerial-13's first goals did: fireflies parked in pairs at +-0.7 m across
     # three arms left 0.8 m for the neos bound beyond them (and the bench's failures were those

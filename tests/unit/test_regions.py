@@ -56,17 +56,27 @@ def assert_excludes(reg: Region, obs, clearance: float = 0.0, safe: bool = False
 
 circles = st.builds(
     lambda x, y, r: Circle([x, y], r),
-    st.floats(-4, 4), st.floats(-4, 4), st.floats(0.1, 1.0),
+    st.floats(-4, 4),
+    st.floats(-4, 4),
+    st.floats(0.1, 1.0),
 )
 boxes = st.builds(
     lambda x, y, hx, hy, yaw: Box([x, y], [hx, hy], yaw),
-    st.floats(-4, 4), st.floats(-4, 4), st.floats(0.05, 1.0), st.floats(0.05, 1.0),
+    st.floats(-4, 4),
+    st.floats(-4, 4),
+    st.floats(0.05, 1.0),
+    st.floats(0.05, 1.0),
     st.floats(0, np.pi),
 )
 triangles = st.builds(
-    lambda x, y, r, a0: Triangle(np.array([x, y]) + r * np.c_[np.cos(a0 + np.array([0, 2.2, 4.1])),
-                                                            np.sin(a0 + np.array([0, 2.2, 4.1]))]),
-    st.floats(-4, 4), st.floats(-4, 4), st.floats(0.15, 1.0), st.floats(0, 2 * np.pi),
+    lambda x, y, r, a0: Triangle(
+        np.array([x, y])
+        + r * np.c_[np.cos(a0 + np.array([0, 2.2, 4.1])), np.sin(a0 + np.array([0, 2.2, 4.1]))]
+    ),
+    st.floats(-4, 4),
+    st.floats(-4, 4),
+    st.floats(0.15, 1.0),
+    st.floats(0, 2 * np.pi),
 )
 obstacle_lists = st.lists(st.one_of(circles, boxes, triangles), min_size=1, max_size=12)
 points = st.tuples(st.floats(-4, 4), st.floats(-4, 4))
@@ -78,8 +88,9 @@ def test_static_regions_contain_the_point_and_exclude_every_obstacle(obstacles, 
     pts = np.array(pts, float)
     assume(all(o.signed_distance(p) > 1e-3 for o in obstacles for p in pts))
     # Inside the range box (one touching its edge is excluded by the box row, not its own).
-    assume(all(np.max(np.abs(boundary_points(o) - p)) < RANGE - 0.1 for o in obstacles
-               for p in pts))
+    assume(
+        all(np.max(np.abs(boundary_points(o) - p)) < RANGE - 0.1 for o in obstacles for p in pts)
+    )
     regions = build_static_regions(pts, [obstacles] * len(pts), RANGE)
     assert len(regions) == len(pts)
     for p, reg in zip(pts, regions, strict=True):
@@ -100,8 +111,9 @@ def test_static_regions_contain_the_point_and_exclude_every_obstacle(obstacles, 
 def test_shrunk_regions_keep_the_robot_radius_from_obstacles(obstacles, p, r_own):
     p = np.array(p, float)
     assume(all(o.signed_distance(p) > r_own + 1e-3 for o in obstacles))
-    (reg,) = contract(build_static_regions(p[None], [obstacles], RANGE), np.zeros((0, 1, 2)), [],
-                      r_own)
+    (reg,) = contract(
+        build_static_regions(p[None], [obstacles], RANGE), np.zeros((0, 1, 2)), [], r_own
+    )
     assert reg.contains(p)
     for obs in obstacles:
         assert_excludes(reg, obs, clearance=r_own, safe=True)
@@ -109,8 +121,7 @@ def test_shrunk_regions_keep_the_robot_radius_from_obstacles(obstacles, p, r_own
 
 def test_obstacle_cap_keeps_regions_safe():
     rng = np.random.default_rng(3)
-    obstacles = [Circle(c, 0.15) for c in rng.uniform(-3, 3, size=(60, 2))
-                 if np.hypot(*c) > 0.5]
+    obstacles = [Circle(c, 0.15) for c in rng.uniform(-3, 3, size=(60, 2)) if np.hypot(*c) > 0.5]
 
     (reg,) = build_static_regions(np.zeros((1, 2)), [obstacles], RANGE, max_obstacles=3)
     assert np.sum(reg.src == SRC_OBSTACLE) <= 3
@@ -141,22 +152,34 @@ def test_per_sample_candidate_lists():
     assert not regions[1].contains([-2.0, 0.0], safe=False)
 
 
-fps = st.one_of(st.floats(0.1, 0.5).map(lambda r: footprint([r])),
-                st.tuples(st.floats(0.1, 0.6), st.floats(0.1, 0.6)).map(
-                    lambda lw: footprint([lw[0], lw[1], 0.2])))
+fps = st.one_of(
+    st.floats(0.1, 0.5).map(lambda r: footprint([r])),
+    st.tuples(st.floats(0.1, 0.6), st.floats(0.1, 0.6)).map(
+        lambda lw: footprint([lw[0], lw[1], 0.2])
+    ),
+)
 
 
 @settings(max_examples=120, deadline=None, suppress_health_check=[HealthCheck.filter_too_much])
-@given(st.lists(st.one_of(circles, boxes), max_size=6),
-       st.lists(st.tuples(points, fps), min_size=1, max_size=6), points, st.floats(0.1, 0.4))
+@given(
+    st.lists(st.one_of(circles, boxes), max_size=6),
+    st.lists(st.tuples(points, fps), min_size=1, max_size=6),
+    points,
+    st.floats(0.1, 0.4),
+)
 def test_contraction_separates_the_point_from_every_inflated_neighbour(obstacles, nbs, p, r_own):
     p = np.array(p, float)
     assume(all(o.signed_distance(p) > r_own + 1e-3 for o in obstacles))
     centres = np.array([c for c, _ in nbs], float)
     feet = [f for _, f in nbs]
     # Non-conflicting configurations: each neighbour's footprint at least r_own from p.
-    assume(all(np.min(np.linalg.norm(footprint_points(f, c) - p, axis=1)) > r_own + 1e-3
-               and not _inside(f, c, p) for c, f in zip(centres, feet, strict=True)))
+    assume(
+        all(
+            np.min(np.linalg.norm(footprint_points(f, c) - p, axis=1)) > r_own + 1e-3
+            and not _inside(f, c, p)
+            for c, f in zip(centres, feet, strict=True)
+        )
+    )
     static = build_static_regions(p[None], [obstacles], RANGE)
     (reg,) = contract(static, centres[:, None, :], feet, r_own)
     assert reg.contains(p)
@@ -170,8 +193,7 @@ def test_contraction_separates_the_point_from_every_inflated_neighbour(obstacles
 
 def _inside(f: Footprint, c, p) -> bool:
     d = np.asarray(p) - c
-    return (np.hypot(*d) <= f.half_m if f.kind == "circle"
-            else bool(np.all(np.abs(d) <= f.half_m)))
+    return np.hypot(*d) <= f.half_m if f.kind == "circle" else bool(np.all(np.abs(d) <= f.half_m))
 
 
 def test_contraction_skips_neighbours_outside_the_region():
@@ -195,8 +217,12 @@ def test_overlapping_robots_split_the_difference():
     assert reg.b_safe[row][0] == pytest.approx(-0.05)
     assert len(polygon(reg.A, reg.b_safe, reg.p)) >= 3
     # The other robot, by the same rule, yields the other half: together they separate.
-    (other,) = contract(build_static_regions(np.array([[0.3, 0.0]]), [[]], RANGE),
-                        np.zeros((1, 1, 2)), [footprint([0.2])], 0.2)
+    (other,) = contract(
+        build_static_regions(np.array([[0.3, 0.0]]), [[]], RANGE),
+        np.zeros((1, 1, 2)),
+        [footprint([0.2])],
+        0.2,
+    )
     row_o = other.src == SRC_NEIGHBOUR
     assert other.b_safe[row_o][0] - other.A[row_o][0] @ [0.3, 0.0] == pytest.approx(-0.05)
 
@@ -227,8 +253,10 @@ def test_tilt_turns_the_neighbour_row_clockwise():
     # Still excludes the neighbour and contains the point.
     assert tilted.contains(np.zeros(2))
     safe = ConvexPolygon(polygon(tilted.A, tilted.b_safe, tilted.p))
-    assert safe.signed_distance_many(footprint_points(footprint([0.2]), np.array([1.0, 0]))).min() \
+    assert (
+        safe.signed_distance_many(footprint_points(footprint([0.2]), np.array([1.0, 0]))).min()
         >= 0.2 - 1e-6
+    )
 
 
 def test_neighbour_rows_only_up_to_the_neighbour_horizon():
@@ -240,8 +268,10 @@ def test_neighbour_rows_only_up_to_the_neighbour_horizon():
     regs = contract(static, ahead, [footprint([0.2])], 0.2, until_s=0.45)
     counts = [int(np.sum(reg.src == SRC_NEIGHBOUR)) for reg in regs]
     assert counts == [1] * 5 + [0] * 5
-    assert all(np.sum(reg.src != SRC_NEIGHBOUR) == np.sum(st.src != SRC_NEIGHBOUR)
-               for reg, st in zip(regs, static, strict=True))
+    assert all(
+        np.sum(reg.src != SRC_NEIGHBOUR) == np.sum(st.src != SRC_NEIGHBOUR)
+        for reg, st in zip(regs, static, strict=True)
+    )
     # Regions without a time (NaN) count as within the horizon.
     untimed = build_static_regions(np.zeros((2, 2)), [[]] * 2, RANGE)
     assert np.all(np.isnan(RegionSet.from_regions(untimed).t))
@@ -252,8 +282,9 @@ def test_neighbour_rows_only_up_to_the_neighbour_horizon():
 def test_tilt_per_neighbour_turns_only_that_neighbours_row():
     static = build_static_regions(np.zeros((1, 2)), [[]], RANGE)
     centres = np.array([[[1.0, 0.0]], [[-1.0, 0.0]]])
-    (reg,) = contract(static, centres, [footprint([0.2]), footprint([0.2])], 0.2,
-                      np.array([0.3, 0.0]))
+    (reg,) = contract(
+        static, centres, [footprint([0.2]), footprint([0.2])], 0.2, np.array([0.3, 0.0])
+    )
     rows = reg.A[reg.src == SRC_NEIGHBOUR]
     assert len(rows) == 2
     angles = sorted(np.arctan2(rows[:, 1], rows[:, 0]))
@@ -331,8 +362,10 @@ def test_corridor_regions_exclude_every_obstacle(obstacles, start, vel):
         assert np.allclose(np.linalg.norm(reg.A, axis=1), 1.0)
         # Obstacle-free: every obstacle lies beyond one of the rows.
         for obs in obstacles:
-            beyond = [np.all(boundary_points(obs) @ a >= bb - 1e-6) for a, bb in zip(reg.A, reg.b,
-                                                                                   strict=True)]
+            beyond = [
+                np.all(boundary_points(obs) @ a >= bb - 1e-6)
+                for a, bb in zip(reg.A, reg.b, strict=True)
+            ]
             assert any(beyond), f"{obs!r} not excluded"
 
 
@@ -456,8 +489,9 @@ def test_brake_starts_follow_a_bend_and_leave_a_standing_neighbour_in_place():
 
 
 @settings(max_examples=120, deadline=None, suppress_health_check=[HealthCheck.filter_too_much])
-@given(st.lists(st.tuples(points, points, fps), min_size=1, max_size=5), points,
-       st.floats(0.1, 0.4))
+@given(
+    st.lists(st.tuples(points, points, fps), min_size=1, max_size=5), points, st.floats(0.1, 0.4)
+)
 def test_swept_contraction_keeps_the_robot_off_the_whole_swept_footprint(nbs, p, r_own):
     p = np.array(p, float)
     ends = np.array([[a, b] for a, b, _ in nbs], float)  # N x 2 (start, centre) x 2
@@ -473,8 +507,12 @@ def test_swept_contraction_keeps_the_robot_off_the_whole_swept_footprint(nbs, p,
             return np.hypot(d[:, 0], d[:, 1]) - f.half_m
         return np.hypot(*np.maximum(d - f.half_m, 0.0).T)
 
-    assume(all(distance(f, centres_along(e)).min() > r_own + 0.01
-               for e, f in zip(ends, feet, strict=True)))
+    assume(
+        all(
+            distance(f, centres_along(e)).min() > r_own + 0.01
+            for e, f in zip(ends, feet, strict=True)
+        )
+    )
     static = build_static_regions(p[None], [[]], RANGE)
     (reg,) = contract(static, ends[:, 1:2], feet, r_own, starts=ends[:, 0:1])
     assert reg.contains(p)

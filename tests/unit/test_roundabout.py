@@ -28,9 +28,11 @@ def _circle(n: int, r: float = 4.0):
 
 def _nb(*rows):
     """Neighbour rows (p, v, radius) as the arrays meeting_points takes."""
-    return (np.array([r[0] for r in rows], float).reshape(-1, 2),
-            np.array([r[1] for r in rows], float).reshape(-1, 2),
-            np.array([r[2] for r in rows], float))
+    return (
+        np.array([r[0] for r in rows], float).reshape(-1, 2),
+        np.array([r[1] for r in rows], float).reshape(-1, 2),
+        np.array([r[2] for r in rows], float),
+    )
 
 
 def _cross(a, b) -> float:
@@ -44,8 +46,9 @@ def test_a_head_on_neighbour_meets_halfway_and_one_parting_or_beside_does_not():
     parting = ([-2.0, 0.0], [-1.0, 0.0], 0.2)  # behind, driving away
     beside = ([0.0, 1.5], [1.0, 0.0], 0.2)  # alongside at the same speed: no relative motion
     passing_wide = ([4.0, 1.0], [-1.0, 0.0], 0.2)  # 1.0 m apart at closest: > 0.2+0.2+0.3
-    assert len(meeting_points([0, 0], u, 1.0, 0.2, *_nb(parting, beside, passing_wide), 3.0,
-                              0.3)) == 0
+    assert (
+        len(meeting_points([0, 0], u, 1.0, 0.2, *_nb(parting, beside, passing_wide), 3.0, 0.3)) == 0
+    )
 
 
 def test_a_meeting_beyond_the_horizon_counts_only_if_still_close_at_its_end():
@@ -73,11 +76,14 @@ def test_the_tangent_keeps_the_centre_on_the_right():
     assert np.allclose(d_in, [1.0, 0.0])
 
 
-@pytest.mark.parametrize("p,target", [
-    ([-4.0, 0.0], [-4.0, 4.0]),  # the run misses the ring
-    ([2.0, 0.0], [4.0, 0.0]),  # the centre is behind
-    ([-4.0, 0.0], [-2.0, 0.0]),  # the run ends before the ring
-])
+@pytest.mark.parametrize(
+    "p,target",
+    [
+        ([-4.0, 0.0], [-4.0, 4.0]),  # the run misses the ring
+        ([2.0, 0.0], [4.0, 0.0]),  # the centre is behind
+        ([-4.0, 0.0], [-2.0, 0.0]),  # the run ends before the ring
+    ],
+)
 def test_nothing_to_go_round_gives_none(p, target):
     assert tangent_direction(p, target, [0.0, 0.0], 1.0) is None
 
@@ -104,8 +110,15 @@ def test_one_conflict_is_below_the_default_threshold():
 
 def _add(terms, t_now, p, target, tracks):
     """The planner's call: each track's newest state and radius."""
-    return _add_roundabout(terms, t_now, p, target, [tr.newest_state() for tr in tracks],
-                           np.array([tr.radius_m for tr in tracks]), CFG)
+    return _add_roundabout(
+        terms,
+        t_now,
+        p,
+        target,
+        [tr.newest_state() for tr in tracks],
+        np.array([tr.radius_m for tr in tracks]),
+        CFG,
+    )
 
 
 class _Moving:
@@ -124,7 +137,7 @@ def test_the_planner_adds_one_pull_along_the_tangent_in_a_crowd():
     tracks = [_Moving(p[j], v[j], 0.0) for j in range(1, 16)]
     terms = GoalTerms()
     assert _add(terms, 0.0, p[0], Waypoint(p=-p[0]), tracks)
-    (t, q, w), = terms.goals
+    ((t, q, w),) = terms.goals
     assert t == pytest.approx(CFG.roundabout.lead_s) and w == CFG.roundabout.weight
     step = q - p[0]
     assert np.hypot(*step) == pytest.approx(CFG.roundabout.lead_s * CFG.v_max_mps)
@@ -153,10 +166,16 @@ def test_old_states_are_carried_to_now():
     assert np.allclose(a.goals[0][1], b.goals[0][1])
 
 
-@pytest.mark.parametrize("field,value", [
-    ("horizon_s", 0.0), ("lead_s", -1.0), ("gap_m", -0.1), ("weight", math.inf),
-    ("min_conflicts", 0),
-])
+@pytest.mark.parametrize(
+    "field,value",
+    [
+        ("horizon_s", 0.0),
+        ("lead_s", -1.0),
+        ("gap_m", -0.1),
+        ("weight", math.inf),
+        ("min_conflicts", 0),
+    ],
+)
 def test_bad_roundabout_settings_are_refused_by_name(field, value):
     with pytest.raises(ValueError, match=f"roundabout.{field}"):
         PlannerConfig().updated(roundabout={field: value})

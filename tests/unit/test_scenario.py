@@ -145,7 +145,12 @@ start = [3.0, -2.0]
 """)
     sc = load_scenario(str(path))
     assert (sc.name, sc.duration_s, sc.seed, sc.lidar_noise_m, sc.odom_noise_m) == (
-        "mine", 12.5, 7, 0.01, 0.002)
+        "mine",
+        12.5,
+        7,
+        0.01,
+        0.002,
+    )
     assert sc.source == str(path)
     wall, box = sc.obstacles
     assert wall.kind == "box" and wall.half == pytest.approx([2.0, 0.1])
@@ -166,17 +171,22 @@ start = [3.0, -2.0]
 def test_error_message_is_one_line_naming_file_field_and_expectation(tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)
     (tmp_path / "scenarios").mkdir()
-    robots = "".join(f"""
+    robots = "".join(
+        f"""
 [[robots]]
 name = "r{i}"
 model = "{m}"
 start = [{2 * i}.0, 0.0]
-""" for i, m in enumerate(["disc", "burger", "tank"]))
+"""
+        for i, m in enumerate(["disc", "burger", "tank"])
+    )
     (tmp_path / "scenarios" / "x.toml").write_text(robots)
     with pytest.raises(ScenarioError) as e:
         load_scenario("scenarios/x.toml")
-    assert str(e.value) == ("scenarios/x.toml: robots[2].model: expected one of burger, "
-                            "waffle, firefly, neo, disc; got 'tank'")
+    assert str(e.value) == (
+        "scenarios/x.toml: robots[2].model: expected one of burger, "
+        "waffle, firefly, neo, disc; got 'tank'"
+    )
     assert (e.value.path, e.value.field) == ("scenarios/x.toml", "robots[2].model")
 
 
@@ -189,53 +199,105 @@ BAD = [
     ("seed = 1.5\n" + ROBOT_A, "seed", "integer"),
     ("", "robots", "at least one"),
     (ROBOT_A + "colour = 'red'\n", "robots[0].colour", "known key"),
-    (ROBOT_A.replace('start = [0.0, 0.0]', 'start = [0.0]'), "robots[0].start", "[x, y]"),
-    (ROBOT_A.replace('start = [0.0, 0.0]', 'start = "here"'), "robots[0].start", "[x, y]"),
-    (ROBOT_A.replace('start = [0.0, 0.0]\n', ''), "robots[0].start", "required"),
+    (ROBOT_A.replace("start = [0.0, 0.0]", "start = [0.0]"), "robots[0].start", "[x, y]"),
+    (ROBOT_A.replace("start = [0.0, 0.0]", 'start = "here"'), "robots[0].start", "[x, y]"),
+    (ROBOT_A.replace("start = [0.0, 0.0]\n", ""), "robots[0].start", "required"),
     (ROBOT_A.replace('name = "a"', 'name = "a/b"'), "robots[0].name", "characters"),
     (ROBOT_A + ROBOT_A.replace("[0.0, 0.0]", "[5.0, 5.0]"), "robots[1].name", "unique"),
-    (ROBOT_A + ROBOT_A.replace('"a"', '"b"').replace("[0.0, 0.0]", "[0.3, 0.0]"),
-     "robots[1].start", "clear of robots[0]"),
-    ("[[obstacles]]\nkind = 'circle'\ncenter = [0.1, 0.1]\nradius = 0.3\n" + ROBOT_A,
-     "robots[0].start", "clear of obstacles[0]"),
+    (
+        ROBOT_A + ROBOT_A.replace('"a"', '"b"').replace("[0.0, 0.0]", "[0.3, 0.0]"),
+        "robots[1].start",
+        "clear of robots[0]",
+    ),
+    (
+        "[[obstacles]]\nkind = 'circle'\ncenter = [0.1, 0.1]\nradius = 0.3\n" + ROBOT_A,
+        "robots[0].start",
+        "clear of obstacles[0]",
+    ),
     # Outside the obstacle, but closer than the robot's radius (inflated check).
-    ("[[obstacles]]\nkind = 'circle'\ncenter = [0.0, 0.35]\nradius = 0.2\n" + ROBOT_A,
-     "robots[0].start", "robot radius"),
-    ("[[obstacles]]\nkind = 'box'\ncenter = [3.0, 0.3]\nsize = [1.0, 0.3]\n" + ROBOT_A,
-     "robots[0].goal", "clear of obstacles[0]"),
-    ("[[obstacles]]\nkind = 'box'\ncenter = [3.0, 3.0]\nsize = [1.0, 0.0]\n" + ROBOT_A,
-     "obstacles[0].size", "> 0"),
-    ("[[obstacles]]\nkind = 'circle'\ncenter = [3.0, 3.0]\nradius = 0\n" + ROBOT_A,
-     "obstacles[0].radius", "> 0"),
+    (
+        "[[obstacles]]\nkind = 'circle'\ncenter = [0.0, 0.35]\nradius = 0.2\n" + ROBOT_A,
+        "robots[0].start",
+        "robot radius",
+    ),
+    (
+        "[[obstacles]]\nkind = 'box'\ncenter = [3.0, 0.3]\nsize = [1.0, 0.3]\n" + ROBOT_A,
+        "robots[0].goal",
+        "clear of obstacles[0]",
+    ),
+    (
+        "[[obstacles]]\nkind = 'box'\ncenter = [3.0, 3.0]\nsize = [1.0, 0.0]\n" + ROBOT_A,
+        "obstacles[0].size",
+        "> 0",
+    ),
+    (
+        "[[obstacles]]\nkind = 'circle'\ncenter = [3.0, 3.0]\nradius = 0\n" + ROBOT_A,
+        "obstacles[0].radius",
+        "> 0",
+    ),
     ("[[obstacles]]\nkind = 'blob'\n" + ROBOT_A, "obstacles[0].kind", "one of circle"),
-    ("[[obstacles]]\nkind = 'circle'\ncentre = [3.0, 3.0]\nradius = 1\n" + ROBOT_A,
-     "obstacles[0].centre", "known key"),
+    (
+        "[[obstacles]]\nkind = 'circle'\ncentre = [3.0, 3.0]\nradius = 1\n" + ROBOT_A,
+        "obstacles[0].centre",
+        "known key",
+    ),
     ("[[obstacles]]\nkind = 'circle'\nradius = 1\n" + ROBOT_A, "obstacles[0].center", "required"),
-    ("[[obstacles]]\nkind = 'polygon'\npoints = [[5, 5], [7, 5], [6, 5.5], [6, 7]]\n" + ROBOT_A,
-     "obstacles[0].points", "convex"),
-    ("[[obstacles]]\nkind = 'polygon'\npoints = [[5, 5], [7, 5], [5, 7], [7, 7]]\n" + ROBOT_A,
-     "obstacles[0].points", "convex"),
-    ("[[obstacles]]\nkind = 'polygon'\npoints = [[5, 5], [7, 5]]\n" + ROBOT_A,
-     "obstacles[0].points", "3 to 64"),
-    ("[[obstacles]]\nkind = 'wall'\nfrom = [5, 5]\nto = [5, 5]\n" + ROBOT_A,
-     "obstacles[0].to", "different"),
-    (ROBOT_A.replace("goal = [3.0, 0.0]",
-                     "waypoints = [{p = [1.0, 0.0], t = 5.0}, {p = [2.0, 0.0], t = 5.0}]"),
-     "robots[0].waypoints[1].t", "increasing"),
-    (ROBOT_A.replace("goal = [3.0, 0.0]", "waypoints = [{q = [1.0, 0.0]}]"),
-     "robots[0].waypoints[0].q", "known key"),
-    (ROBOT_A.replace("goal = [3.0, 0.0]", "waypoints = [{p = [1.0, 0.0], t = -1.0}]"),
-     "robots[0].waypoints[0].t", ">= 0"),
-    ("[[obstacles]]\nkind = 'circle'\ncenter = [2.0, 2.0]\nradius = 0.5\n"
-     + ROBOT_A.replace("goal = [3.0, 0.0]", "waypoints = [{p = [2.0, 2.2]}, {p = [3.0, 0.0]}]"),
-     "robots[0].waypoints[0].p", "clear of obstacles[0]"),
+    (
+        "[[obstacles]]\nkind = 'polygon'\npoints = [[5, 5], [7, 5], [6, 5.5], [6, 7]]\n" + ROBOT_A,
+        "obstacles[0].points",
+        "convex",
+    ),
+    (
+        "[[obstacles]]\nkind = 'polygon'\npoints = [[5, 5], [7, 5], [5, 7], [7, 7]]\n" + ROBOT_A,
+        "obstacles[0].points",
+        "convex",
+    ),
+    (
+        "[[obstacles]]\nkind = 'polygon'\npoints = [[5, 5], [7, 5]]\n" + ROBOT_A,
+        "obstacles[0].points",
+        "3 to 64",
+    ),
+    (
+        "[[obstacles]]\nkind = 'wall'\nfrom = [5, 5]\nto = [5, 5]\n" + ROBOT_A,
+        "obstacles[0].to",
+        "different",
+    ),
+    (
+        ROBOT_A.replace(
+            "goal = [3.0, 0.0]",
+            "waypoints = [{p = [1.0, 0.0], t = 5.0}, {p = [2.0, 0.0], t = 5.0}]",
+        ),
+        "robots[0].waypoints[1].t",
+        "increasing",
+    ),
+    (
+        ROBOT_A.replace("goal = [3.0, 0.0]", "waypoints = [{q = [1.0, 0.0]}]"),
+        "robots[0].waypoints[0].q",
+        "known key",
+    ),
+    (
+        ROBOT_A.replace("goal = [3.0, 0.0]", "waypoints = [{p = [1.0, 0.0], t = -1.0}]"),
+        "robots[0].waypoints[0].t",
+        ">= 0",
+    ),
+    (
+        "[[obstacles]]\nkind = 'circle'\ncenter = [2.0, 2.0]\nradius = 0.5\n"
+        + ROBOT_A.replace("goal = [3.0, 0.0]", "waypoints = [{p = [2.0, 2.2]}, {p = [3.0, 0.0]}]"),
+        "robots[0].waypoints[0].p",
+        "clear of obstacles[0]",
+    ),
     (ROBOT_A + "[robots.overrides]\nv_max = 2.0\n", "robots[0].overrides.v_max", "one of"),
-    (ROBOT_A + "[robots.overrides]\na_max_mps2 = -2.0\n", "robots[0].overrides.a_max_mps2",
-     "> 0"),
-    (ROBOT_A + "[robots.overrides.lidar]\nn_rays = 1.5\n", "robots[0].overrides.lidar.n_rays",
-     "integer"),
-    (ROBOT_A.replace('"disc"', '"burger"') + "[robots.overrides]\nj_max_mps3 = 2.0\n",
-     "robots[0].overrides.j_max_mps3", "2nd order"),
+    (ROBOT_A + "[robots.overrides]\na_max_mps2 = -2.0\n", "robots[0].overrides.a_max_mps2", "> 0"),
+    (
+        ROBOT_A + "[robots.overrides.lidar]\nn_rays = 1.5\n",
+        "robots[0].overrides.lidar.n_rays",
+        "integer",
+    ),
+    (
+        ROBOT_A.replace('"disc"', '"burger"') + "[robots.overrides]\nj_max_mps3 = 2.0\n",
+        "robots[0].overrides.j_max_mps3",
+        "2nd order",
+    ),
 ]
 
 
@@ -306,7 +368,8 @@ def test_jitter_that_makes_starts_overlap_is_refused_naming_the_robot():
     sc = parse_scenario(
         "[[robots]]\nname = 'a'\nmodel = 'disc'\nstart = [0.0, 0.0]\ngoal = [3.0, 0.0]\n"
         "[[robots]]\nname = 'b'\nmodel = 'disc'\nstart = [0.41, 0.0]\ngoal = [-3.0, 0.0]\n",
-        "two.toml")
+        "two.toml",
+    )
     outcomes = []
     for k in range(20):  # 1 cm apart, moved by up to 5 cm: some layouts overlap, some do not
         try:

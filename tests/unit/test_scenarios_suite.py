@@ -29,16 +29,22 @@ from protocol.scenario import (
 )
 from tests.helpers import clearances_needed
 
-NEW_FILES = ["intersection-10", "intersection-aerial-13", "unstructured-7",
-             "unstructured-aerial-8"]
-GENERATED = ["free-2", "free-6", "free-10", "free-dense-10", "free-mixed-10", "random-swap-10",
-             "cross-8", "cross-12"]
+NEW_FILES = ["intersection-10", "intersection-aerial-13", "unstructured-7", "unstructured-aerial-8"]
+GENERATED = [
+    "free-2",
+    "free-6",
+    "free-10",
+    "free-dense-10",
+    "free-mixed-10",
+    "random-swap-10",
+    "cross-8",
+    "cross-12",
+]
 SEEDS = range(5)
 
 
 def _layout(sc):
-    return (np.array([r.start_xy for r in sc.robots]),
-            np.array([r.final_goal for r in sc.robots]))
+    return (np.array([r.start_xy for r in sc.robots]), np.array([r.final_goal for r in sc.robots]))
 
 
 def _gaps(points: np.ndarray, radii: np.ndarray) -> np.ndarray:
@@ -94,8 +100,9 @@ def test_random_scenarios_are_deterministic_per_seed_and_differ_across_seeds(nam
 
 def test_seed_argument_and_names():
     assert load_scenario("free-4-s2", seed=7).seed == 7  # the suffix fixes the layout ...
-    np.testing.assert_array_equal(_layout(load_scenario("free-4-s2", seed=7))[0],
-                                  _layout(load_scenario("free-4", seed=2))[0])
+    np.testing.assert_array_equal(
+        _layout(load_scenario("free-4-s2", seed=7))[0], _layout(load_scenario("free-4", seed=2))[0]
+    )
     assert load_scenario("empty-swap-2", seed=5).seed == 5  # ... the seed the noise
     assert load_scenario("empty-swap-2").seed == 0
     assert seeded_name("circle-8", 3) == "circle-8" and not is_random_scenario("cross-8")
@@ -113,14 +120,18 @@ def test_seed_argument_and_names():
         assert n in names
 
 
-@pytest.mark.parametrize("name,n,radius", [("circle-8", 8, 4.0), ("circle-16", 16, 4.0),
-                                           ("circle-32-r4", 32, 4.0), ("circle-7", 7, 4.0)])
+@pytest.mark.parametrize(
+    "name,n,radius",
+    [("circle-8", 8, 4.0), ("circle-16", 16, 4.0), ("circle-32-r4", 32, 4.0), ("circle-7", 7, 4.0)],
+)
 def test_circle_is_exactly_symmetric(name, n, radius):
     sc = load_scenario(name)
     starts, goals = _layout(sc)
     assert len(sc.robots) == n
-    assert all(r.model.name == "disc" and r.model.radius_m == 0.2 and r.model.v_max_mps == 1.0
-               for r in sc.robots)
+    assert all(
+        r.model.name == "disc" and r.model.radius_m == 0.2 and r.model.v_max_mps == 1.0
+        for r in sc.robots
+    )
     np.testing.assert_array_equal(goals, -starts)  # antipodes, bit for bit
     np.testing.assert_allclose(np.hypot(*starts.T), radius, rtol=0, atol=1e-12)
     # Equal spacing: every neighbour chord the same, angles stepping by 2 pi / n.
@@ -130,10 +141,10 @@ def test_circle_is_exactly_symmetric(name, n, radius):
     np.testing.assert_allclose(steps, 2 * math.pi / n, atol=1e-12)
     if n % 2 == 0:
         # The opposite robot starts exactly at this one's goal: no rounding asymmetry.
-        np.testing.assert_array_equal(starts[n // 2:], -starts[:n // 2])
+        np.testing.assert_array_equal(starts[n // 2 :], -starts[: n // 2])
     if n % 4 == 0:
         q = n // 4
-        np.testing.assert_array_equal(starts[q:2 * q], np.c_[-starts[:q, 1], starts[:q, 0]])
+        np.testing.assert_array_equal(starts[q : 2 * q], np.c_[-starts[:q, 1], starts[:q, 0]])
     for r in sc.robots:  # each faces the centre
         assert math.cos(r.start_yaw_rad) == pytest.approx(-r.start_xy[0] / radius, abs=1e-12)
 
@@ -171,9 +182,11 @@ def test_cross_8_two_per_arm_to_the_opposite_arm():
 
 @pytest.mark.parametrize("seed", SEEDS)
 def test_free_variants(seed):
-    for name, half, (d0, d1), models in [("free-10", 10.0, (4, 8), {"burger"}),
-                                         ("free-dense-10", 3.0, (3, 5), {"burger"}),
-                                         ("free-mixed-10", 10.0, (4, 8), {"burger", "waffle"})]:
+    for name, half, (d0, d1), models in [
+        ("free-10", 10.0, (4, 8), {"burger"}),
+        ("free-dense-10", 3.0, (3, 5), {"burger"}),
+        ("free-mixed-10", 10.0, (4, 8), {"burger", "waffle"}),
+    ]:
         sc = load_scenario(name, seed=seed)
         assert {r.model.name for r in sc.robots} == models and len(sc.robots) == 10
         assert not sc.obstacles

@@ -38,8 +38,15 @@ def scan_from(obstacles, xy=(0.0, 0.0), yaw=0.0, sigma=0.0, seed=0) -> Scan:
         hit = np.isfinite(r)
         r[hit] += np.random.default_rng(seed).normal(0.0, sigma, hit.sum())
         r[r >= RANGE_M] = np.inf
-    return Scan(stamp=1.0, dt=0.1 / N_RAYS, angle_min=-math.pi, angle_inc=inc, range_min=0.05,
-                range_max=RANGE_M, ranges=r.astype(np.float32))
+    return Scan(
+        stamp=1.0,
+        dt=0.1 / N_RAYS,
+        angle_min=-math.pi,
+        angle_inc=inc,
+        range_min=0.05,
+        range_max=RANGE_M,
+        ranges=r.astype(np.float32),
+    )
 
 
 def still(xy=(0.0, 0.0), yaw=0.0) -> PoseHistory:
@@ -54,8 +61,12 @@ def shapes_of(obstacles, method, xy=(0.0, 0.0), sigma=0.0, seed=0):
     prm = PerceptionParams()
     out = []
     for c in extract_clusters(scan, still(xy), (), prm):
-        out += [s for s, _ in detect_shapes(c.points, c.viewpoint, method, prm.shape,
-                                            scan.angle_inc, c.ends)]
+        out += [
+            s
+            for s, _ in detect_shapes(
+                c.points, c.viewpoint, method, prm.shape, scan.angle_inc, c.ends
+            )
+        ]
     return out
 
 
@@ -165,13 +176,19 @@ def test_wall_longer_than_the_range_covers_what_is_in_range_only():
 
 def test_concave_corner_does_not_cover_the_robot():
     # The robot inside a room corner: two walls meeting beside it, seen from inside.
-    walls = [Obstacle("box", c=np.array([1.0, 2.0]), half=np.array([2.0, 0.1]), yaw=0.0),
-             Obstacle("box", c=np.array([2.0, 0.5]), half=np.array([0.1, 1.6]), yaw=0.0)]
+    walls = [
+        Obstacle("box", c=np.array([1.0, 2.0]), half=np.array([2.0, 0.1]), yaw=0.0),
+        Obstacle("box", c=np.array([2.0, 0.5]), half=np.array([0.1, 1.6]), yaw=0.0),
+    ]
     shapes = shapes_of(walls, DEFAULT_METHOD, xy=(0.8, 0.8))
     free = np.array([[0.8, 0.8], [1.5, 1.5], [1.2, 1.0], [1.8, 1.8]])
     assert all(np.all(signed_distance_many(s, free) > 0) for s in shapes)
-    faces = np.vstack([np.column_stack((np.linspace(-0.9, 1.85, 40), np.full(40, 1.9))),
-                       np.column_stack((np.full(40, 1.9), np.linspace(-1.0, 1.85, 40)))])
+    faces = np.vstack(
+        [
+            np.column_stack((np.linspace(-0.9, 1.85, 40), np.full(40, 1.9))),
+            np.column_stack((np.full(40, 1.9), np.linspace(-1.0, 1.85, 40))),
+        ]
+    )
     sd = np.min([signed_distance_many(s, faces) for s in shapes], axis=0)
     assert sd.max() <= 0.0  # both inner faces covered
 

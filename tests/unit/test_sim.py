@@ -16,9 +16,9 @@ from protocol.scenario import load_scenario, parse_scenario
 from tests.unit.test_control import ramp_path, tracking_error
 
 
-def one_robot(model="disc", start=(0.0, 0.0), yaw_deg=0.0, goal=(3.0, 0.0), extra="",
-              obstacles=""):
-    return parse_scenario(f"""{extra}
+def one_robot(model="disc", start=(0.0, 0.0), yaw_deg=0.0, goal=(3.0, 0.0), extra="", obstacles=""):
+    return parse_scenario(
+        f"""{extra}
 {obstacles}
 [[robots]]
 name = "a"
@@ -26,12 +26,15 @@ model = "{model}"
 start = [{start[0]}, {start[1]}]
 yaw_deg = {yaw_deg}
 goal = [{goal[0]}, {goal[1]}]
-""", "test.toml")
+""",
+        "test.toml",
+    )
 
 
 def restamped(traj: Trajectory, stamp: float) -> Trajectory:
-    return Trajectory(stamp=stamp, t0=traj.t0, dt_knot=traj.dt_knot, degree=traj.degree,
-                      ctrl=traj.ctrl)
+    return Trajectory(
+        stamp=stamp, t0=traj.t0, dt_knot=traj.dt_knot, degree=traj.degree, ctrl=traj.ctrl
+    )
 
 
 def follow(world, name, traj, until_s, every=8, log=None):
@@ -45,18 +48,21 @@ def follow(world, name, traj, until_s, every=8, log=None):
 
 
 CASES = [
-    ("burger", "line", 0.20, 1.0, 6.0), ("burger", "arc", 0.20, 1.0, 6.0),
-    ("waffle", "line", 0.24, 1.0, 6.0), ("waffle", "arc", 0.24, 1.0, 6.0),
-    ("firefly", "arc", 1.2, 2.0, 3.0), ("neo", "arc", 1.0, 2.0, 3.0),
-    ("disc", "arc", 0.8, 1.5, 3.0), ("disc", "line", 0.9, 1.5, 3.0),
+    ("burger", "line", 0.20, 1.0, 6.0),
+    ("burger", "arc", 0.20, 1.0, 6.0),
+    ("waffle", "line", 0.24, 1.0, 6.0),
+    ("waffle", "arc", 0.24, 1.0, 6.0),
+    ("firefly", "arc", 1.2, 2.0, 3.0),
+    ("neo", "arc", 1.0, 2.0, 3.0),
+    ("disc", "arc", 0.8, 1.5, 3.0),
+    ("disc", "line", 0.9, 1.5, 3.0),
 ]
 
 
 @pytest.mark.parametrize("name,shape,speed,radius,settle", CASES)
 def test_tracks_in_the_physics_world(name, shape, speed, radius, settle):
     """Same tolerances as the pure controllers (max 10 mm, RMS 5 mm after settling)."""
-    world = SimWorld(one_robot(name, start=(0.1, -0.1), yaw_deg=math.degrees(0.3)),
-                     lidar=False)
+    world = SimWorld(one_robot(name, start=(0.1, -0.1), yaw_deg=math.degrees(0.3)), lidar=False)
     traj = fit_trajectory(*ramp_path(shape, speed, 14.0, radius))
     log = []
     follow(world, "a", traj, 14.0, log=log)
@@ -72,8 +78,7 @@ def test_tracks_in_the_physics_world(name, shape, speed, radius, settle):
 def test_stale_trajectory_brakes_within_limits_and_holds(model):
     world = SimWorld(one_robot(model, goal=(9.0, 0.0)), lidar=False)
     spec = world.scenario.robot("a").model
-    traj = straight_trajectory(np.zeros(2), np.array([20.0, 0.0]), spec.v_max_mps * 0.9, 0.0,
-                               0.0)
+    traj = straight_trajectory(np.zeros(2), np.array([20.0, 0.0]), spec.v_max_mps * 0.9, 0.0, 0.0)
     follow(world, "a", traj, 3.0)
     last_sent = world.t - world.physics_dt_s * (world.steps % 8 or 8)
     assert np.hypot(*world.odom("a").v) > 0.8 * spec.v_max_mps
@@ -104,15 +109,18 @@ def test_no_trajectory_at_all_means_standing_still():
     assert world.pop_events() == []
 
 
-@pytest.mark.parametrize("mutate,match", [
-    (lambda t: setattr(t, "degree", 0), "degree"),
-    (lambda t: setattr(t, "degree", 12), "degree"),
-    (lambda t: setattr(t, "ctrl", t.ctrl[:2]), "ctrl"),
-    (lambda t: setattr(t, "ctrl", np.full_like(t.ctrl, np.nan)), "ctrl"),
-    (lambda t: setattr(t, "ctrl", t.ctrl + 1e9), "ctrl"),
-    (lambda t: setattr(t, "dt_knot", 0.0), "dt_knot"),
-    (lambda t: setattr(t, "t0", math.inf), "t0"),
-])
+@pytest.mark.parametrize(
+    "mutate,match",
+    [
+        (lambda t: setattr(t, "degree", 0), "degree"),
+        (lambda t: setattr(t, "degree", 12), "degree"),
+        (lambda t: setattr(t, "ctrl", t.ctrl[:2]), "ctrl"),
+        (lambda t: setattr(t, "ctrl", np.full_like(t.ctrl, np.nan)), "ctrl"),
+        (lambda t: setattr(t, "ctrl", t.ctrl + 1e9), "ctrl"),
+        (lambda t: setattr(t, "dt_knot", 0.0), "dt_knot"),
+        (lambda t: setattr(t, "t0", math.inf), "t0"),
+    ],
+)
 def test_unusable_trajectory_is_rejected_without_changing_state(mutate, match):
     good = straight_trajectory(np.zeros(2), np.array([2.0, 0.0]), 0.5, 0.0, 0.0)
     a = SimWorld(one_robot(), lidar=False)
@@ -284,13 +292,20 @@ def test_odom_noise_is_gaussian_and_seeded():
     assert not np.array_equal(other.odom("a").p, again.odom("a").p)
 
 
-ROOM = "\n".join(f"""
+ROOM = "\n".join(
+    f"""
 [[obstacles]]
 kind = "box"
 center = [{x}, {y}]
 size = [{w}, {h}]
-""" for x, y, w, h in [(0, 1.9, 4.0, 0.2), (0, -1.9, 4.0, 0.2), (1.9, 0, 0.2, 4.0),
-                       (-1.9, 0, 0.2, 4.0)])  # inner faces at +-1.8 m
+"""
+    for x, y, w, h in [
+        (0, 1.9, 4.0, 0.2),
+        (0, -1.9, 4.0, 0.2),
+        (1.9, 0, 0.2, 4.0),
+        (-1.9, 0, 0.2, 4.0),
+    ]
+)  # inner faces at +-1.8 m
 
 
 def room_range(x, y, phi, half=1.8, range_max=math.inf):
@@ -336,10 +351,12 @@ def test_scan_rays_come_from_the_pose_at_their_own_time(model, shape, speed):
     x0, y0, yaw0 = interp_pose(log, scan.stamp)
     for k in range(spec.n_rays):
         x, y, yaw = interp_pose(log, t_i[k])
-        want.append(room_range(x, y, yaw + scan.angle_min + k * scan.angle_inc, 1.8,
-                               spec.range_max_m))
-        frozen.append(room_range(x0, y0, yaw0 + scan.angle_min + k * scan.angle_inc, 1.8,
-                                 spec.range_max_m))
+        want.append(
+            room_range(x, y, yaw + scan.angle_min + k * scan.angle_inc, 1.8, spec.range_max_m)
+        )
+        frozen.append(
+            room_range(x0, y0, yaw0 + scan.angle_min + k * scan.angle_inc, 1.8, spec.range_max_m)
+        )
     want, frozen = np.array(want), np.array(frozen)
     ok = np.isfinite(want)
     assert ok.sum() > 0.8 * spec.n_rays
@@ -391,9 +408,12 @@ def test_lidar_noise_and_switch():
     scans = world.pop_scans()
     assert world.pop_scans() == []  # popped once
     r = np.concatenate([s.ranges for _, s in scans])
-    x = np.concatenate([
-        [room_range(0.0, 0.0, s.angle_min + k * s.angle_inc) for k in range(len(s.ranges))]
-        for _, s in scans])
+    x = np.concatenate(
+        [
+            [room_range(0.0, 0.0, s.angle_min + k * s.angle_inc) for k in range(len(s.ranges))]
+            for _, s in scans
+        ]
+    )
     assert np.std(r - x) == pytest.approx(0.02, rel=0.15)
     quiet = SimWorld(sc, lidar=False)
     for _ in range(int(0.5 / quiet.physics_dt_s)):
@@ -402,7 +422,8 @@ def test_lidar_noise_and_switch():
 
 
 def test_map_message_and_time_base():
-    sc = parse_scenario("""
+    sc = parse_scenario(
+        """
 [[obstacles]]
 kind = "circle"
 center = [3.0, 3.0]
@@ -412,7 +433,10 @@ name = "w"
 model = "waffle"
 start = [0.0, 0.0]
 goal = [1.0, 0.0]
-""", "m.toml", default_name="m")
+""",
+        "m.toml",
+        default_name="m",
+    )
     world = SimWorld(sc, physics_dt_s=0.01)
     for _ in range(7):
         world.step()

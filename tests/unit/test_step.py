@@ -39,8 +39,13 @@ def test_runtime_cycle_and_bench_crowd_plan_the_same_trajectories(scenario):
 
     # The same inputs through the runtime's feedback cycle: the robot's state is where its own
     # previous plan put it (the bench's ideal tracking), the neighbours' states as heard.
-    rt = AgentRuntime(None, Keys("step-test"), robot, planner_config_for(robot),
-                      RuntimeOptions(regions_wait_s=0.0))
+    rt = AgentRuntime(
+        None,
+        Keys("step-test"),
+        robot,
+        planner_config_for(robot),
+        RuntimeOptions(regions_wait_s=0.0),
+    )
     rt._pubs = {"traj": _Capture(), "state": _Capture(), "diag": _Capture()}
     prev = None
     for k, (t, heard, want) in enumerate(seen):
@@ -50,8 +55,7 @@ def test_runtime_cycle_and_bench_crowd_plan_the_same_trajectories(scenario):
             p, v, a = (evaluate(prev, t, d) for d in (0, 1, 2))
         for s in heard:
             rt.inbox.push_state(s)
-        odom = Stamped(Odom(stamp=t, p=p, v=v, a=a, yaw=0.0, yaw_rate=0.0),
-                       time.perf_counter(), k)
+        odom = Stamped(Odom(stamp=t, p=p, v=v, a=a, yaw=0.0, yaw_rate=0.0), time.perf_counter(), k)
         rt._cycle(odom)
         got = decode(Trajectory, rt._pubs["traj"].sent[-1])
         assert got.stamp == pytest.approx(want.stamp)

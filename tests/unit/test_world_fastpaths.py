@@ -29,14 +29,21 @@ def test_batched_scans_equal_each_robots_own_casts_bit_for_bit():
     sc = load_scenario("default")
     world = SimWorld(sc)
     n_robots = len(sc.robots)
-    lines = {r.name: straight_trajectory(r.start_xy, r.final_goal, 0.8 * r.model.v_max_mps,
-                                         0.0, 0.0) for r in sc.robots}
+    lines = {
+        r.name: straight_trajectory(r.start_xy, r.final_goal, 0.8 * r.model.v_max_mps, 0.0, 0.0)
+        for r in sc.robots
+    }
     dt = world.physics_dt_s
     state = []
     for i, r in enumerate(sc.robots):
         spec = r.model.lidar
-        state.append({"stamp": (i / n_robots) / spec.rate_hz, "next": 0,
-                      "ranges": np.full(spec.n_rays, np.inf)})
+        state.append(
+            {
+                "stamp": (i / n_robots) / spec.rate_hz,
+                "next": 0,
+                "ranges": np.full(spec.n_rays, np.inf),
+            }
+        )
     want, got = [], []
     for k in range(int(round(0.8 / dt))):
         if k % 8 == 0:
@@ -50,16 +57,22 @@ def test_batched_scans_equal_each_robots_own_casts_bit_for_bit():
             (p0, yaw0), (p1, yaw1) = before[i], world.pose(r.name)
             angle_min, angle_inc = sensor_angles(spec.n_rays, spec.fov_rad)
             while True:
-                due = min(spec.n_rays,
-                          int(math.floor((t - st["stamp"]) / spec.ray_dt_s + 1e-9)) + 1)
+                due = min(
+                    spec.n_rays, int(math.floor((t - st["stamp"]) / spec.ray_dt_s + 1e-9)) + 1
+                )
                 if due > st["next"]:
                     idx = np.arange(st["next"], due)
                     f = np.clip((st["stamp"] + idx * spec.ray_dt_s - (t - dt)) / dt, 0.0, 1.0)
                     origins = p0[None, :] + f[:, None] * (p1 - p0)[None, :]
                     yaws = yaw0 + f * (yaw1 - yaw0)
-                    st["ranges"][st["next"]:due] = cast_rays(
-                        world.space, origins, yaws + angle_min + idx * angle_inc,
-                        spec.range_max_m, spec.range_min_m, pymunk.ShapeFilter(group=i + 1))
+                    st["ranges"][st["next"] : due] = cast_rays(
+                        world.space,
+                        origins,
+                        yaws + angle_min + idx * angle_inc,
+                        spec.range_max_m,
+                        spec.range_min_m,
+                        pymunk.ShapeFilter(group=i + 1),
+                    )
                     st["next"] = due
                 if st["next"] < spec.n_rays:
                     break
@@ -80,14 +93,19 @@ def test_cast_segments_runs_use_each_sensors_filter():
     b = add_robot(space, "b", 0.2, 1.0, (1.0, 0.0), 0.0, group=2)
     ang = np.linspace(-0.3, 0.3, 7)
     o_a, o_b = np.zeros(2), np.array([1.0, 0.0])
-    sep = [cast_rays(space, o_a, ang, 5.0, 0.1, a.lidar_filter),
-           cast_rays(space, o_b, ang, 5.0, 0.1, b.lidar_filter)]
-    seg = np.concatenate([np.c_[np.tile(o, (7, 1)), o + 5.0 * np.c_[np.cos(ang), np.sin(ang)]]
-                          for o in (o_a, o_b)])
-    alpha = cast_segments(space, seg, [(ray_filter(a.lidar_filter), 7),
-                                       (ray_filter(b.lidar_filter), 7)])
-    np.testing.assert_array_equal(np.where(alpha * 5.0 < 0.1, np.inf, alpha * 5.0),
-                                  np.concatenate(sep))
+    sep = [
+        cast_rays(space, o_a, ang, 5.0, 0.1, a.lidar_filter),
+        cast_rays(space, o_b, ang, 5.0, 0.1, b.lidar_filter),
+    ]
+    seg = np.concatenate(
+        [np.c_[np.tile(o, (7, 1)), o + 5.0 * np.c_[np.cos(ang), np.sin(ang)]] for o in (o_a, o_b)]
+    )
+    alpha = cast_segments(
+        space, seg, [(ray_filter(a.lidar_filter), 7), (ray_filter(b.lidar_filter), 7)]
+    )
+    np.testing.assert_array_equal(
+        np.where(alpha * 5.0 < 0.1, np.inf, alpha * 5.0), np.concatenate(sep)
+    )
     assert sep[0][3] == pytest.approx(0.8)  # a sees b's disc ...
     assert sep[1][3] == pytest.approx(1.5)  # ... b sees the obstacle, not its own disc
     with pytest.raises(ValueError):
@@ -112,8 +130,7 @@ def test_plan_reference_floats_match_the_coefficient_tables(degree):
             if c is None or (outside and r > 0):
                 assert not vec.any()
             else:
-                np.testing.assert_allclose(vec, pw[: degree + 1 - r] @ c[j], rtol=1e-12,
-                                           atol=1e-12)
+                np.testing.assert_allclose(vec, pw[: degree + 1 - r] @ c[j], rtol=1e-12, atol=1e-12)
         assert plan.at_xy(float(ts)) == tuple(np.concatenate([got.p, got.v, got.a, got.j]))
 
 
