@@ -36,7 +36,7 @@ class ConfigError(ValueError):
 class SafetyConfig:
     """How the safe regions and the dynamic limits enter the QP."""
 
-    mode: str = "samples"  # "samples": regions at the samples (the paper); "hull": whole segments
+    mode: str = "samples"  # "samples": regions at the samples (paper); "hull": whole segments
     hull_samples: int = 1  # hull mode: regions of this many samples per segment (0: all)
     hull_dyn: str = "samples"  # hull mode: limits at the samples, or "hull" (control points)
     regions: str = "corridor"  # static regions along the last plan ("corridor") or per sample
@@ -64,26 +64,25 @@ class CostConfig:
 class NeighbourConfig:
     """How predicted neighbours contract the safe regions (paper §Safe Region with other Robots)."""
 
-    # Rows only this far ahead: a prediction extrapolated further is wrong in a crowd where
-    # everyone reacts (<= 0: the whole horizon, the paper). from_model shortens it for discs.
-    horizon_s: float = 2.0
-    tilt_rad: float = 0.5  # every row turned by this, so head-on pairs both veer the same way
-    tilt_min_closing_mps: float = 0.1  # tilt only against neighbours closing faster than this
-    margin_m: float = 0.1  # added to each neighbour's footprint: prediction error
-    jerk_margin_factor: float = 1.0  # jerk-limited robots add this x |v| a_max / j_max, m
-    share: float = 0.5  # fraction of the free gap to a neighbour this robot may close
+    # A prediction extrapolated further is wrong in a crowd where everyone reacts; from_model
+    # shortens it for fast 2nd-order robots.
+    horizon_s: float = 2.0  # neighbour rows only this far ahead, s (<= 0: all, the paper)
+    # Head-on pairs then both veer the same way.
+    tilt_rad: float = 0.5  # every neighbour row turned clockwise by this, rad
+    tilt_min_closing_mps: float = 0.1  # tilt only against neighbours closing faster, m/s
+    margin_m: float = 0.1  # added to each neighbour's footprint for prediction error, m
+    jerk_margin_factor: float = 1.0  # jerk-limited robots add this x |v| a_max / j_max (m)
+    share: float = 0.5  # fraction of the free gap to a neighbour this robot may close, 0-1
     share_by_speed: bool = True  # split the gap by closing speed, else evenly
     slack_w: float = 1000.0  # > 0: neighbour rows soft (exact penalty) with this weight
-    # Hold each prediction where it would first touch this robot: the neighbour plans too.
-    hold_at_contact: bool = True
-    # Rows swept back to where a neighbour would be had it braked at this rate (the fleet's
-    # hardest), over the first window: a braking neighbour lags its extrapolated past (0: off).
-    brake_mps2: float = 2.5
-    brake_window_s: float = 0.5
-    # A plan this far inside its neighbour rows within yield_horizon_s is re-planned to come to
-    # rest: it cannot keep its share of the gap (0: off).
-    yield_intrusion_m: float = 0.05
-    yield_horizon_s: float = 1.0
+    # The neighbour plans too, and keeps its share of the gap.
+    hold_at_contact: bool = True  # hold each prediction where it would first touch this robot
+    # A braking neighbour lags its extrapolated past, so rows cover where it would stop.
+    brake_mps2: float = 2.5  # rows swept back to a stop at this rate (the fleet's hardest), m/s^2
+    brake_window_s: float = 0.5  # ... over this first part of the horizon, s (0: off)
+    # Such a plan cannot keep its share of the gap, and holding back meets every row.
+    yield_intrusion_m: float = 0.05  # a plan this deep in its neighbour rows comes to rest, m
+    yield_horizon_s: float = 1.0  # ... counted within this first part of the horizon, s
 
 
 @dataclass(frozen=True)
@@ -91,43 +90,41 @@ class RoundaboutConfig:
     """A clockwise pull round the place a crowd would meet (``planning.roundabout``), so a crowd
     turns one way instead of deadlocking in the middle."""
 
-    enabled: bool = True  # from_model turns it off for diff-drive and jerk-limited robots
-    horizon_s: float = 3.0  # how far ahead neighbours' constant-velocity runs are checked
-    # A neighbour counts while its run comes this close to this robot's straight run, so the
-    # whole crowd keeps the pull until each robot leaves the ring.
-    clear_m: float = 2.0
-    gap_m: float = 0.4  # ring sized to hold every counted robot this far apart
+    enabled: bool = True  # the pull on (from_model: off for diff-drive and jerk-limited)
+    horizon_s: float = 3.0  # how far ahead constant-velocity runs are checked, s
+    # Wide, so the whole crowd keeps the pull until each robot leaves the ring.
+    clear_m: float = 2.0  # a neighbour counts if its run comes this close to this one's, m
+    gap_m: float = 0.4  # ring sized to hold every counted robot this far apart, m
     min_conflicts: int = 2  # neighbours needed to form a ring
-    lead_s: float = 1.0  # the pull's soft goal, this far ahead at top speed
-    weight: float = 10.0  # the pull's weight
-    min_dist_m: float = 1.0  # no pull this close to the waypoint
+    lead_s: float = 1.0  # the pull's soft goal, this far ahead at top speed, s
+    weight: float = 10.0  # the pull's cost weight
+    min_dist_m: float = 1.0  # no pull this close to the waypoint, m
 
 
 @dataclass(frozen=True)
 class ArrivalConfig:
     """When the plan expects to reach its waypoints, and parking once it has."""
 
-    # Arrival estimate = trapezoid time x eta_slack; the goal is repeated every stay_step_s
-    # after it, so staying there is part of the cost and the estimate can be tight.
-    eta_slack: float = 1.1
-    stay_step_s: float = 0.5  # 0: the goal at the arrival and the horizon end only
-    min_lead_s: float = 0.3  # timed waypoints closer than this in time are treated as untimed
-    # At rest on the final waypoint with no neighbour within park_clearance_m over the
-    # horizon, the plan is the hold again without a QP: the QP's own answer there (False: QP).
-    park: bool = True
-    park_tol_m: float = 0.01
-    park_speed_mps: float = 0.01
-    park_clearance_m: float = 0.2
+    # The goal repeated after the arrival makes staying part of the cost, so the estimate can be
+    # tight without carrying the plan past the goal.
+    eta_slack: float = 1.1  # arrival estimate = trapezoidal profile time x this
+    stay_step_s: float = 0.5  # the goal again every this after the arrival, s (0: off)
+    min_lead_s: float = 0.3  # timed waypoints nearer than this in time count as untimed, s
+    # The QP's own answer there is that hold, so solving it costs CPU for nothing.
+    park: bool = True  # at rest on the final goal, reuse the hold without a QP
+    park_tol_m: float = 0.01  # ... when this close to the goal and to the last hold, m
+    park_speed_mps: float = 0.01  # ... and slower than this, m/s
+    park_clearance_m: float = 0.2  # ... and no neighbour predicted this close, m
 
 
 @dataclass(frozen=True)
 class FallbackConfig:
     """Reusing the previous plan when no QP solves, and the rows near the plan's start."""
 
-    prev_margin_s: float = 1.0  # the previous plan must still cover now + this
-    prev_tol_m: float = 0.15  # ... and start this close to the current position
-    prev_tol_mps: float = 0.3  # ... and velocity
-    guard_s: float = 0.25  # region rows this close to now are relaxed to the coasting point
+    prev_margin_s: float = 1.0  # the previous plan must still cover now + this, s
+    prev_tol_m: float = 0.15  # ... and pass this close to the current position, m
+    prev_tol_mps: float = 0.3  # ... and velocity, m/s
+    guard_s: float = 0.25  # region rows this close to now relax to what braking allows, s
 
 
 @dataclass(frozen=True)
@@ -142,20 +139,19 @@ class SolverConfig:
 class GuideConfig:
     """A guide point round mapped obstacles for a robot that stalled (``planning.guide``)."""
 
-    enabled: bool = True
-    after_s: float = 1.0  # standing still this long (sim s), off the goal, engages the guide
-    progress_s: float = 2.0  # ... or coming no closer to the next waypoint this long
-    max_age_s: float = 0.5  # a guide point from the preparation thread stays in use this long
-    cell_m: float = 0.1  # grid resolution
-    window_m: float = 4.0  # half side of the square window around the robot
-    clearance_m: float = 0.1  # kept from obstacles beyond the robot's radius
-    look_m: float = 3.0  # how far along the straight line a blockage counts
+    enabled: bool = True  # use the guide point when stalled
+    after_s: float = 1.0  # standing still this long off the goal engages the guide, s
+    progress_s: float = 2.0  # ... or coming no closer to the next waypoint this long, s
+    max_age_s: float = 0.5  # a guide point stays in use this long after it was computed, s
+    cell_m: float = 0.1  # grid resolution, m
+    window_m: float = 4.0  # half side of the square grid window around the robot, m
+    clearance_m: float = 0.1  # kept from obstacles beyond the robot's radius, m
+    look_m: float = 3.0  # how far along the straight line a blockage counts, m
     left_cost: float = 0.05  # extra relative cost of cells left of the line: a fixed tie-break
-    # The point is at least this far along the path, even where the path, hugging the margin
-    # round a corner, is visible only a cell or two ahead.
-    min_ahead_m: float = 1.0
-    standing_mps: float = 0.05  # neighbours slower than this for standing_s are obstacles too
-    standing_s: float = 1.0
+    # A path hugging the margin round a corner is visible only a cell or two ahead.
+    min_ahead_m: float = 1.0  # the guide point at least this far along the path, m
+    standing_mps: float = 0.05  # neighbours slower than this for standing_s are obstacles, m/s
+    standing_s: float = 1.0  # ... over this long, s
 
 
 SECTIONS = {
@@ -176,24 +172,24 @@ MODEL_FIELDS = ("order", "radius_m", "v_max_mps", "a_max_mps2", "j_max_mps3", "g
 class PlannerConfig:
     """One robot's planner parameters; ``from_model`` fills the robot's figures from its model."""
 
-    order: int = 2  # the robot's order: 2 accelerates, 3+ is jerk-limited
-    radius_m: float = 0.2  # footprint radius
-    v_max_mps: float = 1.0
-    a_max_mps2: float = 2.0
-    j_max_mps3: float | None = None  # orders >= 3 only
-    goal_tol_m: float = 0.1  # at a waypoint within this
-    sensing_range_m: float = 3.5  # the LiDAR's range: map obstacles this far out shape regions
-    horizon_s: float = 4.0  # planning horizon, a multiple of segment_s
-    segment_s: float = 1.0  # B-spline knot span
-    tau_s: float = 0.1  # sample spacing of regions and limits
-    safety: SafetyConfig = field(default_factory=SafetyConfig)
-    cost: CostConfig = field(default_factory=CostConfig)
-    neighbours: NeighbourConfig = field(default_factory=NeighbourConfig)
-    roundabout: RoundaboutConfig = field(default_factory=RoundaboutConfig)
-    arrival: ArrivalConfig = field(default_factory=ArrivalConfig)
-    fallback: FallbackConfig = field(default_factory=FallbackConfig)
-    solver: SolverConfig = field(default_factory=SolverConfig)
-    guide: GuideConfig = field(default_factory=GuideConfig)
+    order: int = 2  # derivative the robot commands: 2 acceleration, 3+ jerk-limited
+    radius_m: float = 0.2  # footprint radius, m
+    v_max_mps: float = 1.0  # speed limit, m/s
+    a_max_mps2: float = 2.0  # acceleration limit, m/s^2
+    j_max_mps3: float | None = None  # jerk limit, m/s^3 (orders >= 3 only)
+    goal_tol_m: float = 0.1  # a waypoint is reached within this, m
+    sensing_range_m: float = 3.5  # the LiDAR's range: half side of the region box, m
+    horizon_s: float = 4.0  # planning horizon, a multiple of segment_s, s
+    segment_s: float = 1.0  # B-spline knot span, s
+    tau_s: float = 0.1  # spacing of the samples that carry regions and limits, s
+    safety: SafetyConfig = field(default_factory=SafetyConfig)  # section
+    cost: CostConfig = field(default_factory=CostConfig)  # section
+    neighbours: NeighbourConfig = field(default_factory=NeighbourConfig)  # section
+    roundabout: RoundaboutConfig = field(default_factory=RoundaboutConfig)  # section
+    arrival: ArrivalConfig = field(default_factory=ArrivalConfig)  # section
+    fallback: FallbackConfig = field(default_factory=FallbackConfig)  # section
+    solver: SolverConfig = field(default_factory=SolverConfig)  # section
+    guide: GuideConfig = field(default_factory=GuideConfig)  # section
 
     def __post_init__(self) -> None:
         if self.order < 1 or self.order > 7:

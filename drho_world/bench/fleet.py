@@ -313,8 +313,10 @@ def format_table(summaries: list[dict]) -> str:
 
 
 def bench_json(rows: list[dict]) -> dict:
-    """``{"runs": [row, ...], "summary": [per scenario, ..., all]}``."""
-    return {"runs": rows, "summary": aggregate(rows)}
+    """``{"machine", "commit", "runs": [row, ...], "summary": [per scenario, ..., all]}``."""
+    from drho_world.bench.provenance import commit, machine
+
+    return {"machine": machine(), "commit": commit(), "runs": rows, "summary": aggregate(rows)}
 
 
 # ---------------------------------------------------------------------------------------------

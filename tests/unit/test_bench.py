@@ -293,3 +293,25 @@ def test_cli_argument_errors_exit_2(tmp_path, capsys):
     assert bench_cmd.run(_args(["literature", "--list", "--seeds", "2"]), runner=never) == 0
     listed = capsys.readouterr().out.split("\n")
     assert any(ln.startswith("random-swap-10-s1") for ln in listed) and never.calls == []
+
+
+def test_the_bench_json_names_its_machine_and_commit_and_reports_as_markdown(tmp_path):
+    from drho_world.bench.report import END, ReportError, main, markdown, replace_table
+
+    rows = [make_row(plan_runs(["circle-4"])[0], 0, canned(makespan=9.0))]
+    doc = json.loads(json.dumps(bench_json(rows)))
+    assert "cores" in doc["machine"]
+    table = markdown(doc)
+    assert f"Commit: {doc['commit'] or 'not recorded'}" in table
+    assert "| circle-4 | 1 | 1/1 | 0 | 0.100 | 9.0 | 8.0 | 1.12 | 0 |" in table
+    docs = tmp_path / "b.md"
+    docs.write_text("# B\n<!-- bench-table: x -->\nold table\n")
+    once = replace_table(docs.read_text(), table)
+    assert "old table" in once and END in once
+    twice = replace_table(once, table.replace("circle-4", "circle-5"))
+    assert "circle-5" in twice and "| circle-4 |" not in twice and "old table" in twice
+    with pytest.raises(ReportError, match="missing"):
+        markdown({"runs": []})
+    bad = tmp_path / "bad.json"
+    bad.write_text("{")
+    assert main([str(bad)]) == 2
