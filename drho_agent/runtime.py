@@ -54,9 +54,7 @@ class RuntimeOptions:
     regions_wait_s: float = 0.03  # wall s the feedback waits for a region rebuild it asked for
     # Scans wait (the newest kept) until the feedback thread has run this many cycles: before,
     # the neighbours' first states may not be in, and a neighbour the scan sees but the tracker
-    # does not know is mapped as an obstacle for good (measured: at 0.12 s into circle-16 one
-    # agent mapped 3 of its neighbours at their starts, replayed from the recording: 6 with no
-    # tracks at all, none with all 15).
+    # does not know is mapped as an obstacle for good.
     map_after_cycles: int = 3
 
 

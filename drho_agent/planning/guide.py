@@ -14,9 +14,7 @@ along it when that is farther. The runtime's preparation thread recomputes it as
 moves, and while the line is blocked the planner aims at it
 *instead of* the waypoint: as an intermediate waypoint before the goal it still left the plan's
 end pulled toward the goal, and the regions of the late samples, seeded by that end, kept the
-plan's tail pinned to the face even after the robot had rounded the corner (measured in closed
-loop, 14 scenes with a wall, boxes, a circle across the line, orders 2 and 4: without a guide 8
-stalled; with the guide as an intermediate waypoint 5; with the guide as the target none).
+plan's tail pinned to the face even after the robot had rounded the corner.
 
 The runtime asks for a guide point only after the robot has stood still short of its goal
 (``StallTrigger``): where the local planner flows, aiming at a guide point is slower. Neighbours
@@ -171,9 +169,8 @@ def standing_discs(tracks, cfg: GuideConfig = DEFAULT_GUIDE) -> list[Circle]:
     to the pull, held the robot behind it as a wall face would (an intersection-aerial-13 fleet:
     a neo stood 10 s against an arm's wall behind a firefly parked at its goal, its own goal 3 m
     beyond). A moving neighbour is left to the planner's rows (where it will be is not where it
-    is), and so is one slowed a moment in a crowd: counted by one state under 0.15 m/s, every
-    slow robot of a jam sent the guide's paths round it (headless intersection-aerial-13: 8 of
-    13 reached, against 12; with this rule, 12 at the same arrival times)."""
+    is), and so is one slowed a moment in a crowd: counted by one slow state, every slow robot of
+    a jam would send the guide's paths round it."""
     out = []
     for tr in tracks:
         t, p, v, _ = tr.window()
