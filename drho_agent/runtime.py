@@ -26,11 +26,12 @@ from dataclasses import dataclass
 import numpy as np
 
 from drho_agent.inbox import Inbox
-from drho_agent.planning.step import PlanStep
+from drho_agent.planning.step import PlanStep, goal_refusal
 from protocol import (
     Clock,
     Diag,
     Goal,
+    GoalAck,
     Keys,
     Odom,
     ProtocolError,
@@ -40,6 +41,11 @@ from protocol import (
     decode,
     encode,
 )
+
+# Sim s between repeats of the goal the agent plans to.
+ACK_PERIOD_S = 1.0
+# Goal ids whose answers are kept, to answer a re-sent goal the same way.
+MAX_ANSWERS = 64
 
 
 @dataclass
@@ -105,6 +111,13 @@ class AgentRuntime:
         self._static_t = -1e9  # sim time the preparation thread last built regions for
         self._neighbours: list = []
         self._prep_ms = 0.0
+        # The goal planned to (id, waypoints; id 0: the scenario's), the answers given to goal
+        # ids (a sender re-sends until it hears one), and the map's shapes for the feedback
+        # thread's goal check (a snapshot the preparation thread replaces whole).
+        self._active_goal: tuple[int, tuple] = (0, tuple(robot.waypoints))
+        self._answers: dict[int, tuple[bool, str]] = {}
+        self._ack_t = -math.inf
+        self._map_shapes: tuple = ()
         self._threads: list[threading.Thread] = []
         self._subs: list = []
         self._clock_sub = None  # declared only while odometry is overdue (see _watch_clock)
@@ -173,6 +186,9 @@ class AgentRuntime:
             # recorder). It is put after the trajectory, so a wait never delays a plan.
             "diag": self.session.declare_publisher(
                 k.diag(self.name), congestion_control=zenoh.CongestionControl.BLOCK
+            ),
+            "goal_ack": self.session.declare_publisher(
+                k.goal_ack(self.name), congestion_control=zenoh.CongestionControl.BLOCK
             ),
         }
         # Only odometry wakes the feedback thread (it waits for the odometry that crosses a cycle
@@ -291,6 +307,7 @@ class AgentRuntime:
                     self.perception_params,
                     **kwargs,
                 )
+                self._map_shapes = tuple(self.local_map.obstacles())
             # Regions along the last plan, for the sample times of the next feedback cycle.
             t_next = self._next_cycle_s if self._next_cycle_s is not None else odom.msg.stamp
             times = sample_times(t_next, self.cfg)
@@ -390,7 +407,7 @@ class AgentRuntime:
         self._neighbours = list(tracks)
         goal = self.inbox.take("goal")
         if goal is not None:
-            self.step.set_goal(goal.msg.waypoints)
+            self._answer_goal(goal.msg, o)
         self._await_regions()
         static = self._static
         result = self.step.cycle(
@@ -412,10 +429,46 @@ class AgentRuntime:
                 self._prep_req += 1
                 self._prep_cond.notify_all()
         self._pubs["state"].put(encode(State(stamp=o.stamp, p=o.p, v=o.v, a=o.a, size=self.size)))
+        if o.stamp - self._ack_t >= ACK_PERIOD_S:  # for late joiners: the world, a recorder
+            self._publish_ack(o.stamp, self._active_goal[0], True, "")
         self._pubs["diag"].put(
             encode(self._diag(o.stamp, result, feedback_ms, latency_ms, len(tracks)))
         )
         self.cycles += 1
+
+    def _answer_goal(self, goal: Goal, o: Odom) -> None:
+        """Plan to ``goal`` unless it is refused, and say which (a ``GoalAck``). A re-sent goal
+        gets its first answer again and is not re-applied over a newer one."""
+        if goal.id and goal.id in self._answers:
+            accepted, reason = self._answers[goal.id]
+        else:
+            reason = goal_refusal(goal.waypoints, o.p, self._map_shapes) or ""
+            accepted = not reason
+            if accepted:
+                self.step.set_goal(goal.waypoints)
+                self._active_goal = (goal.id, tuple(goal.waypoints))
+            else:
+                print(
+                    f"drho-agent {self.name}: goal {goal.id} refused: {reason}",
+                    file=self.log,
+                    flush=True,
+                )
+            if goal.id:
+                self._answers[goal.id] = (accepted, reason)
+                while len(self._answers) > MAX_ANSWERS:
+                    self._answers.pop(next(iter(self._answers)))
+        self._publish_ack(o.stamp, goal.id, accepted, reason)
+
+    def _publish_ack(self, stamp: float, goal_id: int, accepted: bool, reason: str) -> None:
+        ack = GoalAck(
+            stamp=stamp,
+            id=goal_id,
+            accepted=accepted,
+            reason=reason,
+            waypoints=self._active_goal[1],
+        )
+        self._pubs["goal_ack"].put(encode(ack))
+        self._ack_t = stamp
 
     def _await_regions(self) -> None:
         """Wait (at most ``regions_wait_s`` wall) for the region rebuild asked for by an earlier

@@ -36,6 +36,8 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
+import numpy as np
+
 import protocol
 from protocol import Keys, ProtocolError
 
@@ -221,6 +223,20 @@ def _wildcard_key(key: str) -> str:
 
 def _stderr_line(line: str) -> None:
     print(line, file=sys.stderr, flush=True)
+
+
+def same_waypoints(a, b) -> bool:
+    """Whether two waypoint lists are the same goal (positions, times and velocities)."""
+    if len(a) != len(b):
+        return False
+    for wa, wb in zip(a, b, strict=True):
+        if not np.allclose(wa.p, wb.p, rtol=0.0, atol=1e-9) or wa.t != wb.t:
+            return False
+        if (wa.v is None) != (wb.v is None) or (
+            wa.v is not None and not np.allclose(wa.v, wb.v, rtol=0.0, atol=1e-9)
+        ):
+            return False
+    return True
 
 
 @dataclass
@@ -449,8 +465,11 @@ class WorldNode:
         self._decls.append(
             self.session.declare_subscriber(f"{k.prefix}/robot/*/traj", self._on_traj)
         )
+        # The world judges arrival against the goal each agent says it plans to, not against
+        # what was sent on robot/<name>/goal: a goal the agent never heard or refused must not
+        # move the finish line.
         self._decls.append(
-            self.session.declare_subscriber(f"{k.prefix}/robot/*/goal", self._on_goal)
+            self.session.declare_subscriber(f"{k.prefix}/robot/*/goal_ack", self._on_goal_ack)
         )
         self._decls.append(self.session.declare_queryable(k.world_map(), self._on_map_query))
         self._decls.append(
@@ -501,8 +520,12 @@ class WorldNode:
     def _on_traj(self, sample) -> None:
         self._on_inbound(sample, protocol.Trajectory, self.mailbox.put_traj)
 
-    def _on_goal(self, sample) -> None:
-        self._on_inbound(sample, protocol.Goal, self.mailbox.put_goal)
+    def _on_goal_ack(self, sample) -> None:
+        def put(name: str, ack: protocol.GoalAck) -> None:
+            if ack.waypoints:  # the waypoints the agent plans to now, accepted or not
+                self.mailbox.put_goal(name, protocol.Goal(stamp=ack.stamp, waypoints=ack.waypoints))
+
+        self._on_inbound(sample, protocol.GoalAck, put)
 
     def _on_alive(self, sample) -> None:
         import zenoh
@@ -561,10 +584,12 @@ class WorldNode:
             if name in self._robot_set and was != alive and self.opts.lockstep:
                 self._log(f"agent {name} {'up' if alive else 'gone'} at t={self.sim.t:.3f}s")
         for name, goal in box.goals.items():
+            if same_waypoints(self.sim.waypoints(name), goal.waypoints):
+                continue  # the agent repeats its active goal every second
             try:
                 self.sim.set_goal(name, goal)
             except self._sim_error as exc:
-                self.drops.drop(f"robot/{name}/goal", "rejected by the sim", str(exc))
+                self.drops.drop(f"robot/{name}/goal_ack", "rejected by the sim", str(exc))
         for name, traj in box.trajs.items():
             # An answer counts for lockstep even when the sim rejects it: waiting longer for the
             # same agent would not give a better one.

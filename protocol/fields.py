@@ -149,6 +149,8 @@ class Array(Kind):
     ``shape`` is a tuple where ``None`` is a free dimension, e.g. ``(2,)`` for a 2-vector or
     ``(None, 2)`` for m x 2 points; ``min_rows``/``max_rows`` bound the first free dimension.
     ``allow_inf`` lets +/-inf through (LiDAR "no return"); NaN is always rejected for floats.
+    ``bounds``: every finite value within ``[lo, hi]``: a well-formed but absurd value (a
+    position of 1e300 m) is as unusable to a receiver as a malformed one.
     """
 
     dtype: str = "<f8"
@@ -156,6 +158,7 @@ class Array(Kind):
     min_rows: int = 0
     max_rows: int = 1_000_000
     allow_inf: bool = False
+    bounds: tuple[float, float] | None = None
     doc: str = ""
 
     def pack(self, value: Any) -> bytes:
@@ -210,12 +213,24 @@ class Array(Kind):
             vals = struct.unpack(f"{fmt[0]}{size}{fmt[1]}", raw)
             if not all(map(math.isfinite, vals)):
                 self._reject_nonfinite(any(map(math.isnan, vals)), field)
+            if self.bounds is not None:
+                lo, hi = self.bounds
+                if not all(lo <= x <= hi for x in vals if math.isfinite(x)):
+                    self._reject_bounds(field)
             return np.array(vals, dtype=native).reshape(shape)
         arr = np.frombuffer(raw, dtype=dt).astype(native).reshape(shape)
         # One finiteness pass in the common case; NaN vs inf is told apart only on a defect.
         if not np.isfinite(arr).all():
             self._reject_nonfinite(bool(np.isnan(arr).any()), field)
+        if self.bounds is not None and arr.size:
+            finite = arr[np.isfinite(arr)] if self.allow_inf else arr
+            if finite.size and (finite.min() < self.bounds[0] or finite.max() > self.bounds[1]):
+                self._reject_bounds(field)
         return arr
+
+    def _reject_bounds(self, field: str) -> None:
+        lo, hi = self.bounds
+        raise ProtocolError(f"{field}: expected values within [{lo:g}, {hi:g}]", field)
 
     def _reject_nonfinite(self, has_nan: bool, field: str) -> None:
         if has_nan:

@@ -74,6 +74,10 @@ class Keys:
     def goal(self, name: str) -> str:
         return self.robot(name, "goal")
 
+    def goal_ack(self, name: str) -> str:
+        """The agent's answer to a goal, and the goal it plans to (the world follows it)."""
+        return self.robot(name, "goal_ack")
+
     def diag(self, name: str) -> str:
         return self.robot(name, "diag")
 
@@ -114,6 +118,7 @@ _ROBOT_TYPES = {
     "scan": "Scan",
     "traj": "Trajectory",
     "goal": "Goal",
+    "goal_ack": "GoalAck",
     "diag": "Diag",
 }
 

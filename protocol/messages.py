@@ -13,6 +13,7 @@ import numpy as np
 
 from protocol.fields import (
     Array,
+    Bool,
     Float,
     Int,
     ListOf,
@@ -21,9 +22,20 @@ from protocol.fields import (
     Str,
 )
 
-PROTOCOL_VERSION = 1
+PROTOCOL_VERSION = 2
 
-STAMP = Float(min=0.0, doc="sim time, s")
+# Plausibility bounds: values no robot of any model can have. A well-formed message outside
+# them is dropped and counted like a malformed one.
+MAX_SIM_S = 1e7  # sim time, s (115 days)
+MAX_POS_M = 1e4  # any coordinate, m
+MAX_SPEED_MPS = 50.0  # any velocity component, m/s
+MAX_ACC_MPS2 = 1000.0  # any acceleration component (contacts read as impulses), m/s^2
+MAX_SIZE_M = 10.0  # any size number, m
+
+STAMP = Float(min=0.0, max=MAX_SIM_S, doc="sim time, s")
+POS = Array("<f8", (2,), bounds=(-MAX_POS_M, MAX_POS_M), doc="position, m")
+VEL = Array("<f8", (2,), bounds=(-MAX_SPEED_MPS, MAX_SPEED_MPS), doc="velocity, m/s")
+ACC = Array("<f8", (2,), bounds=(-MAX_ACC_MPS2, MAX_ACC_MPS2), doc="acceleration, m/s^2")
 VEC2 = Array("<f8", (2,))
 
 # Bounds keep a hostile or broken sender from making a receiver allocate without limit.
@@ -54,10 +66,17 @@ class State:
     size: np.ndarray
     FIELDS = {
         "stamp": STAMP,
-        "p": Array("<f8", (2,), doc="position, m"),
-        "v": Array("<f8", (2,), doc="velocity, m/s"),
-        "a": Array("<f8", (2,), doc="acceleration, m/s^2"),
-        "size": Array("<f8", (None,), min_rows=1, max_rows=3, doc="size numbers, m"),
+        "p": POS,
+        "v": VEL,
+        "a": ACC,
+        "size": Array(
+            "<f8",
+            (None,),
+            min_rows=1,
+            max_rows=3,
+            bounds=(1e-3, MAX_SIZE_M),
+            doc="size numbers, m",
+        ),
     }
 
 
@@ -73,9 +92,9 @@ class Odom:
     yaw_rate: float
     FIELDS = {
         "stamp": STAMP,
-        "p": Array("<f8", (2,), doc="position, m"),
-        "v": Array("<f8", (2,), doc="velocity, m/s"),
-        "a": Array("<f8", (2,), doc="acceleration, m/s^2"),
+        "p": POS,
+        "v": VEL,
+        "a": ACC,
         "yaw": Float(doc="heading, rad"),
         "yaw_rate": Float(doc="heading rate, rad/s"),
     }
@@ -124,7 +143,14 @@ class Trajectory:
         "t0": Float(doc="start of the valid span, s"),
         "dt_knot": Float(min=1e-3, max=100.0, doc="segment duration, s"),
         "degree": Int(min=1, max=9),
-        "ctrl": Array("<f8", (None, 2), min_rows=2, max_rows=MAX_CTRL, doc="control points, m"),
+        "ctrl": Array(
+            "<f8",
+            (None, 2),
+            min_rows=2,
+            max_rows=MAX_CTRL,
+            bounds=(-MAX_POS_M, MAX_POS_M),
+            doc="control points, m",
+        ),
     }
 
     def __post_init__(self) -> None:
@@ -143,21 +169,53 @@ class Waypoint:
     t: float | None = None
     v: np.ndarray | None = None
     FIELDS = {
-        "p": Array("<f8", (2,), doc="position, m"),
-        "t": Optional(Float(doc="desired arrival sim time, s")),
-        "v": Optional(Array("<f8", (2,), doc="velocity at the waypoint, m/s")),
+        "p": POS,
+        "t": Optional(Float(min=0.0, max=MAX_SIM_S, doc="desired arrival sim time, s")),
+        "v": Optional(
+            Array(
+                "<f8",
+                (2,),
+                bounds=(-MAX_SPEED_MPS, MAX_SPEED_MPS),
+                doc="velocity at the waypoint, m/s",
+            )
+        ),
     }
 
 
 @dataclass(eq=False)
 class Goal:
-    """A new waypoint list for one robot; replaces the current one."""
+    """A new waypoint list for one robot; replaces the current one. ``id`` names it in the
+    agent's ``GoalAck`` (0: no acknowledgement asked for)."""
 
     stamp: float
     waypoints: tuple
+    id: int = 0
     FIELDS = {
         "stamp": STAMP,
         "waypoints": ListOf(Record(Waypoint), min_len=1, max_len=256),
+        "id": Int(min=0, max=2**53, doc="the sender's goal id"),
+    }
+
+
+@dataclass(eq=False)
+class GoalAck:
+    """An agent's answer to a ``Goal``, and, repeated every second, the goal it plans to.
+
+    ``accepted``: the waypoints it now plans to (the world judges arrival against these);
+    otherwise ``reason`` says why it kept its previous ones. ``id`` 0: the scenario's waypoints.
+    """
+
+    stamp: float
+    id: int
+    accepted: bool
+    reason: str
+    waypoints: tuple
+    FIELDS = {
+        "stamp": STAMP,
+        "id": Int(min=0, max=2**53, doc="id of the goal answered, or of the active one"),
+        "accepted": Bool(doc="whether the robot plans to these waypoints now"),
+        "reason": Str(max_len=200, doc="why a goal was refused ('' when accepted)"),
+        "waypoints": ListOf(Record(Waypoint), min_len=0, max_len=256),
     }
 
 
@@ -308,5 +366,5 @@ class Event:
 
 MESSAGE_TYPES: dict[str, type] = {
     cls.__name__: cls
-    for cls in (Clock, State, Odom, Scan, Trajectory, Goal, Diag, Truth, Map, Event)
+    for cls in (Clock, State, Odom, Scan, Trajectory, Goal, GoalAck, Diag, Truth, Map, Event)
 }

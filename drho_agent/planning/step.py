@@ -16,9 +16,30 @@ from drho_agent.planning.config import PlannerConfig
 from drho_agent.planning.guide import StallTrigger, guide_point, standing_discs
 from drho_agent.planning.planner import Planner, PlanResult, WaypointQueue
 from protocol import Waypoint
+from protocol.geometry import signed_distance
 
 # Stalled: slower than this fraction of the robot's top speed (0.022-0.15 m/s by model).
 STALL_SPEED_FRACTION = 0.1
+# A waypoint farther than this from the robot is refused: no run of a local planner gets there.
+MAX_GOAL_RANGE_M = 1000.0
+
+
+def goal_refusal(
+    waypoints: Sequence[Waypoint], p, shapes: Sequence = (), max_range_m: float = MAX_GOAL_RANGE_M
+) -> str | None:
+    """Why a new goal cannot be planned to, or None: a waypoint out of range of the robot at
+    ``p`` (m), or one inside a shape of its local map (``shapes``). Only what the robot knows
+    counts: a goal inside an obstacle it has not seen yet is found out on the way."""
+    p = np.asarray(p, float)
+    for i, wp in enumerate(waypoints):
+        q = np.asarray(wp.p, float)
+        d = float(np.hypot(*(q - p)))
+        if d > max_range_m:
+            return f"waypoint {i} is {d:.0f} m away (at most {max_range_m:g} m)"
+        for s in shapes:
+            if signed_distance(s, q) < 0.0:
+                return f"waypoint {i} ({q[0]:.2f}, {q[1]:.2f}) lies inside a mapped obstacle"
+    return None
 
 
 class PlanStep:

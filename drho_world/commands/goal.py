@@ -10,6 +10,7 @@ import time
 from protocol.transport import add_transport_args
 
 EXIT_OK, EXIT_FAILED, EXIT_USAGE = 0, 1, 2
+RESEND_S = 0.5  # wall s between re-sends of the goal until its agent answers
 
 
 def _finite(text: str) -> float:
@@ -29,8 +30,10 @@ def register(sub) -> None:
         description=(
             "Publish one Goal with a single waypoint on drho/<NS>/robot/NAME/goal; it replaces "
             "the robot's waypoint list (its agent replans, the world judges 'reached' against "
-            "it). Stamped with the world's current sim time when a clock is heard. Exit 0 once "
-            "delivered to a subscriber, 1 if nobody subscribed within --wait."
+            "the goal the agent acknowledges). Stamped with the world's current sim time when "
+            "a clock is heard; re-sent every 0.5 s until the robot's agent answers on "
+            "robot/NAME/goal_ack. Exit 0 once the agent accepted it, 1 if it refused it (the "
+            "reason is printed) or did not answer within --wait, 2 on a usage error."
         ),
     )
     p.add_argument("name", help="robot name")
@@ -57,9 +60,9 @@ def register(sub) -> None:
     p.add_argument(
         "--wait",
         type=_finite,
-        default=3.0,
+        default=5.0,
         metavar="S",
-        help="wall seconds to wait for a subscriber to the goal key (default: 3)",
+        help="wall seconds to wait for the agent's answer (default: 5)",
     )
     add_transport_args(p, hub=False)
     p.set_defaults(func=run)
@@ -70,10 +73,13 @@ def _err(msg: str) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    import secrets
+
     import numpy as np
     import zenoh
 
-    from protocol import Clock, Goal, Keys, ProtocolError, Waypoint, decode, encode
+    from protocol import Clock, Goal, GoalAck, Keys, ProtocolError, Waypoint, decode, encode
+    from protocol.messages import MAX_POS_M
     from protocol.transport import TransportError, open_session, options_from_args
 
     try:
@@ -85,46 +91,64 @@ def run(args: argparse.Namespace) -> int:
     if args.t is not None and args.t < 0:
         _err(f"--t: expected a sim time >= 0, got {args.t}")
         return EXIT_USAGE
+    if max(abs(args.x), abs(args.y)) > MAX_POS_M:
+        _err(f"X Y: expected coordinates within +-{MAX_POS_M:g} m, got ({args.x:g}, {args.y:g})")
+        return EXIT_USAGE
     try:
         session = open_session(options_from_args(args))
     except TransportError as exc:
         _err(str(exc))
         return EXIT_FAILED
+    goal_id = 1 + secrets.randbelow(2**53 - 1)
+    answer: list = []
+    stamp = 0.0
     try:
         clock = session.declare_subscriber(keys.clock(), zenoh.handlers.RingChannel(1))
+
+        def on_ack(sample) -> None:
+            try:
+                ack = decode(GoalAck, sample.payload.to_bytes())
+            except ProtocolError:
+                return
+            if ack.id == goal_id:
+                answer.append(ack)
+
+        acks = session.declare_subscriber(keys.goal_ack(args.name), on_ack)
         pub = session.declare_publisher(key, congestion_control=zenoh.CongestionControl.BLOCK)
+        wp = Waypoint(
+            p=np.array([args.x, args.y]), t=args.t, v=None if args.v is None else np.array(args.v)
+        )
         deadline = time.monotonic() + max(0.0, args.wait)
-        while not pub.matching_status.matching and time.monotonic() < deadline:
-            time.sleep(0.02)
-        matched = pub.matching_status.matching
-        stamp = 0.0
-        clock_deadline = time.monotonic() + (0.5 if matched else 0.0)
-        while True:
+        next_put = 0.0
+        # Re-sent until the agent answers: a put reaches only the peers this session is linked
+        # to so far, and the link to the agent may still be forming.
+        while not answer and time.monotonic() < deadline:
             sample = clock.try_recv()
             if sample is not None:
                 try:
                     stamp = decode(Clock, sample.payload.to_bytes()).stamp
                 except ProtocolError:
                     pass
-                break
-            if time.monotonic() >= clock_deadline:
-                break
+            if time.monotonic() >= next_put:
+                pub.put(encode(Goal(stamp=stamp, waypoints=(wp,), id=goal_id)))
+                next_put = time.monotonic() + RESEND_S
             time.sleep(0.01)
-        wp = Waypoint(
-            p=np.array([args.x, args.y]), t=args.t, v=None if args.v is None else np.array(args.v)
-        )
-        pub.put(encode(Goal(stamp=stamp, waypoints=(wp,))))
-        time.sleep(0.2)  # let the put leave before the session closes
         pub.undeclare()
+        acks.undeclare()
         clock.undeclare()
     finally:
         session.close()
     where = f"({args.x:g}, {args.y:g})" + (f" at t={args.t:g}s" if args.t is not None else "")
-    if not matched:
+    if not answer:
         _err(
-            f"published goal {where} on {key}, but nobody subscribed within {args.wait:g} s "
-            "(is the run going, with this namespace and transport?)"
+            f"goal {where} for {args.name}: no answer from its agent within {args.wait:g} s "
+            f"on {keys.goal_ack(args.name)} (is the run going, with this namespace and "
+            "transport?)"
         )
         return EXIT_FAILED
-    print(f"goal {where} sent to {args.name} (sim t={stamp:.2f}s)")
+    ack = answer[0]
+    if not ack.accepted:
+        _err(f"goal {where} refused by {args.name}: {ack.reason}")
+        return EXIT_FAILED
+    print(f"goal {where} accepted by {args.name} (sim t={ack.stamp:.2f}s)")
     return EXIT_OK

@@ -195,3 +195,64 @@ def test_agent_survives_garbage_and_counts_it(procs, tmp_path, ns, port, zsessio
     assert dropped["robot/a/diag"] >= 80
     assert dropped["robot/b/diag"] >= 40
     assert rc == 0
+
+
+def _goal(procs, ns, port, name, x, y, tag):
+    return procs.start(
+        "goal",
+        name,
+        str(x),
+        str(y),
+        "--namespace",
+        ns,
+        "--connect",
+        f"tcp/127.0.0.1:{port}",
+        "--wait",
+        "20",
+        name=f"goal-{name}-{tag}",
+    )
+
+
+def test_goal_storm_every_robot_reaches_its_last_goal(procs, tmp_path, ns, port, zsession_factory):
+    # Every robot's goal replaced twice mid-run by separate goal processes, each waiting for
+    # its agent's acknowledgement; the world judges arrival against what the agents plan to.
+    proc, s, clock = start_swap_with_session(procs, tmp_path, ns, port, zsession_factory, 1.0)
+    first = {"a": (0.0, 2.0), "b": (0.0, -2.0)}
+    last = {"a": (-1.5, 1.5), "b": (1.5, -1.5)}
+    for tag, goals in (("first", first), ("last", last)):
+        tools = [_goal(procs, ns, port, n, x, y, tag) for n, (x, y) in goals.items()]
+        for t in tools:
+            assert t.wait(60) == 0, procs.output(t)
+            out, _ = procs.output(t)
+            assert "accepted by" in out
+    rc, out, err = finish(procs, proc)
+    report = inspect_file(str(tmp_path / "run.mcap"))
+    assert_clean_success(report, out, err)
+    final = None
+    for m in RunFile(str(tmp_path / "run.mcap")).messages({"world/truth"}):
+        final = m.decode()
+    for name, goal in last.items():
+        i = list(final.names).index(name)
+        np.testing.assert_allclose(final.goal[i], goal)
+        assert np.linalg.norm(final.p[i] - np.array(goal)) < 0.25
+    acks = {}
+    for m in RunFile(str(tmp_path / "run.mcap")).messages({"robot/a/goal_ack", "robot/b/goal_ack"}):
+        ack = m.decode()
+        acks.setdefault(m.key.split("/")[1], set()).add(ack.id)
+    assert all(len(ids - {0}) == 2 for ids in acks.values()), acks  # both goals acknowledged
+    assert rc == 0
+
+
+def test_a_goal_out_of_range_is_refused_and_the_robot_keeps_its_own(
+    procs, tmp_path, ns, port, zsession_factory
+):
+    proc, s, clock = start_swap_with_session(procs, tmp_path, ns, port, zsession_factory, 1.0)
+    t = _goal(procs, ns, port, "a", 5000, 0, "far")
+    assert t.wait(60) == 1
+    _, err = procs.output(t)
+    assert "refused by a: waypoint 0 is" in err and "m away" in err, err
+    usage = _goal(procs, ns, port, "a", 1e6, 0, "absurd")
+    assert usage.wait(30) == 2  # outside what the protocol carries: refused before sending
+    rc, out, err = finish(procs, proc)
+    assert_clean_success(inspect_file(str(tmp_path / "run.mcap")), out, err)
+    assert rc == 0

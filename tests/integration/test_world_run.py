@@ -446,6 +446,21 @@ def test_goal_command_changes_the_goal_the_world_judges(
     keys = Keys(ns)
     truth = Stream(s, keys.truth(), protocol.Truth)
     goals = Stream(s, keys.goal("a"), protocol.Goal)
+    # This session plays robot a's agent: it acknowledges each goal, and the world follows
+    # the acknowledged goal, not the one sent.
+    ack_pub = s.declare_publisher(keys.goal_ack("a"))
+
+    def ack(sample):
+        g = protocol.decode(protocol.Goal, sample.payload.to_bytes())
+        ack_pub.put(
+            protocol.encode(
+                protocol.GoalAck(
+                    stamp=g.stamp, id=g.id, accepted=True, reason="", waypoints=g.waypoints
+                )
+            )
+        )
+
+    s.declare_subscriber(keys.goal("a"), ack)
     wait_for(lambda: truth.last, what="truth")
     assert np.allclose(truth.last.goal[0], [1.0, 0.0])
     g = procs.start(
@@ -521,4 +536,4 @@ def test_goal_command_without_a_subscriber_exits_1(procs, ns, port):
     )  # nothing listens there
     assert g.wait(20) == 1
     _, err = procs.output(g)
-    assert "nobody subscribed" in err and "Traceback" not in err
+    assert "no answer from its agent" in err and "Traceback" not in err

@@ -258,6 +258,9 @@ class FakeSim:
     def set_goal(self, name, goal):
         self.goals[name].append(goal)
 
+    def waypoints(self, name):
+        return self.goals[name][-1].waypoints if self.goals[name] else ()
+
     def odom(self, name):
         z = np.zeros(2)
         return protocol.Odom(stamp=self.t, p=z, v=z, a=z, yaw=0.0, yaw_rate=0.0)
@@ -408,15 +411,18 @@ def test_inbound_trajectories_are_decoded_applied_latest_wins_and_bad_ones_count
     s.send(k.traj("ghost"), protocol.encode(_traj(0.0)))
     s.send(k.traj("b"), protocol.encode(_traj(0.0, degree=7)))  # decodes, the sim rejects it
     bad = protocol.encode(_traj(0.0))[:-3]
-    s.send(k.goal("a"), bad)
-    goal = protocol.Goal(stamp=0.0, waypoints=(protocol.Waypoint(p=np.array([1.0, 2.0])),))
-    s.send(k.goal("b"), protocol.encode(goal))
+    s.send(k.goal_ack("a"), bad)
+    wps = (protocol.Waypoint(p=np.array([1.0, 2.0])),)
+    ack = protocol.GoalAck(stamp=0.0, id=3, accepted=True, reason="", waypoints=wps)
+    s.send(k.goal_ack("b"), protocol.encode(ack))
+    s.send(k.goal_ack("b"), protocol.encode(ack))  # the agent's repeat: applied once
+    s.send(k.goal("b"), protocol.encode(protocol.Goal(stamp=0.0, waypoints=wps)))  # not heard
     summary = node.run()
     assert [t.stamp for t in sim.trajs["a"]] == [0.01]
     assert sim.trajs["b"] == []
     assert len(sim.goals["b"]) == 1 and np.allclose(sim.goals["b"][0].waypoints[0].p, [1, 2])
     assert summary.drops == {
-        "robot/a/goal: bad message": 1,
+        "robot/a/goal_ack: bad message": 1,
         "robot/b/traj: bad message": 1,
         "robot/b/traj: rejected by the sim": 1,
         "robot/ghost/traj: unknown robot": 1,
@@ -589,4 +595,23 @@ def test_the_process_table_gives_the_real_time_factor_over_the_running_time():
     assert (
         format_processes(procs, 30.0, 36.0).splitlines()[0]
         == "processes (sim 30.0 s in 36.0 s wall):"
+    )
+
+
+def test_same_waypoints_tells_a_repeated_goal_from_a_new_one():
+    from drho_world.node import same_waypoints
+
+    a = (
+        protocol.Waypoint(p=np.array([1.0, 2.0])),
+        protocol.Waypoint(p=np.array([3.0, 0.0]), t=5.0),
+    )
+    same = (
+        protocol.Waypoint(p=np.array([1.0, 2.0])),
+        protocol.Waypoint(p=np.array([3.0, 0.0]), t=5.0),
+    )
+    assert same_waypoints(a, same)
+    assert not same_waypoints(a, a[:1])
+    assert not same_waypoints(a, (a[0], protocol.Waypoint(p=np.array([3.0, 0.0]), t=6.0)))
+    assert not same_waypoints(
+        a, (a[0], protocol.Waypoint(p=np.array([3.0, 0.0]), t=5.0, v=np.array([0.1, 0.0])))
     )

@@ -29,6 +29,8 @@ def samples():
         ),
         P.Trajectory(stamp=4.0, t0=4.0, dt_knot=1.0, degree=3, ctrl=np.arange(14.0).reshape(7, 2)),
         P.Goal(stamp=0.0, waypoints=(P.Waypoint(p=[1, 2]), P.Waypoint(p=[3, 4], t=9.0, v=[1, 0]))),
+        P.Goal(stamp=0.5, waypoints=(P.Waypoint(p=[1, 2]),), id=2**53),
+        P.GoalAck(stamp=1.0, id=7, accepted=False, reason="too far", waypoints=()),
         P.Diag(
             stamp=1.0,
             feedback_ms=1.2,
@@ -208,7 +210,7 @@ def test_rejects_bad_nested_waypoint_and_enum():
     raw = _raw(samples()[5])
     raw["waypoints"][1]["p"] = np.zeros(1).tobytes()
     _reject(P.Goal, raw, "waypoints[1].p")
-    raw = _raw(samples()[6])
+    raw = _raw(next(m for m in samples() if isinstance(m, P.Diag)))
     raw["fallback"] = "pray"
     _reject(P.Diag, raw, "fallback")
     raw = _raw(samples()[5])
@@ -232,3 +234,22 @@ def test_keys_and_validation():
             k.odom(bad)
     with pytest.raises(P.ProtocolError):
         P.Keys("two/levels")
+
+
+@pytest.mark.parametrize(
+    "msg,field",
+    [
+        (P.State(stamp=1e18, p=[0, 0], v=[0, 0], a=[0, 0], size=[0.2]), "stamp"),
+        (P.State(stamp=1.0, p=[1e300, 0], v=[0, 0], a=[0, 0], size=[0.2]), "p"),
+        (P.State(stamp=1.0, p=[0, 0], v=[0, 1e3], a=[0, 0], size=[0.2]), "v"),
+        (P.State(stamp=1.0, p=[0, 0], v=[0, 0], a=[0, 0], size=[1e6]), "size"),
+        (P.State(stamp=1.0, p=[0, 0], v=[0, 0], a=[0, 0], size=[-0.2]), "size"),
+        (P.Clock(stamp=1e18), "stamp"),
+        (P.Goal(stamp=0.0, waypoints=(P.Waypoint(p=[1e6, 0]),)), "p"),
+        (P.Trajectory(stamp=1.0, t0=1.0, dt_knot=1.0, degree=1, ctrl=[[0, 0], [1e300, 0]]), "ctrl"),
+    ],
+)
+def test_well_formed_but_absurd_values_are_rejected_by_name(msg, field):
+    # Plausibility: a value no robot can have is as unusable as a malformed one.
+    with pytest.raises(P.ProtocolError, match=field):
+        P.decode(type(msg), P.encode(msg))

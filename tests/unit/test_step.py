@@ -10,7 +10,7 @@ import pytest
 from drho_agent.bench.crowd import run_crowd
 from drho_agent.inbox import Stamped
 from drho_agent.planning.config import planner_config_for
-from drho_agent.planning.step import PlanStep
+from drho_agent.planning.step import PlanStep, goal_refusal
 from drho_agent.runtime import AgentRuntime, RuntimeOptions
 from protocol import Keys, Odom, Trajectory, Waypoint, decode, evaluate
 from protocol.scenario import load_scenario
@@ -46,7 +46,7 @@ def test_runtime_cycle_and_bench_crowd_plan_the_same_trajectories(scenario):
         planner_config_for(robot),
         RuntimeOptions(regions_wait_s=0.0),
     )
-    rt._pubs = {"traj": _Capture(), "state": _Capture(), "diag": _Capture()}
+    rt._pubs = {k: _Capture() for k in ("traj", "state", "diag", "goal_ack")}
     prev = None
     for k, (t, heard, want) in enumerate(seen):
         if prev is None:
@@ -79,3 +79,17 @@ def test_a_new_goal_resets_the_guide_and_the_stall():
     step.set_goal([goal])
     assert not step.stall.engaged and step.via[1] is None
     assert np.allclose(step.targets(1.3)[0].p, goal.p)
+
+
+def test_goals_out_of_range_or_inside_a_mapped_obstacle_are_refused():
+    from protocol.geometry import Box
+
+    here = np.zeros(2)
+    wall = Box([3.0, 0.0], [0.5, 2.0])
+    assert goal_refusal([Waypoint(p=np.array([5.0, 0.0]))], here, [wall]) is None
+    inside = goal_refusal(
+        [Waypoint(p=np.array([1.0, 0.0])), Waypoint(p=np.array([3.2, 0.5]))], here, [wall]
+    )
+    assert inside.startswith("waypoint 1 (3.20, 0.50) lies inside a mapped obstacle")
+    far = goal_refusal([Waypoint(p=np.array([0.0, 2500.0]))], here)
+    assert far == "waypoint 0 is 2500 m away (at most 1000 m)"
