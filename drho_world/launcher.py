@@ -11,6 +11,13 @@ for through its ``ready/recorder`` token so nothing is missed), agents. The run 
 exits (every robot reached and held its final goal, or the duration). Then agents, then the
 recorder are stopped; stragglers are killed. Children die with the launcher (PR_SET_PDEATHSIG), so
 a killed launcher leaves no orphans.
+
+Deaths while the fleet runs: a dead agent or recorder does not end the run. The world stops
+waiting for an agent whose ``alive/<name>`` token is gone and brakes its robot once its last plan
+is stale, so the survivors go on; the launcher then ends the run itself once every robot whose
+agent lives has held its final goal for 1 s (the world's own end counts every robot). A dead
+recorder leaves a file that reads to its last chunk. A dead world ends the run. Every death is
+listed in the summary and makes the exit status 3.
 """
 
 from __future__ import annotations
@@ -30,6 +37,11 @@ from drho_world.procstat import ProcTrack
 from protocol.process import die_with_parent
 
 EXIT_OK, EXIT_FAILED, EXIT_USAGE, EXIT_CRASH = 0, 1, 2, 3
+# Sim s every robot whose agent lives must hold its final goal before the launcher ends a run that
+# lost an agent: the world's --stop-when-reached hold, which counts every robot.
+REACHED_HOLD_S = 1.0
+# Wall s the world gets to finish (final truth, summary) after the launcher asked it to stop.
+WORLD_STOP_GRACE_S = 10.0
 
 
 class LaunchError(RuntimeError):
@@ -70,6 +82,40 @@ def accepts_tcp(port: int, timeout_s: float = 0.2) -> bool:
         return False
 
 
+def describe_returncode(rc: int | None) -> str:
+    """``exit status 1`` or ``killed by SIGKILL`` (Popen gives a signal as a negative code)."""
+    if rc is None:
+        return "still running"
+    if rc >= 0:
+        return f"exit status {rc}"
+    try:
+        return f"killed by {signal.Signals(-rc).name}"
+    except ValueError:
+        return f"killed by signal {-rc}"
+
+
+@dataclass
+class Death:
+    """A child that died while the fleet ran (noticed by polling, so times are upper bounds)."""
+
+    role: str
+    name: str
+    how: str  # "exit status 1", "killed by SIGKILL"
+    returncode: int
+    sim_s: float  # sim time the launcher had last heard of when it noticed
+    wall_s: float  # wall s from the launcher's start to the notice
+
+    def as_dict(self) -> dict:
+        return {
+            "role": self.role,
+            "name": self.name,
+            "how": self.how,
+            "returncode": self.returncode,
+            "sim_s": round(self.sim_s, 3),
+            "wall_s": round(self.wall_s, 2),
+        }
+
+
 @dataclass
 class Child:
     role: str  # "world", "recorder" or "agent"
@@ -77,6 +123,10 @@ class Child:
     proc: subprocess.Popen
     err_path: Path
     track: ProcTrack = field(default_factory=ProcTrack)
+
+    @property
+    def how_it_ended(self) -> str:
+        return describe_returncode(self.proc.returncode)
 
     def last_stderr(self, n: int = 12) -> str:
         try:
@@ -101,16 +151,28 @@ class Monitor:
         self.reached = 0
         self.robots = 0
         self.cycles: dict[str, deque] = {}
+        # Per robot, the sim time its current stay within tolerance of its goal began (None: not
+        # there), from every truth sample: the world's all-reached hold, per robot.
+        self.within_since: dict[str, float | None] = {}
 
         def on_truth(sample) -> None:
             try:
                 t = decode(Truth, sample.payload.to_bytes())
             except ProtocolError:
                 return
+            if len(t.reached) != len(t.names):
+                return
             with self._lock:
+                if t.stamp < self.sim_t:
+                    return  # out of order: a stay needs increasing time
                 self.sim_t = t.stamp
                 self.reached = int(t.reached.sum())
                 self.robots = len(t.names)
+                for name, flag in zip(t.names, t.reached, strict=True):
+                    if not flag:
+                        self.within_since[name] = None
+                    elif self.within_since.get(name) is None:
+                        self.within_since[name] = t.stamp
 
         def on_traj(sample) -> None:
             # Trajectories, not diag: one per plan cycle as well, but a tenth of the bytes (diag
@@ -143,6 +205,19 @@ class Monitor:
             ),
         ]
 
+    def held_s(self, names) -> float | None:
+        """Sim s for which every robot in ``names`` has been within tolerance of its final goal
+        (None while one is not, or has not been heard of)."""
+        with self._lock:
+            since = [self.within_since.get(n) for n in names]
+            if any(s is None for s in since):
+                return None
+            return self.sim_t - max(since, default=self.sim_t)
+
+    def reached_of(self, names) -> int:
+        with self._lock:
+            return sum(self.within_since.get(n) is not None for n in names)
+
     def plan_rate_hz(self) -> float | None:
         """Mean plan rate over agents in sim time (cycles per sim second, recent window)."""
         with self._lock:
@@ -166,6 +241,7 @@ class Launcher:
         self.opts = opts
         self.out = out
         self.children: list[Child] = []
+        self.deaths: list[Death] = []
         self._stop = threading.Event()
         self.port = opts.port or free_port()
         record = Path(opts.record)
@@ -283,6 +359,48 @@ class Launcher:
                 return c
         return None
 
+    def _note_deaths(self, monitor: Monitor, wall0: float) -> None:
+        """Record and announce agents and the recorder that died since the last call; the run
+        goes on without them (the world's death is the caller's: it ends the run)."""
+        noted = {(d.role, d.name) for d in self.deaths}
+        for c in self.children:
+            if c.role == "world" or (c.role, c.name) in noted or c.proc.poll() is None:
+                continue
+            d = self._note_death(c, monitor, wall0)
+            if c.role == "agent":
+                self._say(
+                    f"launch: agent {c.name} died ({d.how}) at sim {d.sim_s:.1f} s; its robot "
+                    "brakes and stays where it stops; the run goes on"
+                )
+            else:
+                rec = self.opts.record
+                self._say(
+                    f"launch: the recorder died ({d.how}) at sim {d.sim_s:.1f} s; {rec} keeps "
+                    f"everything up to then (`drho-world recover {rec} OUT` rewrites it as a "
+                    "complete MCAP); the run goes on unrecorded"
+                )
+            # A kill from outside leaves nothing to explain; an exit or a crash signal may.
+            if c.proc.returncode not in (-signal.SIGKILL, -signal.SIGTERM, -signal.SIGINT):
+                tail = c.last_stderr()
+                if tail:
+                    self._say(f"--- last stderr lines of {c.name} ---\n{tail}\n---")
+
+    def _note_death(self, c: Child, monitor: Monitor, wall0: float) -> Death:
+        d = Death(
+            c.role,
+            c.name,
+            c.how_it_ended,
+            c.proc.returncode,
+            monitor.sim_t,
+            time.monotonic() - wall0,
+        )
+        self.deaths.append(d)
+        return d
+
+    def _live_robots(self, names: list[str]) -> list[str]:
+        dead = {d.name for d in self.deaths if d.role == "agent"}
+        return [n for n in names if n not in dead]
+
     def stop_all(self) -> None:
         """The world (if still running), then the agents, then the recorder last, so it still
         records everyone's final messages."""
@@ -354,29 +472,44 @@ class Launcher:
             run_t0 = time.monotonic()
             self._say(f"launch: all {len(names)} agents up after {run_t0 - wall0:.1f} s; running")
             last_progress = 0.0
+            stop_deadline = None  # wall time by which the world must have obeyed our SIGTERM
             while world.proc.poll() is None and not self._stop.is_set():
-                crashed = self._crashed()
-                if crashed is not None:
-                    raise LaunchError(
-                        f"{crashed.role} {crashed.name} exited with status "
-                        f"{crashed.proc.returncode}"
-                    )
+                self._note_deaths(monitor, wall0)
                 for c in self.children:
-                    c.track.update(c.proc.pid)
+                    if c.proc.poll() is None:  # a reaped pid may be reused: skip the dead
+                        c.track.update(c.proc.pid)
                 now = time.monotonic()
+                live = self._live_robots(names)
+                if stop_deadline is None and len(live) < len(names):
+                    # The world's own end waits for every robot, the dead agents' too.
+                    done = self._survivors_done(monitor, live, len(names))
+                    if done:
+                        self._say(f"launch: {done}; ending the run")
+                        world.proc.send_signal(signal.SIGTERM)
+                        stop_deadline = now + WORLD_STOP_GRACE_S
+                elif stop_deadline is not None and now > stop_deadline:
+                    self._say("launch: the world did not stop on SIGTERM")
+                    break  # stop_all kills it
                 if not o.quiet and now - last_progress >= 1.0:
                     last_progress = now
-                    self._progress(monitor, now - run_t0, len(names))
+                    self._progress(monitor, now - run_t0, len(names), len(names) - len(live))
                 time.sleep(0.1)
             run_t1 = time.monotonic()
+            self._note_deaths(monitor, wall0)  # one that died as the world ended
             if world.proc.returncode not in (0, None):
                 crashed = world
-                raise LaunchError(f"the world exited with status {world.proc.returncode}")
+                raise LaunchError(
+                    f"the world died ({world.how_it_ended}) at sim {monitor.sim_t:.1f} s; "
+                    "nothing can go on without it"
+                )
             time.sleep(0.3)  # let the last diag/truth reach the recorder
         except LaunchError as exc:
             status = EXIT_CRASH
             self._say(f"launch: {exc}")
             if crashed is not None:
+                # The world, or a process that died before the fleet ran: listed with the rest.
+                if not any((d.role, d.name) == (crashed.role, crashed.name) for d in self.deaths):
+                    self._note_death(crashed, monitor, wall0)
                 tail = crashed.last_stderr()
                 if tail:
                     self._say(f"--- last stderr lines of {crashed.name} ---\n{tail}\n---")
@@ -394,7 +527,28 @@ class Launcher:
             self.stop_all()
         wall = time.monotonic() - wall0
         running = run_t1 - run_t0 if run_t0 is not None and run_t1 is not None else None
-        return self._summarize(status, wall, monitor.sim_t, running)
+        live = self._live_robots(names)
+        end = {  # the launcher's own view of the last truth, for when the recording stops early
+            "sim_s": round(monitor.sim_t, 3),
+            "robots": len(names),
+            "reached": monitor.reached_of(names),
+            "live_robots": len(live),
+            "live_reached": monitor.reached_of(live),
+        }
+        return self._summarize(status, wall, monitor.sim_t, running, end)
+
+    def _survivors_done(self, m: Monitor, live: list[str], n: int) -> str | None:
+        """Why a run that lost agents is over (None: it is not): every robot whose agent lives
+        has held its final goal for ``REACHED_HOLD_S``, or no agent is left."""
+        if not live:
+            return "no agent is left"
+        held = m.held_s(live)
+        if held is not None and held >= REACHED_HOLD_S - 1e-3:
+            return (
+                f"every robot whose agent lives ({len(live)} of {n}) has held its final goal "
+                f"for {REACHED_HOLD_S:g} s"
+            )
+        return None
 
     def _start_hub(self, n_robots: int, attempts: int = 3) -> Child:
         """Start the world and return once it listens on the hub port, before any other session
@@ -443,37 +597,56 @@ class Launcher:
             time.sleep(0.05)
         return False
 
-    def _progress(self, m: Monitor, wall_s: float, n: int) -> None:
+    def _progress(self, m: Monitor, wall_s: float, n: int, dead_agents: int = 0) -> None:
         rate = m.plan_rate_hz()
         rtf = m.sim_t / wall_s if wall_s > 0 else 0.0
-        line = f"t={m.sim_t:6.1f}s  rtf={rtf:4.2f}  reached {m.reached}/{n}" + (
-            f"  plan {rate:4.1f} Hz" if rate else ""
+        line = (
+            f"t={m.sim_t:6.1f}s  rtf={rtf:4.2f}  reached {m.reached}/{n}"
+            + (f" ({dead_agents} agents dead)" if dead_agents else "")
+            + (f"  plan {rate:4.1f} Hz" if rate else "")
         )
         end = "\r" if self.out.isatty() else "\n"
         print(line, end=end, file=self.out, flush=True)
 
     def _summarize(
-        self, status: int, wall_s: float, sim_s: float, running_s: float | None = None
+        self,
+        status: int,
+        wall_s: float,
+        sim_s: float,
+        running_s: float | None = None,
+        end: dict | None = None,
     ) -> int:
-        """Inspect the recording and print its summary and the process table. ``running_s``:
-        the wall time from all agents up to the world's exit (the real-time factor is taken over
-        it: the start-up before it, ~4 s of nine Python processes importing on 2 cores, is no
-        simulation)."""
+        """Inspect the recording and print its summary, the processes that died and the process
+        table. ``sim_s``: the launcher's last heard sim time. ``running_s``: the wall time from
+        all agents up to the world's exit (the real-time factor is taken over it: the start-up
+        before it, ~4 s of nine Python processes importing on 2 cores, is no simulation).
+        ``end``: the launcher's own view of the last truth (robots at their goals)."""
         from drho_world.recording.metrics import format_summary
-        from drho_world.recording.report import inspect_file
+        from drho_world.recording.report import read_metrics
 
         path = Path(self.opts.record)
+        recorder_death = next((d for d in self.deaths if d.role == "recorder"), None)
         try:
-            report = inspect_file(str(path))
+            report, truncated = read_metrics(str(path))
         except Exception as exc:  # a crashed run may leave an unreadable file
             self._say(f"launch: could not inspect {path}: {exc}")
+            if self.deaths:
+                print(format_deaths([d.as_dict() for d in self.deaths]), flush=True)
             return status if status != EXIT_OK else EXIT_CRASH
-        sim_s = report.get("duration_s") or sim_s
+        # A recording cut short by its recorder's death ends early; the run went on.
+        if recorder_death is None:
+            sim_s = report.get("duration_s") or sim_s
+        # A process that died ran only up to its death: its CPU per sim second of its own life.
+        lived_s = {(d.role, d.name): d.sim_s for d in self.deaths if d.sim_s > 0}
         report["processes"] = {
             c.name: {
                 "role": c.role,
                 "cpu_s": round(c.track.cpu_s, 2),
-                "cpu_s_per_sim_s": round(c.track.cpu_s / sim_s, 3) if sim_s else None,
+                "cpu_s_per_sim_s": (
+                    round(c.track.cpu_s / lived_s.get((c.role, c.name), sim_s), 3)
+                    if sim_s
+                    else None
+                ),
                 "peak_rss_mb": round(c.track.peak_rss_mb, 1),
                 "first_rss_mb": (
                     round(c.track.first_rss_mb, 1) if c.track.first_rss_mb is not None else None
@@ -484,12 +657,50 @@ class Launcher:
         report["wall_s"] = round(wall_s, 2)
         report["running_wall_s"] = round(running_s, 2) if running_s else None
         report["rtf"] = round(sim_s / running_s, 3) if running_s and sim_s else None
+        report["died"] = [d.as_dict() for d in self.deaths]
+        report["end"] = end
+        report["recording_truncated"] = truncated
         print(format_summary(report), flush=True)
+        if recorder_death is not None:
+            covered = report.get("duration_s")
+            line = (
+                f"\nthe recorder died at sim {recorder_death.sim_s:.1f} s: the figures above "
+                f"cover the recording only up to sim {covered or 0.0:.2f} s"
+                + (f" (it stops: {truncated})" if truncated else "")
+            )
+            if end is not None:
+                line += (
+                    f"; at the run's end (sim {end['sim_s']:.1f} s) the world reported "
+                    f"{end['reached']} / {end['robots']} robots at their goals"
+                )
+            print(line, flush=True)
+        if self.deaths:
+            print(format_deaths(report["died"], end), flush=True)
         print(format_processes(report["processes"], sim_s, wall_s, running_s), flush=True)
         self.report = report
         if status != EXIT_OK:
             return status
+        if self.deaths:  # even when every surviving robot arrived
+            return EXIT_CRASH
         return EXIT_OK if report.get("success") else EXIT_FAILED
+
+
+def format_deaths(died: list[dict], end: dict | None = None) -> str:
+    """The processes that died during the run (role, name, how, when) and, with ``end``, how
+    the robots whose agents lived fared by the launcher's last truth."""
+    lines = ["", f"processes that died ({len(died)}; exit status {EXIT_CRASH}):"]
+    for d in died:
+        lines.append(
+            f"  {d['role']:<9} {d['name']:<16} {d['how']:<20} at sim {d['sim_s']:.2f} s, "
+            f"{d['wall_s']:.1f} s wall after the launch"
+        )
+    agents = sum(d["role"] == "agent" for d in died)
+    if end is not None and agents:
+        lines.append(
+            f"robots whose agents lived: {end['live_reached']} / {end['live_robots']} at their "
+            f"goals at the end (sim {end['sim_s']:.1f} s)"
+        )
+    return "\n".join(lines)
 
 
 def format_processes(

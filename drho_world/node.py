@@ -581,8 +581,13 @@ class WorldNode:
         for name, alive in box.live.items():
             was = name in self.gate.live
             self.gate.set_live(name, alive)
-            if name in self._robot_set and was != alive and self.opts.lockstep:
-                self._log(f"agent {name} {'up' if alive else 'gone'} at t={self.sim.t:.3f}s")
+            if name in self._robot_set and not alive:
+                # Its last plan would drive the robot blind until it goes stale: brake now.
+                self.sim.drop_plan(name)
+                if was:
+                    self._log(f"agent {name} gone at t={self.sim.t:.3f}s: its robot brakes")
+            elif name in self._robot_set and was != alive and self.opts.lockstep:
+                self._log(f"agent {name} up at t={self.sim.t:.3f}s")
         for name, goal in box.goals.items():
             if same_waypoints(self.sim.waypoints(name), goal.waypoints):
                 continue  # the agent repeats its active goal every second

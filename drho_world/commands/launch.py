@@ -11,10 +11,16 @@ def register(sub) -> None:
         help="run a scenario as a fleet: world, recorder and one agent process per robot",
         description=(
             "Start the world, the MCAP recorder and one drho-agent process per robot, joined over "
-            "Zenoh on loopback; show progress; end when every robot has reached its last waypoint "
-            "or at the duration; stop every process; print the run's summary. Exit status: 0 "
-            "success, 1 finished with a collision or a goal missed, 2 usage or scenario error, "
-            "3 a process crashed."
+            "Zenoh on loopback; show progress; end when every robot has held its last waypoint "
+            "for 1 s or at the duration; stop every process; print the run's summary. "
+            "A process that dies while the fleet runs is reported at once and listed in the "
+            "summary. A dead agent does not end the run: its robot brakes and stays where it "
+            "stops, and the run ends when every robot whose agent lives has held its goal. A dead "
+            "recorder does not end it either: the file keeps everything up to the death "
+            "(`drho-world recover IN OUT` rewrites it), and the summary covers only that part. A "
+            "dead world ends the run. Exit status: 0 success, 1 finished with a collision or a "
+            "goal missed (or interrupted), 2 usage or scenario error, 3 a process died (even when "
+            "every surviving robot arrived), never came up, or the hub port was taken."
         ),
     )
     p.add_argument(

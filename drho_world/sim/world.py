@@ -324,6 +324,10 @@ class SimWorld:
         except KeyError:
             raise SimError(f"unknown robot {name!r}") from None
 
+    def drop_plan(self, name: str) -> None:
+        """Brake ``name`` to a stop now: its agent is gone, and its last plan is a blind one."""
+        self._robot(name).plan = None
+
     def set_trajectory(self, name: str, traj: Trajectory) -> None:
         """Hand a robot its new plan; the latest stamp wins (an older one is ignored).
 

@@ -218,6 +218,7 @@ class FakeSim:
         self.trajs: dict[str, list] = {n: [] for n in names}
         self.applied_at: dict[str, list] = {}  # (trajectory stamp, sim time it was applied)
         self.goals: dict[str, list] = {n: [] for n in names}
+        self.dropped_plans: list = []
         self.reached_after_s = reached_after_s
         self._steps = 0
         self._scans: list = []
@@ -257,6 +258,9 @@ class FakeSim:
 
     def set_goal(self, name, goal):
         self.goals[name].append(goal)
+
+    def drop_plan(self, name):
+        self.dropped_plans.append((name, self.t))
 
     def waypoints(self, name):
         return self.goals[name][-1].waypoints if self.goals[name] else ()
@@ -538,6 +542,8 @@ def test_lockstep_stops_waiting_for_an_agent_that_is_gone():
     s.on_put.append(hook)
     summary = node.run()
     assert summary.lockstep_timeouts == 0 and sim.t == pytest.approx(0.2)
+    # Its robot brakes at once rather than follow its last plan until that goes stale.
+    assert {name for name, _ in sim.dropped_plans} == {"a"} and sim.dropped_plans[0][1] < 0.05
 
 
 def test_start_hold_waits_for_every_agent_then_starts():
