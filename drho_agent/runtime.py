@@ -32,6 +32,7 @@ from protocol import (
     Diag,
     Goal,
     GoalAck,
+    ImpairReport,
     Keys,
     Odom,
     ProtocolError,
@@ -75,6 +76,7 @@ class AgentRuntime:
         planner_cfg,
         opts: RuntimeOptions | None = None,
         log=sys.stderr,
+        impairment=None,
     ) -> None:
         from drho_agent.perception.local_map import LocalMap
         from drho_agent.perception.pose_history import PoseHistory
@@ -128,21 +130,38 @@ class AgentRuntime:
         # CPU s each of the two threads used (time.thread_time at its loop's end), for the stop
         # report: what the rest of the process (Zenoh's threads, decoding) costs is the remainder.
         self.thread_cpu_s: dict[str, float] = {}
+        # Fault injection on what this agent receives (protocol.impair), None when off.
+        self.impairment = impairment
+        self._line = None
+        self._impair_t = -math.inf
 
     # -- Zenoh ------------------------------------------------------------------------------
     def _subscribe(self, key: str, cls, on_msg, remote_only: bool = False):
         import zenoh
 
-        def cb(sample) -> None:
+        rel = self.keys.relative(key)
+
+        def deliver(payload: bytes) -> None:
             try:
-                msg = decode(cls, sample.payload.to_bytes())
+                msg = decode(cls, payload)
             except ProtocolError as exc:
-                self.inbox.reject(self.keys.relative(key), str(exc))
+                self.inbox.reject(rel, str(exc))
                 return
             except Exception as exc:  # never let a callback raise into Zenoh
-                self.inbox.reject(self.keys.relative(key), f"unexpected: {exc!r}")
+                self.inbox.reject(rel, f"unexpected: {exc!r}")
                 return
             on_msg(msg)
+
+        def cb(sample) -> None:
+            if self._line is None:
+                deliver(sample.payload.to_bytes())
+                return
+            try:
+                payload = sample.payload.to_bytes()
+                for release_s in self.impairment.schedule(rel, self._line.clock()):
+                    self._line.put(release_s, (deliver, payload))
+            except Exception as exc:
+                self.inbox.reject(rel, f"unexpected: {exc!r}")
 
         kwargs = {"allowed_origin": zenoh.Locality.REMOTE} if remote_only else {}
         sub = self.session.declare_subscriber(key, cb, **kwargs)
@@ -178,6 +197,10 @@ class AgentRuntime:
         import zenoh
 
         k = self.keys
+        if self.impairment is not None:
+            from protocol.impair import DelayLine
+
+            self._line = DelayLine(lambda item: item[0](item[1]), name=f"impair-{self.name}")
         self._pubs = {
             "traj": self.session.declare_publisher(k.traj(self.name), express=True),
             "state": self.session.declare_publisher(k.fleet_state(), express=True),
@@ -189,6 +212,9 @@ class AgentRuntime:
             ),
             "goal_ack": self.session.declare_publisher(
                 k.goal_ack(self.name), congestion_control=zenoh.CongestionControl.BLOCK
+            ),
+            "impair": self.session.declare_publisher(
+                k.impair(self.name), congestion_control=zenoh.CongestionControl.BLOCK
             ),
         }
         # Only odometry wakes the feedback thread (it waits for the odometry that crosses a cycle
@@ -223,6 +249,8 @@ class AgentRuntime:
         for s in self._subs:
             _quietly(s.undeclare)
         self._subs.clear()
+        if self._line is not None:
+            self._line.close()
         if self._token is not None:
             _quietly(self._token.undeclare)
             self._token = None
@@ -431,6 +459,8 @@ class AgentRuntime:
         self._pubs["state"].put(encode(State(stamp=o.stamp, p=o.p, v=o.v, a=o.a, size=self.size)))
         if o.stamp - self._ack_t >= ACK_PERIOD_S:  # for late joiners: the world, a recorder
             self._publish_ack(o.stamp, self._active_goal[0], True, "")
+        if self._line is not None and o.stamp - self._impair_t >= ACK_PERIOD_S:
+            self._publish_impair(o.stamp)
         self._pubs["diag"].put(
             encode(self._diag(o.stamp, result, feedback_ms, latency_ms, len(tracks)))
         )
@@ -458,6 +488,20 @@ class AgentRuntime:
                 while len(self._answers) > MAX_ANSWERS:
                     self._answers.pop(next(iter(self._answers)))
         self._publish_ack(o.stamp, goal.id, accepted, reason)
+
+    def _publish_impair(self, stamp: float) -> None:
+        import json
+
+        from protocol.impair import to_text
+
+        stats = {"specs": self.impairment.stats(), "line": self._line.stats()}
+        report = ImpairReport(
+            stamp=stamp,
+            specs=tuple(to_text(s) for s in self.impairment.specs),
+            stats=json.dumps(stats, separators=(",", ":")),
+        )
+        self._pubs["impair"].put(encode(report))
+        self._impair_t = stamp
 
     def _publish_ack(self, stamp: float, goal_id: int, accepted: bool, reason: str) -> None:
         ack = GoalAck(

@@ -406,8 +406,13 @@ class WorldNode:
         err_is_tty: bool = False,
         wall_clock: Callable[[], float] = time.monotonic,
         sleep: Callable[[float], None] = time.sleep,
+        impairment=None,
     ) -> None:
         self.sim = sim
+        # Fault injection on the trajectories and goal answers the world receives (None: off).
+        self.impairment = impairment
+        self._line = None
+        self._impair_t = -math.inf
         self.session = session
         self.keys = keys
         self.opts = opts
@@ -457,6 +462,11 @@ class WorldNode:
         pub(k.truth(), block)
         pub(k.world_map(), block)
         pub(k.events(), block)
+        if self.impairment is not None:
+            from protocol.impair import DelayLine
+
+            pub(k.impair(), block)
+            self._line = DelayLine(lambda item: self._inbound(*item), name="impair-world")
         for n in self.robots:
             pub(k.odom(n), block, express=True, priority=zenoh.Priority.INTERACTIVE_HIGH)
             pub(k.scan(n), block)
@@ -479,6 +489,8 @@ class WorldNode:
         )
 
     def close(self) -> None:
+        if self._line is not None:
+            self._line.close()
         for d in self._decls + list(self._pubs.values()):
             try:
                 d.undeclare()
@@ -499,6 +511,18 @@ class WorldNode:
 
     def _on_inbound(self, sample, cls, put: Callable[[str, object], None]) -> None:
         key = str(sample.key_expr)
+        if self._line is None:
+            self._inbound(key, sample.payload.to_bytes(), cls, put)
+            return
+        try:
+            rel = self.keys.relative(key)
+            payload = sample.payload.to_bytes()
+            for release_s in self.impairment.schedule(rel, self._line.clock()):
+                self._line.put(release_s, (key, payload, cls, put))
+        except Exception as exc:  # a callback must never die: count it like any bad input
+            self.drops.drop(key, "internal error", repr(exc))
+
+    def _inbound(self, key: str, payload: bytes, cls, put: Callable[[str, object], None]) -> None:
         try:
             rel = self.keys.relative(key)
         except ProtocolError:
@@ -509,7 +533,7 @@ class WorldNode:
                 self.drops.drop(rel, "unknown robot", f"not in the scenario ({name!r})")
                 return
             try:
-                msg = protocol.decode(cls, sample.payload.to_bytes())
+                msg = protocol.decode(cls, payload)
             except ProtocolError as exc:
                 self.drops.drop(rel, f"bad {exc.field or 'message'}", str(exc))
                 return
@@ -629,6 +653,24 @@ class WorldNode:
             self._publish_truth()
         if sched["map"].due(t):
             self._publish_map()
+        if self._line is not None and t - self._impair_t >= 1.0:
+            self._publish_impair()
+
+    def _publish_impair(self) -> None:
+        import json
+
+        from protocol.impair import to_text
+
+        stats = {"specs": self.impairment.stats(), "line": self._line.stats()}
+        self._impair_t = self.sim.t
+        self._put(
+            self.keys.impair(),
+            protocol.ImpairReport(
+                stamp=self.sim.t,
+                specs=tuple(to_text(s) for s in self.impairment.specs),
+                stats=json.dumps(stats, separators=(",", ":")),
+            ),
+        )
 
     def _log(self, msg: str) -> None:
         # Rare lines (agents up/gone, lockstep timeouts): printed even with --quiet.

@@ -81,6 +81,10 @@ class Keys:
     def diag(self, name: str) -> str:
         return self.robot(name, "diag")
 
+    def impair(self, name: str | None = None) -> str:
+        """A receiver's impairment report: an agent's, or the world's (``name`` None)."""
+        return f"{self.prefix}/world/impair" if name is None else self.robot(name, "impair")
+
     def alive(self, name: str) -> str:
         """Liveliness token an agent declares while it runs."""
         check_chunk(name, "robot name")
@@ -112,6 +116,7 @@ _RELATIVE_TYPES = {
     "world/truth": "Truth",
     "world/events": "Event",
     "fleet/state": "State",
+    "world/impair": "ImpairReport",
 }
 _ROBOT_TYPES = {
     "odom": "Odom",
@@ -120,6 +125,7 @@ _ROBOT_TYPES = {
     "goal": "Goal",
     "goal_ack": "GoalAck",
     "diag": "Diag",
+    "impair": "ImpairReport",
 }
 
 

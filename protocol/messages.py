@@ -364,7 +364,38 @@ class Event:
     }
 
 
+@dataclass(eq=False)
+class ImpairReport:
+    """A receiver's impairment layer (``--impair``): what it was given and what it has done,
+    published once a second while it is on, so a recording says how its run was disturbed."""
+
+    stamp: float
+    specs: tuple
+    stats: str
+    FIELDS = {
+        "stamp": STAMP,
+        "specs": ListOf(Str(max_len=200), max_len=64, doc="the specs, in matching order"),
+        "stats": Str(
+            max_len=65536,
+            doc="JSON: per spec, messages received, dropped, duplicated, delayed, reordered",
+        ),
+    }
+
+
 MESSAGE_TYPES: dict[str, type] = {
     cls.__name__: cls
-    for cls in (Clock, State, Odom, Scan, Trajectory, Goal, GoalAck, Diag, Truth, Map, Event)
+    for cls in (
+        Clock,
+        State,
+        Odom,
+        Scan,
+        Trajectory,
+        Goal,
+        GoalAck,
+        Diag,
+        Truth,
+        Map,
+        Event,
+        ImpairReport,
+    )
 }

@@ -7,6 +7,7 @@ import sys
 import threading
 import time
 
+from protocol.impair import add_impair_args
 from protocol.transport import add_transport_args
 
 
@@ -59,6 +60,7 @@ def register(sub) -> None:
         metavar="S",
         help="wall seconds without clock/odometry before braking (default: 1)",
     )
+    add_impair_args(p)
     add_transport_args(p)
     p.set_defaults(func=run)
 
@@ -67,6 +69,7 @@ def run(args) -> int:
     from drho_agent.planning.config import ConfigError, planner_config_for
     from drho_agent.runtime import AgentRuntime, RuntimeOptions
     from protocol import Keys, ProtocolError
+    from protocol.impair import Impairment, receiver_seed, specs_from_args
     from protocol.scenario import ScenarioError, load_scenario
     from protocol.transport import TransportError, open_session, options_from_args
 
@@ -76,6 +79,7 @@ def run(args) -> int:
         scenario = load_scenario(args.scenario)
         robot = scenario.robot(args.robot)
         cfg = planner_config_for(robot, args.planner_config)
+        specs = specs_from_args(args)
     except (ScenarioError, ConfigError, ProtocolError) as exc:
         print(f"{prog}: {exc}", file=sys.stderr)
         return 2
@@ -102,7 +106,10 @@ def run(args) -> int:
         lost_timeout_s=args.lost_timeout,
         perception_method=args.perception,
     )
-    agent = AgentRuntime(session, keys, robot, cfg, opts)
+    impairment = (
+        Impairment(specs, seed=receiver_seed(args.impair_seed, robot.name)) if specs else None
+    )
+    agent = AgentRuntime(session, keys, robot, cfg, opts, impairment=impairment)
     try:
         agent.start()
         print(
@@ -115,6 +122,8 @@ def run(args) -> int:
     finally:
         agent.stop()
         session.close()
+    if impairment is not None:
+        print(f"{prog}: {robot.name} impairment: {impairment.stats()}", file=sys.stderr, flush=True)
     dropped = dict(agent.inbox.dropped)
     print(
         f"{prog}: {robot.name} stopped after {agent.cycles} plan cycles; dropped "

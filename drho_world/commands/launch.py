@@ -3,6 +3,10 @@
 from __future__ import annotations
 
 import argparse
+import sys
+from pathlib import Path
+
+from protocol.impair import add_impair_args
 
 
 def register(sub) -> None:
@@ -118,6 +122,7 @@ def register(sub) -> None:
         "`drho-world goal --connect tcp/127.0.0.1:P` (default: a free port)",
     )
     p.add_argument("--quiet", action="store_true", help="no progress lines")
+    add_impair_args(p)  # handed to every agent: each impairs what it receives
     p.set_defaults(func=run)
 
 
@@ -127,6 +132,15 @@ def run(args) -> int:
     if args.rtf < 0:
         print("drho-world launch: --rtf: expected a number >= 0")
         return EXIT_USAGE
+    from protocol.impair import ImpairError, impair_argv, specs_from_args
+
+    try:
+        specs_from_args(args)  # refused here, not in every agent
+    except ImpairError as exc:
+        print(f"drho-world launch: {exc}", file=sys.stderr)
+        return 2
+    if args.impair_config:
+        args.impair_config = str(Path(args.impair_config).resolve())
     opts = LaunchOptions(
         scenario=args.scenario,
         record=args.record,
@@ -142,5 +156,6 @@ def run(args) -> int:
         lockstep_timeout_s=args.lockstep_timeout,
         lockstep_lag=args.lockstep_lag,
         port=args.port,
+        extra_agent_args=impair_argv(args),
     )
     return Launcher(opts).run()

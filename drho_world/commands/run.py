@@ -7,6 +7,7 @@ import math
 import signal
 import sys
 
+from protocol.impair import add_impair_args
 from protocol.transport import add_transport_args
 
 EXIT_OK, EXIT_FAILED, EXIT_USAGE = 0, 1, 2
@@ -138,6 +139,7 @@ def register(sub) -> None:
         help="physics step, sim s; at most 0.01 (default: 0.005)",
     )
     p.add_argument("--quiet", action="store_true", help="no progress line")
+    add_impair_args(p)  # on the trajectories and goal answers the world receives
     add_transport_args(p, hub=True)
     p.set_defaults(func=run)
 
@@ -150,6 +152,7 @@ def run(args: argparse.Namespace) -> int:
     from drho_world.node import NodeOptions, WorldNode
     from drho_world.sim.world import SimError, SimWorld
     from protocol import Keys, ProtocolError
+    from protocol.impair import ImpairError, Impairment, receiver_seed, specs_from_args
     from protocol.scenario import ScenarioError, load_scenario
     from protocol.transport import TransportError, open_session, options_from_args
 
@@ -158,6 +161,12 @@ def run(args: argparse.Namespace) -> int:
     except ProtocolError as exc:
         _err(f"--namespace: {exc}")
         return EXIT_USAGE
+    try:
+        specs = specs_from_args(args)
+    except ImpairError as exc:
+        _err(str(exc))
+        return EXIT_USAGE
+    impairment = Impairment(specs, seed=receiver_seed(args.impair_seed, "world")) if specs else None
     if args.physics_dt > 0.01:
         _err(f"--physics-dt: expected at most 0.01 s (physics at >= 100 Hz), got {args.physics_dt}")
         return EXIT_USAGE
@@ -207,7 +216,15 @@ def run(args: argparse.Namespace) -> int:
         _err(str(exc))
         return EXIT_FAILED
 
-    node = WorldNode(sim, session, keys, opts, sim_error=SimError, err_is_tty=sys.stderr.isatty())
+    node = WorldNode(
+        sim,
+        session,
+        keys,
+        opts,
+        sim_error=SimError,
+        err_is_tty=sys.stderr.isatty(),
+        impairment=impairment,
+    )
     previous = {}
 
     def on_signal(signum, frame) -> None:

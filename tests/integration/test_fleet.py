@@ -3,6 +3,7 @@ each run judged from its recorded MCAP through inspect."""
 
 from __future__ import annotations
 
+import json
 import time
 
 import msgpack
@@ -256,3 +257,25 @@ def test_a_goal_out_of_range_is_refused_and_the_robot_keeps_its_own(
     rc, out, err = finish(procs, proc)
     assert_clean_success(inspect_file(str(tmp_path / "run.mcap")), out, err)
     assert rc == 0
+
+
+def test_a_fleet_under_300ms_delay_and_20pct_loss_of_fleet_state_arrives_without_contact(
+    procs, tmp_path, ns
+):
+    spec = "fleet/state:delay=0.3,loss=0.2"
+    # Capped at real time, so the wall-clock delay is about as long in sim time.
+    proc = launch(procs, tmp_path, ns, "circle-4", "--rtf", "1", "--impair", spec)
+    rc, out, err = finish(procs, proc)
+    mcap = str(tmp_path / "run.mcap")
+    assert_clean_success(inspect_file(mcap), out, err)
+    assert rc == 0
+    last = {}
+    for m in RunFile(mcap).messages():
+        if m.key.endswith("/impair"):
+            last[m.key] = m.decode()
+    assert len(last) == 4  # one report stream per agent
+    for rep in last.values():
+        assert rep.specs == (spec,)
+        counts = json.loads(rep.stats)["specs"][spec]
+        assert counts["received"] > 100
+        assert 0.1 < counts["dropped"] / counts["received"] < 0.3

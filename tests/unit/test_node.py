@@ -378,13 +378,21 @@ def _matches(pattern: str, key: str) -> bool:
     return len(p) == len(k) and all(a in ("*", b) for a, b in zip(p, k, strict=True))
 
 
-def make_node(sim=None, **opts):
+def make_node(sim=None, impairment=None, **opts):
     sim = sim or FakeSim()
     session = FakeSession()
     keys = Keys("unit")
     errs: list[str] = []
     o = NodeOptions(**{"rtf": 0.0, "progress": False, **opts})
-    node = WorldNode(sim, session, keys, o, sim_error=FakeSimError, write_err=errs.append)
+    node = WorldNode(
+        sim,
+        session,
+        keys,
+        o,
+        sim_error=FakeSimError,
+        write_err=errs.append,
+        impairment=impairment,
+    )
     node.open()
     return node, sim, session, keys, errs
 
@@ -621,3 +629,22 @@ def test_same_waypoints_tells_a_repeated_goal_from_a_new_one():
     assert not same_waypoints(
         a, (a[0], protocol.Waypoint(p=np.array([3.0, 0.0]), t=5.0, v=np.array([0.1, 0.0])))
     )
+
+
+def test_impaired_trajectories_are_dropped_as_configured_and_reported():
+    import json
+
+    from protocol.impair import Impairment, parse_specs
+
+    imp = Impairment(parse_specs(["robot/a/traj:loss=1", "robot/*/traj"]), seed=1)
+    node, sim, s, k, _ = make_node(duration_s=1.2, impairment=imp)
+    s.send(k.traj("a"), protocol.encode(_traj(0.0)))
+    s.send(k.traj("b"), protocol.encode(_traj(0.0)))
+    node.run()
+    node.close()
+    assert sim.trajs["a"] == [] and len(sim.trajs["b"]) == 1  # a's lost, b's passed through
+    reports = s.decoded(protocol.ImpairReport, k.impair())
+    assert len(reports) >= 2 and reports[0].specs == ("robot/a/traj:loss=1", "robot/*/traj")
+    stats = json.loads(reports[-1].stats)["specs"]
+    assert stats["robot/a/traj:loss=1"]["dropped"] == 1
+    assert stats["robot/*/traj"]["received"] == 1
