@@ -9,6 +9,7 @@ import os
 import signal
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -66,8 +67,8 @@ def _child_pid(parent_pid: int, *argv: str) -> int | None:
     return None
 
 
-def _kill_mid_run(procs, proc, ns, port, zsession_factory, *argv: str) -> int:
-    """Once sim time passes ``KILL_AT_SIM_S``, SIGKILL the launcher's child started with
+def _kill_mid_run(procs, proc, ns, port, zsession_factory, *argv: str, sig=signal.SIGKILL) -> int:
+    """Once sim time passes ``KILL_AT_SIM_S``, send ``sig`` to the launcher's child started with
     ``argv``; returns its pid."""
     clock = {"t": 0.0}
     s = zsession_factory(connect_port=port)
@@ -85,7 +86,7 @@ def _kill_mid_run(procs, proc, ns, port, zsession_factory, *argv: str) -> int:
     wait_for(running_past_kill_time, 60, what=f"sim time past {KILL_AT_SIM_S} s")
     pid = _child_pid(proc.pid, *argv)
     assert pid is not None, f"no child of the launcher runs {' '.join(argv)}"
-    os.kill(pid, signal.SIGKILL)
+    os.kill(pid, sig)
     return pid
 
 
@@ -179,3 +180,25 @@ def test_a_killed_world_still_ends_the_run(procs, tmp_path, ns, port, zsession_f
     assert rc == 3, context
     # The recorder was stopped in order, so its file is complete.
     assert read_metrics(str(tmp_path / "run.mcap"))[1] is None
+
+
+def test_a_frozen_agent_rejoins_and_every_robot_arrives(
+    procs, tmp_path, ns, port, zsession_factory
+):
+    # SIGSTOP for 3 s of wall time: its liveliness lasts (the Zenoh lease is longer), lockstep
+    # steps on without it after its timeout, and once continued it plans again.
+    proc = _launch(procs, tmp_path, ns, port)
+    pid = _kill_mid_run(
+        procs, proc, ns, port, zsession_factory, "run", "--robot", "b", sig=signal.SIGSTOP
+    )
+    try:
+        time.sleep(3.0)
+    finally:
+        os.kill(pid, signal.SIGCONT)
+    rc, out, err = _finish(procs, proc)
+    context = f"\nstdout:\n{out[-3000:]}\nstderr:\n{err[-3000:]}"
+    report = inspect_file(str(tmp_path / "run.mcap"))
+    assert report["reached"] == 2, context
+    assert report["collisions"] == {"robot_robot": 0, "robot_obstacle": 0}, context
+    assert "died" not in out, context
+    assert rc == 0, context
