@@ -1,4 +1,5 @@
-"""Where a bench ran: the machine and the commit, for its JSON and its report."""
+"""Where a bench ran: the machine and the commit, for its JSON and its report (every bench,
+the world's and the agent's, stamps its JSON with them)."""
 
 from __future__ import annotations
 
@@ -35,7 +36,7 @@ def machine() -> str:
 def commit(where: Path | None = None) -> str | None:
     """The git commit of the checkout drho runs from (with ``+dirty`` for local changes), or
     None outside a git checkout."""
-    where = where or Path(__file__).resolve().parents[2]
+    where = where or Path(__file__).resolve().parents[1]
     try:
         head = subprocess.run(
             ["git", "rev-parse", "--short=12", "HEAD"],
@@ -56,3 +57,8 @@ def commit(where: Path | None = None) -> str | None:
     except (OSError, subprocess.SubprocessError):
         return None
     return head.stdout.strip() + ("+dirty" if dirty.stdout.strip() else "")
+
+
+def provenance() -> dict:
+    """``{"machine": ..., "commit": ...}``: the keys every bench JSON carries."""
+    return {"machine": machine(), "commit": commit()}

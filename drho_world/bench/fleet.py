@@ -314,7 +314,7 @@ def format_table(summaries: list[dict]) -> str:
 
 def bench_json(rows: list[dict]) -> dict:
     """``{"machine", "commit", "runs": [row, ...], "summary": [per scenario, ..., all]}``."""
-    from drho_world.bench.provenance import commit, machine
+    from protocol.provenance import commit, machine
 
     return {"machine": machine(), "commit": commit(), "runs": rows, "summary": aggregate(rows)}
 
