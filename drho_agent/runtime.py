@@ -436,17 +436,8 @@ class AgentRuntime:
         goal = self.inbox.take("goal")
         if goal is not None:
             self._answer_goal(goal.msg, o)
-        self._await_regions()
-        static = self._static
         result = self.step.cycle(
-            o.stamp,
-            o.p,
-            o.v,
-            o.a,
-            tracks,
-            static_times=static[0] if static is not None else None,
-            static_regions=static[1] if static is not None else None,
-            previous=self._plan,
+            o.stamp, o.p, o.v, o.a, tracks, static=self._regions_now, previous=self._plan
         )
         self._pubs["traj"].put(encode(result.traj))
         latency_ms = (time.perf_counter() - odom.wall_s) * 1e3
@@ -513,6 +504,11 @@ class AgentRuntime:
         )
         self._pubs["goal_ack"].put(encode(ack))
         self._ack_t = stamp
+
+    def _regions_now(self) -> tuple | None:
+        """The static regions to plan with, once a rebuild this thread asked for is in."""
+        self._await_regions()
+        return self._static
 
     def _await_regions(self) -> None:
         """Wait (at most ``regions_wait_s`` wall) for the region rebuild asked for by an earlier

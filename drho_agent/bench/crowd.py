@@ -147,12 +147,8 @@ def run_crowd(
             tracks = trackers[i].tracks
             # As the runtime's preparation thread: the guide point, then the regions.
             steps[i].guide(t, P[i], world.query(P[i], steps[i].guide_window_m()), tracks)
-            times, static = (
-                world.static_regions(steps[i], t, P[i]) if world.shapes else (None, None)
-            )
-            res = steps[i].cycle(
-                t, P[i], V[i], A[i], tracks, static_times=times, static_regions=static
-            )
+            static = world.static_regions(steps[i], t, P[i]) if world.shapes else None
+            res = steps[i].cycle(t, P[i], V[i], A[i], tracks, static=static)
             if on_plan is not None:
                 on_plan(i, t, heard, res)
             fallbacks[res.fallback] += 1

@@ -14,7 +14,7 @@ import numpy as np
 
 from drho_agent.planning.config import PlannerConfig
 from drho_agent.planning.guide import StallTrigger, guide_point, standing_discs
-from drho_agent.planning.planner import Planner, PlanResult, WaypointQueue
+from drho_agent.planning.planner import Planner, WaypointQueue
 from protocol import Waypoint
 from protocol.geometry import signed_distance
 
@@ -115,28 +115,17 @@ class PlanStep:
             return [Waypoint(p=via)]
         return wps
 
-    def cycle(
-        self,
-        t_s: float,
-        p,
-        v,
-        a,
-        tracks: Sequence,
-        static_times=None,
-        static_regions=None,
-        previous=None,
-    ) -> PlanResult:
+    def cycle(self, t_s: float, p, v, a, tracks: Sequence, static=None, previous=None):
         """One cycle from the robot's state (m, m/s, m/s^2 at ``t_s``): advance, targets, plan.
-        ``static_times``/``static_regions``: the preparation phase's regions along the last plan."""
+
+        ``static``: the preparation phase's ``(times, regions)`` along the last plan, or a
+        function returning them, called once the targets are set (the runtime waits there for
+        a region rebuild it asked for); None before the first."""
         self.advance(t_s, p, v)
+        wps = self.targets(t_s)
+        if callable(static):
+            static = static()
+        times, regions = static if static is not None else (None, None)
         return self.planner.plan(
-            t_s,
-            p,
-            v,
-            a,
-            self.targets(t_s),
-            static_regions,
-            tracks,
-            static_times=static_times,
-            previous=previous,
+            t_s, p, v, a, wps, regions, tracks, static_times=times, previous=previous
         )
