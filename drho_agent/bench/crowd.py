@@ -214,6 +214,44 @@ def summarize(results: Sequence[CrowdResult]) -> dict:
     }
 
 
+def bench_json(result: CrowdResult, planner_config: str | None = None) -> dict:
+    """One run: ``{"bench": "crowd", "machine", "commit", "planner_config", **result}`` (the
+    planner override file it ran with, or None)."""
+    from protocol.provenance import provenance
+
+    return {
+        "bench": "crowd",
+        **provenance(),
+        "planner_config": planner_config,
+        **result.as_dict(),
+    }
+
+
+def jittered_json(
+    scenario: str,
+    jitter_m: float,
+    results: Sequence[CrowdResult],
+    stopped: bool = False,
+    failure: str | None = None,
+    planner_config: str | None = None,
+) -> dict:
+    """Jittered layouts: ``{"bench": "crowd", "machine", "commit", "planner_config",
+    "scenario", "jitter_m", "stopped", "failure", "runs": [...], "summary": summarize(runs)}``."""
+    from protocol.provenance import provenance
+
+    return {
+        "bench": "crowd",
+        **provenance(),
+        "planner_config": planner_config,
+        "scenario": scenario,
+        "jitter_m": jitter_m,
+        "stopped": stopped,
+        "failure": failure,
+        "runs": [r.as_dict() for r in results],
+        "summary": summarize(results),
+    }
+
+
 def format_run_line(r: CrowdResult) -> str:
     """One run as one line (``--jitter`` prints one per run before the summary)."""
     span = "-" if r.makespan_s is None else f"{r.makespan_s:.2f} s"

@@ -480,6 +480,22 @@ def targets_met(rows: Sequence[Row], method: str = DEFAULT_METHOD) -> dict:
     }
 
 
+def bench_json(rows: Sequence[Row], **settings) -> dict:
+    """``{"bench": "perception", "machine", "commit", **settings, "default_method", "targets",
+    "rows": [...]}``: ``settings`` are the ones ``run_bench`` ran with (robot, noise seed, ...),
+    ``targets`` is ``targets_met(rows)``."""
+    from protocol.provenance import provenance
+
+    return {
+        "bench": "perception",
+        **provenance(),
+        **settings,
+        "default_method": DEFAULT_METHOD,
+        "targets": targets_met(rows),
+        "rows": [r.as_dict() for r in rows],
+    }
+
+
 def format_table(rows: Sequence[Row]) -> str:
     head = (
         f"{'scene':13s} {'method':6s} {'noise':>6s} {'comp':>4s} {'coverage':>8s} "

@@ -252,6 +252,14 @@ def run_bench(
     return {"rows": rows}
 
 
+def bench_json(result: dict, cycles: int, seed: int) -> dict:
+    """``{"bench": "planner", "machine", "commit", "cycles", "seed", "rows": [...]}`` from
+    ``run_bench``'s result and the settings it ran with."""
+    from protocol.provenance import provenance
+
+    return {"bench": "planner", **provenance(), "cycles": cycles, "seed": seed, **result}
+
+
 def format_table(result: dict) -> str:
     head = (
         f"{'nb':>3} {'obs':>3} {'n':>2} {'safety':>7} {'vars':>4} {'rows':>4} {'it':>3} "

@@ -84,7 +84,7 @@ def register(sub) -> None:
 def run(args) -> int:
     import json
 
-    from drho_agent.bench.crowd import CrowdError, format_result, run_crowd
+    from drho_agent.bench.crowd import CrowdError, bench_json, format_result, run_crowd
     from drho_agent.planning.config import ConfigError, planner_config_for
     from protocol.scenario import ScenarioError, jitter_starts, load_scenario
 
@@ -123,7 +123,10 @@ def run(args) -> int:
         return 2
     if not args.quiet and tty:
         print(file=sys.stderr)
-    print(json.dumps(result.as_dict()) if args.json else format_result(result))
+    if args.json:
+        print(json.dumps(bench_json(result, args.planner_config)))
+    else:
+        print(format_result(result))
     return 0
 
 
@@ -214,7 +217,7 @@ def _run_jittered(args, name: str, repeats: int, prog: str) -> int:
     far are printed all the same."""
     import json
 
-    from drho_agent.bench.crowd import format_run_line, format_summary, summarize
+    from drho_agent.bench.crowd import format_run_line, format_summary, jittered_json, summarize
 
     tasks = [
         (args.scenario, args.seed, args.jitter, k, args.planner_config, args.duration)
@@ -250,23 +253,12 @@ def _run_jittered(args, name: str, repeats: int, prog: str) -> int:
             close()  # a generator's finally: the workers still running are terminated
         signal.signal(signal.SIGTERM, previous)
     runs = [done[k] for k in sorted(done)]
-    summary = summarize(runs)
     if args.json:
-        print(
-            json.dumps(
-                {
-                    "scenario": name,
-                    "jitter_m": args.jitter,
-                    "stopped": stopped,
-                    "failure": failure,
-                    "runs": [r.as_dict() for r in runs],
-                    "summary": summary,
-                }
-            )
-        )
+        doc = jittered_json(name, args.jitter, runs, stopped, failure, args.planner_config)
+        print(json.dumps(doc))
     else:
         print(f"{name}: starts jittered by up to {args.jitter:g} m per axis")
         for r in runs:
             print(format_run_line(r))
-        print(format_summary(summary))
+        print(format_summary(summarize(runs)))
     return 130 if stopped else (1 if failure else 0)

@@ -78,8 +78,8 @@ def register(sub) -> None:
 
 
 def func(args: argparse.Namespace) -> int:
-    from drho_agent.bench.perception import SCENES, format_table, run_bench, summary
-    from drho_agent.perception.shapes import DEFAULT_METHOD, METHODS
+    from drho_agent.bench.perception import SCENES, bench_json, format_table, run_bench, summary
+    from drho_agent.perception.shapes import METHODS
 
     scenes = args.scenario or list(SCENES)
     unknown = [s for s in scenes if s not in SCENES]
@@ -107,11 +107,14 @@ def func(args: argparse.Namespace) -> int:
         max_scans=args.max_scans,
     )
     if args.json:
-        print(
-            json.dumps(
-                {"default_method": DEFAULT_METHOD, "rows": [r.as_dict() for r in rows]}, indent=2
-            )
+        settings = dict(
+            robot=args.robot,
+            compensation_mode=args.compensation,
+            odom_noise_m=args.odom_noise,
+            seed=args.seed,
+            max_scans=args.max_scans,
         )
+        print(json.dumps(bench_json(rows, **settings), indent=2))
     else:
         print(format_table(rows))
         print(summary(rows))

@@ -17,7 +17,9 @@ def register(sub) -> None:
         ),
         formatter_class=HelpFormatter,
     )
-    p.add_argument("--json", action="store_true", help='print {"rows": [...]} as JSON')
+    p.add_argument(
+        "--json", action="store_true", help='print {"rows": [...]} as JSON, with machine and commit'
+    )
     p.add_argument("--cycles", type=int, default=25, help="plan cycles per problem")
     p.add_argument("--seed", type=int, default=0, help="random map / neighbour seed")
     p.add_argument(
@@ -58,7 +60,7 @@ def register(sub) -> None:
 def run(args) -> int:
     import json
 
-    from drho_agent.bench.planner import default_grid, format_table, run_bench
+    from drho_agent.bench.planner import bench_json, default_grid, format_table, run_bench
 
     if args.cycles < 1:
         print("bench-planner: --cycles must be >= 1")
@@ -82,7 +84,7 @@ def run(args) -> int:
             other = False
     result = run_bench(cycles=args.cycles, seed=args.seed, grid=grid, other=other)
     if args.json:
-        print(json.dumps(result))
+        print(json.dumps(bench_json(result, cycles=args.cycles, seed=args.seed)))
     else:
         print(format_table(result))
         print(

@@ -185,3 +185,15 @@ def format_table(rows: list[BenchRow], physics_dt_s: float) -> str:
         "scans and events; max RTF = 1 / total"
     )
     return "\n".join(lines)
+
+
+def bench_json(rows: list[BenchRow], physics_dt_s: float) -> dict:
+    """``{"bench": "world", "machine", "commit", "physics_dt_s", "rows": [row, ...]}``."""
+    from protocol.provenance import provenance
+
+    return {
+        "bench": "world",
+        **provenance(),
+        "physics_dt_s": physics_dt_s,
+        "rows": [r.as_dict() for r in rows],
+    }

@@ -47,15 +47,11 @@ def func(args: argparse.Namespace) -> int:
     ):
         print("bench-world: expected --sim-seconds > 0, --robots >= 2, 0 < --physics-dt <= 0.05")
         return 2
-    from drho_world.bench.world import format_table, run_bench
+    from drho_world.bench.world import bench_json, format_table, run_bench
 
     rows = run_bench(args.sim_seconds, tuple(args.robots), args.physics_dt)
     if args.json:
-        print(
-            json.dumps(
-                {"physics_dt_s": args.physics_dt, "rows": [r.as_dict() for r in rows]}, indent=2
-            )
-        )
+        print(json.dumps(bench_json(rows, args.physics_dt), indent=2))
     else:
         print(format_table(rows, args.physics_dt))
     return 0
