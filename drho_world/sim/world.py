@@ -25,7 +25,7 @@ from drho_world.sim.control import (
     wrap_angle,
 )
 from drho_world.sim.physics import ContactTracker, RobotBody, add_obstacles, add_robot, new_space
-from protocol import Event, Goal, Map, Odom, RobotInfo, Scan, Trajectory, Truth
+from protocol import Event, Goal, Map, Odom, RobotInfo, Scan, Trajectory, Truth, evaluate
 from protocol.scenario import RobotSpec, Scenario
 
 # A trajectory whose stamp is older than this (sim s) is stale: the robot brakes and holds.
@@ -34,6 +34,12 @@ STALE_AFTER_S = 0.5
 ODOM_ACC_TAU_S = 0.05
 # Plans further out than this (m) are not plans but garbage.
 MAX_COORD_M = 1e6
+# A plan must pass within this of where the robot is now (m, plus how far it can have moved since
+# the plan's stamp), and stay within this multiple of its model's top speed: a plan that would
+# teleport or outrun the robot is not its agent's (plans from the robot's own state start on it
+# and keep within its limits at the samples).
+MAX_PLAN_JUMP_M = 1.0
+MAX_PLAN_SPEED_FACTOR = 1.5
 
 
 class SimError(ValueError):
@@ -94,12 +100,16 @@ class SimWorld:
         seed: int | None = None,
         lidar: bool = True,
         physics_dt_s: float = 0.005,
+        check_plans: bool = True,
     ) -> None:
+        """``check_plans``: refuse plans that would teleport or outrun a robot (off only for
+        scripted plans, as tests that force collisions use)."""
         if not (0.0 < physics_dt_s <= 0.05):
             raise SimError(f"physics_dt_s: expected 0 < dt <= 0.05 s, got {physics_dt_s}")
         self.scenario = scenario
         self.physics_dt_s = float(physics_dt_s)
         self.lidar_enabled = bool(lidar)
+        self.check_plans = bool(check_plans)
         self.rng = np.random.default_rng(scenario.seed if seed is None else seed)
         self.steps = 0
         self.space = new_space()
@@ -337,6 +347,8 @@ class SimWorld:
         check_trajectory(traj)
         if r.traj is not None and traj.stamp < r.traj.stamp:
             return
+        if self.check_plans:
+            check_feasible(traj, r.rb.state()[:2], self.t, r.spec.model.v_max_mps)
         r.plan = PlanReference(traj)
         r.traj = traj
         r.stopped_reported = False
@@ -435,6 +447,26 @@ class SimWorld:
         """Ground-truth position (m) and heading (rad)."""
         body = self._robot(name).rb.body
         return np.array(body.position), float(body.angle)
+
+
+def check_feasible(traj: Trajectory, p_now, t_s: float, v_max_mps: float) -> None:
+    """Raise ``SimError`` unless ``traj`` passes within ``MAX_PLAN_JUMP_M`` of ``p_now`` (m) at
+    ``t_s`` (clipped into its span) and keeps within ``MAX_PLAN_SPEED_FACTOR`` x ``v_max_mps``."""
+    t_end = traj.t_end
+    q = evaluate(traj, min(max(t_s, traj.t0), t_end))
+    jump = float(np.hypot(*(np.asarray(q, float) - np.asarray(p_now, float))))
+    allowed = MAX_PLAN_JUMP_M + v_max_mps * max(0.0, t_s - float(traj.stamp))
+    if jump > allowed:
+        raise SimError(
+            f"trajectory: {jump:.2f} m from where the robot is (at most {allowed:.2f} m)"
+        )
+    times = np.linspace(traj.t0, t_end, 21)
+    speed = float(np.max(np.hypot(*evaluate(traj, times, 1).T)))
+    if speed > MAX_PLAN_SPEED_FACTOR * v_max_mps:
+        raise SimError(
+            f"trajectory: {speed:.2f} m/s, over {MAX_PLAN_SPEED_FACTOR:g} x the model's "
+            f"{v_max_mps:g} m/s"
+        )
 
 
 def check_trajectory(traj: Trajectory) -> None:

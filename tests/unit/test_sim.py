@@ -175,7 +175,7 @@ name = "up"
 model = "disc"
 start = [0.0, 1.2]
 """)
-    world = SimWorld(sc, lidar=False)
+    world = SimWorld(sc, lidar=False, check_plans=False)  # scripted plans push into contact
     plans = {
         "left": straight_trajectory(np.array([-1.5, 0.0]), np.array([1.5, 0.0]), 0.8, 0.0, 0.0),
         "right": straight_trajectory(np.array([1.5, 0.0]), np.array([-1.5, 0.0]), 0.8, 0.0, 0.0),
@@ -473,3 +473,22 @@ def test_bench_world_rows_and_cli(capsys):
     out = json.loads(capsys.readouterr().out)
     assert [(r["robots"], r["lidar"]) for r in out["rows"]] == [(2, False), (2, True)]
     assert main(["bench-world", "--sim-seconds", "0"]) == 2
+
+
+def test_a_plan_that_would_teleport_or_outrun_the_robot_is_refused():
+    sc = parse_scenario("""
+[[robots]]
+name = "a"
+model = "disc"
+start = [0.0, 0.0]
+""")
+    world = SimWorld(sc, lidar=False)
+    ok = straight_trajectory(np.zeros(2), np.array([2.0, 0.0]), 0.8, 0.0, 0.0)
+    world.set_trajectory("a", ok)
+    far = straight_trajectory(np.array([5.0, 5.0]), np.array([6.0, 5.0]), 0.8, 0.0, 0.1)
+    with pytest.raises(SimError, match="from where the robot is"):
+        world.set_trajectory("a", far)  # an impostor's plan elsewhere in the yard
+    fast = straight_trajectory(np.zeros(2), np.array([20.0, 0.0]), 5.0, 0.0, 0.2)
+    with pytest.raises(SimError, match="over 1.5 x"):
+        world.set_trajectory("a", fast)
+    assert world._robots["a"].traj is ok  # the robot keeps its own plan
