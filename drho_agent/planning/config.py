@@ -80,6 +80,9 @@ class NeighbourConfig:
     # A braking neighbour lags its extrapolated past, so rows cover where it would stop.
     brake_mps2: float = 2.5  # rows swept back to a stop at this rate (the fleet's hardest), m/s^2
     brake_window_s: float = 0.5  # ... over this first part of the horizon, s (0: off)
+    # A state older than this grows the neighbour's footprint by 0.5 brake_mps2 (age - fresh)^2:
+    # past one broadcast period, delay or loss hides how it changed speed since.
+    fresh_s: float = 0.05  # a neighbour state this old counts as fresh, s
     # Such a plan cannot keep its share of the gap, and holding back meets every row.
     yield_intrusion_m: float = 0.05  # a plan this deep in its neighbour rows comes to rest, m
     yield_horizon_s: float = 1.0  # ... counted within this first part of the horizon, s

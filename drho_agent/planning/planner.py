@@ -526,6 +526,15 @@ def neighbour_margin(v, cfg: PlannerConfig) -> float:
     return cfg.neighbours.margin_m + extra
 
 
+def stale_margin(age_s: float, cfg: PlannerConfig) -> float:
+    """Margin (m) for a neighbour whose newest state is ``age_s`` old: how far it can have
+    drifted from its extrapolated past by braking or speeding up at ``neighbours.brake_mps2``
+    (the fleet's hardest) since then, counted beyond ``neighbours.fresh_s``. A state delayed or
+    lost on the way says less about where the neighbour is now; a fresh one adds nothing."""
+    late = max(0.0, float(age_s) - cfg.neighbours.fresh_s)
+    return 0.5 * cfg.neighbours.brake_mps2 * late * late
+
+
 def gap_shares(
     p,
     v,
@@ -856,8 +865,12 @@ class Planner:
         t0 = time.perf_counter()
         tracks = list(tracks or ())
         centres = predict_centres(tracks, times)
-        fps = [_footprint_of(tr, neighbour_margin(v, cfg)) for tr in tracks]
         newest = [tr.newest_state() for tr in tracks]  # also the roundabout's
+        margin = neighbour_margin(v, cfg)
+        fps = [
+            _footprint_of(tr, margin + stale_margin(t_now - s[0], cfg))
+            for tr, s in zip(tracks, newest, strict=True)
+        ]
         speeds = approach_speeds(p, v, newest)
         shares = (
             _shares(speeds, cfg.neighbours.share)

@@ -446,9 +446,10 @@ def test_jerk_limited_robots_keep_more_margin_the_faster_they_go():
 
 
 class _Standing:
-    """A neighbour standing at ``p`` (the predict / newest_state protocol of a track)."""
+    """A neighbour standing at ``p`` (the predict / newest_state protocol of a track). Its newest
+    state is stamped ``t_s``; by default it is heard all the time (never older than the cycle)."""
 
-    def __init__(self, p, radius_m: float, t_s: float = 0.0) -> None:
+    def __init__(self, p, radius_m: float, t_s: float = 1e9) -> None:
         self.p, self.radius_m, self.t_s = np.asarray(p, float), radius_m, t_s
 
     def predict(self, ts):
@@ -739,3 +740,23 @@ def test_a_follower_keeps_clear_of_where_the_robot_ahead_would_be_if_it_braked()
         ahead[brake] = float(evaluate(res.traj, t + 0.5)[0])
     assert ahead[0.0] > 0.45
     assert ahead[2.5] < ahead[0.0] - 0.05
+
+
+def test_a_neighbour_heard_from_long_ago_is_given_more_room():
+    from drho_agent.planning.planner import stale_margin
+
+    cfg = CFG2.updated(neighbours={"yield_intrusion_m": 0.0})
+    assert stale_margin(0.04, cfg) == 0.0  # one broadcast period: fresh, as in lockstep
+    assert stale_margin(0.45, cfg) == pytest.approx(0.5 * 2.5 * 0.4**2)
+    # A robot standing just off the line: its newest state 0.45 s old (delayed, or lost since)
+    # keeps the plan further off than a fresh one over the rows' horizon.
+    wps = [Waypoint(p=np.array([6.0, 0.0]))]
+    ts = np.linspace(0.0, cfg.neighbours.horizon_s, 61)
+    room = {}
+    for age in (0.0, 0.45):
+        nb = _Standing([1.5, 0.45], 0.2, t_s=-age)
+        res = Planner(cfg).plan(
+            0.0, np.zeros(2), np.array([0.5, 0.0]), np.zeros(2), wps, None, [nb]
+        )
+        room[age] = float(np.min(np.hypot(*(evaluate(res.traj, ts) - nb.p).T)))
+    assert room[0.45] > room[0.0] + 0.1
