@@ -18,10 +18,16 @@ is stale, so the survivors go on; the launcher then ends the run itself once eve
 agent lives has held its final goal for 1 s (the world's own end counts every robot). A dead
 recorder leaves a file that reads to its last chunk. A dead world ends the run. Every death is
 listed in the summary and makes the exit status 3.
+
+Scheduled faults (``LaunchOptions.faults``, for the bench's robustness rows): once the monitor's sim
+time passes a fault's ``at_sim_s`` the launcher itself SIGKILLs that robot's agent (a death like any
+other, handled as above), or SIGSTOPs it and SIGCONTs it ``freeze_s`` wall seconds later.
+``LaunchOptions.cpus`` pins every child to those CPUs (``sched_setaffinity``).
 """
 
 from __future__ import annotations
 
+import math
 import os
 import signal
 import socket
@@ -48,6 +54,81 @@ class LaunchError(RuntimeError):
     """The fleet could not be started or a process crashed."""
 
 
+FAULT_KINDS = ("kill", "freeze")
+
+
+@dataclass(frozen=True)
+class Fault:
+    """A fault the launcher injects: at sim ``at_sim_s``, SIGKILL robot ``robot``'s agent
+    (``kill``), or SIGSTOP it and SIGCONT it ``freeze_s`` wall seconds later (``freeze``).
+    Checked on construction (``ValueError``)."""
+
+    kind: str
+    robot: str
+    at_sim_s: float
+    freeze_s: float = 0.0
+
+    def __post_init__(self) -> None:
+        if self.kind not in FAULT_KINDS:
+            raise ValueError(
+                f"fault: kind: expected one of {', '.join(FAULT_KINDS)}; got {self.kind!r}"
+            )
+        if (
+            not isinstance(self.robot, str)
+            or not self.robot
+            or any(c.isspace() for c in self.robot)
+        ):
+            raise ValueError(f"fault: robot: expected a robot name; got {self.robot!r}")
+        for name in ("at_sim_s", "freeze_s"):
+            v = getattr(self, name)
+            if (
+                isinstance(v, bool)
+                or not isinstance(v, (int, float))
+                or not math.isfinite(v)
+                or v < 0
+            ):
+                raise ValueError(f"fault: {name}: expected a finite number >= 0; got {v!r}")
+            object.__setattr__(self, name, float(v))
+        if self.kind == "freeze" and not self.freeze_s > 0:
+            raise ValueError(f"fault: freeze_s: expected > 0 for a freeze; got {self.freeze_s!r}")
+        if self.kind == "kill" and self.freeze_s:
+            raise ValueError(f"fault: freeze_s: a kill takes none; got {self.freeze_s!r}")
+
+    @classmethod
+    def of(cls, value) -> Fault:
+        """A ``Fault`` from itself, a tuple ``(kind, robot, at_sim_s[, freeze_s])`` or its text
+        (``kill disc1@5s``, ``freeze disc1@5s+3s``, as ``describe`` writes it)."""
+        if isinstance(value, Fault):
+            return value
+        if isinstance(value, (tuple, list)):
+            if not 3 <= len(value) <= 4:
+                raise ValueError(
+                    f"fault: expected (kind, robot, at_sim_s[, freeze_s]); got {value!r}"
+                )
+            kind, robot, at, *rest = value
+            return cls(kind, robot, at, *(x or 0.0 for x in rest))
+        if isinstance(value, str):
+            kind, _, rest = value.strip().partition(" ")
+            robot, at_sign, when = rest.strip().rpartition("@")
+            at, plus, freeze = when.partition("+")
+            try:
+                if not at_sign or not at.endswith("s") or (plus and not freeze.endswith("s")):
+                    raise ValueError
+                at_s = float(at[:-1])
+                freeze_s = float(freeze[:-1]) if plus else 0.0
+            except ValueError:
+                raise ValueError(
+                    f"fault: expected 'kill ROBOT@Ts' or 'freeze ROBOT@Ts+Ds'; got {value!r}"
+                ) from None
+            return cls(kind, robot, at_s, freeze_s)
+        raise ValueError(f"fault: expected a Fault, a tuple or a text; got {value!r}")
+
+    def describe(self) -> str:
+        """``kill disc1@5s`` or ``freeze disc1@5s+3s``; ``Fault.of(f.describe()) == f``."""
+        text = f"{self.kind} {self.robot}@{self.at_sim_s:g}s"
+        return text + (f"+{self.freeze_s:g}s" if self.kind == "freeze" else "")
+
+
 @dataclass
 class LaunchOptions:
     scenario: str = "default"
@@ -65,6 +146,8 @@ class LaunchOptions:
     lockstep_lag: int = 0
     port: int | None = None
     extra_agent_args: list[str] = field(default_factory=list)
+    cpus: tuple[int, ...] | None = None  # pin every child to these CPUs (None: no pinning)
+    faults: list[Fault] = field(default_factory=list)  # injected by the launcher mid-run
 
 
 def free_port() -> int:
@@ -243,6 +326,8 @@ class Launcher:
         self.children: list[Child] = []
         self.deaths: list[Death] = []
         self._stop = threading.Event()
+        self._faults = [Fault.of(f) for f in opts.faults]  # not yet injected
+        self._frozen: list[tuple[float, Child, Fault]] = []  # (wall time to SIGCONT, ...)
         self.port = opts.port or free_port()
         record = Path(opts.record)
         self.log_dir = Path(opts.log_dir) if opts.log_dir else record.with_suffix(".logs")
@@ -259,13 +344,20 @@ class Launcher:
         err_path = self.log_dir / f"{name}.err"
         err = err_path.open("w")
         env = dict(os.environ, PYTHONUNBUFFERED="1")
+        cpus = self.opts.cpus
+
+        def preexec() -> None:
+            die_with_parent()
+            if cpus:
+                os.sched_setaffinity(0, cpus)
+
         proc = subprocess.Popen(
             [sys.executable, *argv],
             stdout=out,
             stderr=err,
             stdin=subprocess.DEVNULL,
             env=env,
-            preexec_fn=die_with_parent,
+            preexec_fn=preexec,
         )
         out.close()
         err.close()
@@ -397,6 +489,35 @@ class Launcher:
         self.deaths.append(d)
         return d
 
+    def _inject_faults(self, monitor: Monitor) -> None:
+        """Carry out the scheduled faults whose sim time has come, and end freezes whose wall
+        time is up."""
+        now = time.monotonic()
+        for f in [f for f in self._faults if monitor.sim_t >= f.at_sim_s]:
+            self._faults.remove(f)
+            c = next((c for c in self.children if c.role == "agent" and c.name == f.robot), None)
+            if c is None or c.proc.poll() is not None:
+                self._say(f"launch: fault {f.describe()}: agent {f.robot} is not running; skipped")
+                continue
+            if f.kind == "kill":
+                c.proc.send_signal(signal.SIGKILL)
+                self._say(f"launch: fault: SIGKILL to agent {f.robot} at sim {monitor.sim_t:.1f} s")
+            else:
+                c.proc.send_signal(signal.SIGSTOP)
+                self._frozen.append((now + f.freeze_s, c, f))
+                self._say(
+                    f"launch: fault: SIGSTOP to agent {f.robot} at sim {monitor.sim_t:.1f} s "
+                    f"for {f.freeze_s:g} s of wall time"
+                )
+        for item in [x for x in self._frozen if now >= x[0]]:
+            self._frozen.remove(item)
+            self._thaw(item[1], f"at sim {monitor.sim_t:.1f} s")
+
+    def _thaw(self, c: Child, when: str) -> None:
+        if c.proc.poll() is None:
+            c.proc.send_signal(signal.SIGCONT)
+            self._say(f"launch: fault: SIGCONT to agent {c.name} {when}")
+
     def _live_robots(self, names: list[str]) -> list[str]:
         dead = {d.name for d in self.deaths if d.role == "agent"}
         return [n for n in names if n not in dead]
@@ -437,6 +558,14 @@ class Launcher:
             return EXIT_USAGE
         keys = Keys(o.namespace)
         names = [r.name for r in scenario.robots]
+        if o.cpus and not set(o.cpus) <= os.sched_getaffinity(0):
+            have = ", ".join(map(str, sorted(os.sched_getaffinity(0))))
+            self._say(f"drho-world launch: cpus {list(o.cpus)}: only CPUs {have} are available")
+            return EXIT_USAGE
+        unknown = sorted({f.robot for f in self._faults} - set(names))
+        if unknown:
+            self._say(f"drho-world launch: fault: no robot {unknown[0]!r} in {scenario.name!r}")
+            return EXIT_USAGE
         self._say(
             f"launch: scenario {scenario.name!r}, {len(names)} robots, hub {self.hub}, "
             f"namespace {o.namespace!r}, logs in {self.log_dir}/"
@@ -474,6 +603,8 @@ class Launcher:
             last_progress = 0.0
             stop_deadline = None  # wall time by which the world must have obeyed our SIGTERM
             while world.proc.poll() is None and not self._stop.is_set():
+                if self._faults or self._frozen:
+                    self._inject_faults(monitor)
                 self._note_deaths(monitor, wall0)
                 for c in self.children:
                     if c.proc.poll() is None:  # a reaped pid may be reused: skip the dead
@@ -524,6 +655,9 @@ class Launcher:
                     c.track.update(c.proc.pid)
             monitor.close()
             session.close()
+            for _, c, _ in self._frozen:  # a stopped process would not see SIGTERM
+                self._thaw(c, "as the run ends")
+            self._frozen.clear()
             self.stop_all()
         wall = time.monotonic() - wall0
         running = run_t1 - run_t0 if run_t0 is not None and run_t1 is not None else None

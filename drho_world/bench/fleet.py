@@ -10,6 +10,13 @@ Row keys: ``scenario`` (the bench name, e.g. ``random-swap-10``), ``seed``, ``ra
 (what was launched, ``random-swap-10-s2``), ``status`` (the launcher's exit status: 0 success,
 1 collision or goal missed, 2 scenario error, 3 crash), ``record``, every inspect key, then
 ``lower_bound_s``, ``makespan_ratio`` and ``stalled`` (inspect's list of stalled robots).
+Rows of a variant (a ``suites.Variant``: impairment, real time, CPUs, a fault) also say how they
+were launched: ``label`` (the table's row; the scenario's name for a plain run), ``variant``
+(impair, lockstep, rtf, cpus, fault), ``expected_deaths`` (a killed agent), ``ran_as_intended``
+(not a crash: status 0 or 1, or 3 with exactly the expected agents dead) and ``success``; for a
+row with expected deaths, every surviving robot reached with no contact (``inspect_success``
+keeps inspect's own verdict, which counts the killed robot too), and ``makespan_s`` is the last
+survivor's time to its goal (its ratio is still to the whole fleet's bound).
 """
 
 from __future__ import annotations
@@ -24,7 +31,15 @@ from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 from pathlib import Path
 
-from drho_world.bench.suites import SUITES, expand, lower_bound_s, makespan_ratio
+from drho_world.bench.suites import (
+    Variant,
+    expand,
+    lower_bound_s,
+    makespan_ratio,
+    suite_names,
+)
+from drho_world.launcher import Fault
+from protocol.impair import ImpairError, parse_specs
 from protocol.scenario import ScenarioError, is_random_scenario, load_scenario, seeded_name
 
 EXIT_OK, EXIT_FAILED, EXIT_USAGE, EXIT_CRASH = 0, 1, 2, 3
@@ -46,6 +61,23 @@ class RunSpec:
     robots: int
     lower_bound_s: float
     duration_s: float
+    # How it is launched (the defaults: a plain bench run, lockstep as fast as possible).
+    label: str | None = None
+    impair: tuple[str, ...] = ()
+    lockstep: bool = True
+    rtf: float = 0.0
+    cpus: tuple[int, ...] | None = None
+    fault: Fault | None = None
+
+    @property
+    def row_label(self) -> str:
+        """The table's row this run counts in: its label, or the scenario."""
+        return self.label or self.scenario
+
+    @property
+    def expected_deaths(self) -> tuple[str, ...]:
+        """The agents that die by design (killed by the run's fault)."""
+        return (self.fault.robot,) if self.fault and self.fault.kind == "kill" else ()
 
 
 Report = dict
@@ -57,18 +89,31 @@ def plan_runs(targets: Iterable[str], seeds: int = 1) -> list[RunSpec]:
     fixed one once (with its own seed). Every scenario is loaded (and so validated) here."""
     if isinstance(seeds, bool) or not isinstance(seeds, int) or seeds < 1:
         raise BenchError(f"--seeds: expected an integer >= 1, got {seeds!r}")
-    names = expand(list(targets))
-    if not names:
+    items = expand(list(targets))
+    if not items:
         raise BenchError("expected at least one suite or scenario")
     runs: list[RunSpec] = []
-    for base in names:
+    for item in items:
+        v = item if isinstance(item, Variant) else None
+        base = v.scenario if v is not None else item
         random = is_random_scenario(base)
         for seed in range(seeds) if random else [None]:
             try:
                 sc = load_scenario(base, seed=seed)
             except ScenarioError as exc:
-                suites = ", ".join(SUITES)
+                suites = ", ".join(suite_names())
                 raise BenchError(f"{exc} (suites: {suites})") from None
+            launch = {}
+            if v is not None:
+                _check_variant(v, [r.name for r in sc.robots])
+                launch = dict(
+                    label=v.label,
+                    impair=v.impair,
+                    lockstep=v.lockstep,
+                    rtf=v.rtf,
+                    cpus=v.cpus,
+                    fault=v.fault,
+                )
             runs.append(
                 RunSpec(
                     index=len(runs),
@@ -79,9 +124,26 @@ def plan_runs(targets: Iterable[str], seeds: int = 1) -> list[RunSpec]:
                     robots=len(sc.robots),
                     lower_bound_s=round(lower_bound_s(sc), 4),
                     duration_s=sc.duration_s,
+                    **launch,
                 )
             )
     return runs
+
+
+def _check_variant(v: Variant, robots: list[str]) -> None:
+    """Refuse a row its launch would refuse: bad impair specs, a fault on no robot, bad CPUs."""
+    try:
+        keys = [s.key for s in parse_specs(v.impair)]
+    except ImpairError as exc:
+        raise BenchError(f"{v.label}: {exc}") from None
+    if len(set(keys)) != len(keys):
+        raise BenchError(f"{v.label}: impair: each key once; got {list(v.impair)}")
+    if v.fault is not None and v.fault.robot not in robots:
+        raise BenchError(f"{v.label}: fault: no robot {v.fault.robot!r} in {v.scenario!r}")
+    if v.cpus is not None and (not v.cpus or any(c < 0 for c in v.cpus)):
+        raise BenchError(f"{v.label}: cpus: expected CPU numbers >= 0; got {v.cpus!r}")
+    if not (math.isfinite(v.rtf) and v.rtf >= 0):
+        raise BenchError(f"{v.label}: rtf: expected a number >= 0; got {v.rtf!r}")
 
 
 def _empty_report() -> Report:
@@ -103,19 +165,69 @@ def make_row(
     rep.pop("scenario", None)  # the recorded name (``free-6-s2``) is ``name`` here
     row = {
         "scenario": spec.scenario,
+        "label": spec.row_label,
         "seed": spec.seed,
         "random": spec.random,
         "name": spec.name,
         "status": int(status),
         "record": record,
+        "variant": {
+            "impair": list(spec.impair),
+            "lockstep": spec.lockstep,
+            "rtf": spec.rtf,
+            "cpus": list(spec.cpus) if spec.cpus is not None else None,
+            "fault": spec.fault.describe() if spec.fault is not None else None,
+        },
     }
     if error:
         row["error"] = error
     row.update(rep)
+    expected = list(spec.expected_deaths)
+    row["expected_deaths"] = expected
+    row["inspect_success"] = rep.get("success")
+    row["ran_as_intended"] = ran_as_intended(row["status"], report, expected)
+    if expected:
+        row["success"] = survivors_succeeded(row, expected)
+        row["makespan_s"] = _survivors_makespan(row, expected)
     row["lower_bound_s"] = spec.lower_bound_s
-    row["makespan_ratio"] = makespan_ratio(rep.get("makespan_s"), spec.lower_bound_s)
+    row["makespan_ratio"] = makespan_ratio(row.get("makespan_s"), spec.lower_bound_s)
     row["stalled"] = rep.get("stalled")
     return row
+
+
+def _survivors_makespan(row: dict, expected_deaths) -> float | None:
+    """The last surviving robot's time to its goal (None unless every survivor reached)."""
+    per_robot = row.get("per_robot") or {}
+    times = [p.get("time_to_goal_s") for n, p in per_robot.items() if n not in expected_deaths]
+    if not times or any(t is None for t in times):
+        return None
+    return max(times)
+
+
+def ran_as_intended(status: int, report: Report | None, expected_deaths) -> bool:
+    """Whether a run ran (and did not crash): the launcher's status 0 or 1 with no death
+    expected; with expected deaths, status 3 with exactly those agents dead and nothing else."""
+    expected = set(expected_deaths)
+    if not expected:
+        return status in (EXIT_OK, EXIT_FAILED)
+    if status != EXIT_CRASH or report is None:
+        return False
+    died = report.get("died") or []
+    return all(d.get("role") == "agent" for d in died) and {d.get("name") for d in died} == expected
+
+
+def survivors_succeeded(row: dict, expected_deaths) -> bool:
+    """A row with expected deaths succeeds when it ran as intended, every robot whose agent
+    lived reached its goal, and nothing touched (the killed robot brakes where it is: a survivor
+    that hits it is a contact)."""
+    if not row.get("ran_as_intended"):
+        return False
+    coll = _collisions(row)
+    per_robot = row.get("per_robot") or {}
+    survivors = [n for n in per_robot if n not in set(expected_deaths)]
+    return (
+        coll == 0 and bool(survivors) and all(bool(per_robot[n].get("reached")) for n in survivors)
+    )
 
 
 class BenchInterrupted(Exception):
@@ -173,7 +285,10 @@ def exit_status(rows: list[dict]) -> int:
 
 
 def _crashed(row: dict) -> bool:
-    # 2 cannot happen for a planned (validated) run unless something is broken: a crash too.
+    # 2 cannot happen for a planned (validated) run unless something is broken: a crash too;
+    # 3 is no crash when exactly the expected agents died (a kill row).
+    if "ran_as_intended" in row:
+        return not row["ran_as_intended"]
     return row["status"] not in (EXIT_OK, EXIT_FAILED)
 
 
@@ -207,6 +322,14 @@ def _summary(label: str, rows: list[dict]) -> dict:
     clear = [r.get("min_clearance_m") for r in rows if r.get("min_clearance_m") is not None]
     fb = [_get(r, "plan", "feedback_ms", "p95") for r in rows]
     fb = [x for x in fb if x is not None]
+    lat = [_get(r, "latency_ms", "p95") for r in rows]
+    lat = [x for x in lat if x is not None]
+    robot_hz = [
+        p.get("rate_hz")
+        for r in rows
+        for p in (r.get("per_robot") or {}).values()
+        if isinstance(p, dict) and p.get("rate_hz") is not None
+    ]
     stalled = [len(r["stalled"]) for r in rows if r.get("stalled") is not None]
     timed = [r for r in rows if r.get("makespan_s") is not None]
     return {
@@ -228,13 +351,20 @@ def _summary(label: str, rows: list[dict]) -> dict:
         ),
         "path_length_ratio": _mean(r.get("path_length_ratio") for r in rows),
         "plan_rate_hz": _mean(_get(r, "plan", "rate_hz") for r in rows),
+        # The slowest robot's plan rate over every run (a frozen or starved agent shows here).
+        "plan_rate_hz_min": min(robot_hz) if robot_hz else None,
         "feedback_ms_p95": max(fb) if fb else None,
+        "latency_ms_p95": max(lat) if lat else None,
         "stalled": sum(stalled) if stalled else None,
+        # The launcher's real-time factor while running: how much sim time a wall-clock
+        # impairment delay or freeze spans (lockstep on a small machine runs below 1).
+        "rtf": _mean(r.get("rtf") for r in rows),
     }
 
 
 def aggregate(rows: list[dict]) -> list[dict]:
-    """One summary per scenario (in first-run order) and a last one, ``all``, over every run.
+    """One summary per row label (the scenario for a plain run; in first-run order) and a last
+    one, ``all``, over every run.
 
     Means over the runs that have the figure (makespan only exists when all robots reached);
     min clearance is the minimum, feedback p95 the worst run's, collisions and stalled robots
@@ -242,7 +372,7 @@ def aggregate(rows: list[dict]) -> list[dict]:
     """
     groups: dict[str, list[dict]] = {}
     for r in rows:
-        groups.setdefault(r["scenario"], []).append(r)
+        groups.setdefault(r.get("label") or r["scenario"], []).append(r)
     out = [_summary(name, rs) for name, rs in groups.items()]
     if len(groups) > 1:
         out.append(_summary("all", rows))
@@ -268,7 +398,10 @@ TABLE_COLUMNS = (
     "ratio",
     "path",
     "plan Hz",
+    "Hz min",
     "fb p95 ms",
+    "lat p95 ms",
+    "rtf",
     "stalled",
 )
 
@@ -295,7 +428,10 @@ def format_table(summaries: list[dict]) -> str:
                 _fmt(s["makespan_ratio"], 2),
                 _fmt(s["path_length_ratio"], 2),
                 _fmt(s["plan_rate_hz"], 1),
+                _fmt(s["plan_rate_hz_min"], 1),
                 _fmt(s["feedback_ms_p95"], 1),
+                _fmt(s["latency_ms_p95"], 1),
+                _fmt(s["rtf"], 2),
                 _fmt(s["stalled"]),
             )
         )
@@ -356,7 +492,8 @@ class Progress:
         pct = 100 * self.done / self.total if self.total else 100.0
         cur = ""
         if self.current is not None:
-            cur = f"  {self.current.name} ({self.current.robots} robots)"
+            c = self.current
+            cur = f"  {c.label or c.name} ({c.robots} robots)"
         return f"bench [{self.done}/{self.total}] {pct:3.0f}%{cur}  elapsed {self._elapsed()}"
 
     def _write(self, text: str, final: bool = False) -> None:
@@ -379,8 +516,14 @@ class Progress:
     def end(self, row: dict) -> None:
         self.done += 1
         spec, self.current = self.current, None
-        what = {EXIT_OK: "ok", EXIT_FAILED: "failed"}.get(row["status"], "crashed")
-        name = spec.name if spec is not None else row.get("name")
+        if _crashed(row):
+            what = "crashed"
+        elif row.get("expected_deaths"):
+            killed = ", ".join(row["expected_deaths"])
+            what = ("ok" if row.get("success") else "failed") + f" ({killed} killed as planned)"
+        else:
+            what = {EXIT_OK: "ok", EXIT_FAILED: "failed"}[row["status"]]
+        name = (spec.label or spec.name) if spec is not None else row.get("label", row.get("name"))
         self._write(
             f"bench [{self.done}/{self.total}] {name}: {what}  elapsed {self._elapsed()}",
             final=True,
@@ -398,7 +541,8 @@ class Progress:
 
 class LauncherRunner:
     """Runs a spec as a fleet through ``drho_world.launcher``: lockstep, as fast as the machine
-    allows, one namespace per run, the recording and logs under ``out_dir``.
+    allows (unless the spec says otherwise: impair specs to every agent, real time, CPUs, a
+    fault), one namespace per run, the recording and logs under ``out_dir``.
 
     The run's name carries its seed (``free-6-s2``), so the world and every agent build the same
     random layout from the name alone; ``seed`` also goes to the launcher (the world's noise).
@@ -432,13 +576,17 @@ class LauncherRunner:
             scenario=spec.name,
             record=str(record),
             namespace=f"{self._tag}-{spec.index}",
-            lockstep=True,
-            rtf=0.0,
+            lockstep=spec.lockstep,
+            rtf=spec.rtf,
             seed=spec.seed,
             quiet=True,
             log_dir=str(log_dir),
             planner_config=self.planner_config,
             start_timeout_s=self.start_timeout_s,
+            # As `drho-world launch --impair` hands them on (protocol.impair.impair_argv).
+            extra_agent_args=[a for text in spec.impair for a in ("--impair", text)],
+            cpus=spec.cpus,
+            faults=[spec.fault] if spec.fault is not None else [],
         )
         with launch_log.open("w") as out, contextlib.redirect_stdout(out):
             launcher = Launcher(opts, out=out)

@@ -8,14 +8,20 @@ Pure: scenario names and ``Scenario`` objects in, names and seconds out.
 - ``literature``: the benchmarks MADER, EGO-Swarm and ORCA report on (antipodal circles of 8, 16
   and 32 discs, a random swap of 10 discs, 8 discs through a walled cross).
 - ``all``: both; ``smoke``: two tiny ones, to check the machinery in a minute.
+- ``robustness``: rows, not only scenarios (``Variant``: a scenario launched a particular way):
+  circle-16, default, random-swap-10 and cross-8 under delay and loss on ``fleet/state`` and one
+  jitter-and-reorder mix; an agent of ``default`` killed, one frozen; ``default`` and circle-16
+  in real time (``--no-lockstep``) on 2 cores and on 1.
 """
 
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 
 import numpy as np
 
+from drho_world.launcher import Fault
 from protocol.scenario import Scenario
 
 PAPER = (
@@ -41,13 +47,100 @@ SUITES: dict[str, tuple[str, ...]] = {
 }
 
 
-def expand(targets) -> list[str]:
-    """Suite names replaced by their scenarios, in order, each scenario once."""
-    out: list[str] = []
+@dataclass(frozen=True)
+class Variant:
+    """A bench row: ``scenario`` launched a particular way, named ``label`` in the table.
+
+    ``impair``: ``--impair`` specs handed to every agent; ``lockstep``, ``rtf``: as for
+    ``drho-world launch`` (``rtf`` 0: as fast as lockstep allows, the bench's default);
+    ``cpus``: pin every process of the fleet to these CPUs; ``fault``: a ``Fault`` (or its tuple
+    ``(kind, robot, at_sim_s, freeze_s)``) the launcher injects. A killed agent's death is
+    expected: see ``expected_deaths``.
+    """
+
+    scenario: str
+    label: str
+    impair: tuple[str, ...] = ()
+    lockstep: bool = True
+    rtf: float = 0.0
+    cpus: tuple[int, ...] | None = None
+    fault: Fault | None = None
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "impair", tuple(self.impair))
+        if self.cpus is not None:
+            object.__setattr__(self, "cpus", tuple(int(c) for c in self.cpus))
+        if self.fault is not None:
+            object.__setattr__(self, "fault", Fault.of(self.fault))
+
+    @property
+    def expected_deaths(self) -> tuple[str, ...]:
+        """The agents that die by design (a killed one), not a crash."""
+        return (self.fault.robot,) if self.fault and self.fault.kind == "kill" else ()
+
+
+ROBUSTNESS_SCENARIOS = ("circle-16", "default", "random-swap-10", "cross-8")
+ROBUSTNESS_IMPAIR = (
+    "fleet/state:delay=0",  # the baseline, in the same conditions as the impaired rows
+    "fleet/state:delay=0.1",
+    "fleet/state:delay=0.3",
+    "fleet/state:delay=0.5",
+    "fleet/state:loss=0.2",
+    "fleet/state:loss=0.5",
+    "fleet/state:delay=0.1,jitter=0.1,reorder=0.2",
+)
+
+
+def impaired(scenario: str, spec: str) -> Variant:
+    """``scenario`` with ``spec`` at every agent, labelled ``circle-16 fleet/state delay=0.3``.
+
+    In lockstep capped at rtf 1 (the launch default), not as fast as possible: impairment
+    delays are wall-clock, so at rtf 1 a delay is about as long in sim time (design.md, "Fault
+    injection"); at rtf 0 a 0.3 s delay would span many more sim periods on a fast machine.
+    That holds while the machine keeps up: a fleet that runs below real time in lockstep (the
+    table's ``rtf`` column; circle-16 on 2 cores runs at ~0.35) sees the delay shrink in sim
+    time by that factor.
+    """
+    key, _, opts = spec.partition(":")
+    return Variant(scenario, f"{scenario} {key} {opts}".rstrip(), impair=(spec,), rtf=1.0)
+
+
+def faulted(scenario: str, fault) -> Variant:
+    """``scenario`` with ``fault`` injected, labelled ``default kill disc1@5s``; lockstep at rtf
+    1 like the impaired rows, so a freeze's wall seconds are about as many sim seconds."""
+    f = Fault.of(fault)
+    return Variant(scenario, f"{scenario} {f.describe()}", rtf=1.0, fault=f)
+
+
+def real_time(scenario: str, cpus: tuple[int, ...]) -> Variant:
+    """``scenario`` free-running at real time (``--no-lockstep``, rtf 1) with every process
+    pinned to ``cpus``: late plans now cost, as on a robot."""
+    n = len(cpus)
+    label = f"{scenario} real-time {n} core{'s' if n != 1 else ''}"
+    return Variant(scenario, label, lockstep=False, rtf=1.0, cpus=cpus)
+
+
+ROBUSTNESS: tuple[Variant, ...] = (
+    *(impaired(sc, spec) for sc in ROBUSTNESS_SCENARIOS for spec in ROBUSTNESS_IMPAIR),
+    faulted("default", ("kill", "disc1", 5.0)),
+    faulted("default", ("freeze", "disc1", 5.0, 3.0)),
+    *(real_time(sc, cpus) for cpus in ((0, 1), (0,)) for sc in ("default", "circle-16")),
+)
+# Suites of rows (variants) rather than plain scenario names; not part of ``all``.
+VARIANT_SUITES: dict[str, tuple[Variant, ...]] = {"robustness": ROBUSTNESS}
+
+
+def suite_names() -> list[str]:
+    return [*SUITES, *VARIANT_SUITES]
+
+
+def expand(targets) -> list[str | Variant]:
+    """Suite names replaced by their scenarios (or rows), in order, each once."""
+    out: list[str | Variant] = []
     for t in targets:
-        for name in SUITES.get(t, (t,)):
-            if name not in out:
-                out.append(name)
+        for item in VARIANT_SUITES.get(t) or SUITES.get(t, (t,)):
+            if item not in out:
+                out.append(item)
     return out
 
 

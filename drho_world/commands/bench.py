@@ -23,9 +23,10 @@ def _seeds(text: str) -> int:
 
 
 def register(sub) -> None:
-    from drho_world.bench.suites import SUITES
+    from drho_world.bench.suites import SUITES, VARIANT_SUITES
 
     suites = "; ".join(f"{k}: {', '.join(v)}" for k, v in SUITES.items() if k != "all")
+    suites += "".join(f"; {k}: {len(v)} rows (see --list {k})" for k, v in VARIANT_SUITES.items())
     p = sub.add_parser(
         "bench",
         help="run suites of scenarios as fleets (lockstep) and print their metrics",
@@ -35,7 +36,10 @@ def register(sub) -> None:
             "progress on stderr; print one table per scenario: success rate, collisions, min "
             "clearance, makespan and its ratio to the straight-line lower bound (longest route "
             "over v_max), path length ratio, plan rate, feedback p95, stalled robots. "
-            f"Suites: {suites}; all: paper + literature. Exit status: 0 when it ran (even if "
+            f"Suites: {suites}; all: paper + literature. Robustness rows run a scenario under "
+            "impaired fleet/state, in real time on few cores, or with an agent killed or frozen "
+            "by the launcher; a killed agent is no crash there, and its row succeeds when every "
+            "surviving robot reached with no contact. Exit status: 0 when it ran (even if "
             "runs failed: the table says so), 2 bad arguments, 3 a run crashed."
         ),
     )
@@ -118,10 +122,12 @@ def run(args: argparse.Namespace, runner=None) -> int:
         _err(f"--json: no such directory for {args.json}")
         return EXIT_USAGE
     if args.list:
+        width = max([28, *(len(s.label) for s in specs if s.label)])
         for s in specs:
             print(
-                f"{s.name:<28} {s.robots:>3} robots  lower bound {s.lower_bound_s:6.1f} s  "
-                f"duration {s.duration_s:6.1f} s"
+                f"{s.label or s.name:<{width}} {s.robots:>3} robots  lower bound "
+                f"{s.lower_bound_s:6.1f} s  duration {s.duration_s:6.1f} s"
+                + (f"  ({s.name})" if s.label and s.random else "")
             )
         return 0
 
@@ -169,7 +175,11 @@ def run(args: argparse.Namespace, runner=None) -> int:
         except OSError as exc:
             _err(f"--json: {exc}")
             status = status or EXIT_USAGE
-    all_ok = rows and len(rows) == len(specs) and all(r["status"] == 0 for r in rows)
+    all_ok = (
+        rows
+        and len(rows) == len(specs)
+        and all(r["ran_as_intended"] and r.get("success") for r in rows)
+    )
     if temp and all_ok:
         shutil.rmtree(out_dir, ignore_errors=True)
     else:
