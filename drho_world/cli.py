@@ -22,6 +22,7 @@ COMMAND_MODULES = [
     "drho_world.commands.plot",
     "drho_world.commands.bench_world",
     "drho_world.commands.bench",
+    "drho_world.commands.bench_cost",
 ]
 
 EXIT_OK, EXIT_FAILED, EXIT_USAGE, EXIT_CRASH = 0, 1, 2, 3

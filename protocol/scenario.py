@@ -2,8 +2,8 @@
 
 ``load_scenario("default")`` finds ``protocol/scenarios/default.toml``; generated names are
 ``circle-N`` (and ``circle-N-r<radius>``, ``circle-N-<model>``, ``circle-N-r<radius>-<model>``),
-``cross-N``, and the seeded random ones ``free-N``, ``free-dense-N``, ``free-mixed-N`` and
-``random-swap-N``; any other argument is a path. The format is documented in
+``cross-N``, and the seeded random ones ``free-N``, ``free-dense-N``, ``free-mixed-N``,
+``random-swap-N`` and ``random-tour-N``; any other argument is a path. The format is documented in
 ``docs/scenario-format.md``.
 
 Random scenarios are a pure function of their seed: ``load_scenario(name, seed)`` or the name
@@ -38,7 +38,8 @@ _CIRCLE = re.compile(r"^circle-(\d+)(?:-r(\d+(?:\.\d+)?))?(?:-([a-z]+))?$")
 _CROSS = re.compile(r"^cross-(\d+)$")
 _FREE = re.compile(r"^free(?:-(dense|mixed))?-(\d+)(?:-s(\d+))?$")
 _SWAP = re.compile(r"^random-swap-(\d+)(?:-s(\d+))?$")
-_SEEDED = (_FREE, _SWAP)  # the generated names whose layout depends on the seed
+_TOUR = re.compile(r"^random-tour-(\d+)(?:-s(\d+))?$")
+_SEEDED = (_FREE, _SWAP, _TOUR)  # the generated names whose layout depends on the seed
 # Built-in starts keep this clearance to each other (the generator's radius grows to keep it).
 START_CLEARANCE_M = 0.5
 
@@ -129,6 +130,7 @@ def list_scenarios() -> list[tuple[str, str]]:
     out.append(("free-dense-N", free_description("N", "dense") + " (seeded)"))
     out.append(("free-mixed-N", free_description("N", "mixed") + " (seeded)"))
     out.append(("random-swap-N", swap_description("N", SWAP_SIDE_M) + " (seeded)"))
+    out.append(("random-tour-N", tour_description("N") + " (seeded)"))
     return out
 
 
@@ -182,6 +184,10 @@ def _load(arg: str, seed: int | None) -> Scenario:
     if m:
         layout = int(m.group(2)) if m.group(2) is not None else (seed or 0)
         return random_swap_scenario(int(m.group(1)), seed=layout, name=arg)
+    m = _TOUR.match(arg)
+    if m:
+        layout = int(m.group(2)) if m.group(2) is not None else (seed or 0)
+        return random_tour_scenario(int(m.group(1)), seed=layout, name=arg)
     path = Path(arg)
     if not path.suffix and "/" not in arg and (SCENARIO_DIR / f"{arg}.toml").is_file():
         path = SCENARIO_DIR / f"{arg}.toml"
@@ -517,6 +523,90 @@ def random_swap_scenario(
     return Scenario(
         name=name,
         description=swap_description(n, side_m) + f", seed {seed}",
+        duration_s=_duration(robots, slack_s=10.0),
+        seed=int(seed),
+        obstacles=(),
+        robots=robots,
+    )
+
+
+# random-tour-N, the cost bench's family: the density of random-swap-10 (10 discs in 10 x 10 m)
+# at every N, so each robot has about as many neighbours whatever the fleet's size, and routes
+# long enough that no robot is done within the bench's 20 sim s.
+TOUR_AREA_PER_ROBOT_M2 = 10.0
+TOUR_MIN_SIDE_M = 6.0  # below it (N < 4) a leg of TOUR_LEG_M[0] would not fit everywhere
+TOUR_LEGS = 8
+TOUR_LEG_M = (3.0, 6.0)
+
+
+def tour_side_m(n: int) -> float:
+    """The side of random-tour-N's square, m: sqrt(TOUR_AREA_PER_ROBOT_M2 n), at least
+    TOUR_MIN_SIDE_M."""
+    return max(TOUR_MIN_SIDE_M, math.sqrt(TOUR_AREA_PER_ROBOT_M2 * n))
+
+
+def tour_description(n, side_m: float | None = None) -> str:
+    side = (
+        f"{side_m:.2f} m"
+        if side_m is not None
+        else f"sqrt({TOUR_AREA_PER_ROBOT_M2:g} N) m, at least {TOUR_MIN_SIDE_M:g} m"
+    )
+    return (
+        f"{n} discs at one per {TOUR_AREA_PER_ROBOT_M2:g} m^2 (a square of side {side}), each "
+        f"through {TOUR_LEGS} random waypoints {TOUR_LEG_M[0]:g}-{TOUR_LEG_M[1]:g} m apart, "
+        "no obstacles"
+    )
+
+
+def random_tour_scenario(n: int, seed: int = 0, name: str | None = None) -> Scenario:
+    """Random swaps at a fixed density, chained: ``n`` discs in a square of side
+    ``tour_side_m(n)`` (the whole disc inside), each through TOUR_LEGS waypoints, every leg
+    TOUR_LEG_M long; the starts and each round of waypoints (all robots' k-th) keep
+    START_CLEARANCE_M between discs, like random swap's starts and goals; all from ``seed``."""
+    name = name or f"random-tour-{n}"
+    if n < 2:
+        raise ScenarioError(name, "N", "at least 2 robots", n)
+    spec = _model(name, "disc")
+    side = tour_side_m(n)
+    lim = 0.5 * side - spec.radius_m
+    lo, hi = TOUR_LEG_M
+    rng = _rng("random-tour", seed)
+    radii = np.full(n, spec.radius_m)
+    rounds: list[np.ndarray] = []  # the starts, then each round of waypoints, n x 2
+    for k in range(TOUR_LEGS + 1):
+        placed = np.zeros((0, 2))
+        for i in range(n):
+
+            def propose(g, prev=rounds[-1][i] if k else None):
+                p = g.uniform(-lim, lim, 2)
+                return p if prev is None or lo <= np.hypot(*(p - prev)) <= hi else None
+
+            p = _sample_free(rng, placed, radii[: len(placed)], spec.radius_m, propose)
+            if p is None:
+                raise ScenarioError(
+                    name,
+                    "N",
+                    f"discs that fit in {side:.2f} x {side:.2f} m with {START_CLEARANCE_M:g} m "
+                    "between them",
+                    n,
+                )
+            placed = np.vstack([placed, p])
+        rounds.append(placed)
+    robots = tuple(
+        RobotSpec(
+            name=f"r{i}",
+            model=spec,
+            start_xy=rounds[0][i].copy(),
+            start_yaw_rad=float(math.atan2(*(rounds[1][i] - rounds[0][i])[::-1])),
+            waypoints=tuple(Waypoint(p=r[i].copy()) for r in rounds[1:]),
+            goal_tol_m=spec.goal_tol_m,
+        )
+        for i in range(n)
+    )
+    _Parser(name).check_robot_layout(robots, ())
+    return Scenario(
+        name=name,
+        description=tour_description(n, side) + f", seed {seed}",
         duration_s=_duration(robots, slack_s=10.0),
         seed=int(seed),
         obstacles=(),

@@ -6,7 +6,8 @@ each into FILE instead, in place of the block of its bench kind: between
 (``drho-world bench``) keeps its original pair, ``<!-- bench-table: ... -->`` and
 ``<!-- end bench-table -->``.
 
-Every bench JSON says which bench wrote it (``"bench"``: world, planner, perception, crowd) and
+Every bench JSON says which bench wrote it (``"bench"``: world, planner, perception, crowd,
+cost) and
 where it ran (``"machine"``, ``"commit"``); the fleet bench's, which has no ``"bench"`` key, and
 older JSONs without one are recognised by their keys. The report reads JSON only, so it imports
 neither bench.
@@ -21,13 +22,14 @@ import sys
 from collections.abc import Callable
 from pathlib import Path
 
-KINDS = ("fleet", "world", "planner", "perception", "crowd")
+KINDS = ("fleet", "world", "planner", "perception", "crowd", "cost")
 COMMANDS = {
     "fleet": "drho-world bench",
     "world": "drho-world bench-world",
     "planner": "drho-agent bench-planner",
     "perception": "drho-agent bench-perception",
     "crowd": "drho-agent bench-crowd",
+    "cost": "drho-world bench-cost",
 }
 MARKER = "<!-- bench-table:"  # the fleet block's start: MARKER, then a space
 END = "<!-- end bench-table -->"  # the fleet block's end
@@ -327,12 +329,110 @@ def _crowd(doc: dict) -> str:
     return "\n".join([_head(doc, what), "", *_table(CROWD_COLUMNS, rows), "", spread])
 
 
+COST_ROLES = ("agent", "world", "recorder")
+COST_COLUMNS = (
+    "scenario",
+    "robots",
+    "sim s",
+    "rtf",
+    "agent CPU per sim s, mean",
+    "agent max",
+    "agent start-up CPU s",
+    "world",
+    "recorder",
+    "fleet",
+    "agent MB",
+    "world MB",
+    "recorder MB",
+)
+
+
+def _cost_rate(row: dict, key: str) -> str:
+    per = row["messages_per_s"].get(key)
+    if per is None:
+        return "-"
+    if key.startswith("robot/*/"):
+        return f"{per:.1f} ({row['messages_per_s_total'][key]:.0f})"
+    return f"{per:.1f}"
+
+
+def _cost(doc: dict) -> str:
+    runs = doc["rows"]
+    lines = []
+    for r in runs:
+        a, w, rec = (r["roles"][k] for k in COST_ROLES)
+        lines.append(
+            (
+                r["scenario"] + ("" if r["status"] in (0, 1) else " (crashed)"),
+                _num(r["robots"], 0),
+                _num(r["sim_s"], 1),
+                _num(r["rtf"], 2),
+                _num(a["cpu_per_sim_s_mean"], 3),
+                _num(a["cpu_per_sim_s_max"], 3),
+                _num(a.get("startup_cpu_s_mean"), 2),
+                _num(w["cpu_per_sim_s_mean"], 3),
+                _num(rec["cpu_per_sim_s_mean"], 3),
+                _num(r["cpu_per_sim_s_total"], 2),
+                _num(a["rss_mb_max"], 0),
+                _num(w["rss_mb_max"], 0),
+                _num(rec["rss_mb_max"], 0),
+            )
+        )
+    extras = sorted({r["scenario"] for r in runs if not r["family"]})
+    what = (
+        f"{doc['family']}-N fleets (seed 0)"
+        + (f" and {', '.join(extras)}" if extras else "")
+        + f", each a `launch` run in lockstep at --rtf {doc['rtf_target']:g}, capped at "
+        f"{doc['duration_s']:g} sim s, one at a time. CPU s (user + system) per sim s per "
+        "process, start-up included; peak RSS MB; fleet: every process's CPU s per sim s."
+    )
+    out = [_head(doc, what), "", *_table(COST_COLUMNS, lines)]
+    keys = sorted({k for r in runs for k in r["messages_per_s"]})
+    if keys:
+        out += [
+            "",
+            "Messages per sim s, by key (`robot/*/...`: per robot, and in brackets the "
+            "fleet's total):",
+            "",
+            *_table(
+                ("key", *(r["scenario"] for r in runs)),
+                [(f"`{k}`", *(_cost_rate(r, k) for r in runs)) for k in keys],
+            ),
+        ]
+    scaling = doc["scaling"]
+    if scaling:
+        n0 = scaling[0]["robots"]
+        out += [
+            "",
+            f"Agent cost against fleet size ({doc['family']}-N, the mean agent's CPU s per sim "
+            "s; the target: flat within 20 %):",
+            "",
+            *_table(
+                ("robots", "agent CPU per sim s", f"ratio to {n0} robots"),
+                [
+                    (
+                        str(s["robots"]),
+                        _num(s["agent_cpu_per_sim_s_mean"], 3),
+                        _num(s["ratio"], 2),
+                    )
+                    for s in scaling
+                ],
+            ),
+        ]
+    said = ", ".join(
+        f"{k} {'yes' if v else ('n/a' if v is None else 'NO')}" for k, v in doc["targets"].items()
+    )
+    out += ["", f"Targets: {said}."]
+    return "\n".join(out)
+
+
 RENDERERS: dict[str, Callable[[dict], str]] = {
     "fleet": _fleet,
     "world": _world,
     "planner": _planner,
     "perception": _perception,
     "crowd": _crowd,
+    "cost": _cost,
 }
 
 
@@ -348,6 +448,8 @@ def kind_of(doc, source: str = "bench JSON") -> str:
             kind = "world"
         elif "default_method" in doc:
             kind = "perception"
+        elif "scaling" in doc:
+            kind = "cost"
         elif "rows" in doc:
             kind = "planner"
         elif "runs" in doc or "summary" in doc:
@@ -355,10 +457,12 @@ def kind_of(doc, source: str = "bench JSON") -> str:
         else:
             raise ReportError(
                 f"{source}: not a bench JSON (no 'bench' key, and its keys "
-                f"{sorted(doc)[:6]} match none of {', '.join(KINDS)})"
+                f"{sorted(doc)[:6]} match none of {', '.join(RENDERERS)})"
             )
     if kind not in RENDERERS:
-        raise ReportError(f"{source}: unknown bench {kind!r}; expected one of {', '.join(KINDS)}")
+        raise ReportError(
+            f"{source}: unknown bench {kind!r}; expected one of {', '.join(RENDERERS)}"
+        )
     return kind
 
 
@@ -376,7 +480,7 @@ def markdown(doc, source: str = "bench JSON") -> str:
 def markers(kind: str) -> tuple[Callable[[str], bool], str]:
     """``(is_start(line), end_line)`` of the docs block of ``kind``."""
     if kind not in RENDERERS:
-        raise ReportError(f"unknown bench {kind!r}; expected one of {', '.join(KINDS)}")
+        raise ReportError(f"unknown bench {kind!r}; expected one of {', '.join(RENDERERS)}")
     if kind == "fleet":
 
         def is_start(line: str) -> bool:
@@ -414,8 +518,8 @@ def main(argv: list[str] | None = None) -> int:
         "json",
         metavar="BENCH.json",
         nargs="+",
-        help="the --json output of drho-world bench or bench-world, or of drho-agent "
-        "bench-planner, bench-perception or bench-crowd",
+        help="the --json output of drho-world bench, bench-world or bench-cost, or of "
+        "drho-agent bench-planner, bench-perception or bench-crowd",
     )
     ap.add_argument(
         "--docs",

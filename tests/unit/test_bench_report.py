@@ -189,6 +189,9 @@ old fleet
 <!-- bench-table:crowd -->
 old crowd
 <!-- end bench-table:crowd -->
+<!-- bench-table:cost -->
+old cost
+<!-- end bench-table:cost -->
 tail
 """
 
