@@ -23,14 +23,13 @@ says how much of it came before sim time began); MB; messages per sim s.
 
 from __future__ import annotations
 
-import contextlib
 import math
 import os
 import re
 from dataclasses import dataclass, replace
 from pathlib import Path
 
-from drho_world.bench.fleet import BenchError, Progress, Report, RunSpec, plan_runs
+from drho_world.bench.fleet import BenchError, LauncherRunner, Progress, Report, RunSpec, plan_runs
 from drho_world.procstat import ProcTrack
 
 FAMILY = "random-tour"
@@ -455,62 +454,34 @@ class StartTrack(ProcTrack):
             self.first_cpu_s = self.cpu_s
 
 
-def _launcher(opts, out):
-    from drho_world.launcher import Launcher
-
-    class CostLauncher(Launcher):
-        def _spawn(self, role: str, name: str, argv: list[str]):
-            child = super()._spawn(role, name, argv)
-            child.track = StartTrack()
-            return child
-
-    return CostLauncher(opts, out=out)
-
-
-class CostRunner:
+class CostRunner(LauncherRunner):
     """Runs a spec as ``launch`` does by default: lockstep at ``--rtf 1``, capped at the spec's
-    duration, one namespace per run, the recording and logs under ``out_dir``, the launcher's
-    lines and summary in ``<run>.launch.txt``. Each process's entry in the report's
-    ``processes`` gets ``startup_cpu_s`` (see ``StartTrack``), and the report the recording's
-    ``messages_from_start`` and ``messages_before_start`` (see ``count_from_start``)."""
+    duration. Each process's entry in the report's ``processes`` gets ``startup_cpu_s`` (see
+    ``StartTrack``), and the report the recording's ``messages_from_start`` and
+    ``messages_before_start`` (see ``count_from_start``)."""
 
     def __init__(self, out_dir: str | Path, start_timeout_s: float = 60.0, rtf: float = RTF):
-        self.out_dir = Path(out_dir)
-        self.start_timeout_s = start_timeout_s
+        super().__init__(out_dir, start_timeout_s=start_timeout_s)
         self.rtf = rtf
-        self.last_record: str | None = None
         self._tag = f"cost-{os.getpid()}"
 
-    def paths(self, spec: RunSpec) -> tuple[Path, Path, Path]:
-        stem = f"{spec.index:03d}-{spec.name}"
-        return (
-            self.out_dir / f"{stem}.mcap",
-            self.out_dir / f"{stem}.logs",
-            self.out_dir / f"{stem}.launch.txt",
-        )
+    def options(self, spec: RunSpec, record: Path, log_dir: Path):
+        opts = super().options(spec, record, log_dir)
+        opts.lockstep, opts.rtf, opts.duration_s = True, self.rtf, spec.duration_s
+        return opts
 
-    def __call__(self, spec: RunSpec) -> tuple[int, Report | None]:
-        from drho_world.launcher import LaunchOptions
+    def launcher(self, opts, out):
+        from drho_world.launcher import Launcher
 
-        record, log_dir, launch_log = self.paths(spec)
-        self.out_dir.mkdir(parents=True, exist_ok=True)
-        self.last_record = str(record)
-        opts = LaunchOptions(
-            scenario=spec.name,
-            record=str(record),
-            namespace=f"{self._tag}-{spec.index}",
-            lockstep=True,
-            rtf=self.rtf,
-            duration_s=spec.duration_s,
-            seed=spec.seed,
-            quiet=True,
-            log_dir=str(log_dir),
-            start_timeout_s=self.start_timeout_s,
-        )
-        with launch_log.open("w") as out, contextlib.redirect_stdout(out):
-            launcher = _launcher(opts, out)
-            status = launcher.run()
-        report = getattr(launcher, "report", None)
+        class CostLauncher(Launcher):
+            def _spawn(self, role: str, name: str, argv: list[str]):
+                child = super()._spawn(role, name, argv)
+                child.track = StartTrack()
+                return child
+
+        return CostLauncher(opts, out=out)
+
+    def finish(self, launcher, report: Report | None, record: Path) -> Report | None:
         if report is not None:
             for c in launcher.children:
                 entry = report.get("processes", {}).get(c.name)
@@ -520,4 +491,4 @@ class CostRunner:
             report["messages_from_start"], report["messages_before_start"] = count_from_start(
                 record
             )
-        return status, report
+        return report

@@ -239,6 +239,32 @@ class BenchInterrupted(Exception):
         self.rows = rows
 
 
+def run_until_signal(
+    specs: list[RunSpec], runner: Runner, progress: Progress | None = None
+) -> tuple[list[dict], bool]:
+    """``run_bench`` with SIGINT/SIGTERM ending it cleanly (the launcher stops its fleet on the
+    KeyboardInterrupt): ``(rows done, whether it was interrupted)``."""
+    import signal
+
+    stop = threading.Event()
+
+    def on_signal(signum, frame) -> None:
+        stop.set()
+        raise KeyboardInterrupt
+
+    previous = {}
+    if threading.current_thread() is threading.main_thread():
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            previous[sig] = signal.signal(sig, on_signal)
+    try:
+        return run_bench(specs, runner, progress, stop), False
+    except BenchInterrupted as exc:
+        return exc.rows, True
+    finally:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+
+
 def run_bench(
     specs: list[RunSpec],
     runner: Runner,
@@ -566,13 +592,11 @@ class LauncherRunner:
             self.out_dir / f"{stem}.launch.txt",
         )
 
-    def __call__(self, spec: RunSpec) -> tuple[int, Report | None]:
-        from drho_world.launcher import Launcher, LaunchOptions
+    def options(self, spec: RunSpec, record: Path, log_dir: Path):
+        """The ``LaunchOptions`` of one run."""
+        from drho_world.launcher import LaunchOptions
 
-        record, log_dir, launch_log = self.paths(spec)
-        self.out_dir.mkdir(parents=True, exist_ok=True)
-        self.last_record = str(record)
-        opts = LaunchOptions(
+        return LaunchOptions(
             scenario=spec.name,
             record=str(record),
             namespace=f"{self._tag}-{spec.index}",
@@ -588,7 +612,22 @@ class LauncherRunner:
             cpus=spec.cpus,
             faults=[spec.fault] if spec.fault is not None else [],
         )
+
+    def launcher(self, opts, out):
+        from drho_world.launcher import Launcher
+
+        return Launcher(opts, out=out)
+
+    def finish(self, launcher, report: Report | None, record: Path) -> Report | None:
+        """The report of a finished run (a subclass may add to it)."""
+        return report
+
+    def __call__(self, spec: RunSpec) -> tuple[int, Report | None]:
+        record, log_dir, launch_log = self.paths(spec)
+        self.out_dir.mkdir(parents=True, exist_ok=True)
+        self.last_record = str(record)
+        opts = self.options(spec, record, log_dir)
         with launch_log.open("w") as out, contextlib.redirect_stdout(out):
-            launcher = Launcher(opts, out=out)
+            launcher = self.launcher(opts, out)
             status = launcher.run()
-        return status, getattr(launcher, "report", None)
+        return status, self.finish(launcher, getattr(launcher, "report", None), record)

@@ -5,10 +5,8 @@ from __future__ import annotations
 import argparse
 import json
 import shutil
-import signal
 import sys
 import tempfile
-import threading
 from pathlib import Path
 
 
@@ -96,7 +94,6 @@ def run(args: argparse.Namespace, runner=None) -> int:
     from drho_world.bench.fleet import (
         EXIT_USAGE,
         BenchError,
-        BenchInterrupted,
         LauncherRunner,
         Progress,
         aggregate,
@@ -104,7 +101,7 @@ def run(args: argparse.Namespace, runner=None) -> int:
         exit_status,
         format_table,
         plan_runs,
-        run_bench,
+        run_until_signal,
     )
 
     try:
@@ -143,25 +140,8 @@ def run(args: argparse.Namespace, runner=None) -> int:
             out_dir, planner_config=args.planner_config, start_timeout_s=args.start_timeout
         )
 
-    stop = threading.Event()
-
-    def on_signal(signum, frame) -> None:
-        stop.set()
-        raise KeyboardInterrupt  # the launcher stops its fleet cleanly on this
-
-    previous = {}
-    if threading.current_thread() is threading.main_thread():
-        for sig in (signal.SIGINT, signal.SIGTERM):
-            previous[sig] = signal.signal(sig, on_signal)
     progress = None if args.quiet else Progress(len(specs))
-    interrupted = False
-    try:
-        rows = run_bench(specs, runner, progress, stop)
-    except BenchInterrupted as exc:
-        rows, interrupted = exc.rows, True
-    finally:
-        for sig, handler in previous.items():
-            signal.signal(sig, handler)
+    rows, interrupted = run_until_signal(specs, runner, progress)
 
     print(format_table(aggregate(rows)) if rows else "no run finished", flush=True)
     status = 130 if interrupted else exit_status(rows)

@@ -7,10 +7,8 @@ import argparse
 import json
 import math
 import shutil
-import signal
 import sys
 import tempfile
-import threading
 from pathlib import Path
 
 
@@ -114,7 +112,7 @@ def run(args: argparse.Namespace, runner=None) -> int:
         format_table,
         plan_cost_runs,
     )
-    from drho_world.bench.fleet import EXIT_USAGE, BenchError, BenchInterrupted, run_bench
+    from drho_world.bench.fleet import EXIT_USAGE, BenchError, run_until_signal
 
     try:
         specs = plan_cost_runs(args.robots, args.scenarios, args.duration)
@@ -135,25 +133,8 @@ def run(args: argparse.Namespace, runner=None) -> int:
     if runner is None:
         runner = CostRunner(out_dir)
 
-    stop = threading.Event()
-
-    def on_signal(signum, frame) -> None:
-        stop.set()
-        raise KeyboardInterrupt  # the launcher stops its fleet cleanly on this
-
-    previous = {}
-    if threading.current_thread() is threading.main_thread():
-        for sig in (signal.SIGINT, signal.SIGTERM):
-            previous[sig] = signal.signal(sig, on_signal)
     progress = None if args.quiet else CostProgress(len(specs))
-    interrupted = False
-    try:
-        runs = run_bench(specs, runner, progress, stop)
-    except BenchInterrupted as exc:
-        runs, interrupted = exc.rows, True
-    finally:
-        for sig, handler in previous.items():
-            signal.signal(sig, handler)
+    runs, interrupted = run_until_signal(specs, runner, progress)
 
     rows = cost_rows(runs, specs, family_runs)
     doc = bench_json(rows, args.duration)
