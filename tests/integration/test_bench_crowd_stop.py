@@ -78,7 +78,7 @@ def _mid_run(procs: Procs):
 def test_a_stopped_bench_crowd_takes_its_workers_with_it(procs, sig):
     p, _ = _mid_run(procs)
     os.kill(p.pid, sig)  # the parent alone: it must stop its workers itself
-    assert p.wait(20) == 130
+    assert p.wait(60) == 130  # bounded, generous: workers stop slowly on a loaded machine
     out, err = procs.output(p)
     doc = json.loads(out)
     assert doc["stopped"] and doc["runs"] == [] and doc["summary"]["runs"] == 0

@@ -25,6 +25,7 @@ from drho_world.bench.fleet import (
 )
 from drho_world.bench.suites import ROBUSTNESS, SUITES, Variant, expand, impaired
 from drho_world.launcher import Child, Fault, Launcher, LaunchOptions
+from tests.helpers import wait_for
 from tests.unit.test_bench import FakeRunner, canned
 
 LABELS = [v.label for v in ROBUSTNESS]
@@ -305,13 +306,15 @@ def test_the_launcher_kills_and_freezes_agents_on_schedule(tmp_path):
             assert a.proc.poll() is None and _state(b.proc.pid) != "T"
             mon.sim_t = 1.2
             launcher._inject_faults(mon)
-            assert _state(b.proc.pid) == "T" and a.proc.poll() is None
+            # SIGSTOP takes effect asynchronously: on a loaded machine /proc may lag a moment.
+            wait_for(lambda: _state(b.proc.pid) == "T", 5.0, what="the frozen agent stopped")
+            assert a.proc.poll() is None
             mon.sim_t = 2.1
             launcher._inject_faults(mon)
             assert a.proc.wait(5) == -signal.SIGKILL
             time.sleep(0.35)
             launcher._inject_faults(mon)
-            assert _state(b.proc.pid) in ("S", "R")
+            wait_for(lambda: _state(b.proc.pid) in ("S", "R"), 5.0, what="the agent continued")
             assert launcher._faults == [] and launcher._frozen == []
         finally:
             for c in (a, b):
