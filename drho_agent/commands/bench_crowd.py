@@ -225,7 +225,12 @@ def _run_jittered(args, name: str, repeats: int, prog: str) -> int:
     ]
     done: dict = {}
     stopped, failure = False, None
-    previous = signal.signal(signal.SIGTERM, signal.default_int_handler)  # SIGTERM as SIGINT
+    # SIGTERM as SIGINT, and SIGINT even when this process was started with it ignored (from a
+    # shell without job control): both stop the bench and print the runs done so far.
+    previous = {
+        sig: signal.signal(sig, signal.default_int_handler)
+        for sig in (signal.SIGTERM, signal.SIGINT)
+    }
     results = (
         _run_parallel(tasks, args.jobs)
         if args.jobs > 1 and repeats > 1
@@ -251,7 +256,8 @@ def _run_jittered(args, name: str, repeats: int, prog: str) -> int:
         close = getattr(results, "close", None)
         if close is not None:
             close()  # a generator's finally: the workers still running are terminated
-        signal.signal(signal.SIGTERM, previous)
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
     runs = [done[k] for k in sorted(done)]
     if args.json:
         doc = jittered_json(name, args.jitter, runs, stopped, failure, args.planner_config)
