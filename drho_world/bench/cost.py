@@ -29,7 +29,15 @@ import re
 from dataclasses import dataclass, replace
 from pathlib import Path
 
-from drho_world.bench.fleet import BenchError, LauncherRunner, Progress, Report, RunSpec, plan_runs
+from drho_world.bench.fleet import (
+    BenchError,
+    LauncherRunner,
+    Progress,
+    Report,
+    RunSpec,
+    number_cell,
+    plan_runs,
+)
 from drho_world.procstat import ProcTrack
 
 FAMILY = "random-tour"
@@ -311,12 +319,6 @@ def bench_json(rows: list[dict], duration_s: float) -> dict:
 # Text
 
 
-def _f(x, digits: int = 3) -> str:
-    if x is None or (isinstance(x, float) and not math.isfinite(x)):
-        return "-"
-    return f"{x:.{digits}f}" if isinstance(x, float) else str(x)
-
-
 def _aligned(rows: list[tuple[str, ...]], left: int = 1) -> list[str]:
     widths = [max(len(r[i]) for r in rows) for i in range(len(rows[0]))]
     return [
@@ -344,26 +346,28 @@ COLUMNS = (
 )
 
 
-def _run_cells(r: dict) -> tuple[str, ...]:
+def run_cells(r: dict) -> tuple[str, ...]:
+    """One run's cells, in ``COLUMNS`` order (the text table and the docs table)."""
     a, w, rec = (r["roles"][k] for k in ROLES)
     return (
         r["scenario"] + (" (crashed)" if crashed(r) else ""),
-        _f(r["robots"]),
-        _f(r["sim_s"], 1),
-        _f(r["rtf"], 2),
-        _f(a["cpu_per_sim_s_mean"]),
-        _f(a["cpu_per_sim_s_max"]),
-        _f(a["startup_cpu_s_mean"], 2),
-        _f(w["cpu_per_sim_s_mean"]),
-        _f(rec["cpu_per_sim_s_mean"]),
-        _f(r["cpu_per_sim_s_total"], 2),
-        _f(a["rss_mb_max"], 0),
-        _f(w["rss_mb_max"], 0),
-        _f(rec["rss_mb_max"], 0),
+        number_cell(r["robots"], 3),
+        number_cell(r["sim_s"], 1),
+        number_cell(r["rtf"], 2),
+        number_cell(a["cpu_per_sim_s_mean"], 3),
+        number_cell(a["cpu_per_sim_s_max"], 3),
+        number_cell(a.get("startup_cpu_s_mean"), 2),
+        number_cell(w["cpu_per_sim_s_mean"], 3),
+        number_cell(rec["cpu_per_sim_s_mean"], 3),
+        number_cell(r["cpu_per_sim_s_total"], 2),
+        number_cell(a["rss_mb_max"], 0),
+        number_cell(w["rss_mb_max"], 0),
+        number_cell(rec["rss_mb_max"], 0),
     )
 
 
-def _rate(row: dict, key: str) -> str:
+def rate_cell(row: dict, key: str) -> str:
+    """Messages per sim s on ``key``: per robot, and the fleet's total, for ``robot/*`` keys."""
     per, total = row["messages_per_s"].get(key), row["messages_per_s_total"].get(key)
     if per is None:
         return "-"
@@ -372,7 +376,7 @@ def _rate(row: dict, key: str) -> str:
     return f"{per:.1f}"
 
 
-def _fmt_targets(t: dict) -> str:
+def targets_text(t: dict) -> str:
     return ", ".join(f"{k} {'yes' if v else ('n/a' if v is None else 'NO')}" for k, v in t.items())
 
 
@@ -384,13 +388,13 @@ def format_table(doc: dict) -> str:
         f"cost bench: lockstep at --rtf {doc['rtf_target']:g}, at most {doc['duration_s']:g} sim "
         "s per run; CPU s per sim s (start-up included), peak RSS MB",
         "",
-        *_aligned([COLUMNS, *(_run_cells(r) for r in rows)]),
+        *_aligned([COLUMNS, *(run_cells(r) for r in rows)]),
     ]
     keys = sorted({k for r in rows for k in r["messages_per_s"]})
     if keys:
         out += ["", "messages per sim s (robot/* keys: per robot, and the fleet's total):"]
         head = ("key", *(f"{r['scenario']}" for r in rows))
-        out += _aligned([head, *((k, *(_rate(r, k) for r in rows)) for k in keys)])
+        out += _aligned([head, *((k, *(rate_cell(r, k) for r in rows)) for k in keys)])
     sc = doc["scaling"]
     if sc:
         n0 = sc[0]["robots"]
@@ -403,7 +407,11 @@ def format_table(doc: dict) -> str:
             [
                 ("robots", "agent mean", f"ratio to {n0}"),
                 *(
-                    (str(s["robots"]), _f(s["agent_cpu_per_sim_s_mean"]), _f(s["ratio"], 2))
+                    (
+                        str(s["robots"]),
+                        number_cell(s["agent_cpu_per_sim_s_mean"], 3),
+                        number_cell(s["ratio"], 2),
+                    )
                     for s in sc
                 ),
             ],
@@ -411,7 +419,7 @@ def format_table(doc: dict) -> str:
         )
     out += [
         "",
-        f"targets: {_fmt_targets(doc['targets'])}",
+        f"targets: {targets_text(doc['targets'])}",
         f"machine: {doc['machine']}; commit: {doc['commit'] or 'not recorded'}",
     ]
     return "\n".join(out)

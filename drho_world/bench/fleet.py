@@ -405,7 +405,8 @@ def aggregate(rows: list[dict]) -> list[dict]:
     return out
 
 
-def _fmt(x, digits: int = 2) -> str:
+def number_cell(x, digits: int = 2) -> str:
+    """A table cell: ``x`` to ``digits`` decimals, an int as it is, ``-`` for none or non-finite."""
     if x is None:
         return "-"
     if isinstance(x, float):
@@ -447,18 +448,18 @@ def format_table(summaries: list[dict]) -> str:
                 s["scenario"],
                 str(s["runs"]),
                 success,
-                _fmt(s["collisions"]),
-                _fmt(s["min_clearance_m"], 3),
-                _fmt(s["makespan_s"], 1),
-                _fmt(s["lower_bound_s"], 1),
-                _fmt(s["makespan_ratio"], 2),
-                _fmt(s["path_length_ratio"], 2),
-                _fmt(s["plan_rate_hz"], 1),
-                _fmt(s["plan_rate_hz_min"], 1),
-                _fmt(s["feedback_ms_p95"], 1),
-                _fmt(s["latency_ms_p95"], 1),
-                _fmt(s["rtf"], 2),
-                _fmt(s["stalled"]),
+                number_cell(s["collisions"]),
+                number_cell(s["min_clearance_m"], 3),
+                number_cell(s["makespan_s"], 1),
+                number_cell(s["lower_bound_s"], 1),
+                number_cell(s["makespan_ratio"], 2),
+                number_cell(s["path_length_ratio"], 2),
+                number_cell(s["plan_rate_hz"], 1),
+                number_cell(s["plan_rate_hz_min"], 1),
+                number_cell(s["feedback_ms_p95"], 1),
+                number_cell(s["latency_ms_p95"], 1),
+                number_cell(s["rtf"], 2),
+                number_cell(s["stalled"]),
             )
         )
     widths = [max(len(row[i]) for row in lines) for i in range(len(TABLE_COLUMNS))]

@@ -17,10 +17,11 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import sys
 from collections.abc import Callable
 from pathlib import Path
+
+from drho_world.bench.fleet import number_cell
 
 KINDS = ("fleet", "world", "planner", "perception", "crowd", "cost")
 COMMANDS = {
@@ -50,12 +51,6 @@ COLUMNS = (
 
 class ReportError(ValueError):
     """A bench JSON or docs file that cannot be used."""
-
-
-def _num(x, digits: int) -> str:
-    if x is None or (isinstance(x, float) and not math.isfinite(x)):
-        return "-"
-    return f"{x:.{digits}f}" if isinstance(x, float) else str(x)
 
 
 def _table(columns, rows) -> list[str]:
@@ -88,12 +83,12 @@ def _fleet(doc: dict) -> str:
             f"**{s['scenario']}**" if s["scenario"] == "all" else s["scenario"],
             str(s["runs"]),
             f"{s['success']}/{s['runs']}",
-            _num(s["collisions"], 0),
-            _num(s["min_clearance_m"], 3),
-            _num(s["makespan_s"], 1),
-            _num(s["lower_bound_s"], 1),
-            _num(s["makespan_ratio"], 2),
-            _num(s["stalled"], 0),
+            number_cell(s["collisions"], 0),
+            number_cell(s["min_clearance_m"], 3),
+            number_cell(s["makespan_s"], 1),
+            number_cell(s["lower_bound_s"], 1),
+            number_cell(s["makespan_ratio"], 2),
+            number_cell(s["stalled"], 0),
         )
         for s in doc["summary"]
     ]
@@ -107,10 +102,10 @@ def _world(doc: dict) -> str:
         (
             str(r["robots"]),
             "on" if r["lidar"] else "off",
-            _num(float(r["sim_s"]), 1),
-            _num(float(r["step_s_per_sim_s"]), 3),
-            _num(float(r["total_s_per_sim_s"]), 3),
-            _num(float(r["rtf_max"]), 1),
+            number_cell(float(r["sim_s"]), 1),
+            number_cell(float(r["step_s_per_sim_s"]), 3),
+            number_cell(float(r["total_s_per_sim_s"]), 3),
+            number_cell(float(r["rtf_max"]), 1),
             f"{r['rays'] / r['sim_s']:.0f}",
             str(r["contacts"]),
         )
@@ -192,8 +187,9 @@ def _planner(doc: dict) -> str:
             str(max(r["iterations"] for r in g)),
         ]
         for _, phase in PLANNER_PHASES:
-            cells.append(f"{_num(_worst(g, phase, 'p50'), 2)} / {_num(_worst(g, phase, 'p95'), 2)}")
-        cells.append(_num(_worst(g, "other_solve_ms", "p50"), 3))
+            p50, p95 = (number_cell(_worst(g, phase, q), 2) for q in ("p50", "p95"))
+            cells.append(f"{p50} / {p95}")
+        cells.append(number_cell(_worst(g, "other_solve_ms", "p50"), 3))
         cells.append(_fallbacks(fallbacks))
         lines.append(tuple(cells))
     cycles = doc.get("cycles")
@@ -225,14 +221,14 @@ def _perception(doc: dict) -> str:
         (
             r["scene"],
             r["method"],
-            _num(float(r["noise_m"]), 3),
+            number_cell(float(r["noise_m"]), 3),
             "on" if r["compensation"] else "off",
-            _num(float(r["coverage"]), 4),
-            _num(float(r["excess"]), 3),
+            number_cell(float(r["coverage"]), 4),
+            number_cell(float(r["excess"]), 3),
             str(r["false_obstacles"]),
             str(r["missed_obstacles"]),
-            _num(float(r["scan_ms"]["p50"]), 3),
-            _num(float(r["scan_ms"]["p95"]), 3),
+            number_cell(float(r["scan_ms"]["p50"]), 3),
+            number_cell(float(r["scan_ms"]["p95"]), 3),
             str(r["map_size"]),
         )
         for r in doc["rows"]
@@ -289,13 +285,13 @@ def _crowd_row(r: dict) -> tuple:
     return (
         r["scenario"],
         f"{r['reached']}/{r['robots']}",
-        _num(r["makespan_s"], 2),
-        _num(r["mean_arrival_s"], 2),
-        _num(r["min_separation_m"], 3),
-        _num(r["min_obstacle_clearance_m"], 3),
+        number_cell(r["makespan_s"], 2),
+        number_cell(r["mean_arrival_s"], 2),
+        number_cell(r["min_separation_m"], 3),
+        number_cell(r["min_obstacle_clearance_m"], 3),
         _fallbacks(r["fallbacks"]),
-        _num(float(r["sim_s"]), 1),
-        _num(float(r["cpu_s"]), 1),
+        number_cell(float(r["sim_s"]), 1),
+        number_cell(float(r["cpu_s"]), 1),
     )
 
 
@@ -323,13 +319,13 @@ def _crowd(doc: dict) -> str:
         f"{sec(s['makespan_min_s'])} to {sec(s['makespan_max_s'])}"
         + (f" ({s['makespan_unfinished']} unfinished)" if s["makespan_unfinished"] else "")
         + f"; mean arrival {sec(s['mean_arrival_s'])}; smallest separation "
-        f"{_num(s['min_separation_m'], 3)} m."
+        f"{number_cell(s['min_separation_m'], 3)} m."
     )
     rows = [_crowd_row(r) for r in doc["runs"]]
     return "\n".join([_head(doc, what), "", *_table(CROWD_COLUMNS, rows), "", spread])
 
 
-COST_ROLES = ("agent", "world", "recorder")
+# The cost bench's columns (the cells are its own, ``cost.run_cells``), worded for the docs.
 COST_COLUMNS = (
     "scenario",
     "robots",
@@ -347,37 +343,11 @@ COST_COLUMNS = (
 )
 
 
-def _cost_rate(row: dict, key: str) -> str:
-    per = row["messages_per_s"].get(key)
-    if per is None:
-        return "-"
-    if key.startswith("robot/*/"):
-        return f"{per:.1f} ({row['messages_per_s_total'][key]:.0f})"
-    return f"{per:.1f}"
-
-
 def _cost(doc: dict) -> str:
+    from drho_world.bench.cost import rate_cell, run_cells, targets_text
+
     runs = doc["rows"]
-    lines = []
-    for r in runs:
-        a, w, rec = (r["roles"][k] for k in COST_ROLES)
-        lines.append(
-            (
-                r["scenario"] + ("" if r["status"] in (0, 1) else " (crashed)"),
-                _num(r["robots"], 0),
-                _num(r["sim_s"], 1),
-                _num(r["rtf"], 2),
-                _num(a["cpu_per_sim_s_mean"], 3),
-                _num(a["cpu_per_sim_s_max"], 3),
-                _num(a.get("startup_cpu_s_mean"), 2),
-                _num(w["cpu_per_sim_s_mean"], 3),
-                _num(rec["cpu_per_sim_s_mean"], 3),
-                _num(r["cpu_per_sim_s_total"], 2),
-                _num(a["rss_mb_max"], 0),
-                _num(w["rss_mb_max"], 0),
-                _num(rec["rss_mb_max"], 0),
-            )
-        )
+    lines = [run_cells(r) for r in runs]
     extras = sorted({r["scenario"] for r in runs if not r["family"]})
     what = (
         f"{doc['family']}-N fleets (seed 0)"
@@ -396,7 +366,7 @@ def _cost(doc: dict) -> str:
             "",
             *_table(
                 ("key", *(r["scenario"] for r in runs)),
-                [(f"`{k}`", *(_cost_rate(r, k) for r in runs)) for k in keys],
+                [(f"`{k}`", *(rate_cell(r, k) for r in runs)) for k in keys],
             ),
         ]
     scaling = doc["scaling"]
@@ -412,17 +382,14 @@ def _cost(doc: dict) -> str:
                 [
                     (
                         str(s["robots"]),
-                        _num(s["agent_cpu_per_sim_s_mean"], 3),
-                        _num(s["ratio"], 2),
+                        number_cell(s["agent_cpu_per_sim_s_mean"], 3),
+                        number_cell(s["ratio"], 2),
                     )
                     for s in scaling
                 ],
             ),
         ]
-    said = ", ".join(
-        f"{k} {'yes' if v else ('n/a' if v is None else 'NO')}" for k, v in doc["targets"].items()
-    )
-    out += ["", f"Targets: {said}."]
+    out += ["", f"Targets: {targets_text(doc['targets'])}."]
     return "\n".join(out)
 
 
