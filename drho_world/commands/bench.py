@@ -3,10 +3,7 @@
 from __future__ import annotations
 
 import argparse
-import json
-import shutil
 import sys
-import tempfile
 from pathlib import Path
 
 
@@ -103,6 +100,7 @@ def run(args: argparse.Namespace, runner=None) -> int:
         plan_runs,
         run_until_signal,
     )
+    from drho_world.commands.bench_files import keep_or_remove, run_dir, write_json
 
     try:
         specs = plan_runs(args.targets or ["literature"], args.seeds)
@@ -128,10 +126,8 @@ def run(args: argparse.Namespace, runner=None) -> int:
             )
         return 0
 
-    temp = args.out_dir is None
     try:
-        out_dir = Path(tempfile.mkdtemp(prefix="drho-bench-") if temp else args.out_dir)
-        out_dir.mkdir(parents=True, exist_ok=True)
+        out_dir, temp = run_dir(args.out_dir, "drho-bench-")
     except OSError as exc:
         _err(f"--out-dir: {exc}")
         return EXIT_USAGE
@@ -149,9 +145,7 @@ def run(args: argparse.Namespace, runner=None) -> int:
         _err(f"interrupted after {len(rows)} of {len(specs)} runs")
     if args.json:
         try:
-            Path(args.json).write_text(
-                json.dumps(bench_json(rows), indent=1, default=_jsonable) + "\n"
-            )
+            write_json(args.json, bench_json(rows))
         except OSError as exc:
             _err(f"--json: {exc}")
             status = status or EXIT_USAGE
@@ -160,15 +154,6 @@ def run(args: argparse.Namespace, runner=None) -> int:
         and len(rows) == len(specs)
         and all(r["ran_as_intended"] and r.get("success") for r in rows)
     )
-    if temp and all_ok:
-        shutil.rmtree(out_dir, ignore_errors=True)
-    else:
+    if keep_or_remove(out_dir, temp, bool(all_ok)):
         _err(f"recordings and logs in {out_dir}/")
     return status
-
-
-def _jsonable(x):
-    """numpy scalars and arrays, for json.dumps."""
-    if hasattr(x, "tolist"):
-        return x.tolist()
-    return str(x)

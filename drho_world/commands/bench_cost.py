@@ -4,11 +4,8 @@ real-time factor, and the agents' cost against fleet size, over fleets run as ``
 from __future__ import annotations
 
 import argparse
-import json
 import math
-import shutil
 import sys
-import tempfile
 from pathlib import Path
 
 
@@ -113,6 +110,7 @@ def run(args: argparse.Namespace, runner=None) -> int:
         plan_cost_runs,
     )
     from drho_world.bench.fleet import EXIT_USAGE, BenchError, run_until_signal
+    from drho_world.commands.bench_files import keep_or_remove, run_dir, write_json
 
     try:
         specs = plan_cost_runs(args.robots, args.scenarios, args.duration)
@@ -123,10 +121,8 @@ def run(args: argparse.Namespace, runner=None) -> int:
     if args.json and not Path(args.json).resolve().parent.is_dir():
         _err(f"--json: no such directory for {args.json}")
         return EXIT_USAGE
-    temp = args.out_dir is None
     try:
-        out_dir = Path(tempfile.mkdtemp(prefix="drho-bench-cost-") if temp else args.out_dir)
-        out_dir.mkdir(parents=True, exist_ok=True)
+        out_dir, temp = run_dir(args.out_dir, "drho-bench-cost-")
     except OSError as exc:
         _err(f"--out-dir: {exc}")
         return EXIT_USAGE
@@ -144,20 +140,10 @@ def run(args: argparse.Namespace, runner=None) -> int:
         _err(f"interrupted after {len(rows)} of {len(specs)} runs")
     if args.json:
         try:
-            text = json.dumps(doc, indent=1, default=_jsonable)
-            Path(args.json).write_text(text + "\n")
+            write_json(args.json, doc)
         except OSError as exc:
             _err(f"--json: {exc}")
             status = status or EXIT_USAGE
-    if temp and status == 0:
-        shutil.rmtree(out_dir, ignore_errors=True)
-    else:
+    if keep_or_remove(out_dir, temp, status == 0):
         _err(f"recordings and logs in {out_dir}/")
     return status
-
-
-def _jsonable(x):
-    """numpy scalars and arrays, for json.dumps."""
-    if hasattr(x, "tolist"):
-        return x.tolist()
-    return str(x)
