@@ -101,6 +101,14 @@ class PlanReference:
             self._coefs = out
         return self._coefs
 
+    def speed_bound(self) -> float:
+        """An upper bound (m/s) of the speed over the whole plan: the longest derivative control
+        point, ``(P[i+1] - P[i]) / dt`` on uniform knots (the velocity curve lies in their convex
+        hull)."""
+        xs, ys = self._xs, self._ys
+        step = max(math.hypot(xs[i + 1] - xs[i], ys[i + 1] - ys[i]) for i in range(len(xs) - 1))
+        return step / self.dt
+
     def _segment(self, j: int) -> tuple:
         """Per derivative r (0..min(3, d)): the x and y power coefficients on segment ``j``."""
         d = self.degree

@@ -25,7 +25,7 @@ from drho_world.sim.control import (
     wrap_angle,
 )
 from drho_world.sim.physics import ContactTracker, RobotBody, add_obstacles, add_robot, new_space
-from protocol import Event, Goal, Map, Odom, RobotInfo, Scan, Trajectory, Truth, evaluate
+from protocol import Event, Goal, Map, Odom, RobotInfo, Scan, Trajectory, Truth
 from protocol.scenario import RobotSpec, Scenario
 
 # A trajectory whose stamp is older than this (sim s) is stale: the robot brakes and holds.
@@ -347,9 +347,10 @@ class SimWorld:
         check_trajectory(traj)
         if r.traj is not None and traj.stamp < r.traj.stamp:
             return
+        plan = PlanReference(traj)
         if self.check_plans:
-            check_feasible(traj, r.rb.state()[:2], self.t, r.spec.model.v_max_mps)
-        r.plan = PlanReference(traj)
+            check_feasible(plan, traj.stamp, r.rb.state()[:2], self.t, r.spec.model.v_max_mps)
+        r.plan = plan
         r.traj = traj
         r.stopped_reported = False
 
@@ -449,20 +450,27 @@ class SimWorld:
         return np.array(body.position), float(body.angle)
 
 
-def check_feasible(traj: Trajectory, p_now, t_s: float, v_max_mps: float) -> None:
-    """Raise ``SimError`` unless ``traj`` passes within ``MAX_PLAN_JUMP_M`` of ``p_now`` (m) at
-    ``t_s`` (clipped into its span) and keeps within ``MAX_PLAN_SPEED_FACTOR`` x ``v_max_mps``."""
-    t_end = traj.t_end
-    q = evaluate(traj, min(max(t_s, traj.t0), t_end))
-    jump = float(np.hypot(*(np.asarray(q, float) - np.asarray(p_now, float))))
-    allowed = MAX_PLAN_JUMP_M + v_max_mps * max(0.0, t_s - float(traj.stamp))
+def check_feasible(
+    plan: PlanReference, stamp_s: float, p_now, t_s: float, v_max_mps: float
+) -> None:
+    """Raise ``SimError`` unless the plan passes within ``MAX_PLAN_JUMP_M`` (plus how far the
+    robot can have moved since ``stamp_s``) of ``p_now`` (m) at ``t_s`` and keeps within
+    ``MAX_PLAN_SPEED_FACTOR`` x ``v_max_mps``. Runs for every plan of every robot, so the speed is
+    bounded by the derivative's control points (the convex hull holds the whole velocity curve)
+    and sampled only when that bound is over the limit."""
+    px, py = plan.at_xy(t_s)[:2]
+    jump = math.hypot(px - float(p_now[0]), py - float(p_now[1]))
+    allowed = MAX_PLAN_JUMP_M + v_max_mps * max(0.0, t_s - float(stamp_s))
     if jump > allowed:
         raise SimError(
             f"trajectory: {jump:.2f} m from where the robot is (at most {allowed:.2f} m)"
         )
-    times = np.linspace(traj.t0, t_end, 21)
-    speed = float(np.max(np.hypot(*evaluate(traj, times, 1).T)))
-    if speed > MAX_PLAN_SPEED_FACTOR * v_max_mps:
+    limit = MAX_PLAN_SPEED_FACTOR * v_max_mps
+    if plan.speed_bound() <= limit:
+        return
+    span = plan.n_seg * plan.dt
+    speed = max(math.hypot(*plan.at_xy(plan.t0 + span * i / 20)[2:4]) for i in range(21))
+    if speed > limit:
         raise SimError(
             f"trajectory: {speed:.2f} m/s, over {MAX_PLAN_SPEED_FACTOR:g} x the model's "
             f"{v_max_mps:g} m/s"

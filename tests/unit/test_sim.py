@@ -492,3 +492,17 @@ start = [0.0, 0.0]
     with pytest.raises(SimError, match="over 1.5 x"):
         world.set_trajectory("a", fast)
     assert world._robots["a"].traj is ok  # the robot keeps its own plan
+
+
+def test_the_plan_speed_bound_holds_the_whole_velocity_curve():
+    rng = np.random.default_rng(4)
+    for degree in (2, 3, 5):
+        ctrl = np.cumsum(rng.normal(0.0, 0.4, (degree + 5, 2)), axis=0)
+        traj = Trajectory(stamp=0.0, t0=0.0, dt_knot=0.7, degree=degree, ctrl=ctrl)
+        ts = np.linspace(0.0, traj.t_end, 400)
+        sampled = float(np.max(np.hypot(*evaluate(traj, ts, 1).T)))
+        bound = PlanReference(traj).speed_bound()
+        assert sampled <= bound + 1e-9
+    # Tight for a plan at constant speed, so the fast path passes what the agents send.
+    line = straight_trajectory(np.zeros(2), np.array([3.0, 0.0]), 0.8, 0.0, 0.0)
+    assert PlanReference(line).speed_bound() == pytest.approx(0.8)
