@@ -348,9 +348,7 @@ class AgentRuntime:
             reach = float(np.max(np.linalg.norm(points - centre, axis=1)))
             candidates = self.local_map.query(centre, reach + self.cfg.sensing_range_m)
             regions = prepare_regions(times, points, candidates, t_next, self.cfg)
-            if self.cfg.guide.enabled and self.step.stall.engaged:
-                near = self.local_map.query(robot_xy, self.step.guide_window_m())
-                self.step.guide(float(odom.msg.stamp), robot_xy, near, self._neighbours)
+            self.step.guide(float(odom.msg.stamp), robot_xy, self.local_map.query, self._neighbours)
             self._static = (times, regions)
             self._static_t = float(odom.msg.stamp)
             self._prep_ms = (time.perf_counter() - t0) * 1e3

@@ -146,7 +146,7 @@ def run_crowd(
             trackers[i].update(heard, t)
             tracks = trackers[i].tracks
             # As the runtime's preparation thread: the guide point, then the regions.
-            steps[i].guide(t, P[i], world.query(P[i], steps[i].guide_window_m()), tracks)
+            steps[i].guide(t, P[i], world.query, tracks)
             static = world.static_regions(steps[i], t, P[i]) if world.shapes else None
             res = steps[i].cycle(t, P[i], V[i], A[i], tracks, static=static)
             if on_plan is not None:

@@ -8,7 +8,7 @@ cycle) and ``cycle`` from its feedback thread; the bench calls both in turn.
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 
 import numpy as np
 
@@ -73,22 +73,22 @@ class PlanStep:
         self.via = (-1e9, None)
         self.stall.release()
 
-    def guide(self, t_s: float, p, obstacles: list, neighbours: Sequence) -> None:
-        """While the stall trigger is engaged, the guide point round ``obstacles`` (map shapes
-        near ``p``) and the standing ``neighbours`` toward the next waypoint; none releases the
-        trigger (the straight line is clear again)."""
-        wps = self.waypoints.remaining()
-        if not (self.cfg.guide.enabled and self.stall.engaged and wps):
+    def guide(self, t_s: float, p, query: Callable[..., list], neighbours: Sequence) -> None:
+        """While the stall trigger is engaged, the guide point toward the next waypoint round
+        the map shapes ``query(p, radius_m)`` returns and the standing ``neighbours``; none
+        releases the trigger (the straight line is clear again). The map is not asked
+        otherwise: this runs every cycle in bench-crowd."""
+        if not (self.cfg.guide.enabled and self.stall.engaged):
             return
-        shapes = list(obstacles) + standing_discs(neighbours, self.cfg.guide)
+        wps = self.waypoints.remaining()
+        if not wps:
+            return
+        shapes = list(query(p, self.cfg.guide.window_m * 1.5))
+        shapes += standing_discs(neighbours, self.cfg.guide)
         via = guide_point(p, wps[0].p, shapes, self.cfg.radius_m, self.cfg.guide)
         if via is None:
             self.stall.release()
         self.via = (float(t_s), via)
-
-    def guide_window_m(self) -> float:
-        """How far round the robot the guide's obstacles are wanted."""
-        return self.cfg.guide.window_m * 1.5
 
     def advance(self, t_s: float, p, v) -> bool:
         """Advance the waypoints past those reached and update the stall trigger with this

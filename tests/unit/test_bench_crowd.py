@@ -98,7 +98,7 @@ def test_a_stalled_robot_is_guided_round_a_neighbour_standing_on_its_line():
         step = PlanStep(cfg, [Waypoint(p=goal)], 0.1)
         out = None
         for t in np.arange(0.0, still_s + 1e-9, 0.04):
-            step.guide(float(t), np.zeros(2), [], [track])
+            step.guide(float(t), np.zeros(2), lambda p, r: [], [track])
             step.advance(float(t), np.zeros(2), np.zeros(2))
             out = step.targets(float(t))
         return out
