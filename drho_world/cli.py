@@ -20,6 +20,8 @@ COMMAND_MODULES = [
     "drho_world.commands.recover",
     "drho_world.commands.inspect",
     "drho_world.commands.plot",
+    "drho_world.commands.view",
+    "drho_world.commands.export",
     "drho_world.commands.bench_world",
     "drho_world.commands.bench",
     "drho_world.commands.bench_cost",

@@ -148,6 +148,7 @@ class LaunchOptions:
     extra_agent_args: list[str] = field(default_factory=list)
     cpus: tuple[int, ...] | None = None  # pin every child to these CPUs (None: no pinning)
     faults: list[Fault] = field(default_factory=list)  # injected by the launcher mid-run
+    foxglove_port: int | None = None  # also run `drho-world view` on this port (None: no view)
 
 
 def free_port() -> int:
@@ -425,6 +426,21 @@ class Launcher:
         ]
         return self._spawn("recorder", "recorder", argv)
 
+    def start_view(self) -> Child:
+        """`drho-world view`: the run served live to Foxglove. Nothing waits for it, and its
+        death is announced but never ends the run."""
+        argv = [
+            "-m",
+            "drho_world",
+            "view",
+            "--namespace",
+            self.opts.namespace,
+            "--port",
+            str(self.opts.foxglove_port),
+            *self._net(),
+        ]
+        return self._spawn("view", "view", argv)
+
     def start_agent(self, name: str) -> Child:
         o = self.opts
         argv = [
@@ -446,6 +462,8 @@ class Launcher:
 
     def _crashed(self) -> Child | None:
         for c in self.children:
+            if c.role == "view":  # the run does not need it
+                continue
             rc = c.proc.poll()
             if rc is not None and (c.role != "world" or rc not in (0,)):
                 return c
@@ -463,6 +481,11 @@ class Launcher:
                 self._say(
                     f"launch: agent {c.name} died ({d.how}) at sim {d.sim_s:.1f} s; its robot "
                     "brakes and stays where it stops; the run goes on"
+                )
+            elif c.role == "view":
+                self._say(
+                    f"launch: the Foxglove view died ({d.how}) at sim {d.sim_s:.1f} s; the run "
+                    "goes on without it"
                 )
             else:
                 rec = self.opts.record
@@ -525,7 +548,7 @@ class Launcher:
     def stop_all(self) -> None:
         """The world (if still running), then the agents, then the recorder last, so it still
         records everyone's final messages."""
-        for role, grace in (("world", 10.0), ("agent", 10.0), ("recorder", 30.0)):
+        for role, grace in (("world", 10.0), ("agent", 10.0), ("view", 10.0), ("recorder", 30.0)):
             group = [c for c in self.children if c.role == role and c.proc.poll() is None]
             for c in group:
                 try:
@@ -592,6 +615,10 @@ class Launcher:
             if not self._wait(lambda: "recorder" in monitor.ready, o.start_timeout_s):
                 crashed = self._crashed()
                 raise LaunchError("the recorder did not become ready")
+            if o.foxglove_port is not None:
+                self.start_view()
+                where = f"ws://127.0.0.1:{o.foxglove_port}" if o.foxglove_port else "a free port"
+                self._say(f"launch: Foxglove view on {where} (its log: {self.log_dir}/view.out)")
             for n in names:
                 self.start_agent(n)
             if not self._wait(lambda: set(names) <= monitor.alive, o.start_timeout_s):

@@ -121,6 +121,16 @@ def register(sub) -> None:
         help="loopback TCP port the world listens on, for tools such as "
         "`drho-world goal --connect tcp/127.0.0.1:P` (default: a free port)",
     )
+    p.add_argument(
+        "--foxglove",
+        nargs="?",
+        type=int,
+        const=8765,
+        default=None,
+        metavar="PORT",
+        help="also start `drho-world view`: serve the run live to Foxglove on "
+        "ws://127.0.0.1:PORT (PORT default: 8765)",
+    )
     p.add_argument("--quiet", action="store_true", help="no progress lines")
     add_impair_args(p)  # handed to every agent: each impairs what it receives
     p.set_defaults(func=run)
@@ -138,6 +148,9 @@ def run(args) -> int:
         specs_from_args(args)  # refused here, not in every agent
     except ImpairError as exc:
         print(f"drho-world launch: {exc}", file=sys.stderr)
+        return 2
+    if args.foxglove is not None and not 0 <= args.foxglove <= 65535:
+        print("drho-world launch: --foxglove: expected a port 0 to 65535", file=sys.stderr)
         return 2
     if args.impair_config:
         args.impair_config = str(Path(args.impair_config).resolve())
@@ -157,5 +170,6 @@ def run(args) -> int:
         lockstep_lag=args.lockstep_lag,
         port=args.port,
         extra_agent_args=impair_argv(args),
+        foxglove_port=args.foxglove,
     )
     return Launcher(opts).run()

@@ -1,0 +1,246 @@
+"""The live view's runtime: a Zenoh session's fleet messages served through the Foxglove SDK's
+WebSocket server, with sim time as the server's time.
+
+It must never stall the fleet, so the Zenoh callbacks only copy the payload into a bounded
+queue (when full the oldest entry is dropped and counted) and return; one worker thread decodes,
+converts (``scene.SceneBuilder``) and logs. Logging never waits for a client: the SDK keeps a
+bounded backlog per client and drops its oldest message. Scans, the bulk of the traffic, are
+neither decoded nor converted while no client subscribes to that robot's scan topic.
+
+Safe regions are drawn for one robot: ``--robot`` at start, then the server parameter ``robot``
+(Foxglove's Parameters panel) switches it while the view runs.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from collections import Counter, deque
+
+from protocol.errors import ProtocolError
+from protocol.keys import Keys, message_type_for_relative
+
+log = logging.getLogger(__name__)
+
+# Leaves of robot/<name>/<leaf> the view subscribes to (never odom, clock or fleet/state).
+ROBOT_LEAVES = ("traj", "scan", "diag", "goal_ack", "goal")
+QUEUE_SIZE = 4096
+POLL_S = 0.01
+ROBOT_PARAMETER = "robot"
+
+
+class View:
+    """Serves ``keys``' fleet heard on ``session`` on a Foxglove WebSocket server."""
+
+    def __init__(
+        self,
+        session,
+        keys: Keys,
+        *,
+        host: str = "127.0.0.1",
+        port: int = 8765,
+        robot: str | None = None,
+        scene_period_s: float = 0.05,
+        queue_size: int = QUEUE_SIZE,
+    ) -> None:
+        self.session = session
+        self.keys = keys
+        self.host = host
+        self.port = port
+        self.robot = robot
+        self.scene_period_s = scene_period_s
+        self._q: deque = deque()
+        self._q_max = int(queue_size)
+        self._q_lock = threading.Lock()
+        self.dropped = 0  # queue overflow: oldest entries dropped
+        self.malformed: Counter[str] = Counter()  # key -> payloads that failed to decode
+        self.errors = 0  # conversions that raised (logged, the worker goes on)
+        self.handled = 0
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self._subs: list = []
+        self._server = None
+        self._sink = None
+        self._builder = None
+        self._pending_robot: list[str | None] = []  # set from the server's thread
+        self._last_time_ns = -1
+        self._last_log = 0.0
+        self._put_kind = None
+
+    # -- start and stop ------------------------------------------------------------------
+    def start(self) -> int:
+        """Start the server and subscribe; return the port the server listens on."""
+        import foxglove
+        from foxglove.websocket import Capability
+
+        from drho_world.foxglove.scene import SceneBuilder
+        from drho_world.foxglove.sink import Sink
+
+        ctx = foxglove.Context()
+        self._builder = SceneBuilder(robot=self.robot, scene_period_s=self.scene_period_s)
+        self._sink = Sink(ctx)
+        self._server = foxglove.start_server(
+            name=f"drho {self.keys.ns}",
+            host=self.host,
+            port=self.port,
+            capabilities=[Capability.Time, Capability.Parameters],
+            server_listener=_Listener(self),
+            context=ctx,
+        )
+        self._thread = threading.Thread(target=self._run, name="view-worker", daemon=True)
+        self._thread.start()
+        import zenoh
+
+        self._put_kind = zenoh.SampleKind.PUT
+        k = self.keys
+        keys = [k.world_map(), k.truth(), k.events()]
+        keys += [f"{k.prefix}/robot/*/{leaf}" for leaf in ROBOT_LEAVES]
+        for key in keys:
+            self._subs.append(self.session.declare_subscriber(key, self._on_sample))
+        return self._server.port
+
+    def close(self) -> None:
+        """Unsubscribe, stop the worker and the server (idempotent)."""
+        for s in self._subs:
+            try:
+                s.undeclare()
+            except Exception as exc:  # the session may be closed already
+                log.debug("view: undeclare: %s", exc)
+        self._subs.clear()
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(5.0)
+            self._thread = None
+        if self._server is not None:
+            self._server.stop()
+            self._server = None
+
+    # -- the Zenoh side: enqueue only ----------------------------------------------------
+    def _on_sample(self, sample) -> None:
+        if sample.kind != self._put_kind:
+            return
+        item = (str(sample.key_expr), sample.payload.to_bytes())
+        with self._q_lock:
+            if len(self._q) >= self._q_max:
+                self._q.popleft()
+                self.dropped += 1
+            self._q.append(item)
+
+    def enqueue(self, key: str, data: bytes) -> None:
+        """What the Zenoh callback does, for callers without a sample (tests, replays)."""
+        with self._q_lock:
+            if len(self._q) >= self._q_max:
+                self._q.popleft()
+                self.dropped += 1
+            self._q.append((key, data))
+
+    # -- the worker ----------------------------------------------------------------------
+    def _run(self) -> None:
+        while not self._stop.is_set():
+            with self._q_lock:
+                batch = list(self._q)
+                self._q.clear()
+            self._apply_robot_choice()
+            for key, data in batch:
+                try:
+                    self._handle(key, data)
+                except Exception as exc:  # one bad message must not end the view
+                    self.errors += 1
+                    self._rate_limited(f"view: converting {key} failed: {exc!r}")
+            if not batch:
+                time.sleep(POLL_S)
+
+    def _handle(self, key: str, data: bytes) -> None:
+        from drho_world.foxglove.scene import scan_topic
+        from protocol import codec
+
+        try:
+            rel = self.keys.relative(key)
+        except ProtocolError:
+            return
+        type_name = message_type_for_relative(rel)
+        if type_name is None:
+            return
+        if type_name == "Scan" and not self._sink.wants(scan_topic(rel.split("/")[1])):
+            return  # nobody looks at it: not even decoded
+        try:
+            msg = codec.decode_named(type_name, data)
+        except ProtocolError as exc:
+            self.malformed[rel] += 1
+            self._rate_limited(f"view: dropped a malformed message on {rel}: {exc}")
+            return
+        self.handled += 1
+        outs = self._builder.add(rel, msg)
+        if type_name == "Truth":
+            ns = round(msg.stamp * 1e9)
+            if ns != self._last_time_ns:
+                self._last_time_ns = ns
+                self._server.broadcast_time(ns)
+        if outs:
+            self._sink.log(outs)
+
+    def _rate_limited(self, text: str) -> None:
+        now = time.monotonic()
+        if now - self._last_log >= 1.0:
+            self._last_log = now
+            log.warning(text)
+
+    # -- the robot whose regions are drawn -----------------------------------------------
+    def request_robot(self, name: str | None) -> None:
+        """Switch the safe regions to ``name`` (thread-safe; applied by the worker)."""
+        with self._q_lock:
+            self._pending_robot.append(name)
+
+    def _apply_robot_choice(self) -> None:
+        with self._q_lock:
+            choice = self._pending_robot[-1:] if self._pending_robot else None
+            self._pending_robot.clear()
+        if choice:
+            self.robot = choice[0]
+            self._builder.set_region_robot(choice[0])
+
+    @property
+    def region_robot(self) -> str | None:
+        return self._builder.region_robot if self._builder else self.robot
+
+    def stats(self) -> str:
+        bad = sum(self.malformed.values())
+        rejected = sum(self._builder.rejected.values()) if self._builder else 0
+        return (
+            f"view: {self.handled} messages converted, {self._sink.logged if self._sink else 0} "
+            f"logged, {self.dropped} dropped (queue full), {bad} malformed, {rejected} "
+            f"rejected, {self.errors} conversion errors"
+        )
+
+
+class _Listener:
+    """The server's callbacks: the ``robot`` parameter (which robot's regions are drawn)."""
+
+    def __init__(self, view: View) -> None:
+        self.view = view
+
+    def _param(self):
+        import foxglove
+
+        return foxglove.Parameter(ROBOT_PARAMETER, value=self.view.region_robot or "")
+
+    def on_get_parameters(self, client, param_names, request_id=None):
+        if param_names and ROBOT_PARAMETER not in param_names:
+            return []
+        return [self._param()]
+
+    def on_set_parameters(self, client, parameters, request_id=None):
+        for p in parameters:
+            if p.name == ROBOT_PARAMETER:
+                value = p.get_value()
+                if isinstance(value, str):
+                    self.view.request_robot(value or None)
+                    return [foxglove_parameter(value)]
+        return [self._param()]
+
+
+def foxglove_parameter(value: str):
+    import foxglove
+
+    return foxglove.Parameter(ROBOT_PARAMETER, value=value)
