@@ -1,0 +1,88 @@
+"""The live view's hand-off and worker step (drho_world.foxglove.live) without Zenoh or a server:
+a bounded drop-oldest queue, malformed input counted, sim time as server time, scans skipped
+while nobody watches them."""
+
+from __future__ import annotations
+
+import foxglove
+import numpy as np
+
+from drho_world.foxglove.live import View
+from drho_world.foxglove.scene import SceneBuilder, scan_topic
+from drho_world.foxglove.sink import Sink
+from protocol import Keys, encode
+from protocol.messages import Scan
+from tests.unit.test_foxglove_scene import a_map, a_truth
+
+
+class _Server:
+    def __init__(self) -> None:
+        self.times: list[int] = []
+
+    def broadcast_time(self, ns: int) -> None:
+        self.times.append(ns)
+
+
+def _view(queue_size: int = 4096) -> View:
+    v = View(None, Keys("unit"), queue_size=queue_size)
+    v._builder = SceneBuilder(scene_period_s=0.05)
+    v._sink = Sink(foxglove.Context())  # a context without sinks: logging goes nowhere
+    v._server = _Server()
+    return v
+
+
+def test_a_full_queue_drops_its_oldest_entries_and_counts_them():
+    v = _view(queue_size=3)
+    for i in range(5):
+        v.enqueue(f"drho/unit/k{i}", b"x")
+    assert v.dropped == 2
+    assert [k for k, _ in v._q] == ["drho/unit/k2", "drho/unit/k3", "drho/unit/k4"]
+
+
+def test_malformed_and_foreign_payloads_are_counted_and_dropped():
+    v = _view()
+    keys = Keys("unit")
+    v._handle(keys.truth(), b"\x93not msgpack")
+    v._handle(keys.diag("b1"), encode(a_truth(0.0)))  # a Truth where a Diag belongs
+    v._handle("drho/other/world/truth", encode(a_truth(0.0)))  # another namespace: ignored
+    v._handle(keys.prefix + "/custom/thing", b"\x01")  # outside the contract: ignored
+    assert dict(v.malformed) == {"world/truth": 1, "robot/b1/diag": 1}
+    assert v.handled == 0 and v._server.times == []
+
+
+def test_truth_sets_the_server_time_to_sim_time_and_logs_the_scene():
+    v = _view()
+    keys = Keys("unit")
+    v._handle(keys.world_map(), encode(a_map()))
+    v._handle(keys.truth(), encode(a_truth(1.5)))
+    v._handle(keys.truth(), encode(a_truth(1.5)))  # the same time is not sent again
+    v._handle(keys.truth(), encode(a_truth(1.52)))
+    assert v._server.times == [1_500_000_000, 1_520_000_000]
+    assert "/fleet/robots" in v._sink.topics and v._sink.logged > 0
+
+
+def test_scans_are_not_converted_while_nobody_subscribes():
+    v = _view()
+    keys = Keys("unit")
+    scan = Scan(
+        stamp=0.1,
+        dt=1e-3,
+        angle_min=0.0,
+        angle_inc=0.1,
+        range_min=0.1,
+        range_max=5.0,
+        ranges=np.ones(8, np.float32),
+    )
+    v._handle(keys.scan("d1"), encode(scan))  # the first one advertises the channel
+    assert scan_topic("d1") in v._sink.topics and v.handled == 1
+    v._handle(keys.scan("d1"), encode(scan))
+    assert v.handled == 1  # no subscriber: skipped before decoding
+
+
+def test_the_region_robot_is_switched_by_the_worker():
+    v = _view()
+    v._handle(Keys("unit").world_map(), encode(a_map()))
+    assert v.region_robot == "b1"
+    v.request_robot("f1")
+    v._apply_robot_choice()
+    assert v.region_robot == "f1" and v._builder.region_robot == "f1"
