@@ -667,3 +667,58 @@ def test_acl_a_robots_credentials_allow_only_its_own_keys_from_another_site(
     assert payloads["b state"] == payloads["world state"] == {b"a-state"}, payloads
     for x in (world, b, imp, op):
         x.close()
+
+
+def test_a_site_router_without_the_acl_passes_on_what_its_own_clients_put(
+    layout, nprocs, ns, tmp_path
+):
+    """The limit of one ACL router: router b logs in to router a as a trusted "routers"
+    subject, so what b admits, a forwards. An impostor that router b admits (its own user,
+    no ACL on b) gets a spoofed robot/b/traj to the world in site a. Every router that admits
+    robots must run the ACL itself."""
+    p = layout(["router", "world"], ["router", "imp"])
+    ra, rb = p.host("a-router"), p.host("b-router")
+    users = tmp_path / "users.txt"
+    users.write_text("world:w-pw\nrouter-site-b:rb-pw\na:a-pw\nb:b-pw\n")
+    b_users = tmp_path / "b-users.txt"
+    b_users.write_text("imp:imp-pw\n")
+    acl = copy_with("acl-router.json5", tmp_path / "a", {"/etc/drho/zenoh-users.txt": str(users)})
+    plain_b = copy_with(
+        "router.json5",
+        tmp_path / "b",
+        {
+            "link: {": (
+                f'auth: {{ usrpwd: {{ user: "router-site-b", password: "rb-pw", '
+                f'dictionary_file: "{b_users}" }} }},\n    link: {{'
+            )
+        },
+    )
+    start_router(nprocs, ra, acl, "router-a")
+    start_router(nprocs, rb, plain_b, "router-b", connect=endpoint(ra))
+
+    def login(host, user, password, router):
+        return Actor(
+            nprocs,
+            p.host(host).netns,
+            host,
+            *actor_args(
+                CLIENT,
+                endpoint(router),
+                transport__auth__usrpwd__user=user,
+                transport__auth__usrpwd__password=password,
+            ),
+        )
+
+    world = login("world", "world", "w-pw", ra)
+    world.call("sub", id="traj", key=f"drho/{ns}/robot/*/traj")
+    imp = login("imp", "imp", "imp-pw", rb)
+    imp.call("pub", id="spoof", key=f"drho/{ns}/robot/b/traj")
+
+    def spoofed() -> bool:
+        imp.put("spoof", b"spoof")
+        return bool(world.heard("traj"))
+
+    wait_for(spoofed, 30, interval=0.1, what="the spoof laundered through router b")
+    assert {k for k, _, _ in world.heard("traj")} == {f"drho/{ns}/robot/b/traj"}
+    for x in (world, imp):
+        x.close()
