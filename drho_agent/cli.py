@@ -16,6 +16,7 @@ COMMAND_MODULES = [
     "drho_agent.commands.bench_perception",
     "drho_agent.commands.bench_planner",
     "drho_agent.commands.bench_crowd",
+    "drho_agent.commands.replay",
     "drho_agent.commands.router",
 ]
 

@@ -58,17 +58,19 @@ class Inbox:
         with self.cond:
             return self._slots.pop(slot, None)
 
-    def push_state(self, msg: object) -> None:
+    def push_state(self, msg: object, crc: int = 0) -> None:
+        """Queue a neighbour's state, with the CRC-32 of its payload (what a replay matches)."""
         with self.cond:
             if len(self.states) == self.states.maxlen:
                 self.states_overflow += 1
-            self.states.append(msg)
+            self.states.append((msg, crc))
 
-    def take_states(self) -> list:
+    def take_states(self) -> tuple[list, list]:
+        """The states queued since the last take, and their payloads' CRC-32s, oldest first."""
         with self.cond:
-            out = list(self.states)
+            pairs = list(self.states)
             self.states.clear()
-            return out
+        return [m for m, _ in pairs], [c for _, c in pairs]
 
     def reject(self, key: str, reason: str) -> None:
         """Count a dropped message; log it at most once a second per key."""

@@ -5,11 +5,15 @@ The agent's process: its Zenoh session and threads (docs/design.md, "The agent")
 - Zenoh callbacks decode and hand over through an ``Inbox`` (latest-wins slots for clock, odom,
   scan and goal; a bounded queue for the anonymous ``fleet/state``); they never block.
 - The **preparation** thread: scan -> points -> shapes -> local map, then safe regions along the
-  last plan at the next cycle's sample times (paper §Method overview, "Moving Volume").
+  last plan at the next cycle's sample times (paper §Method overview, "Moving Volume"). Each
+  build is published as a ``PrepTrace``, so a replay can redo it in the same place.
 - The **feedback** thread, at the plan rate on the sim clock (triggered by the odometry that
   crosses the next cycle boundary): latest state -> associate and predict neighbours -> contract
   -> QP -> publish trajectory, own state and diag. Only this phase lies between a new odometry
   message and the trajectory planned from it; that latency is measured and reported in Diag.
+
+Both threads step one ``AgentCore`` (``drho_agent.core``), the robot's state without threads or
+network, which ``drho-agent replay`` steps from a recording.
 
 Lost clock or odometry for ``lost_timeout_s`` of wall time: a braking trajectory is published
 once and the agent waits. SIGINT/SIGTERM: threads stop, the token is undeclared, exit 0.
@@ -25,8 +29,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from drho_agent.core import AgentCore, frozen_tracks, plan_t0, region_fields
 from drho_agent.inbox import Inbox
-from drho_agent.planning.step import PlanStep, goal_refusal
 from protocol import (
     Clock,
     Diag,
@@ -35,6 +39,7 @@ from protocol import (
     ImpairReport,
     Keys,
     Odom,
+    PrepTrace,
     ProtocolError,
     Scan,
     State,
@@ -45,8 +50,6 @@ from protocol import (
 
 # Sim s between repeats of the goal the agent plans to.
 ACK_PERIOD_S = 1.0
-# Goal ids whose answers are kept, to answer a re-sent goal the same way.
-MAX_ANSWERS = 64
 
 
 @dataclass
@@ -78,10 +81,7 @@ class AgentRuntime:
         log=sys.stderr,
         impairment=None,
     ) -> None:
-        from drho_agent.perception.local_map import LocalMap
         from drho_agent.perception.pose_history import PoseHistory
-        from drho_agent.perception.scan import PerceptionParams
-        from drho_agent.tracking.association import Tracker
 
         self.session = session
         self.keys = keys
@@ -92,10 +92,10 @@ class AgentRuntime:
         self.inbox = Inbox(log=log)
         self.poses = PoseHistory()
         self.poses_lock = threading.Lock()
-        self.local_map = LocalMap()
-        self.perception_params = PerceptionParams()
-        self.tracker = Tracker()
-        self.step = PlanStep(planner_cfg, robot.waypoints, robot.goal_tol_m)
+        self.core = AgentCore(robot, planner_cfg, self.opts.perception_method)
+        self.local_map = self.core.local_map
+        self.tracker = self.core.tracker
+        self.step = self.core.step
         self.cfg = planner_cfg
         self.size = np.asarray(robot.model.size, dtype=float)
         self._stop = threading.Event()
@@ -109,17 +109,14 @@ class AgentRuntime:
         # Shared between the threads: replaced whole (atomic reference swaps), never mutated.
         self._plan: Trajectory | None = None
         self._next_cycle_s: float | None = None
-        self._static: tuple | None = None  # (times, regions) from the preparation thread
-        self._static_t = -1e9  # sim time the preparation thread last built regions for
-        self._neighbours: list = []
+        # (seq, times, regions) from the preparation thread, and the sim time it was built at.
+        self._static: tuple | None = None
+        self._static_t = -1e9
+        self._prep_seq = 0
+        # (cycle, frozen tracks): the neighbours as the newest feedback cycle left them.
+        self._neighbours: tuple[int, tuple] = (-1, ())
         self._prep_ms = 0.0
-        # The goal planned to (id, waypoints; id 0: the scenario's), the answers given to goal
-        # ids (a sender re-sends until it hears one), and the map's shapes for the feedback
-        # thread's goal check (a snapshot the preparation thread replaces whole).
-        self._active_goal: tuple[int, tuple] = (0, tuple(robot.waypoints))
-        self._answers: dict[int, tuple[bool, str]] = {}
         self._ack_t = -math.inf
-        self._map_shapes: tuple = ()
         self._threads: list[threading.Thread] = []
         self._subs: list = []
         self._clock_sub = None  # declared only while odometry is overdue (see _watch_clock)
@@ -136,7 +133,10 @@ class AgentRuntime:
         self._impair_t = -math.inf
 
     # -- Zenoh ------------------------------------------------------------------------------
-    def _subscribe(self, key: str, cls, on_msg, remote_only: bool = False):
+    def _subscribe(self, key: str, cls, on_msg, remote_only: bool = False, crc: bool = False):
+        """``on_msg(msg)``, or ``on_msg(msg, crc32 of the payload)`` with ``crc``."""
+        import zlib
+
         import zenoh
 
         rel = self.keys.relative(key)
@@ -150,7 +150,10 @@ class AgentRuntime:
             except Exception as exc:  # never let a callback raise into Zenoh
                 self.inbox.reject(rel, f"unexpected: {exc!r}")
                 return
-            on_msg(msg)
+            if crc:
+                on_msg(msg, zlib.crc32(payload))
+            else:
+                on_msg(msg)
 
         def cb(sample) -> None:
             if self._line is None:
@@ -216,13 +219,16 @@ class AgentRuntime:
             "impair": self.session.declare_publisher(
                 k.impair(self.name), congestion_control=zenoh.CongestionControl.BLOCK
             ),
+            "prep": self.session.declare_publisher(
+                k.prep(self.name), congestion_control=zenoh.CongestionControl.BLOCK
+            ),
         }
         # Only odometry wakes the feedback thread (it waits for the odometry that crosses a cycle
         # boundary); scan and goal are read when it runs, the clock only while odometry is late.
         self._subscribe(k.odom(self.name), Odom, self._on_odom)
         self._subscribe(k.scan(self.name), Scan, self._on_scan)
         self._subscribe(k.goal(self.name), Goal, lambda m: self.inbox.put("goal", m, wake=False))
-        self._subscribe(k.fleet_state(), State, self.inbox.push_state, remote_only=True)
+        self._subscribe(k.fleet_state(), State, self.inbox.push_state, remote_only=True, crc=True)
         self._token = self.session.liveliness().declare_token(k.alive(self.name))
         for target, name in (
             (self._preparation_loop, "preparation"),
@@ -286,10 +292,6 @@ class AgentRuntime:
 
     # -- preparation ------------------------------------------------------------------------
     def _preparation_loop(self) -> None:
-        from drho_agent.perception.scan import update_map
-        from drho_agent.planning.planner import prepare_regions, sample_times
-        from protocol import evaluate
-
         early_scan = None
         while not self._stop.is_set():
             with self._prep_cond:
@@ -315,46 +317,44 @@ class AgentRuntime:
                 continue
             t0 = time.perf_counter()
             robot_xy = odom.msg.p
+            nb_cycle, neighbours = self._neighbours
             scan = self.inbox.take("scan")
             if scan is None:
                 scan, early_scan = early_scan, None
             if scan is not None and self.cycles < self.opts.map_after_cycles:
                 early_scan, scan = scan, None  # mapped once the neighbours are known
+            pose_stamp = -1.0
             if scan is not None:
                 with self.poses_lock:
                     poses = self.poses.copy()
-                kwargs = {}
-                if self.opts.perception_method:
-                    kwargs["method"] = self.opts.perception_method
-                update_map(
-                    self.local_map,
-                    scan.msg,
-                    poses,
-                    self._neighbours,
-                    robot_xy,
-                    self.perception_params,
-                    **kwargs,
-                )
-                self._map_shapes = tuple(self.local_map.obstacles())
+                span = poses.span_s()
+                pose_stamp = span[1] if span else -1.0
+                self.core.map_scan(scan.msg, poses, neighbours, robot_xy)
             # Regions along the last plan, for the sample times of the next feedback cycle.
             t_next = self._next_cycle_s if self._next_cycle_s is not None else odom.msg.stamp
-            times = sample_times(t_next, self.cfg)
             plan = self._plan
-            if plan is not None:
-                points = evaluate(plan, times)
-            else:
-                points = np.tile(robot_xy, (len(times), 1))
-            centre = points.mean(axis=0)
-            reach = float(np.max(np.linalg.norm(points - centre, axis=1)))
-            candidates = self.local_map.query(centre, reach + self.cfg.sensing_range_m)
-            regions = prepare_regions(times, points, candidates, t_next, self.cfg)
-            self.step.guide(float(odom.msg.stamp), robot_xy, self.local_map.query, self._neighbours)
-            self._static = (times, regions)
+            times, regions = self.core.prepare(
+                float(odom.msg.stamp), robot_xy, t_next, plan, neighbours
+            )
+            seq = self._prep_seq
+            self._prep_seq += 1
+            self._static = (seq, times, regions)
             self._static_t = float(odom.msg.stamp)
             self._prep_ms = (time.perf_counter() - t0) * 1e3
             with self._prep_cond:
                 self._prep_done = max(self._prep_done, req)
                 self._prep_cond.notify_all()
+            trace = PrepTrace(
+                stamp=float(odom.msg.stamp),
+                seq=seq,
+                t_next=float(t_next),
+                plan_t0=plan_t0(plan),
+                scan_stamp=float(scan.msg.stamp) if scan is not None else -1.0,
+                pose_stamp=float(pose_stamp),
+                neighbours_cycle=nb_cycle,
+                config_crc=self.core.config_crc,
+            )
+            self._pubs["prep"].put(encode(trace))
 
     # -- feedback ---------------------------------------------------------------------------
     def _feedback_loop(self) -> None:
@@ -427,16 +427,23 @@ class AgentRuntime:
     def _cycle(self, odom) -> None:
         t_start = time.perf_counter()
         o: Odom = odom.msg
-        states = self.inbox.take_states()
-        self.tracker.update(states, o.stamp)
-        tracks = self.tracker.tracks
-        self._neighbours = list(tracks)
+        states, crcs = self.inbox.take_states()
+        tracks = self.core.track(states, o.stamp)
+        self._neighbours = (self.cycles, frozen_tracks(tracks))
         goal = self.inbox.take("goal")
         if goal is not None:
             self._answer_goal(goal.msg, o)
-        result = self.step.cycle(
-            o.stamp, o.p, o.v, o.a, tracks, static=self._regions_now, previous=self._plan
-        )
+        used = []
+
+        def static():
+            self._await_regions()
+            built = self._static
+            if built is None:
+                return None
+            used.append(built[0])
+            return built[1], built[2]
+
+        result = self.core.plan(o.stamp, o.p, o.v, o.a, tracks, static=static, previous=self._plan)
         self._pubs["traj"].put(encode(result.traj))
         latency_ms = (time.perf_counter() - odom.wall_s) * 1e3
         feedback_ms = (time.perf_counter() - t_start) * 1e3
@@ -447,36 +454,34 @@ class AgentRuntime:
                 self._prep_cond.notify_all()
         self._pubs["state"].put(encode(State(stamp=o.stamp, p=o.p, v=o.v, a=o.a, size=self.size)))
         if o.stamp - self._ack_t >= ACK_PERIOD_S:  # for late joiners: the world, a recorder
-            self._publish_ack(o.stamp, self._active_goal[0], True, "")
+            self._publish_ack(o.stamp, self.core.active_goal[0], True, "")
         if self._line is not None and o.stamp - self._impair_t >= ACK_PERIOD_S:
             self._publish_impair(o.stamp)
         self._pubs["diag"].put(
-            encode(self._diag(o.stamp, result, feedback_ms, latency_ms, len(tracks)))
+            encode(
+                self._diag(
+                    o.stamp,
+                    result,
+                    feedback_ms,
+                    latency_ms,
+                    len(tracks),
+                    used[0] if used else -1,
+                    crcs,
+                )
+            )
         )
         self.cycles += 1
 
     def _answer_goal(self, goal: Goal, o: Odom) -> None:
-        """Plan to ``goal`` unless it is refused, and say which (a ``GoalAck``). A re-sent goal
-        gets its first answer again and is not re-applied over a newer one."""
-        if goal.id and goal.id in self._answers:
-            accepted, reason = self._answers[goal.id]
-        else:
-            reason = goal_refusal(goal.waypoints, o.p, self._map_shapes) or ""
-            accepted = not reason
-            if accepted:
-                self.step.set_goal(goal.waypoints)
-                self._active_goal = (goal.id, tuple(goal.waypoints))
-            else:
-                print(
-                    f"drho-agent {self.name}: goal {goal.id} refused: {reason}",
-                    file=self.log,
-                    flush=True,
-                )
-            if goal.id:
-                self._answers[goal.id] = (accepted, reason)
-                while len(self._answers) > MAX_ANSWERS:
-                    self._answers.pop(next(iter(self._answers)))
-        self._publish_ack(o.stamp, goal.id, accepted, reason)
+        """Plan to ``goal`` unless it is refused, and say which (a ``GoalAck``)."""
+        ans = self.core.answer_goal(goal, o.p)
+        if not ans.accepted and not ans.logged:
+            print(
+                f"drho-agent {self.name}: goal {goal.id} refused: {ans.reason}",
+                file=self.log,
+                flush=True,
+            )
+        self._publish_ack(o.stamp, goal.id, ans.accepted, ans.reason)
 
     def _publish_impair(self, stamp: float) -> None:
         import json
@@ -498,15 +503,10 @@ class AgentRuntime:
             id=goal_id,
             accepted=accepted,
             reason=reason,
-            waypoints=self._active_goal[1],
+            waypoints=self.core.active_goal[1],
         )
         self._pubs["goal_ack"].put(encode(ack))
         self._ack_t = stamp
-
-    def _regions_now(self) -> tuple | None:
-        """The static regions to plan with, once a rebuild this thread asked for is in."""
-        self._await_regions()
-        return self._static
 
     def _await_regions(self) -> None:
         """Wait (at most ``regions_wait_s`` wall) for the region rebuild asked for by an earlier
@@ -522,11 +522,7 @@ class AgentRuntime:
                     self.opts.regions_wait_s,
                 )
 
-    def _diag(self, stamp, result, feedback_ms, latency_ms, n_tracks) -> Diag:
-        from drho_agent.planning.regions import RegionSet
-
-        regions = RegionSet.from_regions(result.regions)
-        counts, rows, src = regions.packed()
+    def _diag(self, stamp, result, feedback_ms, latency_ms, n_tracks, prep_seq, crcs) -> Diag:
         t = result.timings_ms
         return Diag(
             stamp=stamp,
@@ -540,10 +536,10 @@ class AgentRuntime:
             tracks=n_tracks,
             obstacles=len(self.local_map),
             dropped=self.inbox.dropped_total,
-            region_t=np.asarray(result.region_times, float)[: len(counts)],
-            region_counts=counts,
-            region_ab=rows.astype(np.float32),
-            region_src=src.astype(np.uint8),
+            cycle=self.cycles,
+            prep_seq=prep_seq,
+            states_crc=np.asarray(crcs, np.uint32),
+            **region_fields(result),
         )
 
 

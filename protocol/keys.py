@@ -81,6 +81,10 @@ class Keys:
     def diag(self, name: str) -> str:
         return self.robot(name, "diag")
 
+    def prep(self, name: str) -> str:
+        """The agent's preparation builds (``PrepTrace``), for replay."""
+        return self.robot(name, "prep")
+
     def impair(self, name: str | None = None) -> str:
         """A receiver's impairment report: an agent's, or the world's (``name`` None)."""
         return f"{self.prefix}/world/impair" if name is None else self.robot(name, "impair")
@@ -125,6 +129,7 @@ _ROBOT_TYPES = {
     "goal": "Goal",
     "goal_ack": "GoalAck",
     "diag": "Diag",
+    "prep": "PrepTrace",
     "impair": "ImpairReport",
 }
 

@@ -22,7 +22,7 @@ from protocol.fields import (
     Str,
 )
 
-PROTOCOL_VERSION = 2
+PROTOCOL_VERSION = 3
 
 # Plausibility bounds: values no robot of any model can have. A well-formed message outside
 # them is dropped and counted like a malformed one.
@@ -243,6 +243,9 @@ class Diag:
     region_counts: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int32))
     region_ab: np.ndarray = field(default_factory=lambda: np.zeros((0, 3), dtype=np.float32))
     region_src: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.uint8))
+    cycle: int = 0
+    prep_seq: int = -1
+    states_crc: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.uint32))
     FIELDS = {
         "stamp": STAMP,
         "feedback_ms": Float(min=0.0, doc="feedback phase duration, ms wall"),
@@ -262,6 +265,40 @@ class Diag:
         "region_counts": Array("<i4", (None,), max_rows=1000, doc="halfspaces per region"),
         "region_ab": Array("<f4", (None, 3), max_rows=100_000, doc="halfspace rows a_x a_y b"),
         "region_src": Array("<u1", (None,), max_rows=100_000, doc="row source"),
+        "cycle": Int(min=0, doc="feedback cycles the agent ran before this one"),
+        "prep_seq": Int(min=-1, doc="the PrepTrace whose regions this cycle used (-1: none)"),
+        "states_crc": Array(
+            "<u4", (None,), max_rows=MAX_ROBOTS, doc="CRC-32 of each fleet/state payload taken"
+        ),
+    }
+
+
+@dataclass(eq=False)
+class PrepTrace:
+    """One preparation build of one agent: what it read, so ``drho-agent replay`` can redo it
+    in the same order relative to the feedback cycles (the two threads interleave freely)."""
+
+    stamp: float
+    seq: int
+    t_next: float
+    plan_t0: float
+    scan_stamp: float
+    pose_stamp: float
+    neighbours_cycle: int
+    config_crc: int
+    FIELDS = {
+        "stamp": Float(min=0.0, max=MAX_SIM_S, doc="the odometry the build read, s"),
+        "seq": Int(min=0, max=2**53, doc="build counter"),
+        "t_next": Float(min=0.0, max=MAX_SIM_S, doc="cycle time its regions are for, s"),
+        "plan_t0": Float(
+            min=-1.0, max=MAX_SIM_S, doc="start of the plan it followed, s (-1: none)"
+        ),
+        "scan_stamp": Float(
+            min=-1.0, max=MAX_SIM_S, doc="stamp of the scan it mapped, s (-1: none)"
+        ),
+        "pose_stamp": Float(min=-1.0, max=MAX_SIM_S, doc="newest pose it placed that scan with, s"),
+        "neighbours_cycle": Int(min=-1, doc="the cycle whose neighbour tracks it read (-1)"),
+        "config_crc": Int(min=0, max=2**32, doc="CRC-32 of the agent's planner config"),
     }
 
 
@@ -393,6 +430,7 @@ MESSAGE_TYPES: dict[str, type] = {
         Goal,
         GoalAck,
         Diag,
+        PrepTrace,
         Truth,
         Map,
         Event,

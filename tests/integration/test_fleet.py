@@ -73,6 +73,16 @@ def test_scenario_reaches_without_collision(procs, tmp_path, ns, scenario):
     assert rc == 0, f"launch exit {rc}\n{out[-2000:]}\n{err[-2000:]}"
     assert "success" in out  # the summary was printed
     assert_figures_drawn(procs, tmp_path / "run.mcap", report)
+    assert_replay_reproduces(procs, tmp_path / "run.mcap", sorted(report["per_robot"])[0])
+
+
+def assert_replay_reproduces(procs, mcap, robot):
+    """``drho-agent replay`` of one robot of a lockstep run plans what it published."""
+    proc = procs.start("replay", str(mcap), "--robot", robot, "--json", module="drho_agent")
+    rc, out, err = finish(procs, proc, timeout_s=180.0)
+    assert rc == 0, f"replay exit {rc}\n{out[-2000:]}\n{err[-2000:]}"
+    got = json.loads(out)
+    assert got["compared"] == got["cycles"] > 0 and got["max_position_diff_m"] <= 1e-6
 
 
 def assert_figures_drawn(procs, mcap, report):

@@ -44,8 +44,8 @@ def test_take_empties_the_slot_and_states_are_bounded():
     assert inbox.take("scan").msg == 1 and inbox.take("scan") is None
     for i in range(5):
         inbox.push_state(i)
-    assert inbox.take_states() == [2, 3, 4] and inbox.states_overflow == 2
-    assert inbox.take_states() == []
+    assert inbox.take_states() == ([2, 3, 4], [0, 0, 0]) and inbox.states_overflow == 2
+    assert inbox.take_states() == ([], [])
 
 
 def test_rejects_are_counted_and_logged_at_most_once_a_second_per_key():
