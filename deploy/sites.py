@@ -9,15 +9,17 @@ Each host is a namespace ``<P>-<site>-<host>`` with one interface ``eth0`` on it
 each site has a gateway namespace ``<P>-<site>-gw`` holding the site's bridge and IP routing, and
 the two gateways are joined by one veth pair, the inter-site link::
 
-    site a  10.77.1.0/24                                      site b  10.77.2.0/24
-    P-a-world  10.77.1.10 ─┐                         ┌─ P-b-router 10.77.2.10
-    P-a-router 10.77.1.11 ─┼─ br0 [P-a-gw] ══ wan0 ══ [P-b-gw] br0 ─┼─ P-b-c      10.77.2.11
-    P-a-a      10.77.1.12 ─┘  10.77.1.1  10.77.0.1/30  10.77.0.2    └─ ...
+    site a  10.77.1.0/24                                   site b  10.77.2.0/24
+    P-a-world  10.77.1.10 ─┐                                      ┌─ P-b-router 10.77.2.10
+    P-a-router 10.77.1.11 ─┼─ br0 [P-a-gw] ═ wan0 ═ [P-b-gw] br0 ─┼─ P-b-c      10.77.2.11
+    P-a-a      10.77.1.12 ─┘  10.77.1.1               10.77.2.1   └─ ...
+                              wan0: 10.77.0.1/30 <-> 10.77.0.2/30
 
 Needs root (CAP_NET_ADMIN and /run/netns). Every veth is created directly inside the namespaces
 it joins, so the host's own interfaces are never touched. Namespaces are isolated stacks, so
 the same addresses serve every prefix: parallel users only need different prefixes. ``down``
-deletes every namespace named ``<P>-*``, which removes the links inside them too.
+deletes every namespace ``<P>-<site>-<host>``, which removes the links inside them too; ``up``
+refuses a prefix that has namespaces already (one layout per prefix).
 
 The layout (names, addresses, routes, the ``ip`` commands) is computed by pure functions
 (``plan``, ``up_commands``); only ``run_ip``, ``up``, ``down`` and the CLI run anything.
@@ -281,11 +283,12 @@ def list_netns() -> list[str]:
 
 def up(p: Plan) -> Plan:
     """Build ``p``; on any failure remove what was made and raise SitesError."""
-    clash = [ns for ns in p.namespaces if ns in set(list_netns())]
+    # One layout per prefix: then ``down(prefix)`` removes exactly one layout.
+    clash = owned(p.prefix, list_netns())
     if clash:
         raise SitesError(
             f"namespaces already exist: {', '.join(clash)} "
-            f"(another run with prefix {p.prefix!r}? `python -m deploy.sites down "
+            f"(another layout with prefix {p.prefix!r}? `python -m deploy.sites down "
             f"--prefix {p.prefix}` removes them)"
         )
     try:
@@ -294,7 +297,7 @@ def up(p: Plan) -> Plan:
         for cmd in forwarding_commands(p):
             run(cmd)
     except BaseException:
-        down(p.prefix)
+        _delete([ns for ns in p.namespaces if ns in set(list_netns())])
         raise
     return p
 
@@ -307,8 +310,12 @@ def down(prefix: str) -> list[str]:
     kernel when its last process exits.
     """
     check_prefix(prefix)
+    return _delete(owned(prefix, list_netns()))
+
+
+def _delete(names: list[str]) -> list[str]:
     gone, failed = [], []
-    for ns in owned(prefix, list_netns()):
+    for ns in names:
         try:
             run_ip(["netns", "del", ns])
             gone.append(ns)
