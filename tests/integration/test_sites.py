@@ -136,6 +136,22 @@ def test_the_cli_refuses_bad_input_without_a_traceback():
         assert "Traceback" not in r.stderr and r.stderr.strip(), (args, r.stderr)
 
 
+def test_a_failed_build_leaves_nothing_and_a_used_prefix_is_refused(netns_ok, monkeypatch):
+    p = sites.plan("t" + uuid.uuid4().hex[:8], ["x"], ["y"])
+    real = sites.up_commands
+    broken = [*real(p)[:-1], ["-n", p.sites[0].netns, "link", "set", "nonexistent0", "up"]]
+    monkeypatch.setattr(sites, "up_commands", lambda _: broken)
+    with pytest.raises(sites.SitesError, match="nonexistent0"):
+        sites.up(p)
+    assert sites.owned(p.prefix, sites.list_netns()) == []
+    monkeypatch.setattr(sites, "up_commands", real)
+    with sites.sites(p):
+        with pytest.raises(sites.SitesError, match="already exist"):
+            sites.up(sites.plan(p.prefix, ["other"], ["y"]))
+        assert len(sites.owned(p.prefix, sites.list_netns())) == len(p.namespaces)
+    assert sites.owned(p.prefix, sites.list_netns()) == []
+
+
 # -- 2. a fleet in two sites --------------------------------------------------------------------
 
 
