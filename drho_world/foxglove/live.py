@@ -18,6 +18,8 @@ import threading
 import time
 from collections import Counter, deque
 
+from foxglove.websocket import ServerListener
+
 from protocol.errors import ProtocolError
 from protocol.keys import Keys, message_type_for_relative
 
@@ -214,8 +216,9 @@ class View:
         )
 
 
-class _Listener:
-    """The server's callbacks: the ``robot`` parameter (which robot's regions are drawn)."""
+class _Listener(ServerListener):
+    """The server's callbacks: the ``robot`` parameter (which robot's regions are drawn); the
+    rest keep ``ServerListener``'s defaults."""
 
     def __init__(self, view: View) -> None:
         self.view = view

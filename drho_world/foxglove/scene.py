@@ -106,6 +106,7 @@ class _Robot:
     waypoints: np.ndarray | None = None  # (k, 2) the plan's waypoints (GoalAck), m
     requested: np.ndarray | None = None  # (k, 2) the last Goal asked for, m
     final_goal: np.ndarray | None = None  # from truth, m
+    final_goal_xy: tuple = ()
     fallbacks: int = 0
 
 
@@ -255,9 +256,9 @@ class SceneBuilder:
         self.sim_t = float(t.stamp)
         for j, name in enumerate(t.names):
             rb = self._robot(name)
-            g = np.asarray(t.goal[j], float)
-            if rb.final_goal is None or not np.allclose(rb.final_goal, g):
-                rb.final_goal = g
+            g = (float(t.goal[j][0]), float(t.goal[j][1]))
+            if rb.final_goal is None or g != rb.final_goal_xy:
+                rb.final_goal, rb.final_goal_xy = np.array(g), g
                 self._goals_dirty = True
         if self._last_tick is not None and t.stamp < self._last_tick:
             self._last_tick = self._last_goals = None  # time went back: a new run
