@@ -54,9 +54,9 @@ def register(sub) -> None:
     p.add_argument(
         "--scene-rate",
         type=float,
-        default=20.0,
+        default=15.0,
         metavar="HZ",
-        help="sim-time rate of scene, transform and motion updates (default: 20)",
+        help="sim-time rate of scene, transform and motion updates (default: 15)",
     )
     p.add_argument("--quiet", action="store_true", help="print only errors")
     add_transport_args(p)

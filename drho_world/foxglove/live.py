@@ -5,7 +5,8 @@ It must never stall the fleet, so the Zenoh callbacks only copy the payload into
 queue (when full the oldest entry is dropped and counted) and return; one worker thread decodes,
 converts (``scene.SceneBuilder``) and logs. Logging never waits for a client: the SDK keeps a
 bounded backlog per client and drops its oldest message. Scans, the bulk of the traffic, are
-neither decoded nor converted while no client subscribes to that robot's scan topic.
+neither decoded nor converted while no client subscribes to that robot's scan topic, and only
+the latest plan of each robot is decoded when the scene is next drawn.
 
 Safe regions are drawn for one robot: ``--robot`` at start, then the server parameter ``robot``
 (Foxglove's Parameters panel) switches it while the view runs.
@@ -43,7 +44,7 @@ class View:
         host: str = "127.0.0.1",
         port: int = 8765,
         robot: str | None = None,
-        scene_period_s: float = 0.05,
+        scene_period_s: float = 1.0 / 15.0,
         queue_size: int = QUEUE_SIZE,
     ) -> None:
         self.session = session
@@ -69,6 +70,7 @@ class View:
         self._last_time_ns = -1
         self._last_log = 0.0
         self._put_kind = None
+        self._plans: dict[str, bytes] = {}  # relative key -> latest undecoded trajectory
 
     # -- start and stop ------------------------------------------------------------------
     def start(self) -> int:
@@ -155,7 +157,6 @@ class View:
 
     def _handle(self, key: str, data: bytes) -> None:
         from drho_world.foxglove.scene import scan_topic
-        from protocol import codec
 
         try:
             rel = self.keys.relative(key)
@@ -166,13 +167,18 @@ class View:
             return
         if type_name == "Scan" and not self._sink.wants(scan_topic(rel.split("/")[1])):
             return  # nobody looks at it: not even decoded
-        try:
-            msg = codec.decode_named(type_name, data)
-        except ProtocolError as exc:
-            self.malformed[rel] += 1
-            self._rate_limited(f"view: dropped a malformed message on {rel}: {exc}")
+        if type_name == "Trajectory":
+            self._plans[rel] = data  # latest wins: decoded only when the scene is drawn
             return
-        self.handled += 1
+        msg = self._decode(rel, type_name, data)
+        if msg is None:
+            return
+        if type_name == "Truth" and self._plans and self._builder.due(msg.stamp):
+            plans, self._plans = self._plans, {}
+            for plan_key, plan_data in plans.items():
+                plan = self._decode(plan_key, "Trajectory", plan_data)
+                if plan is not None:
+                    self._builder.add(plan_key, plan)
         outs = self._builder.add(rel, msg)
         if type_name == "Truth":
             ns = round(msg.stamp * 1e9)
@@ -181,6 +187,18 @@ class View:
                 self._server.broadcast_time(ns)
         if outs:
             self._sink.log(outs)
+
+    def _decode(self, rel: str, type_name: str, data: bytes):
+        from protocol import codec
+
+        try:
+            msg = codec.decode_named(type_name, data)
+        except ProtocolError as exc:
+            self.malformed[rel] += 1
+            self._rate_limited(f"view: dropped a malformed message on {rel}: {exc}")
+            return None
+        self.handled += 1
+        return msg
 
     def _rate_limited(self, text: str) -> None:
         now = time.monotonic()

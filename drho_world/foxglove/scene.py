@@ -262,7 +262,7 @@ class SceneBuilder:
                 self._goals_dirty = True
         if self._last_tick is not None and t.stamp < self._last_tick:
             self._last_tick = self._last_goals = None  # time went back: a new run
-        if self._last_tick is not None and t.stamp - self._last_tick < self.scene_period_s - _EPS_S:
+        if not self.due(t.stamp):
             return []
         self._last_tick = float(t.stamp)
         self._truth = t
@@ -286,6 +286,13 @@ class SceneBuilder:
             self._diag_new = False
             out.append(Out(TOPIC_REGIONS, self._region_update(t), ns))
         return out
+
+    def due(self, stamp_s: float) -> bool:
+        """Whether a truth sample stamped ``stamp_s`` would update the scene (plans drawn then
+        are the latest added before it; a caller may hold back older ones undecoded)."""
+        if self._last_tick is None or stamp_s < self._last_tick:
+            return True
+        return stamp_s - self._last_tick >= self.scene_period_s - _EPS_S
 
     def _transforms(self, t) -> FrameTransforms:
         ts = prim.timestamp(t.stamp)

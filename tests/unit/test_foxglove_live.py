@@ -86,3 +86,25 @@ def test_the_region_robot_is_switched_by_the_worker():
     v.request_robot("f1")
     v._apply_robot_choice()
     assert v.region_robot == "f1" and v._builder.region_robot == "f1"
+
+
+def test_only_the_latest_plan_is_decoded_when_the_scene_is_drawn():
+    from protocol.messages import Trajectory
+
+    v = _view()
+    keys = Keys("unit")
+    v._handle(keys.world_map(), encode(a_map()))
+    v._handle(keys.truth(), encode(a_truth(0.0)))
+    handled = v.handled
+    for x in (1.0, 2.0, 3.0):
+        ctrl = np.array([[x, 0.0], [x + 1, 0.0], [x + 2, 0.0], [x + 3, 0.0]])
+        plan = Trajectory(stamp=0.01, t0=0.01, dt_knot=0.5, degree=3, ctrl=ctrl)
+        v._handle(keys.traj("b1"), encode(plan))
+    v._handle(keys.traj("f1"), b"\x93garbage")
+    assert v.handled == handled  # held back, undecoded
+    v._handle(keys.truth(), encode(a_truth(0.02)))  # not due yet: still held
+    assert v.handled == handled + 1
+    v._handle(keys.truth(), encode(a_truth(0.1)))
+    assert v.handled == handled + 3  # the truth, the latest plan of b1; f1's is malformed
+    assert v.malformed["robot/f1/traj"] == 1
+    assert v._builder._robots["b1"].traj.ctrl[0][0] == 3.0
