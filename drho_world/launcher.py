@@ -585,6 +585,9 @@ class Launcher:
             have = ", ".join(map(str, sorted(os.sched_getaffinity(0))))
             self._say(f"drho-world launch: cpus {list(o.cpus)}: only CPUs {have} are available")
             return EXIT_USAGE
+        if o.foxglove_port and accepts_tcp(o.foxglove_port):
+            self._say(f"drho-world launch: --foxglove: port {o.foxglove_port} is already in use")
+            return EXIT_USAGE
         unknown = sorted({f.robot for f in self._faults} - set(names))
         if unknown:
             self._say(f"drho-world launch: fault: no robot {unknown[0]!r} in {scenario.name!r}")

@@ -274,3 +274,24 @@ def test_a_truncated_or_foreign_recording_is_refused_in_one_line(fleet):
     assert "not an MCAP file" in line
     assert not (tmp / "junk-fox.mcap").exists()
     np.testing.assert_equal(record.read_bytes()[:8], data[:8])  # the input is left alone
+
+
+def test_launch_refuses_a_foxglove_port_in_use(tmp_path):
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        s.listen()
+        taken = s.getsockname()[1]
+        res = _drho(
+            "launch",
+            SCENARIO,
+            "--record",
+            str(tmp_path / "r.mcap"),
+            "--foxglove",
+            str(taken),
+            cwd=tmp_path,
+        )
+    assert res.returncode == 2
+    assert f"--foxglove: port {taken} is already in use" in res.stdout + res.stderr
+    assert not (tmp_path / "r.mcap").exists()  # nothing was started
