@@ -3,6 +3,7 @@
     python -m deploy.sites up   [--prefix P] [--site-a HOSTS] [--site-b HOSTS] [--json]
     python -m deploy.sites show [--prefix P] [--json]
     python -m deploy.sites exec [--prefix P] HOST -- COMMAND...
+    python -m deploy.sites link [--prefix P] down|up
     python -m deploy.sites down [--prefix P]
 
 Each host is a namespace ``<P>-<site>-<host>`` with one interface ``eth0`` on its site's subnet;
@@ -22,7 +23,8 @@ deletes every namespace ``<P>-<site>-<host>``, which removes the links inside th
 refuses a prefix that has namespaces already (one layout per prefix).
 
 The layout (names, addresses, routes, the ``ip`` commands) is computed by pure functions
-(``plan``, ``up_commands``); only ``run_ip``, ``up``, ``down`` and the CLI run anything.
+(``plan``, ``up_commands``, ``link_commands``); only ``run_ip``, ``up``, ``down`` and the CLI
+run anything.
 """
 
 from __future__ import annotations
@@ -230,6 +232,25 @@ def forwarding_commands(p: Plan) -> list[list[str]]:
     ]
 
 
+def link_commands(prefix: str, state: str) -> list[list[str]]:
+    """Take the inter-site link down or up (both ends: each gateway sees its carrier go).
+
+    A device going down takes its routes with it, so ``up`` puts the route to the other
+    site back. The gateways' addresses do not depend on the hosts: any plan of the prefix has
+    them.
+    """
+    if state not in ("up", "down"):
+        raise SitesError(f"link state: expected 'up' or 'down', got {state!r}")
+    a, b = plan(prefix, ["x"], ["x"]).sites
+    cmds = [["-n", s.netns, "link", "set", UPLINK, state] for s in (a, b)]
+    if state == "up":
+        cmds += [
+            ["-n", s.netns, "route", "replace", other.subnet, "via", other.uplink_addr]
+            for s, other in ((a, b), (b, a))
+        ]
+    return cmds
+
+
 def owned(prefix: str, names: list[str]) -> list[str]:
     """The namespaces among ``names`` that a layout with ``prefix`` made.
 
@@ -422,6 +443,9 @@ def main(argv: list[str] | None = None) -> int:
     with_prefix(p_exec)
     p_exec.add_argument("host", help="<site>-<host> (e.g. b-router), or <host> if unique")
     p_exec.add_argument("command", nargs=argparse.REMAINDER, help="the command, after --")
+    p_link = sub.add_parser("link", help="cut or restore the inter-site link")
+    with_prefix(p_link)
+    p_link.add_argument("state", choices=("down", "up"))
     p_down = sub.add_parser("down", help="delete every namespace of the prefix")
     with_prefix(p_down)
     args = ap.parse_args(argv)
@@ -474,6 +498,10 @@ def main(argv: list[str] | None = None) -> int:
                 return 2
             argv2 = exec_argv(hits[0], command)
             os.execvp(argv2[0], argv2)
+        if args.cmd == "link":
+            for cmd in link_commands(args.prefix, args.state):
+                run_ip(cmd)
+            return 0
         if args.cmd == "down":
             gone = down(args.prefix)
             print(
