@@ -738,3 +738,36 @@ def test_a_site_router_without_the_acl_passes_on_what_its_own_clients_put(
     assert {k for k, _, _ in world.heard("traj")} == {f"drho/{ns}/robot/b/traj"}
     for x in (world, imp):
         x.close()
+
+
+def test_a_cut_link_stalls_the_sites_and_a_mended_one_carries_on_unchanged(layout, nprocs, ns):
+    """The inter-site link going down is not a router dying: nothing closes, the routers only
+    stop hearing each other. Mended within the lease (10 s), the same sessions carry on."""
+    p = layout(["router", "a"], ["router", "c"])
+    ra, rb = p.host("a-router"), p.host("b-router")
+    start_router(nprocs, ra, ROUTER, "router-a")
+    start_router(nprocs, rb, ROUTER, "router-b", connect=endpoint(ra))
+    a = Actor(nprocs, p.host("a").netns, "a", *actor_args(CLIENT, endpoint(ra)))
+    c = Actor(nprocs, p.host("c").netns, "c", *actor_args(CLIENT, endpoint(rb)))
+    a.call("sub", id="s", key=f"drho/{ns}/fleet/state")
+    c.call("pub", id="p", key=f"drho/{ns}/fleet/state")
+
+    def heard(tag: bytes) -> bool:
+        c.put("p", tag)
+        return any(pl == tag for _, pl, _ in a.heard("s"))
+
+    wait_for(lambda: heard(b"before"), 30, interval=0.1, what="the link to carry a put")
+    for cmd in sites.link_commands(p.prefix, "down"):
+        sites.run_ip(cmd)
+    t_end = time.monotonic() + 2.0
+    while time.monotonic() < t_end:
+        assert not heard(b"cut"), "a put crossed a cut link"
+        time.sleep(0.1)
+    for cmd in sites.link_commands(p.prefix, "up"):
+        sites.run_ip(cmd)
+    # TCP retransmits what was queued; nothing reconnects, so nothing was lost either
+    wait_for(lambda: heard(b"after"), 15, interval=0.1, what="the mended link to carry a put")
+    assert b"cut" in {pl for _, pl, _ in a.heard("s")}  # queued during the cut, then delivered
+    assert "disconnected" not in (nprocs.tmp / "router-a.err").read_text()
+    for x in (a, c):
+        x.close()
