@@ -107,6 +107,7 @@ class Replay:
         self.statics: dict[int, tuple] = {}
         self.neighbours: dict[int, tuple] = {-1: ()}
         self.missing_scans = 0
+        self.scans_mapped = 0
 
     def _poses_until(self, t_s: float) -> None:
         while self._odom_next < len(self._odom_order) and (
@@ -128,10 +129,25 @@ class Replay:
             else:
                 self._poses_until(trace.pose_stamp)
                 self.core.map_scan(scan, self.poses.copy(), nb, odom.p)
+                self.scans_mapped += 1
         plan = self.plans.get(float(trace.plan_t0)) if trace.plan_t0 >= 0.0 else None
         self.statics[trace.seq] = self.core.prepare(
             float(trace.stamp), odom.p, float(trace.t_next), plan, nb
         )
+
+    def _run_ready(self, tracked_cycle: int) -> None:
+        """Run, in order, the builds whose inputs exist once cycle ``tracked_cycle`` has taken
+        its states: the neighbours they read and the plan they followed. (A build reads the
+        neighbours when it starts and the plan after mapping its scan, so a cycle may have
+        finished in between.)"""
+        while self._i_prep < len(self._preps):
+            trace = self._preps[self._i_prep]
+            if trace.neighbours_cycle > tracked_cycle or (
+                trace.plan_t0 >= 0.0 and float(trace.plan_t0) not in self.plans
+            ):
+                return
+            self._build(trace)
+            self._i_prep += 1
 
     def _answer_goals(self, t_s: float, p) -> None:
         """Goals the recorded agent answered in the cycle at ``t_s``, answered the same way."""
@@ -154,8 +170,8 @@ class Replay:
         """Replay every cycle up to ``t_to_s``; compare those from ``t_from_s`` on. ``on_cycle``
         gets each compared cycle's difference and the planner's result."""
         diags = sorted(self.inputs.diags, key=lambda d: d.cycle)
-        preps = sorted(self.inputs.preps, key=lambda p: p.seq)
-        i_prep = 0
+        self._preps = sorted(self.inputs.preps, key=lambda p: p.seq)
+        self._i_prep = 0
         out: list[CycleDiff] = []
         previous: Trajectory | None = None
         for diag in diags:
@@ -163,10 +179,7 @@ class Replay:
             if t > t_to_s + 1e-9:
                 break
             c = diag.cycle
-            # Builds that read older neighbours ran before this cycle took its states.
-            while i_prep < len(preps) and preps[i_prep].neighbours_cycle < c:
-                self._build(preps[i_prep])
-                i_prep += 1
+            self._run_ready(c - 1)
             odom = self._odoms.get(t)
             if odom is None:
                 continue
@@ -176,14 +189,7 @@ class Replay:
             tracks = self.core.track([s for s in states if s is not None], t)
             self.neighbours[c] = frozen_tracks(tracks)
             self.neighbours.pop(c - 8, None)
-            # Builds that read this cycle's neighbours and an older plan ran while it planned.
-            while (
-                i_prep < len(preps)
-                and preps[i_prep].neighbours_cycle == c
-                and preps[i_prep].plan_t0 < t - 1e-9
-            ):
-                self._build(preps[i_prep])
-                i_prep += 1
+            self._run_ready(c)  # builds that ran while this cycle planned
             self._answer_goals(t, odom.p)
             static = self.statics.get(diag.prep_seq)
             result = self.core.plan(t, odom.p, odom.v, odom.a, tracks, static, previous)

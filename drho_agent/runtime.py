@@ -327,7 +327,7 @@ class AgentRuntime:
             if scan is not None:
                 with self.poses_lock:
                     poses = self.poses.copy()
-                span = poses.span_s()
+                span = poses.span_s
                 pose_stamp = span[1] if span else -1.0
                 self.core.map_scan(scan.msg, poses, neighbours, robot_xy)
             # Regions along the last plan, for the sample times of the next feedback cycle.

@@ -173,6 +173,7 @@ def run(args) -> int:
     out["config_matches_recording"] = replay.config_matches
     out["missing_states"] = sum(d.missing_states for d in diffs)
     out["missing_scans"] = replay.missing_scans
+    out["scans_mapped"] = replay.scans_mapped
     out["rejected_messages"] = rejected
     same = out["max_position_diff_m"] is None or out["max_position_diff_m"] <= SAME_M
     if args.json:
@@ -187,6 +188,7 @@ def _print_text(out: dict, same: bool) -> None:
     worst = max(out["per_cycle"], key=lambda c: c["diff_m"] or 0.0, default=None)
     print(f"robot             {out['robot']}")
     print(f"cycles            {out['cycles']} recorded, {out['compared']} compared")
+    print(f"scans mapped      {out['scans_mapped']}")
     if diffs:
         over = sum(d > SAME_M for d in diffs)
         print(

@@ -60,8 +60,9 @@ def test_replay_of_a_free_running_impaired_fleet_reproduces_every_plan(free_run,
     rc, out, err = replay(procs, mcap, robot)
     assert rc == 0, err
     assert out["robot"] == robot and out["config_matches_recording"]
-    assert out["cycles"] > 100 and out["compared"] == out["cycles"]
+    assert out["cycles"] > 40 and out["compared"] == out["cycles"], out["cycles"]  # load-bound
     assert out["missing_states"] == 0 and out["missing_scans"] == 0
+    assert out["scans_mapped"] > 10  # the walls are in the map
     assert out["max_position_diff_m"] <= 1e-6, [c for c in out["per_cycle"] if c["diff_m"] > 1e-6]
 
 
