@@ -13,6 +13,7 @@ from __future__ import annotations
 import shutil
 import signal
 import subprocess
+import sys
 import time
 import uuid
 from pathlib import Path
@@ -112,7 +113,7 @@ def test_the_plan_names_only_namespaces_of_its_own_prefix():
     with pytest.raises(sites.SitesError, match="ambiguous"):
         p.host("router")
     own = set(p.namespaces)
-    assert sites.owned("tplan", [*own, "tplan2-a-gw", "other"]) == sorted(own, key=[*own].index)
+    assert set(sites.owned("tplan", [*own, "tplan2-a-gw", "tplan-a-x-gw", "other"])) == own
     for cmd in sites.up_commands(p):
         # every command targets a namespace of the plan, so the host's network is never touched
         named = [cmd[i + 1] for i, w in enumerate(cmd[:-1]) if w in ("-n", "netns")]
@@ -126,11 +127,13 @@ def test_the_plan_names_only_namespaces_of_its_own_prefix():
 
 
 def test_the_cli_refuses_bad_input_without_a_traceback():
-    py = str(REPO / ".venv" / "bin" / "python")
-    py = py if Path(py).exists() else "python3"
     for args in (["up", "--prefix", "Bad!"], ["up", "--site-a", "x,x"], ["exec", "--prefix", "t"]):
         r = subprocess.run(
-            [py, "-m", "deploy.sites", *args], cwd=REPO, capture_output=True, text=True, timeout=30
+            [sys.executable, "-m", "deploy.sites", *args],
+            cwd=REPO,
+            capture_output=True,
+            text=True,
+            timeout=30,
         )
         assert r.returncode == 2, (args, r.stderr)
         assert "Traceback" not in r.stderr and r.stderr.strip(), (args, r.stderr)
