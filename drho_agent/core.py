@@ -23,7 +23,7 @@ from drho_agent.perception.pose_history import PoseHistory
 from drho_agent.perception.scan import PerceptionParams, update_map
 from drho_agent.planning.planner import prepare_regions, sample_times
 from drho_agent.planning.step import PlanStep, goal_refusal
-from drho_agent.tracking.association import Tracker
+from drho_agent.tracking.association import Tracker, ensure_fitted
 from protocol import Goal, Scan, Trajectory, evaluate
 
 # Goal ids whose answers are kept, to answer a re-sent goal the same way.
@@ -37,7 +37,10 @@ def config_crc(cfg) -> int:
 
 def frozen_tracks(tracks) -> tuple:
     """Copies of the tracker's tracks that its later updates leave alone: the preparation phase
-    reads the neighbours while the next feedback cycle adds states to the live ones."""
+    reads the neighbours while the next feedback cycle adds states to the live ones. Fitted
+    first, all at once: the planner would fit them anyway, and perception, which predicts each
+    copy on its own, would otherwise fit each copy one by one."""
+    ensure_fitted(tracks)
     out = []
     for tr in tracks:
         c = copy.copy(tr)

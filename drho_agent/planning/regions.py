@@ -553,6 +553,11 @@ def brake_starts(
     return out
 
 
+def _dot(x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """Dot products of 2-vectors along the last axis (numpy's einsum costs more on these)."""
+    return x[..., 0] * y[..., 0] + x[..., 1] * y[..., 1]
+
+
 def contract(
     regions: Sequence[Region],
     centres: np.ndarray,
@@ -609,8 +614,8 @@ def contract(
         else:  # the swept footprint: its centre nearest to P on the segment S -> C
             S = np.asarray(starts, float).reshape(n_nb, n_k, 2).transpose(1, 0, 2)
             seg = C - S
-            len2 = np.einsum("kjd,kjd->kj", seg, seg)
-            u = np.clip(np.einsum("kjd,kjd->kj", P - S, seg) / np.maximum(len2, 1e-18), 0.0, 1.0)
+            len2 = _dot(seg, seg)
+            u = np.clip(_dot(P - S, seg) / np.maximum(len2, 1e-18), 0.0, 1.0)
             Cn = S + u[..., None] * seg
         d = P - Cn
         dist_c = np.linalg.norm(d, axis=-1)
@@ -634,7 +639,7 @@ def contract(
         # far side of the neighbour later: keep the last normal before the flip (the robot must
         # stay on its side). Normals that turn gradually (passing beside) follow.
         frozen = np.zeros((n_k, n_nb), bool)
-        flip = np.einsum("kjd,kjd->kj", a[1:], a[:-1]) < 0.0
+        flip = _dot(a[1:], a[:-1]) < 0.0
         for j in np.flatnonzero(flip.any(axis=0)):  # rare: walk from the first flip on
             for k in range(int(np.argmax(flip[:, j])) + 1, n_k):
                 if a[k, j] @ a[k - 1, j] < 0.0:
@@ -651,28 +656,27 @@ def contract(
             out = support(normals, C)
             return out if S is None else np.minimum(out, support(normals, S))
 
-        gap = support_swept(a) - np.einsum("kjd,kd->kj", a, pts)
+        a_p = _dot(a, pts[:, None, :])
+        gap = support_swept(a) - a_p
         nb_a = a
         nb_gap = gap
         # The free gap is gap - r_own (negative: overlap in configuration space). This robot may
         # close ``share`` of it; in an overlap each robot yields its share of the way out. A
         # frozen row (the old plan runs through the neighbour) asks the robot to stay put.
         free = gap - r_own
-        nb_b = np.einsum("kjd,kd->kj", a, pts) + np.where(
-            frozen, gap, r_own + np.where(free < 0.0, 0.5, share) * free
-        )
+        nb_b = a_p + np.where(frozen, gap, r_own + np.where(free < 0.0, 0.5, share) * free)
         # Enters the (unshrunk) static region: no static row separates it; and within the
         # neighbour horizon (a region without a time, NaN, counts as within).
-        dots = np.einsum("krd,kjd->krj", sa, C)
+        dots = sa @ C.transpose(0, 2, 1)
         if S is not None:
-            dots = np.minimum(dots, np.einsum("krd,kjd->krj", sa, S))
+            dots = np.minimum(dots, sa @ S.transpose(0, 2, 1))
         l1 = (np.abs(sa[..., 0]) + np.abs(sa[..., 1]))[..., None]
         sup = dots - half * np.where(square, l1, 1.0)
         enters = ~(sup >= sb[..., None] - 1e-9).any(axis=1) & ~(rs.t > until_s)[:, None]
         # Row of neighbour i against the footprint of neighbour j.
-        dots_nb = np.einsum("kid,kjd->kij", nb_a, C)
+        dots_nb = nb_a @ C.transpose(0, 2, 1)
         if S is not None:
-            dots_nb = np.minimum(dots_nb, np.einsum("kid,kjd->kij", nb_a, S))
+            dots_nb = np.minimum(dots_nb, nb_a @ S.transpose(0, 2, 1))
         l1_nb = (np.abs(nb_a[..., 0]) + np.abs(nb_a[..., 1]))[..., None]
         supp_nb = dots_nb - half * np.where(square, l1_nb, 1.0)
         sep = supp_nb >= nb_b[:, :, None] - 1e-9

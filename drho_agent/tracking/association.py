@@ -333,11 +333,16 @@ def predict_centres(tracks, t_s: np.ndarray) -> np.ndarray:
         if not isinstance(tr, Track):
             out[i] = np.asarray(tr.predict(t), float).reshape(t.size, 2)
     if ours:
-        dirty = [tracks[i] for i in ours if tracks[i]._dirty]
-        if dirty:
-            _refit(dirty)
+        ensure_fitted(tracks[i] for i in ours)
         out[ours] = evaluate_many([tracks[i]._predictor for i in ours], t)
     return out
+
+
+def ensure_fitted(tracks) -> None:
+    """Refit, together, the tracks whose windows changed since their last fit."""
+    dirty = [tr for tr in tracks if isinstance(tr, Track) and tr._dirty]
+    if dirty:
+        _refit(dirty)
 
 
 def _refit(tracks: list) -> None:
