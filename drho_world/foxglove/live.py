@@ -179,7 +179,10 @@ class View:
                 plan = self._decode(plan_key, "Trajectory", plan_data)
                 if plan is not None:
                     self._builder.add(plan_key, plan)
+        rejected = self._builder.rejected.total()
         outs = self._builder.add(rel, msg)
+        if self._builder.rejected.total() != rejected:
+            self._rate_limited(f"view: dropped unusable input on {rel}: {self._rejections()}")
         if type_name == "Truth":
             ns = round(msg.stamp * 1e9)
             if ns != self._last_time_ns:
@@ -199,6 +202,9 @@ class View:
             return None
         self.handled += 1
         return msg
+
+    def _rejections(self) -> str:
+        return ", ".join(f"{n} {why}" for why, n in sorted(self._builder.rejected.items()))
 
     def _rate_limited(self, text: str) -> None:
         now = time.monotonic()

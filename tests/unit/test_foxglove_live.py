@@ -108,3 +108,13 @@ def test_only_the_latest_plan_is_decoded_when_the_scene_is_drawn():
     assert v.handled == handled + 3  # the truth, the latest plan of b1; f1's is malformed
     assert v.malformed["robot/f1/traj"] == 1
     assert v._builder._robots["b1"].traj.ctrl[0][0] == 3.0
+
+
+def test_unusable_input_is_counted_and_logged(caplog):
+    v = _view()
+    t = a_truth(0.0)
+    t.yaw = np.zeros(1)  # decodes, but its arrays disagree
+    with caplog.at_level("WARNING"):
+        v._handle(Keys("unit").truth(), encode(t))
+    assert v._builder.rejected["truth: arrays of different lengths"] == 1
+    assert "arrays of different lengths" in caplog.text
