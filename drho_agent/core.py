@@ -131,9 +131,31 @@ class AgentCore:
         self.step.set_goal(waypoints)
         self.active_goal = (goal_id, tuple(waypoints))
 
-    def plan(self, t_s: float, p, v, a, tracks, static=None, previous=None):
-        """One plan from the robot's state (m, m/s, m/s^2 at ``t_s``); see ``PlanStep.cycle``."""
-        return self.step.cycle(t_s, p, v, a, tracks, static=static, previous=previous)
+    def plan(self, t_s: float, p, v, a, tracks, static=None, previous=None, lead_s: float = 0.0):
+        """One plan from the robot's state (m, m/s, m/s^2 at ``t_s``); see ``PlanStep.cycle``.
+
+        ``lead_s`` > 0: the plan starts that much later, from the state the robot will be in
+        then (``state_ahead``), so that a plan applied late still starts where the robot is. It
+        keeps ``t_s`` as its stamp, the odometry it answers."""
+        if lead_s <= 0.0:
+            return self.step.cycle(t_s, p, v, a, tracks, static=static, previous=previous)
+        t1, p1, v1, a1 = state_ahead(t_s, p, v, a, previous, lead_s)
+        result = self.step.cycle(t1, p1, v1, a1, tracks, static=static, previous=previous)
+        result.traj.stamp = float(t_s)
+        return result
+
+
+def state_ahead(t_s: float, p, v, a, plan: Trajectory | None, lead_s: float) -> tuple:
+    """``(t, p, v, a)`` of the robot ``lead_s`` after ``t_s``: its state moved on along ``plan``,
+    the one it is following (it keeps its tracking error), or at constant acceleration without
+    one."""
+    p, v, a = (np.asarray(x, float).reshape(2) for x in (p, v, a))
+    t1 = t_s + lead_s
+    if plan is None:
+        return t1, p + v * lead_s + 0.5 * a * lead_s * lead_s, v + a * lead_s, a
+    t = np.array([t_s, t1])
+    dp, dv, da = (np.diff(evaluate(plan, t, d), axis=0)[0] for d in (0, 1, 2))
+    return t1, p + dp, v + dv, a + da
 
 
 def plan_t0(plan: Trajectory | None) -> float:

@@ -192,7 +192,9 @@ class Replay:
             self._run_ready(c)  # builds that ran while this cycle planned
             self._answer_goals(t, odom.p)
             static = self.statics.get(diag.prep_seq)
-            result = self.core.plan(t, odom.p, odom.v, odom.a, tracks, static, previous)
+            result = self.core.plan(
+                t, odom.p, odom.v, odom.a, tracks, static, previous, lead_s=diag.lead_s
+            )
             previous = result.traj
             self.plans[float(result.traj.t0)] = result.traj
             for seq in [s for s in self.statics if s < diag.prep_seq - 8]:

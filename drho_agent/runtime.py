@@ -66,6 +66,12 @@ class RuntimeOptions:
     # the neighbours' first states may not be in, and a neighbour the scan sees but the tracker
     # does not know is mapped as an obstacle for good.
     map_after_cycles: int = 3
+    # Plan ahead of the latency measured in sim time (odometry says when the world received the
+    # newest plan; less the plan's stamp: 0 in lockstep, where the world waits for plans),
+    # smoothed with this weight per new measurement and capped.
+    lead_latency: bool = True
+    lead_ewma: float = 0.2
+    max_lead_s: float = 0.25
 
 
 class AgentRuntime:
@@ -116,6 +122,10 @@ class AgentRuntime:
         # (cycle, frozen tracks): the neighbours as the newest feedback cycle left them.
         self._neighbours: tuple[int, tuple] = (-1, ())
         self._prep_ms = 0.0
+        self._lead_s = 0.0  # sim s the next plan starts after its odometry
+        # (plan stamp the world reported last, sim latency measured for it) from the odometry.
+        self._heard_plan_s = -1.0
+        self._latency_s: float | None = None
         self._ack_t = -math.inf
         self._threads: list[threading.Thread] = []
         self._subs: list = []
@@ -189,6 +199,9 @@ class AgentRuntime:
     def _on_odom(self, msg: Odom) -> None:
         with self.poses_lock:
             self.poses.add(msg.stamp, msg.p, msg.yaw)
+        if msg.plan_stamp > self._heard_plan_s:
+            self._heard_plan_s = float(msg.plan_stamp)
+            self._latency_s = max(0.0, msg.plan_since - msg.plan_stamp)
         # Wake the feedback thread only for the odometry that starts a cycle (half of it at 50
         # Hz odometry and 25 Hz plans). The boundary read here only grows, and only after the
         # feedback thread took the odometry that was due: a stale read wakes it for nothing,
@@ -443,8 +456,14 @@ class AgentRuntime:
             used.append(built[0])
             return built[1], built[2]
 
-        result = self.core.plan(o.stamp, o.p, o.v, o.a, tracks, static=static, previous=self._plan)
+        lead = self._lead_s if self.opts.lead_latency else 0.0
+        result = self.core.plan(
+            o.stamp, o.p, o.v, o.a, tracks, static=static, previous=self._plan, lead_s=lead
+        )
         self._pubs["traj"].put(encode(result.traj))
+        measured, self._latency_s = self._latency_s, None
+        if measured is not None:
+            self._lead_s = self._next_lead(self._lead_s, measured)
         latency_ms = (time.perf_counter() - odom.wall_s) * 1e3
         feedback_ms = (time.perf_counter() - t_start) * 1e3
         self._plan = result.traj
@@ -467,10 +486,16 @@ class AgentRuntime:
                     len(tracks),
                     used[0] if used else -1,
                     crcs,
+                    lead,
                 )
             )
         )
         self.cycles += 1
+
+    def _next_lead(self, lead_s: float, measured_s: float) -> float:
+        """The lead for the next plan: a new sim-time latency folded into the average."""
+        w = self.opts.lead_ewma
+        return min(self.opts.max_lead_s, max(0.0, (1.0 - w) * lead_s + w * max(0.0, measured_s)))
 
     def _answer_goal(self, goal: Goal, o: Odom) -> None:
         """Plan to ``goal`` unless it is refused, and say which (a ``GoalAck``)."""
@@ -522,7 +547,9 @@ class AgentRuntime:
                     self.opts.regions_wait_s,
                 )
 
-    def _diag(self, stamp, result, feedback_ms, latency_ms, n_tracks, prep_seq, crcs) -> Diag:
+    def _diag(
+        self, stamp, result, feedback_ms, latency_ms, n_tracks, prep_seq, crcs, lead_s
+    ) -> Diag:
         t = result.timings_ms
         return Diag(
             stamp=stamp,
@@ -539,6 +566,7 @@ class AgentRuntime:
             cycle=self.cycles,
             prep_seq=prep_seq,
             states_crc=np.asarray(crcs, np.uint32),
+            lead_s=lead_s,
             **region_fields(result),
         )
 

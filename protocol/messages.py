@@ -90,6 +90,8 @@ class Odom:
     a: np.ndarray
     yaw: float
     yaw_rate: float
+    plan_stamp: float = -1.0
+    plan_since: float = -1.0
     FIELDS = {
         "stamp": STAMP,
         "p": POS,
@@ -97,6 +99,14 @@ class Odom:
         "a": ACC,
         "yaw": Float(doc="heading, rad"),
         "yaw_rate": Float(doc="heading rate, rad/s"),
+        "plan_stamp": Float(
+            min=-1.0,
+            max=MAX_SIM_S,
+            doc="stamp of the newest trajectory the robot has received, s (-1: none)",
+        ),
+        "plan_since": Float(
+            min=-1.0, max=MAX_SIM_S, doc="sim time it received that trajectory, s (-1: none)"
+        ),
     }
 
 
@@ -130,7 +140,9 @@ class Trajectory:
     """A uniform B-spline plan, agent -> world.
 
     Knots are ``t0 + (i - degree)*dt_knot``; the valid span is ``[t0, t0 + (m - degree)*dt_knot]``
-    for ``m`` control points. ``stamp`` is the time of the state the plan started from.
+    for ``m`` control points. ``stamp`` is the time of the odometry the plan answers; ``t0`` is
+    that time or later, when the agent planned ahead of its latency (the world then follows the
+    plan before until ``t0``).
     """
 
     stamp: float
@@ -246,6 +258,7 @@ class Diag:
     cycle: int = 0
     prep_seq: int = -1
     states_crc: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.uint32))
+    lead_s: float = 0.0
     FIELDS = {
         "stamp": STAMP,
         "feedback_ms": Float(min=0.0, doc="feedback phase duration, ms wall"),
@@ -269,6 +282,9 @@ class Diag:
         "prep_seq": Int(min=-1, doc="the PrepTrace whose regions this cycle used (-1: none)"),
         "states_crc": Array(
             "<u4", (None,), max_rows=MAX_ROBOTS, doc="CRC-32 of each fleet/state payload taken"
+        ),
+        "lead_s": Float(
+            min=0.0, max=10.0, doc="sim s the plan starts after its odometry (its latency)"
         ),
     }
 

@@ -60,6 +60,12 @@ def register(sub) -> None:
         metavar="S",
         help="wall seconds without clock/odometry before braking (default: 1)",
     )
+    p.add_argument(
+        "--no-lead",
+        action="store_true",
+        help="plan from the odometry's own time, not ahead of the latency measured in sim time "
+        "(by default each plan starts that much later, from where the robot will be)",
+    )
     add_impair_args(p)
     add_transport_args(p)
     p.set_defaults(func=run)
@@ -105,6 +111,7 @@ def run(args) -> int:
         plan_period_s=args.plan_period,
         lost_timeout_s=args.lost_timeout,
         perception_method=args.perception,
+        lead_latency=not args.no_lead,
     )
     impairment = (
         Impairment(specs, seed=receiver_seed(args.impair_seed, robot.name)) if specs else None

@@ -131,6 +131,12 @@ def register(sub) -> None:
         help="also start `drho-world view`: serve the run live to Foxglove on "
         "ws://127.0.0.1:PORT (PORT default: 8765)",
     )
+    p.add_argument(
+        "--no-lead",
+        action="store_true",
+        help="agents plan from their odometry's time, not ahead of the latency they measure "
+        "(drho-agent run --no-lead)",
+    )
     p.add_argument("--quiet", action="store_true", help="no progress lines")
     add_impair_args(p)  # handed to every agent: each impairs what it receives
     p.set_defaults(func=run)
@@ -169,7 +175,7 @@ def run(args) -> int:
         lockstep_timeout_s=args.lockstep_timeout,
         lockstep_lag=args.lockstep_lag,
         port=args.port,
-        extra_agent_args=impair_argv(args),
+        extra_agent_args=impair_argv(args) + (["--no-lead"] if args.no_lead else []),
         foxglove_port=args.foxglove,
     )
     return Launcher(opts).run()

@@ -28,7 +28,8 @@ from drho_world.sim.physics import ContactTracker, RobotBody, add_obstacles, add
 from protocol import Event, Goal, Map, Odom, RobotInfo, Scan, Trajectory, Truth
 from protocol.scenario import RobotSpec, Scenario
 
-# A trajectory whose stamp is older than this (sim s) is stale: the robot brakes and holds.
+# A trajectory that took effect (its stamp or its later t0) longer ago than this (sim s) is
+# stale: the robot brakes and holds.
 STALE_AFTER_S = 0.5
 # Odometry acceleration: finite difference of velocity through a first-order low-pass.
 ODOM_ACC_TAU_S = 0.05
@@ -71,6 +72,9 @@ class _Robot:
     goal_armed: bool = True
     traj: Trajectory | None = None
     plan: PlanReference | None = None
+    # A plan that starts later than now (planned ahead for its latency), followed from its t0.
+    pending: tuple[PlanReference, Trajectory] | None = None
+    plan_since: float = -1.0  # sim time the newest plan was received
     stopped_reported: bool = True  # nothing to report before the first trajectory
     # controller state: diff (speed, yaw rate, reference heading); aerial (achieved accel.)
     ctrl_v: float = 0.0
@@ -207,7 +211,9 @@ class SimWorld:
             self._cast(rays, t_new)
 
     def _control(self, r: _Robot, t_s: float, dt_s: float, state: tuple) -> None:
-        if r.plan is not None and t_s - r.traj.stamp > STALE_AFTER_S:
+        if r.pending is not None and t_s >= r.pending[1].t0 - 1e-9:
+            (r.plan, r.traj), r.pending = r.pending, None
+        if r.plan is not None and t_s - max(r.traj.stamp, r.traj.t0) > STALE_AFTER_S:
             r.plan = None  # stale: brake and hold (reported once stopped)
         ref = r.plan.at_xy(t_s) if r.plan is not None else None
         x, y, yaw, vx, vy = state
@@ -336,23 +342,32 @@ class SimWorld:
 
     def drop_plan(self, name: str) -> None:
         """Brake ``name`` to a stop now: its agent is gone, and its last plan is a blind one."""
-        self._robot(name).plan = None
+        r = self._robot(name)
+        r.plan = r.pending = None
 
     def set_trajectory(self, name: str, traj: Trajectory) -> None:
-        """Hand a robot its new plan; the latest stamp wins (an older one is ignored).
+        """Hand a robot its new plan; the latest stamp wins (an older one is ignored). A plan
+        whose span starts after now (its agent planned ahead of its latency) waits until its
+        ``t0``; the robot follows the one before until then.
 
         Raises ``SimError`` (and changes nothing) for an unknown robot or an unusable plan.
         """
         r = self._robot(name)
         check_trajectory(traj)
-        if r.traj is not None and traj.stamp < r.traj.stamp:
+        newest = r.pending[1] if r.pending is not None else r.traj
+        if newest is not None and traj.stamp < newest.stamp:
             return
         plan = PlanReference(traj)
         if self.check_plans:
-            check_feasible(plan, traj.stamp, r.rb.state()[:2], self.t, r.spec.model.v_max_mps)
-        r.plan = plan
-        r.traj = traj
+            check_feasible(
+                plan, traj.stamp, r.rb.state()[:2], max(self.t, traj.t0), r.spec.model.v_max_mps
+            )
         r.stopped_reported = False
+        r.plan_since = self.t
+        if traj.t0 > self.t + 1e-9 and r.plan is not None:
+            r.pending = (plan, traj)
+            return
+        r.plan, r.traj, r.pending = plan, traj, None
 
     def set_goal(self, name: str, goal: Goal) -> None:
         """Replace a robot's waypoints; its goal-reached event re-arms for the new final one."""
@@ -384,6 +399,8 @@ class SimWorld:
             a=np.array((r.acc_x, r.acc_y)),
             yaw=wrap_angle(yaw),
             yaw_rate=float(r.rb.body.angular_velocity),
+            plan_stamp=_newest_stamp(r),
+            plan_since=r.plan_since,
         )
 
     def pop_scans(self) -> list[tuple[str, Scan]]:
@@ -448,6 +465,13 @@ class SimWorld:
         """Ground-truth position (m) and heading (rad)."""
         body = self._robot(name).rb.body
         return np.array(body.position), float(body.angle)
+
+
+def _newest_stamp(r: _Robot) -> float:
+    """The stamp of the newest plan a robot has received, held or followed (-1: none): with the
+    time it came (``plan_since``), its agent's measure of its plans' latency in sim time."""
+    newest = r.pending[1] if r.pending is not None else r.traj
+    return -1.0 if newest is None else float(newest.stamp)
 
 
 def check_feasible(

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import json
 
+import numpy as np
 import pytest
 
 from tests.integration.test_fleet import finish
@@ -112,3 +113,25 @@ def test_bad_recordings_and_robots_are_clear_errors(free_run, tmp_path):
     # The cut may fall between a cycle's diag and a neighbour state it took: only the last few
     # cycles may lack an input.
     assert all(c["diff_m"] <= 1e-6 for c in out["per_cycle"][:-5])
+
+
+def test_with_a_plan_period_of_latency_agents_measure_it_and_plan_that_far_ahead(
+    procs, tmp_path, ns
+):
+    """``--lockstep-lag 1``: the world simulates the next period while the agents plan, so
+    each plan takes effect one period (0.04 s) after its odometry. The agents read that off
+    their odometry (when the world got each plan) and start their plans that much later."""
+    from drho_world.recording.report import inspect_file
+    from protocol.runfile import RunFile
+
+    mcap = record(procs, tmp_path, ns, "circle-4", "--lockstep-lag", "1", "--rtf", "0")
+    report = inspect_file(mcap)
+    assert report["reached"] == report["robots"] == 4
+    assert report["collisions"]["robot_robot"] == 0
+    run = RunFile(mcap)
+    leads = [m.decode().lead_s for m in run.messages(lambda k: k.endswith("/diag"))]
+    trajs = [m.decode() for m in run.messages(lambda k: k.endswith("/traj"))]
+    late = np.array(leads[len(leads) // 2 :])  # the average has settled
+    assert np.median(late) > 0.035 and late.max() <= 0.04 + 1e-9
+    assert np.mean(late > 0.025) > 0.9
+    assert sum(abs(t.t0 - t.stamp - 0.04) < 0.005 for t in trajs) > 0.5 * len(trajs)

@@ -506,3 +506,28 @@ def test_the_plan_speed_bound_holds_the_whole_velocity_curve():
     # Tight for a plan at constant speed, so the fast path passes what the agents send.
     line = straight_trajectory(np.zeros(2), np.array([3.0, 0.0]), 0.8, 0.0, 0.0)
     assert PlanReference(line).speed_bound() == pytest.approx(0.8)
+
+
+def test_a_plan_that_starts_later_waits_for_its_t0_and_the_robot_follows_the_one_before():
+    world = SimWorld(one_robot("disc", goal=(5.0, 0.0)), lidar=False)
+    east = Trajectory(stamp=0.0, t0=0.0, dt_knot=1.0, degree=1, ctrl=[[0, 0], [0.5, 0], [1, 0]])
+    world.set_trajectory("a", east)
+    while world.t < 0.5 - 1e-9:
+        world.step()
+    # Planned ahead: answers the odometry of 0.5 s but starts at 0.8 s, heading north from
+    # where the first plan puts the robot then.
+    t0 = 0.8
+    north = Trajectory(
+        stamp=world.t, t0=t0, dt_knot=1.0, degree=1, ctrl=[[0.4, 0], [0.4, 0.5], [0.4, 1]]
+    )
+    world.set_trajectory("a", north)
+    older = Trajectory(stamp=0.1, t0=0.1, dt_knot=1.0, degree=1, ctrl=[[0, 0], [0, -1], [0, -2]])
+    world.set_trajectory("a", older)  # older than the held plan: ignored
+    ys = []
+    while world.t < 1.6 - 1e-9:
+        world.step()
+        ys.append((world.t, world.pose("a")[0][1]))
+    before = [y for t, y in ys if t < t0 - 0.05]
+    after = [y for t, y in ys if t0 + 0.3 < t <= t0 + STALE_AFTER_S]
+    assert max(abs(y) for y in before) < 0.01  # still on the first plan, going east
+    assert after and min(after) > 0.04  # then on the held one, going north
