@@ -2,9 +2,10 @@
 
 ``load_scenario("default")`` finds ``protocol/scenarios/default.toml``; generated names are
 ``circle-N`` (and ``circle-N-r<radius>``, ``circle-N-<model>``, ``circle-N-r<radius>-<model>``),
-``cross-N``, and the seeded random ones ``free-N``, ``free-dense-N``, ``free-mixed-N``,
-``random-swap-N`` and ``random-tour-N``; any other argument is a path. The format is documented in
-``docs/scenario-format.md``.
+``cross-N``, the seeded random ones ``free-N``, ``free-dense-N``, ``free-mixed-N``,
+``random-swap-N`` and ``random-tour-N``, and ``random-mixed-<seed>`` (one random scene of every
+model among obstacles per seed, ``-n<N>`` forcing its robot count); any other argument is a path.
+The format is documented in ``docs/scenario-format.md``.
 
 Random scenarios are a pure function of their seed: ``load_scenario(name, seed)`` or the name
 suffix ``-s<seed>`` (``random-swap-10-s3``; the suffix names one layout completely, so every
@@ -29,7 +30,7 @@ import numpy as np
 
 from protocol import Obstacle, Waypoint
 from protocol.errors import ProtocolError
-from protocol.geometry import obstacle_distance
+from protocol.geometry import obstacle_distance, obstacle_distances, obstacle_vertices
 from protocol.keys import check_chunk
 from protocol.models import MODELS, ModelError, ModelSpec, get_model, with_overrides
 
@@ -39,6 +40,7 @@ _CROSS = re.compile(r"^cross-(\d+)$")
 _FREE = re.compile(r"^free(?:-(dense|mixed))?-(\d+)(?:-s(\d+))?$")
 _SWAP = re.compile(r"^random-swap-(\d+)(?:-s(\d+))?$")
 _TOUR = re.compile(r"^random-tour-(\d+)(?:-s(\d+))?$")
+_MIXED = re.compile(r"^random-mixed-(\d+)(?:-n(\d+))?$")  # the seed is the name: not in _SEEDED
 _SEEDED = (_FREE, _SWAP, _TOUR)  # the generated names whose layout depends on the seed
 # Built-in starts keep this clearance to each other (the generator's radius grows to keep it).
 START_CLEARANCE_M = 0.5
@@ -131,6 +133,14 @@ def list_scenarios() -> list[tuple[str, str]]:
     out.append(("free-mixed-N", free_description("N", "mixed") + " (seeded)"))
     out.append(("random-swap-N", swap_description("N", SWAP_SIDE_M) + " (seeded)"))
     out.append(("random-tour-N", tour_description("N") + " (seeded)"))
+    out.append(
+        (
+            "random-mixed-N",
+            mixed_description("N")
+            + f" (N the seed, any integer >= 0; random-mixed-N-n<robots> forces "
+            f"{MIXED_ROBOTS[0]}-{MIXED_ROBOTS[1]} robots)",
+        )
+    )
     return out
 
 
@@ -188,6 +198,14 @@ def _load(arg: str, seed: int | None) -> Scenario:
     if m:
         layout = int(m.group(2)) if m.group(2) is not None else (seed or 0)
         return random_tour_scenario(int(m.group(1)), seed=layout, name=arg)
+    m = _MIXED.match(arg)
+    if m:
+        n = int(m.group(2)) if m.group(2) is not None else None
+        return random_mixed_scenario(int(m.group(1)), n=n, name=arg)
+    if arg.startswith("random-mixed-"):
+        raise ScenarioError(
+            arg, "name", "random-mixed-<seed> or random-mixed-<seed>-n<N> (seed an integer >= 0)"
+        )
     path = Path(arg)
     if not path.suffix and "/" not in arg and (SCENARIO_DIR / f"{arg}.toml").is_file():
         path = SCENARIO_DIR / f"{arg}.toml"
@@ -610,6 +628,223 @@ def random_tour_scenario(n: int, seed: int = 0, name: str | None = None) -> Scen
         duration_s=_duration(robots, slack_s=10.0),
         seed=int(seed),
         obstacles=(),
+        robots=robots,
+    )
+
+
+# random-mixed-<seed>, the stress bench's family: one crowded, cluttered scene per seed with
+# every model in it. The layout is kept only when no robot's goal is sealed off once the others
+# stand at theirs (the check of ``drho-world scenarios --check``); otherwise the next attempt, a
+# seed derived from the same one, is drawn, so a name still gives one layout.
+MIXED_ROBOTS = (8, 24)  # robots, inclusive; every model at least once
+MIXED_OBSTACLES = (0, 20)  # boxes, circles and walls, inclusive
+MIXED_AREA_PER_ROBOT_M2 = 6.0  # arena area per robot...
+MIXED_AREA_PER_OBSTACLE_M2 = 3.0  # ...and per obstacle (side = sqrt of the sum)
+MIXED_MIN_SIDE_M = 8.0
+MIXED_OBSTACLE_GAP_M = 1.1  # between obstacles' bounding circles: a neo (0.8 m) passes any gap
+MIXED_START_OBSTACLE_M = 0.5  # a start's clearance to obstacles beyond the robot's radius
+MIXED_GOAL_OBSTACLE_M = 0.3  # a goal's
+MIXED_TRIP_M = (2.0, 3.0)  # shortest trip of a ground robot, of a fast one (aerial, disc)
+MIXED_TRIP_MAX_S = 20.0  # longest trip, in s at the model's v_max (caps the turtlebots' trips)
+MIXED_ATTEMPTS = 64
+# The reachability grid: the margins of drho_world.reachability (the planner's own spacing).
+MIXED_CELL_M = 0.05
+MIXED_ROBOT_MARGIN_M = 0.1
+MIXED_OBSTACLE_MARGIN_M = 0.05
+
+
+def mixed_side_m(n_robots: int, n_obstacles: int) -> float:
+    """The side of random-mixed's square arena, m: sqrt(6 m^2 per robot + 3 m^2 per obstacle),
+    at least MIXED_MIN_SIDE_M."""
+    area = MIXED_AREA_PER_ROBOT_M2 * n_robots + MIXED_AREA_PER_OBSTACLE_M2 * n_obstacles
+    return max(MIXED_MIN_SIDE_M, math.sqrt(area))
+
+
+def mixed_description(seed="N", n=None, n_obs=None, side_m: float | None = None) -> str:
+    lo, hi = MIXED_ROBOTS
+    robots = f"{lo}-{hi}" if n is None else str(n)
+    obstacles = f"{MIXED_OBSTACLES[0]}-{MIXED_OBSTACLES[1]}" if n_obs is None else str(n_obs)
+    arena = "a square arena" if side_m is None else f"a {side_m:.1f} x {side_m:.1f} m arena"
+    return (
+        f"{robots} robots of all five models and {obstacles} obstacles (boxes, circles, walls) "
+        f"in {arena}, random starts and goals, every goal reachable, seed {seed}"
+    )
+
+
+def _mixed_obstacle(rng: np.random.Generator, lim_m: float) -> tuple[Obstacle, float]:
+    """One random obstacle inside ``+-lim_m`` and its bounding radius, m."""
+    c = rng.uniform(-lim_m, lim_m, 2)
+    kind = ("box", "circle", "wall")[int(rng.integers(0, 3))]
+    if kind == "circle":
+        r = float(rng.uniform(0.15, 0.5))
+        return Obstacle("circle", c=c, r=r), r
+    yaw = float(rng.uniform(0.0, math.pi))
+    if kind == "box":
+        half = 0.5 * rng.uniform(0.3, 1.2, 2)
+    else:  # a wall: a thin box 1-3 m long
+        half = np.array([0.5 * rng.uniform(1.0, 3.0), 0.5 * DEFAULT_WALL_THICKNESS_M])
+    return Obstacle("box", c=c, half=half, yaw=yaw), float(np.hypot(*half))
+
+
+def _mixed_layout(
+    rng: np.random.Generator, n: int, n_obs: int, side_m: float, name: str
+) -> tuple[tuple[Obstacle, ...], tuple[RobotSpec, ...]] | None:
+    """One attempt at a random-mixed layout; None when something did not fit."""
+    half_side = 0.5 * side_m
+    obstacles: list[Obstacle] = []
+    bounds: list[tuple[np.ndarray, float]] = []
+    for _ in range(n_obs):
+        for _ in range(200):
+            obs, r = _mixed_obstacle(rng, half_side - 0.5)
+            if all(np.hypot(*(obs.c - c)) - r - rc >= MIXED_OBSTACLE_GAP_M for c, rc in bounds):
+                obstacles.append(obs)
+                bounds.append((obs.c, r))
+                break
+        else:
+            return None
+    kinds = list(MODELS)
+    picks = kinds + [kinds[int(k)] for k in rng.integers(0, len(kinds), n - len(kinds))]
+    order = rng.permutation(n)
+    specs = [_model(name, picks[int(k)]) for k in order]
+
+    def clear_of_obstacles(p, need_m: float) -> bool:
+        return all(obstacle_distance(o, p) >= need_m for o in obstacles)
+
+    starts, goals, radii = np.zeros((0, 2)), np.zeros((0, 2)), np.zeros(0)
+    robots = []
+    for i, spec in enumerate(specs):
+        r = spec.radius_m
+        lim = half_side - r
+        fast = spec.kind != "diff"
+        d_min = MIXED_TRIP_M[1] if fast else MIXED_TRIP_M[0]
+        d_max = MIXED_TRIP_MAX_S * spec.v_max_mps
+
+        def start_at(g, lim=lim, r=r):
+            p = g.uniform(-lim, lim, 2)
+            return p if clear_of_obstacles(p, r + MIXED_START_OBSTACLE_M) else None
+
+        s = _sample_free(rng, starts, radii, r, start_at, tries=500)
+        if s is None:
+            return None
+
+        def goal_for(g, s=s, lim=lim, r=r, d_min=d_min, d_max=d_max):
+            p = g.uniform(-lim, lim, 2)
+            d = float(np.hypot(*(p - s)))
+            ok = d_min <= d <= d_max and clear_of_obstacles(p, r + MIXED_GOAL_OBSTACLE_M)
+            return p if ok else None
+
+        gl = _sample_free(rng, goals, radii, r, goal_for, tries=500)
+        if gl is None:
+            return None
+        robots.append(
+            RobotSpec(
+                name=f"{spec.name}{i}",
+                model=spec,
+                start_xy=s,
+                start_yaw_rad=float(math.atan2(*(gl - s)[::-1])),
+                waypoints=(Waypoint(p=gl),),
+                goal_tol_m=spec.goal_tol_m,
+            )
+        )
+        starts, goals = np.vstack([starts, s]), np.vstack([goals, gl])
+        radii = np.append(radii, r)
+    return tuple(obstacles), tuple(robots)
+
+
+def mixed_sealed(robots, obstacles) -> list[str]:
+    """The robots (names) whose goal no free path joins to their start once every other robot
+    stands at its goal: ``drho_world.reachability.sealed_goals`` (the arena is the scene's
+    bounding box, its edge a wall; clearances the planner's margins) without the blockers. Here
+    because the generator must run it, and ``protocol`` imports neither side."""
+    from scipy import ndimage
+
+    cell = MIXED_CELL_M
+    pts = [np.asarray(r.start_xy, float) for r in robots]
+    pts += [np.asarray(w.p, float) for r in robots for w in r.waypoints]
+    for o in obstacles:
+        if o.kind == "circle":
+            pts += [np.asarray(o.c, float) - o.r, np.asarray(o.c, float) + o.r]
+        else:
+            pts += list(obstacle_vertices(o))
+    pts = np.asarray(pts)
+    pad = max(r.model.radius_m for r in robots) + MIXED_OBSTACLE_MARGIN_M + cell
+    lo, hi = pts.min(axis=0) - pad, pts.max(axis=0) + pad
+    nx, ny = np.ceil((hi - lo) / cell).astype(int) + 1
+    gx, gy = np.meshgrid(lo[0] + cell * np.arange(nx), lo[1] + cell * np.arange(ny))
+    centres = np.column_stack([gx.ravel(), gy.ravel()])
+    shape = (int(ny), int(nx))
+    top = centres.max(axis=0)
+    wall_m = np.minimum(centres - lo, top - centres).min(axis=1)
+    for o in obstacles:
+        wall_m = np.minimum(wall_m, obstacle_distances(o, centres))
+    wall_m = wall_m.reshape(shape)
+    goals = np.array([r.final_goal for r in robots])
+    radii = np.array([r.model.radius_m for r in robots])
+    grid = centres.reshape(shape + (2,))
+    to_goal = [np.hypot(*(grid - g).transpose(2, 0, 1)) for g in goals]
+
+    def near(labels, p, reach_m: float) -> set:
+        ix, iy = np.rint((np.asarray(p, float) - lo) / cell).astype(int)
+        k = int(np.ceil(reach_m / cell))
+        win = labels[max(iy - k, 0) : iy + k + 1, max(ix - k, 0) : ix + k + 1]
+        return set(np.unique(win[win > 0]).tolist())
+
+    sealed = []
+    for i, robot in enumerate(robots):
+        cells = wall_m >= radii[i] + MIXED_OBSTACLE_MARGIN_M
+        start = np.asarray(robot.start_xy, float)
+        for j in range(len(robots)):
+            gap = radii[i] + radii[j] + MIXED_ROBOT_MARGIN_M
+            if j != i and np.hypot(*(start - goals[j])) >= gap:
+                cells &= to_goal[j] >= gap
+        labels, _ = ndimage.label(cells)
+        a, b = (near(labels, p, robot.goal_tol_m) for p in (start, goals[i]))
+        if not a & b:
+            sealed.append(robot.name)
+    return sealed
+
+
+def random_mixed_scenario(seed: int = 0, n: int | None = None, name: str | None = None) -> Scenario:
+    """One random scene of ``seed``: MIXED_ROBOTS robots (``n`` forces the count) of every
+    model, MIXED_OBSTACLES boxes, circles and walls (bounding circles MIXED_OBSTACLE_GAP_M
+    apart), in a square of side ``mixed_side_m`` centred on the origin (no walls round it; the
+    whole discs inside). Starts keep START_CLEARANCE_M between discs and MIXED_START_OBSTACLE_M
+    from obstacles beyond the robot's radius; goals START_CLEARANCE_M between discs and
+    MIXED_GOAL_OBSTACLE_M from obstacles; a trip is 2 m (turtlebots) or 3 m (the others) up to
+    MIXED_TRIP_MAX_S at the model's v_max. The counts come from ``seed``; the layout from
+    attempt k = 0, 1, ... of it, the first whose goals are all reachable (``mixed_sealed``)."""
+    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
+        raise ScenarioError(name or "random-mixed", "seed", "an integer >= 0", seed)
+    seed = int(seed)
+    name = name or (f"random-mixed-{seed}" if n is None else f"random-mixed-{seed}-n{n}")
+    lo, hi = MIXED_ROBOTS
+    counts = _rng("random-mixed", seed)
+    n_drawn = int(counts.integers(lo, hi + 1))
+    n_obs = int(counts.integers(MIXED_OBSTACLES[0], MIXED_OBSTACLES[1] + 1))
+    if n is None:
+        n = n_drawn
+    elif isinstance(n, bool) or not isinstance(n, (int, np.integer)) or not lo <= n <= hi:
+        raise ScenarioError(name, "N", f"{lo} to {hi} robots", n)
+    n = int(n)
+    side = mixed_side_m(n, n_obs)
+    crc = zlib.crc32(b"random-mixed")
+    for attempt in range(MIXED_ATTEMPTS):
+        rng = np.random.default_rng([seed, crc, n, attempt + 1])
+        layout = _mixed_layout(rng, n, n_obs, side, name)
+        if layout is not None and not mixed_sealed(layout[1], layout[0]):
+            break
+    else:
+        raise ScenarioError(
+            name, "seed", f"a layout with every goal reachable in {MIXED_ATTEMPTS} attempts", seed
+        )
+    obstacles, robots = layout
+    _Parser(name).check_robot_layout(robots, obstacles)
+    return Scenario(
+        name=name,
+        description=mixed_description(seed, n, n_obs, side),
+        duration_s=_duration(robots, factor=3.0, slack_s=10.0),
+        seed=seed,
+        obstacles=obstacles,
         robots=robots,
     )
 

@@ -385,3 +385,116 @@ def test_jitter_that_makes_starts_overlap_is_refused_naming_the_robot():
     for bad_seed in (-1, "3", 1.5):
         with pytest.raises(ScenarioError, match="seed"):
             jitter_starts(sc, 0.01, bad_seed)
+
+
+# -- random-mixed-<seed> ------------------------------------------------------------------------
+
+MIXED_SEEDS = range(6)
+
+
+def _mixed_gaps(points: np.ndarray, radii: np.ndarray) -> np.ndarray:
+    i, j = np.triu_indices(len(points), 1)
+    return np.hypot(*(points[i] - points[j]).T) - radii[i] - radii[j]
+
+
+def _mixed_fingerprint(sc) -> tuple:
+    robots = tuple(
+        (r.name, r.model.name, r.start_xy.tobytes(), r.final_goal.tobytes(), r.start_yaw_rad)
+        for r in sc.robots
+    )
+    obstacles = tuple(
+        (o.kind, o.c.tobytes(), o.r, None if o.half is None else o.half.tobytes(), o.yaw)
+        for o in sc.obstacles
+    )
+    return sc.name, sc.duration_s, sc.seed, robots, obstacles
+
+
+def test_random_mixed_is_bit_for_bit_the_same_for_a_name_and_differs_across_seeds():
+    a, b = load_scenario("random-mixed-3"), load_scenario("random-mixed-3")
+    assert _mixed_fingerprint(a) == _mixed_fingerprint(b)
+    assert _mixed_fingerprint(a)[3] != _mixed_fingerprint(load_scenario("random-mixed-4"))[3]
+    assert a.seed == 3 and a.source == "builtin"
+    # The seed is the name: load_scenario's seed only sets the world's noise seed.
+    c = load_scenario("random-mixed-3", seed=9)
+    assert c.seed == 9 and _mixed_fingerprint(c)[3:] == _mixed_fingerprint(a)[3:]
+
+
+@pytest.mark.parametrize("seed", MIXED_SEEDS)
+def test_random_mixed_has_every_model_counts_in_bounds_and_clear_layouts(seed):
+    from protocol.models import MODELS
+    from protocol.scenario import (
+        MIXED_GOAL_OBSTACLE_M,
+        MIXED_OBSTACLES,
+        MIXED_ROBOTS,
+        MIXED_START_OBSTACLE_M,
+        START_CLEARANCE_M,
+    )
+
+    sc = load_scenario(f"random-mixed-{seed}")
+    assert MIXED_ROBOTS[0] <= len(sc.robots) <= MIXED_ROBOTS[1]
+    assert MIXED_OBSTACLES[0] <= len(sc.obstacles) <= MIXED_OBSTACLES[1]
+    assert {r.model.name for r in sc.robots} == set(MODELS)
+    assert {o.kind for o in sc.obstacles} <= {"box", "circle"}  # walls are thin boxes
+    radii = np.array([r.model.radius_m for r in sc.robots])
+    starts = np.array([r.start_xy for r in sc.robots])
+    goals = np.array([r.final_goal for r in sc.robots])
+    assert _mixed_gaps(starts, radii).min() >= START_CLEARANCE_M - 1e-9
+    assert _mixed_gaps(goals, radii).min() >= START_CLEARANCE_M - 1e-9
+    for r in sc.robots:
+        assert len(r.waypoints) == 1 and np.hypot(*(r.final_goal - r.start_xy)) >= 2.0
+        for o in sc.obstacles:
+            assert obstacle_distance(o, r.start_xy) >= r.model.radius_m + MIXED_START_OBSTACLE_M
+            assert obstacle_distance(o, r.final_goal) >= r.model.radius_m + MIXED_GOAL_OBSTACLE_M
+    assert sc.duration_s > 0 and f"seed {seed}" in sc.description
+
+
+@pytest.mark.parametrize("seed", MIXED_SEEDS)
+def test_random_mixed_passes_the_reachability_check(seed):
+    from drho_world.reachability import sealed_goals
+
+    assert sealed_goals(load_scenario(f"random-mixed-{seed}")) == []
+
+
+def test_random_mixed_rejects_a_sealed_layout_and_agrees_with_the_check():
+    from drho_world.reachability import sealed_goals
+    from protocol.scenario import mixed_sealed
+
+    sc = parse_scenario(
+        """
+[[obstacles]]
+kind = "wall"
+from = [-3.0, 1.0]
+to = [3.0, 1.0]
+[[obstacles]]
+kind = "wall"
+from = [-3.0, -1.0]
+to = [3.0, -1.0]
+[[robots]]
+name = "in"
+model = "neo"
+start = [-2.0, 0.0]
+goal = [2.0, 0.0]
+[[robots]]
+name = "plug"
+model = "waffle"
+start = [1.5, 0.0]
+goal = [0.0, 0.0]
+"""
+    )
+    assert mixed_sealed(sc.robots, sc.obstacles) == ["in"]
+    assert [s.robot for s in sealed_goals(sc)] == ["in"]
+
+
+def test_random_mixed_robot_count_suffix_and_bad_names():
+    sc = load_scenario("random-mixed-5-n8")
+    assert sc.name == "random-mixed-5-n8" and len(sc.robots) == 8
+    assert "random-mixed-N" in [n for n, _ in list_scenarios()]
+    for bad, field in (
+        ("random-mixed-5-n4", "N"),
+        ("random-mixed-5-n25", "N"),
+        ("random-mixed-x", "name"),
+        ("random-mixed--2", "name"),
+    ):
+        with pytest.raises(ScenarioError) as exc:
+            load_scenario(bad)
+        assert exc.value.field == field and "\n" not in str(exc.value)
