@@ -174,3 +174,16 @@ def region_fields(result) -> dict:
         "region_ab": rows.astype(np.float32),
         "region_src": src.astype(np.uint8),
     }
+
+
+def mode_fields(result) -> dict:
+    """The ``Diag`` fields that say what the planner did (``PlanStep.cycle`` sets them)."""
+    engaged, slow_s, no_progress_s = result.stall
+    via = result.guide_point
+    return {
+        "mode": result.mode,
+        "guide_p": np.zeros((0, 2)) if via is None else np.asarray(via, float).reshape(1, 2),
+        "stall_engaged": bool(engaged),
+        "slow_s": float(slow_s),
+        "no_progress_s": float(no_progress_s),
+    }

@@ -29,7 +29,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from drho_agent.core import AgentCore, frozen_tracks, plan_t0, region_fields
+from drho_agent.core import AgentCore, frozen_tracks, mode_fields, plan_t0, region_fields
 from drho_agent.inbox import Inbox
 from protocol import (
     Clock,
@@ -567,6 +567,7 @@ class AgentRuntime:
             prep_seq=prep_seq,
             states_crc=np.asarray(crcs, np.uint32),
             lead_s=lead_s,
+            **mode_fields(result),
             **region_fields(result),
         )
 

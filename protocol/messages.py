@@ -259,6 +259,11 @@ class Diag:
     prep_seq: int = -1
     states_crc: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.uint32))
     lead_s: float = 0.0
+    mode: str = "free"
+    guide_p: np.ndarray = field(default_factory=lambda: np.zeros((0, 2)))
+    stall_engaged: bool = False
+    slow_s: float = 0.0
+    no_progress_s: float = 0.0
     FIELDS = {
         "stamp": STAMP,
         "feedback_ms": Float(min=0.0, doc="feedback phase duration, ms wall"),
@@ -285,6 +290,22 @@ class Diag:
         ),
         "lead_s": Float(
             min=0.0, max=10.0, doc="sim s the plan starts after its odometry (its latency)"
+        ),
+        "mode": Str(
+            choices=("free", "guided", "yielding", "roundabout", "holding", "fallback"),
+            doc="what the planner did this cycle (docs/planner.md, Modes)",
+        ),
+        "guide_p": Array(
+            "<f8",
+            (None, 2),
+            max_rows=1,
+            bounds=(-MAX_POS_M, MAX_POS_M),
+            doc="the guide point aimed at (one row while guided, else none), m",
+        ),
+        "stall_engaged": Bool(doc="the stall trigger is engaged (the guide may take over)"),
+        "slow_s": Float(min=0.0, max=MAX_SIM_S, doc="sim s the robot has been slow"),
+        "no_progress_s": Float(
+            min=0.0, max=MAX_SIM_S, doc="sim s since the robot last got closer to its target"
         ),
     }
 

@@ -243,6 +243,14 @@ class StallTrigger:
                 self.engaged = True
         return self.engaged
 
+    def slow_for_s(self, t_s: float) -> float:
+        """How long the robot has been slower than ``speed_mps`` (s; 0 when it is not)."""
+        return 0.0 if self._slow_since is None else max(0.0, t_s - self._slow_since)
+
+    def no_progress_for_s(self, t_s: float) -> float:
+        """How long since the robot last came ``gain_m`` closer to its target (s)."""
+        return 0.0 if self._best is None else max(0.0, t_s - self._best[1])
+
     def release(self) -> None:
         self.engaged = False
         self._slow_since = None

@@ -385,6 +385,12 @@ class PlanResult:
     region_times: np.ndarray
     qp_rows: int = 0
     qp_vars: int = 0
+    roundabout: bool = False  # the roundabout pull was part of the cost
+    # Set by ``PlanStep.cycle``: the mode (``step.MODES``), the guide point aimed at, and the
+    # stall trigger's (engaged, slow for s, without progress for s).
+    mode: str = "free"
+    guide_point: np.ndarray | None = None
+    stall: tuple = (False, 0.0, 0.0)
 
 
 def brake_trajectory(t_now: float, p, v, a, cfg: PlannerConfig) -> Trajectory:
@@ -914,8 +920,9 @@ class Planner:
         timings["contraction"] = (t2 - t1) * 1e3
 
         terms = goal_terms(t_now, p, v, wps, cfg)
+        ra = False
         if cfg.roundabout.enabled and wps:
-            _add_roundabout(
+            ra = _add_roundabout(
                 terms,
                 t_now,
                 p,
@@ -980,13 +987,17 @@ class Planner:
                         traj, qp, regions = yielded
                         label = "yield"
                 self.last, self.last_qp = traj, qp
-                return PlanResult(traj, status, iters, label, timings, regions, times, rows, nvars)
+                return PlanResult(
+                    traj, status, iters, label, timings, regions, times, rows, nvars, ra
+                )
         if _previous_ok(prev, t_now, p, v, cfg, regions):
             traj = Trajectory(
                 stamp=t_now, t0=prev.t0, dt_knot=prev.dt_knot, degree=prev.degree, ctrl=prev.ctrl
             )
             self.last = traj
-            return PlanResult(traj, status, iters, "previous", timings, regions, times, rows, nvars)
+            return PlanResult(
+                traj, status, iters, "previous", timings, regions, times, rows, nvars, ra
+            )
         traj = brake_trajectory(t_now, p, v, a, cfg)
         self.last = traj
-        return PlanResult(traj, status, iters, "brake", timings, regions, times, rows, nvars)
+        return PlanResult(traj, status, iters, "brake", timings, regions, times, rows, nvars, ra)

@@ -22,6 +22,23 @@ from protocol.geometry import signed_distance
 STALL_SPEED_FRACTION = 0.1
 # A waypoint farther than this from the robot is refused: no run of a local planner gets there.
 MAX_GOAL_RANGE_M = 1000.0
+# What a cycle's plan did, for Diag (docs/planner.md, "Modes").
+MODES = ("free", "guided", "yielding", "roundabout", "holding", "fallback")
+
+
+def mode_of(fallback: str, guided: bool, roundabout: bool) -> str:
+    """The planner's mode in one cycle: holding (parked at the goal), fallback (the QP gave no
+    plan: the previous one or a brake), yielding, guided (aiming at the guide point), roundabout
+    (pulled round a crowd), else free."""
+    if fallback == "hold":
+        return "holding"
+    if fallback in ("previous", "brake"):
+        return "fallback"
+    if fallback == "yield":
+        return "yielding"
+    if guided:
+        return "guided"
+    return "roundabout" if roundabout else "free"
 
 
 def goal_refusal(
@@ -123,9 +140,23 @@ class PlanStep:
         a region rebuild it asked for); None before the first."""
         self.advance(t_s, p, v)
         wps = self.targets(t_s)
+        guided = self.guided_by(wps)
         if callable(static):
             static = static()
         times, regions = static if static is not None else (None, None)
-        return self.planner.plan(
+        result = self.planner.plan(
             t_s, p, v, a, wps, regions, tracks, static_times=times, previous=previous
         )
+        result.mode = mode_of(result.fallback, guided, result.roundabout)
+        result.guide_point = self.via[1] if guided else None
+        result.stall = (
+            self.stall.engaged,
+            self.stall.slow_for_s(t_s),
+            self.stall.no_progress_for_s(t_s),
+        )
+        return result
+
+    def guided_by(self, targets: list[Waypoint]) -> bool:
+        """Whether ``targets`` (what ``targets`` returned) is the guide point."""
+        via = self.via[1]
+        return bool(via is not None and len(targets) == 1 and np.array_equal(targets[0].p, via))

@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 import sys
 
-KIND_CHOICES = ("paths", "xyt", "velocity", "regions", "all")
+KIND_CHOICES = ("paths", "xyt", "velocity", "regions", "modes", "all")
 
 
 def register(sub) -> None:
@@ -15,8 +15,9 @@ def register(sub) -> None:
         description=(
             "Draw figures from a run recording: paths in the plane with obstacles "
             "(starts as circles, goals as triangles), x-y against time in 3D, velocity "
-            "per axis, or one plan cycle's safe regions (--kind regions --robot NAME "
-            "--at T). --kind all writes OUT-<kind>.png for each. Needs matplotlib "
+            "per axis, one plan cycle's safe regions (--kind regions --robot NAME "
+            "--at T), or paths coloured by planner mode (--kind modes [--robot NAME]). "
+            "--kind all writes OUT-<kind>.png for each. Needs matplotlib "
             "(pip install 'drho[plot]')."
         ),
     )
@@ -29,7 +30,7 @@ def register(sub) -> None:
         "--robot",
         default=None,
         metavar="NAME",
-        help="robot for --kind regions (default: the first with diag)",
+        help="robot for --kind regions (default: the first with diag) and modes (default: all)",
     )
     p.add_argument(
         "--at",

@@ -20,6 +20,9 @@ Definitions (all lengths m, times s of sim time unless named ``_ms``):
   disc and an obstacle (signed: negative = overlap).
 - ``stalled``: robots whose net displacement over some ``STALL_WINDOW_S`` window was below
   ``STALL_DISPLACEMENT_M`` while not within tolerance of their goal at both ends of the window.
+- per robot, ``modes_s``: sim time in each planner mode (Diag ``mode``; a cycle lasts until the
+  next), ``last_mode`` and ``no_progress_s`` (the stall trigger's time since the robot last got
+  closer to its target) of its last cycle; for a robot that did not reach, ``last_position_m``.
 """
 
 from __future__ import annotations
@@ -109,6 +112,9 @@ class _DiagSeries:
     fallbacks: int = 0
     yields: int = 0  # cycles whose plan came to rest instead of pressing on (not a fallback)
     holds: int = 0  # cycles parked at the goal, planned without a QP (not a fallback)
+    modes_s: dict = field(default_factory=dict)  # sim s per planner mode
+    last_mode: str | None = None
+    last_no_progress_s: float | None = None
 
 
 class RunMetrics:
@@ -211,6 +217,11 @@ class RunMetrics:
         s.fallbacks += d.fallback not in ("none", "yield", "hold")
         s.yields += d.fallback == "yield"
         s.holds += d.fallback == "hold"
+        if s.last_mode is not None and len(s.stamp) > 1:
+            dt = max(0.0, s.stamp[-1] - s.stamp[-2])
+            s.modes_s[s.last_mode] = s.modes_s.get(s.last_mode, 0.0) + dt
+        s.last_mode = d.mode
+        s.last_no_progress_s = d.no_progress_s
 
     # -- truth blocks ---------------------------------------------------------------------
 
@@ -347,7 +358,12 @@ class RunMetrics:
                 "feedback_ms_p95": percentiles(ds.feedback_ms, (95,))["p95"] if ds else None,
                 "latency_ms_p95": percentiles(ds.latency_ms, (95,))["p95"] if ds else None,
                 "rate_hz": _num(_rate_hz(ds)) if ds else None,
+                "modes_s": {k: round(v, 3) for k, v in sorted(ds.modes_s.items())} if ds else None,
+                "last_mode": ds.last_mode if ds else None,
+                "no_progress_s": _num(ds.last_no_progress_s) if ds else None,
             }
+            if seen and not reached:
+                per_robot[name]["last_position_m"] = [round(float(x), 3) for x in rb.last_p]
 
         all_reached = truth and bool(names) and n_reached == len(names)
         collisions, max_depth = self._collisions()
@@ -533,6 +549,16 @@ def format_summary(m: dict) -> str:
                 "  ".join(
                     c.ljust(widths[i]) if i == 0 else c.rjust(widths[i]) for i, c in enumerate(row)
                 )
+            )
+    held = [(n, r) for n, r in (m["per_robot"] or {}).items() if r.get("reached") is False]
+    if held:
+        lines.append("")
+        for name, r in held:
+            x, y = r.get("last_position_m") or (math.nan, math.nan)
+            modes = ", ".join(f"{k} {v:.1f} s" for k, v in (r.get("modes_s") or {}).items())
+            lines.append(
+                f"not reached: {name} at ({x:.2f}, {y:.2f}), last mode {_f(r.get('last_mode'))}, "
+                f"no progress for {_f(r.get('no_progress_s'), ' s', 1)}; modes: {modes or '-'}"
             )
     if m["messages"]:
         lines.append("")

@@ -25,7 +25,16 @@ from drho_world.recording.mcap_io import RecordingError, RunFile
 from drho_world.recording.metrics import obstacle_outline
 from protocol.errors import ProtocolError
 
-KINDS = ("paths", "xyt", "velocity", "regions")
+KINDS = ("paths", "xyt", "velocity", "regions", "modes")
+# Planner modes (Diag ``mode``) and their colours in the modes figure.
+MODE_COLOURS = {
+    "free": "tab:green",
+    "guided": "tab:blue",
+    "roundabout": "tab:purple",
+    "yielding": "tab:orange",
+    "holding": "0.55",
+    "fallback": "tab:red",
+}
 SRC_OBSTACLE, SRC_NEIGHBOUR, SRC_RANGE, SRC_WINDOW = 0, 1, 2, -1
 REGION_WINDOW_M = 25.0  # half-width of the clip window of a regions figure (bounds open sets)
 _EDGE_STYLE = {
@@ -74,6 +83,7 @@ class RunData:
     robot: str | None = None
     diag: object | None = None
     traj: object | None = None
+    modes: dict = field(default_factory=dict)  # robot -> (stamps (k,) s, modes list)
 
 
 def _neighbour_rows(d) -> int:
@@ -85,23 +95,31 @@ def _has_obstacle_rows(d) -> bool:
 
 
 def load_run(
-    path: str | Path, *, regions: bool = False, robot: str | None = None, at_s: float | None = None
+    path: str | Path,
+    *,
+    regions: bool = False,
+    robot: str | None = None,
+    at_s: float | None = None,
+    modes: bool = False,
 ) -> RunData:
     """Read map and truth (and, with ``regions``, one diag cycle) from a recording.
 
     The cycle is ``robot``'s diag nearest to ``at_s``; without ``at_s``, the cycle with the most
     neighbour rows (the most contraction) among those whose regions have obstacle rows (at the
     start, before the first scans reach the regions, every robot is near and nothing else bounds
-    them); without ``robot``, the first robot that has diag.
+    them); without ``robot``, the first robot that has diag. ``modes``: every robot's planner
+    mode per cycle too.
     """
     run = RunFile(path)
 
     def wanted(key: str) -> bool:
         if key in ("world/map", "world/truth"):
             return True
+        parts = key.split("/")
+        if modes and len(parts) == 3 and parts[0] == "robot" and parts[2] == "diag":
+            return True
         if not regions:
             return False
-        parts = key.split("/")
         return (
             len(parts) == 3
             and parts[0] == "robot"
@@ -139,7 +157,14 @@ def load_run(
             name, leaf = m.key.split("/")[1:]
             if leaf == "traj":
                 trajs.setdefault(name, []).append(msg)
-            elif len(msg.region_counts):
+                continue
+            if modes:
+                stamps, seq = data.modes.setdefault(name, ([], []))
+                stamps.append(msg.stamp)
+                seq.append(msg.mode)
+            if not regions or (robot is not None and name != robot):
+                continue
+            if len(msg.region_counts):
                 score = (
                     (abs(msg.stamp - at_s), 0)
                     if at_s is not None
@@ -495,7 +520,59 @@ def _need_truth(data: RunData, kind: str) -> None:
         raise PlotError(f"{kind}: the recording has no world/truth samples")
 
 
-DRAW = {"paths": draw_paths, "xyt": draw_xyt, "velocity": draw_velocity, "regions": draw_regions}
+def draw_modes(data: RunData, out: Path) -> None:
+    """Each robot's path (or ``data.robot``'s alone) coloured by its planner mode at the time."""
+    from matplotlib.collections import LineCollection
+    from matplotlib.lines import Line2D
+
+    Figure = require_matplotlib()
+    _need_truth(data, "modes")
+    if not data.modes:
+        raise PlotError("modes: the recording has no diag with planner modes")
+    fig = Figure(figsize=(7, 7), dpi=110)
+    ax = fig.add_subplot()
+    _draw_obstacles(ax, data.obstacles)
+    seen = set()
+    for j, name in enumerate(data.names):
+        if (data.robot and name != data.robot) or name not in data.modes:
+            continue
+        stamps, seq = data.modes[name]
+        order = np.argsort(stamps, kind="stable")
+        stamps = np.asarray(stamps, float)[order]
+        seq = [seq[i] for i in order]
+        ok = np.all(np.isfinite(data.p[:, j]), axis=1)
+        t, p = data.t[ok], data.p[ok, j]
+        if len(t) < 2:
+            continue
+        k = np.clip(np.searchsorted(stamps, t[:-1], side="right") - 1, 0, len(seq) - 1)
+        colours = [MODE_COLOURS.get(seq[i], "black") for i in k]
+        seen.update(seq[i] for i in set(k.tolist()))
+        segs = np.stack([p[:-1], p[1:]], axis=1)
+        ax.add_collection(LineCollection(segs, colors=colours, linewidths=1.8, zorder=3))
+        g = _final_goal(data, j)
+        if g is not None:
+            ax.plot(*g, marker="^", ms=8, color="black", ls="none", zorder=5)
+            ax.annotate(name, g, fontsize=6, xytext=(3, 3), textcoords="offset points")
+    ax.set_aspect("equal", adjustable="datalim")
+    ax.autoscale_view()
+    ax.set_xlabel("x [m]")
+    ax.set_ylabel("y [m]")
+    ax.set_title(_title(data, "paths by planner mode (^ goal)"))
+    ax.grid(True, lw=0.3)
+    handles = [
+        Line2D([], [], color=MODE_COLOURS[m], lw=2, label=m) for m in MODE_COLOURS if m in seen
+    ]
+    ax.legend(handles=handles, fontsize=7, loc="best")
+    fig.savefig(out)
+
+
+DRAW = {
+    "paths": draw_paths,
+    "xyt": draw_xyt,
+    "velocity": draw_velocity,
+    "regions": draw_regions,
+    "modes": draw_modes,
+}
 
 
 def output_paths(out: str | Path, kinds) -> dict[str, Path]:
@@ -525,7 +602,9 @@ def plot_file(
     for k in kinds:
         if k not in DRAW:
             raise PlotError(f"--kind: expected one of {', '.join(KINDS)} or all, got {k!r}")
-    data = load_run(path, regions="regions" in kinds, robot=robot, at_s=at_s)
+    data = load_run(
+        path, regions="regions" in kinds, robot=robot, at_s=at_s, modes="modes" in kinds
+    )
     if robot is not None and data.names and robot not in data.names:
         raise PlotError(
             f"--robot: no robot {robot!r} in the recording (robots: {', '.join(data.names)})"

@@ -404,3 +404,25 @@ def test_truth_without_map_uses_the_reached_flag_and_skips_clearance():
     assert out["per_robot"]["a"]["time_to_goal_s"] == pytest.approx(0.5)
     assert out["min_clearance_m"] is None
     assert out["scenario"] is None
+
+
+def test_time_in_each_planner_mode_and_where_a_robot_that_did_not_reach_was_left():
+    m = world_map([robot("a", (0, 0)), robot("b", (0, 1))])
+    pos = np.stack([line((0, 0), (1, 0), 20), line((0, 1), (0.5, 1), 20)], axis=1)
+    modes = ["free"] * 10 + ["guided"] * 5 + ["yielding"] * 3 + ["holding"] * 2
+    diags = []
+    for k, mode in enumerate(modes):
+        d = diag(0.04 * k)
+        d.mode, d.no_progress_s = mode, 0.04 * k
+        diags.append(("robot/b/diag", d))
+    out = compute([("world/map", m), *track("ab", pos, [[1, 0], [1, 1]]), *diags])
+    b = out["per_robot"]["b"]
+    # Each cycle lasts until the next; the last one has no end yet.
+    assert b["modes_s"] == pytest.approx(
+        {"free": 0.4, "guided": 0.2, "yielding": 0.12, "holding": 0.04}
+    )
+    assert b["last_mode"] == "holding" and b["no_progress_s"] == pytest.approx(0.76)
+    assert b["last_position_m"] == pytest.approx([0.5, 1.0])
+    assert "last_position_m" not in out["per_robot"]["a"]  # it reached
+    text = metrics.format_summary(out)
+    assert "not reached: b at (0.50, 1.00), last mode holding, no progress for 0.8 s" in text

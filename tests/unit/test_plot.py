@@ -11,7 +11,7 @@ pytest.importorskip("matplotlib")
 
 from drho_world.cli import main  # noqa: E402
 from drho_world.recording import plot  # noqa: E402
-from protocol import Keys, encode  # noqa: E402
+from protocol import Diag, Keys, decode, encode  # noqa: E402
 from tests.helpers import assert_png_drawn  # noqa: E402
 from tests.unit.test_mcap_io import _diag, synthetic_run, write_run  # noqa: E402
 
@@ -139,3 +139,22 @@ def test_output_paths():
     assert plot.output_paths("out.png", ["paths"]) == {"paths": plot.Path("out.png")}
     many = plot.output_paths("d/out.png", ["paths", "xyt"])
     assert many["xyt"] == plot.Path("d/out-xyt.png")
+
+
+def test_modes_reads_each_robots_mode_per_cycle_and_draws_them(tmp_path):
+    keys = Keys("plot-modes")
+    path = tmp_path / "run.mcap"
+    items = []
+    for key, data, t in synthetic_run(keys, duration_s=2.0):
+        if key.endswith("/diag"):
+            d = decode(Diag, data)
+            data = encode(dataclasses.replace(d, mode="guided" if d.stamp >= 1.0 else "free"))
+        items.append((key, data, t))
+    write_run(path, keys, items)
+    data = plot.load_run(path, modes=True)
+    stamps, seq = data.modes["a"]
+    assert seq[0] == "free" and seq[-1] == "guided"
+    assert all((m == "guided") == (t >= 1.0) for t, m in zip(stamps, seq, strict=True))
+    out = tmp_path / "modes.png"
+    assert plot.plot_file(path, out, "modes", robot="a")[0] == [out]
+    assert_png_drawn(out)

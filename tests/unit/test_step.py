@@ -93,3 +93,28 @@ def test_goals_out_of_range_or_inside_a_mapped_obstacle_are_refused():
     assert inside.startswith("waypoint 1 (3.20, 0.50) lies inside a mapped obstacle")
     far = goal_refusal([Waypoint(p=np.array([0.0, 2500.0]))], here)
     assert far == "waypoint 0 is 2500 m away (at most 1000 m)"
+
+
+def test_each_cycle_says_its_mode_and_a_guided_one_its_guide_point():
+    from drho_agent.planning.step import mode_of
+
+    assert mode_of("hold", True, True) == "holding"
+    assert mode_of("brake", True, False) == "fallback"
+    assert mode_of("previous", False, False) == "fallback"
+    assert mode_of("yield", True, False) == "yielding"
+    assert mode_of("none", True, True) == "guided"
+    assert mode_of("knots", False, True) == "roundabout"
+    assert mode_of("none", False, False) == "free"
+    sc = load_scenario("empty-swap-2")
+    robot = sc.robots[0]
+    step = PlanStep(planner_config_for(robot), robot.waypoints, robot.goal_tol_m)
+    p, v, a = np.asarray(robot.start_xy, float), np.zeros(2), np.zeros(2)
+    res = step.cycle(0.0, p, v, a, [])
+    assert res.mode == "free" and res.guide_point is None and res.stall[0] is False
+    for t in np.arange(0.04, 1.3, 0.04):
+        step.advance(float(t), p, v)  # standing still: the stall trigger engages
+    step.via = (1.3, p + np.array([0.0, 1.0]))
+    res = step.cycle(1.3, p, v, a, [])
+    assert res.mode == "guided" and np.allclose(res.guide_point, p + [0.0, 1.0])
+    engaged, slow_s, _ = res.stall
+    assert engaged and slow_s >= 1.0
