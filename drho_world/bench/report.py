@@ -7,7 +7,7 @@ each into FILE instead, in place of the block of its bench kind: between
 ``<!-- end bench-table -->``.
 
 Every bench JSON says which bench wrote it (``"bench"``: world, planner, perception, crowd,
-cost) and
+cost, stress) and
 where it ran (``"machine"``, ``"commit"``); the fleet bench's, which has no ``"bench"`` key, and
 older JSONs without one are recognised by their keys. The report reads JSON only, so it imports
 neither bench.
@@ -31,6 +31,7 @@ COMMANDS = {
     "perception": "drho-agent bench-perception",
     "crowd": "drho-agent bench-crowd",
     "cost": "drho-world bench-cost",
+    "stress": "drho-world bench stress",
 }
 MARKER = "<!-- bench-table:"  # the fleet block's start: MARKER, then a space
 END = "<!-- end bench-table -->"  # the fleet block's end
@@ -393,6 +394,42 @@ def _cost(doc: dict) -> str:
     return "\n".join(out)
 
 
+STRESS_COLUMNS = (
+    "seed",
+    "robots",
+    "obstacles",
+    "success",
+    "reached",
+    "contacts",
+    "min clearance m",
+    "makespan s",
+    "lower bound s",
+    "ratio",
+    "worst robot ratio",
+)
+
+
+def _stress(doc: dict) -> str:
+    from drho_world.bench.stress import row_cells, stuck_line, summary_line
+
+    rows = doc["rows"]
+    cap = f", capped at {doc['duration_s']:g} sim s" if doc.get("duration_s") else ""
+    forced = f", {doc['robots']} robots each" if doc.get("robots") else ""
+    what = (
+        f"{doc['family']}-<seed> for seeds {doc['first_seed']}-"
+        f"{doc['first_seed'] + doc['seeds'] - 1}{forced}, each a fleet in lockstep{cap}; ratio: "
+        "makespan over the slowest robot's straight-line bound; worst robot ratio: the largest "
+        "of an arrived robot's time to goal over its own bound."
+    )
+    out = [_head(doc, what), "", *_table(STRESS_COLUMNS, [row_cells(r) for r in rows])]
+    stuck = [stuck_line(r, s) for r in rows for s in r["not_arrived"]]
+    out += ["", "Not arrived:" + ("" if stuck else " none.")]
+    if stuck:
+        out += ["", *(f"- {line}" for line in stuck)]
+    out += ["", summary_line(doc["summary"]) + "."]
+    return "\n".join(out)
+
+
 RENDERERS: dict[str, Callable[[dict], str]] = {
     "fleet": _fleet,
     "world": _world,
@@ -400,6 +437,7 @@ RENDERERS: dict[str, Callable[[dict], str]] = {
     "perception": _perception,
     "crowd": _crowd,
     "cost": _cost,
+    "stress": _stress,
 }
 
 
@@ -485,7 +523,7 @@ def main(argv: list[str] | None = None) -> int:
         "json",
         metavar="BENCH.json",
         nargs="+",
-        help="the --json output of drho-world bench, bench-world or bench-cost, or of "
+        help="the --json output of drho-world bench (stress too), bench-world or bench-cost, or of "
         "drho-agent bench-planner, bench-perception or bench-crowd",
     )
     ap.add_argument(

@@ -12,6 +12,8 @@ Pure: scenario names and ``Scenario`` objects in, names and seconds out.
   circle-16, default, random-swap-10 and cross-8 under delay and loss on ``fleet/state`` and one
   jitter-and-reorder mix; an agent of ``default`` killed, one frozen; ``default`` and circle-16
   in real time (``--no-lockstep``) on 2 cores and on 1.
+- ``stress``: ``random-mixed-<seed>`` for a range of seeds (``stress_names``; run by
+  ``drho_world.bench.stress``).
 """
 
 from __future__ import annotations
@@ -126,6 +128,18 @@ ROBUSTNESS: tuple[Variant, ...] = (
     faulted("default", ("freeze", "disc1", 5.0, 3.0)),
     *(real_time(sc, cpus) for cpus in ((0, 1), (0,)) for sc in ("default", "circle-16")),
 )
+# The stress bench (``drho-world bench stress``): random-mixed-<seed> over a range of seeds,
+# ``random-mixed-<seed>-n<robots>`` when the robot count is forced. Not part of ``all``.
+STRESS = "stress"
+STRESS_FAMILY = "random-mixed"
+
+
+def stress_names(seeds: int, first_seed: int = 0, robots: int | None = None) -> list[str]:
+    """The stress suite's scenarios: one per seed ``first_seed .. first_seed + seeds - 1``."""
+    tail = "" if robots is None else f"-n{int(robots)}"
+    return [f"{STRESS_FAMILY}-{s}{tail}" for s in range(first_seed, first_seed + seeds)]
+
+
 # Suites of rows (variants) rather than plain scenario names; not part of ``all``.
 VARIANT_SUITES: dict[str, tuple[Variant, ...]] = {"robustness": ROBUSTNESS}
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import math
 import sys
 from pathlib import Path
 
@@ -15,6 +16,39 @@ def _seeds(text: str) -> int:
     if k < 1:
         raise argparse.ArgumentTypeError(f"expected an integer >= 1, got {text!r}")
     return k
+
+
+def _first_seed(text: str) -> int:
+    try:
+        k = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an integer >= 0, got {text!r}") from None
+    if k < 0:
+        raise argparse.ArgumentTypeError(f"expected an integer >= 0, got {text!r}")
+    return k
+
+
+def _robots(text: str) -> int:
+    from protocol.scenario import MIXED_ROBOTS
+
+    lo, hi = MIXED_ROBOTS
+    try:
+        n = int(text)
+    except ValueError:
+        n = -1
+    if not lo <= n <= hi:
+        raise argparse.ArgumentTypeError(f"expected an integer from {lo} to {hi}, got {text!r}")
+    return n
+
+
+def _sim_seconds(text: str) -> float:
+    try:
+        s = float(text)
+    except ValueError:
+        s = math.nan
+    if not (math.isfinite(s) and s > 0):
+        raise argparse.ArgumentTypeError(f"expected a number of sim s > 0, got {text!r}")
+    return s
 
 
 def register(sub) -> None:
@@ -35,7 +69,14 @@ def register(sub) -> None:
             "impaired fleet/state, in real time on few cores, or with an agent killed or frozen "
             "by the launcher; a killed agent is no crash there, and its row succeeds when every "
             "surviving robot reached with no contact. Exit status: 0 when it ran (even if "
-            "runs failed: the table says so), 2 bad arguments, 3 a run crashed."
+            "runs failed: the table says so), 2 bad arguments, 3 a run crashed. "
+            "`bench stress --seeds N` runs the stress suite instead: random-mixed-<seed> (8-24 "
+            "robots of all five models among 0-20 obstacles, every goal reachable) for seeds "
+            "--first-seed .. --first-seed + N - 1, each in lockstep, and prints per seed the "
+            "robots, success, robots reached, contacts, minimum clearance, the makespan ratio to "
+            "the straight-line bound and the worst robot's ratio to its own, then every robot "
+            "that did not arrive with its last planner mode and position, and a summary (robots "
+            "arriving, total contacts, worst clearance)."
         ),
     )
     p.add_argument(
@@ -49,13 +90,37 @@ def register(sub) -> None:
         type=_seeds,
         default=1,
         metavar="K",
-        help="run random scenarios with seeds 0..K-1 (default: 1)",
+        help="run random scenarios with seeds 0..K-1; with stress: run K seeds (default: 1)",
+    )
+    p.add_argument(
+        "--first-seed",
+        type=_first_seed,
+        default=None,
+        metavar="S",
+        help="stress only: the first seed, an integer >= 0 (default: 0)",
+    )
+    p.add_argument(
+        "--robots",
+        type=_robots,
+        default=None,
+        metavar="N",
+        help="stress only: force N robots in every scene (random-mixed-<seed>-n<N>, 8-24; "
+        "default: the seed's own count)",
+    )
+    p.add_argument(
+        "--duration",
+        type=_sim_seconds,
+        default=None,
+        metavar="S",
+        help="stress only: cap each run at S sim s (default: the scene's own duration, 3x "
+        "its slowest straight-line time plus 10 s)",
     )
     p.add_argument(
         "--json",
         default=None,
         metavar="FILE",
-        help='write {"runs": [...], "summary": [...]} to FILE',
+        help='write {"machine", "commit", "runs": [...], "summary": [...]} to FILE (stress: '
+        '{"bench": "stress", ..., "rows": [per seed], "summary": {...}, "runs": [...]})',
     )
     p.add_argument(
         "--out-dir",
@@ -100,21 +165,35 @@ def run(args: argparse.Namespace, runner=None) -> int:
         plan_runs,
         run_until_signal,
     )
+    from drho_world.bench.suites import STRESS
     from drho_world.commands.bench_files import keep_or_remove, run_dir, write_json
 
+    stress_only = [
+        flag
+        for flag, value in (
+            ("--first-seed", args.first_seed),
+            ("--robots", args.robots),
+            ("--duration", args.duration),
+        )
+        if value is not None
+    ]
+    if STRESS in args.targets:
+        if len(args.targets) > 1:
+            others = ", ".join(t for t in args.targets if t != STRESS)
+            _err(f"{STRESS}: runs alone; got also {others}")
+            return EXIT_USAGE
+        return _run_stress(args, runner)
+    if stress_only:
+        _err(f"{', '.join(stress_only)}: only with the stress suite (bench stress --seeds N)")
+        return EXIT_USAGE
     try:
         specs = plan_runs(args.targets or ["literature"], args.seeds)
     except BenchError as exc:
         _err(str(exc))
         return EXIT_USAGE
-    if not args.start_timeout > 0:
-        _err(f"--start-timeout: expected a number > 0, got {args.start_timeout}")
-        return EXIT_USAGE
-    if args.planner_config and not Path(args.planner_config).is_file():
-        _err(f"--planner-config: no such file: {args.planner_config}")
-        return EXIT_USAGE
-    if args.json and not Path(args.json).resolve().parent.is_dir():
-        _err(f"--json: no such directory for {args.json}")
+    problem = _check_common(args)
+    if problem:
+        _err(problem)
         return EXIT_USAGE
     if args.list:
         width = max([28, *(len(s.label) for s in specs if s.label)])
@@ -154,6 +233,80 @@ def run(args: argparse.Namespace, runner=None) -> int:
         and len(rows) == len(specs)
         and all(r["ran_as_intended"] and r.get("success") for r in rows)
     )
+    if keep_or_remove(out_dir, temp, bool(all_ok)):
+        _err(f"recordings and logs in {out_dir}/")
+    return status
+
+
+def _check_common(args: argparse.Namespace) -> str | None:
+    """Why the flags every bench run takes cannot be used, or None."""
+    if not args.start_timeout > 0:
+        return f"--start-timeout: expected a number > 0, got {args.start_timeout}"
+    if args.planner_config and not Path(args.planner_config).is_file():
+        return f"--planner-config: no such file: {args.planner_config}"
+    if args.json and not Path(args.json).resolve().parent.is_dir():
+        return f"--json: no such directory for {args.json}"
+    return None
+
+
+def _run_stress(args: argparse.Namespace, runner=None) -> int:
+    """``bench stress``: random-mixed-<seed> per seed through the fleet bench's machinery."""
+    from drho_world.bench.fleet import (
+        EXIT_USAGE,
+        BenchError,
+        Progress,
+        exit_status,
+        run_until_signal,
+    )
+    from drho_world.bench.stress import (
+        StressRunner,
+        format_table,
+        plan_stress_runs,
+        stress_json,
+    )
+    from drho_world.commands.bench_files import keep_or_remove, run_dir, write_json
+
+    first = args.first_seed or 0
+    try:
+        specs, facts = plan_stress_runs(args.seeds, first, args.robots, args.duration)
+    except BenchError as exc:
+        _err(str(exc))
+        return EXIT_USAGE
+    problem = _check_common(args)
+    if problem:
+        _err(problem)
+        return EXIT_USAGE
+    if args.list:
+        for s in specs:
+            f = facts[s.name]
+            print(
+                f"{s.name:<24} {s.robots:>3} robots {f['obstacles']:>3} obstacles  lower bound "
+                f"{s.lower_bound_s:6.1f} s  duration {s.duration_s:6.1f} s"
+            )
+        return 0
+    try:
+        out_dir, temp = run_dir(args.out_dir, "drho-bench-stress-")
+    except OSError as exc:
+        _err(f"--out-dir: {exc}")
+        return EXIT_USAGE
+    if runner is None:
+        runner = StressRunner(
+            out_dir, planner_config=args.planner_config, start_timeout_s=args.start_timeout
+        )
+    progress = None if args.quiet else Progress(len(specs))
+    rows, interrupted = run_until_signal(specs, runner, progress)
+    doc = stress_json(rows, facts, first, args.seeds, args.robots, args.duration)
+    print(format_table(doc) if rows else "no run finished", flush=True)
+    status = 130 if interrupted else exit_status(rows)
+    if interrupted:
+        _err(f"interrupted after {len(rows)} of {len(specs)} runs")
+    if args.json:
+        try:
+            write_json(args.json, doc)
+        except OSError as exc:
+            _err(f"--json: {exc}")
+            status = status or EXIT_USAGE
+    all_ok = rows and len(rows) == len(specs) and all(r["success"] for r in doc["rows"])
     if keep_or_remove(out_dir, temp, bool(all_ok)):
         _err(f"recordings and logs in {out_dir}/")
     return status
