@@ -24,7 +24,9 @@ from drho_agent.perception.scan import PerceptionParams, update_map
 from drho_agent.planning.planner import prepare_regions, sample_times
 from drho_agent.planning.step import PlanStep, goal_refusal
 from drho_agent.tracking.association import Tracker, ensure_fitted
-from protocol import Goal, Scan, Trajectory, evaluate
+from protocol import Debug, Goal, Obstacle, Scan, Trajectory, evaluate
+from protocol.geometry import Box, Circle
+from protocol.messages import MAX_DEBUG_SHAPES, MAX_POLYGON_PTS
 
 # Goal ids whose answers are kept, to answer a re-sent goal the same way.
 MAX_ANSWERS = 64
@@ -164,7 +166,7 @@ def plan_t0(plan: Trajectory | None) -> float:
 
 
 def region_fields(result) -> dict:
-    """The ``Diag`` fields that carry a plan result's regions (see ``protocol.Diag``)."""
+    """The ``Regions`` fields that carry a plan result's regions (see ``protocol.Regions``)."""
     from drho_agent.planning.regions import RegionSet
 
     counts, rows, src = RegionSet.from_regions(result.regions).packed()
@@ -187,3 +189,50 @@ def mode_fields(result) -> dict:
         "slow_s": float(slow_s),
         "no_progress_s": float(no_progress_s),
     }
+
+
+def obstacle_record(shape) -> Obstacle:
+    """A local-map shape (``protocol.geometry``) as a ``protocol.Obstacle`` record: a circle or
+    a box as itself, a triangle or polygon as a polygon (at most ``MAX_POLYGON_PTS`` vertices:
+    a larger one keeps evenly spaced vertices, a convex polygon inside it)."""
+    if isinstance(shape, Circle):
+        return Obstacle(kind="circle", c=np.array(shape.centre, float), r=float(shape.radius))
+    if isinstance(shape, Box):
+        return Obstacle(
+            kind="box",
+            c=np.array(shape.box_centre, float),
+            half=np.array(shape.half, float),
+            yaw=float(shape.yaw),
+        )
+    v = np.asarray(shape.vertices, float).reshape(-1, 2)
+    if len(v) > MAX_POLYGON_PTS:
+        v = v[np.linspace(0, len(v), MAX_POLYGON_PTS, endpoint=False).astype(int)]
+    return Obstacle(kind="polygon", pts=v)
+
+
+def debug_message(stamp_s: float, cycle: int, shapes, neighbours, times_s, robot_xy) -> Debug:
+    """A ``Debug`` of what the robot at ``robot_xy`` plans around at ``stamp_s``: the local
+    map's ``shapes`` (the ``MAX_DEBUG_SHAPES`` nearest if there are more) and the predicted
+    centres of the ``neighbours`` (tracks) at ``times_s``."""
+    from drho_agent.tracking.association import predict_centres
+
+    shapes = list(shapes)
+    if len(shapes) > MAX_DEBUG_SHAPES:
+        here = np.asarray(robot_xy, float).reshape(2)
+        dist = [float(np.hypot(*(np.asarray(s.centre, float) - here))) for s in shapes]
+        shapes = [shapes[i] for i in np.argsort(dist)[:MAX_DEBUG_SHAPES]]
+    t = np.asarray(times_s, float).reshape(-1)
+    neighbours = list(neighbours)
+    if neighbours and t.size:
+        centres = predict_centres(neighbours, t).reshape(-1, 2)
+        radii = np.array([float(nb.radius_m) for nb in neighbours])
+    else:
+        centres, radii, t = np.zeros((0, 2)), np.zeros(0), t[:0]
+    return Debug(
+        stamp=float(stamp_s),
+        cycle=int(cycle),
+        obstacles=tuple(obstacle_record(s) for s in shapes),
+        pred_t=t,
+        pred_p=centres,
+        pred_r=radii,
+    )

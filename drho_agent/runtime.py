@@ -29,7 +29,14 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from drho_agent.core import AgentCore, frozen_tracks, mode_fields, plan_t0, region_fields
+from drho_agent.core import (
+    AgentCore,
+    debug_message,
+    frozen_tracks,
+    mode_fields,
+    plan_t0,
+    region_fields,
+)
 from drho_agent.inbox import Inbox
 from protocol import (
     Clock,
@@ -41,6 +48,7 @@ from protocol import (
     Odom,
     PrepTrace,
     ProtocolError,
+    Regions,
     Scan,
     State,
     Trajectory,
@@ -50,6 +58,8 @@ from protocol import (
 
 # Sim s between repeats of the goal the agent plans to.
 ACK_PERIOD_S = 1.0
+# Sim s between Debug messages while a viewer watches the robot (at most 5 Hz).
+DEBUG_PERIOD_S = 0.2
 
 
 @dataclass
@@ -141,6 +151,12 @@ class AgentRuntime:
         self.impairment = impairment
         self._line = None
         self._impair_t = -math.inf
+        # Viewers watching this robot (their debug tokens: Debug is built only while any is
+        # declared), from the liveliness subscriber's thread; and when Debug last went out.
+        self._watchers: set[str] = set()
+        self._debug_sub = None
+        self._debug_t = -math.inf
+        self.debug_sent = 0
 
     # -- Zenoh ------------------------------------------------------------------------------
     def _subscribe(self, key: str, cls, on_msg, remote_only: bool = False, crc: bool = False):
@@ -235,6 +251,13 @@ class AgentRuntime:
             "prep": self.session.declare_publisher(
                 k.prep(self.name), congestion_control=zenoh.CongestionControl.BLOCK
             ),
+            # The cycle's regions, put right after its diag, as the diag is (they were a Diag's
+            # fields: ~5 KB a cycle that every viewer of the timings had to take too).
+            "regions": self.session.declare_publisher(
+                k.regions(self.name), congestion_control=zenoh.CongestionControl.BLOCK
+            ),
+            # For a viewer: dropped rather than waited for.
+            "debug": self.session.declare_publisher(k.debug(self.name)),
         }
         # Only odometry wakes the feedback thread (it waits for the odometry that crosses a cycle
         # boundary); scan and goal are read when it runs, the clock only while odometry is late.
@@ -243,6 +266,9 @@ class AgentRuntime:
         self._subscribe(k.goal(self.name), Goal, lambda m: self.inbox.put("goal", m, wake=False))
         self._subscribe(k.fleet_state(), State, self.inbox.push_state, remote_only=True, crc=True)
         self._token = self.session.liveliness().declare_token(k.alive(self.name))
+        self._debug_sub = self.session.liveliness().declare_subscriber(
+            k.debug_tokens(self.name), self._on_debug_token, history=True
+        )
         for target, name in (
             (self._preparation_loop, "preparation"),
             (self._feedback_loop, "feedback"),
@@ -250,6 +276,21 @@ class AgentRuntime:
             t = threading.Thread(target=self._guard, args=(target,), name=name, daemon=True)
             t.start()
             self._threads.append(t)
+
+    def _on_debug_token(self, sample) -> None:
+        """A viewer declared or undeclared this robot's debug token."""
+        import zenoh
+
+        key = str(sample.key_expr)
+        if sample.kind == zenoh.SampleKind.PUT:
+            self._watchers = self._watchers | {key}
+        else:
+            self._watchers = self._watchers - {key}
+
+    @property
+    def watched(self) -> bool:
+        """Whether a viewer's debug token for this robot is declared."""
+        return bool(self._watchers)
 
     def _on_scan(self, msg: Scan) -> None:
         self.inbox.put("scan", msg, wake=False)
@@ -268,6 +309,9 @@ class AgentRuntime:
         for s in self._subs:
             _quietly(s.undeclare)
         self._subs.clear()
+        if self._debug_sub is not None:
+            _quietly(self._debug_sub.undeclare)
+            self._debug_sub = None
         if self._line is not None:
             self._line.close()
         if self._token is not None:
@@ -490,7 +534,28 @@ class AgentRuntime:
                 )
             )
         )
+        self._pubs["regions"].put(
+            encode(Regions(stamp=o.stamp, cycle=self.cycles, **region_fields(result)))
+        )
+        if self._watchers and o.stamp - self._debug_t >= DEBUG_PERIOD_S - 1e-9:
+            self._publish_debug(o, result)
         self.cycles += 1
+
+    def _publish_debug(self, o: Odom, result) -> None:
+        """What this cycle planned around, for the viewer watching: the map's shapes and the
+        neighbours (the frozen copies: the live tracks are left alone) predicted at the
+        cycle's sample times."""
+        msg = debug_message(
+            o.stamp,
+            self.cycles,
+            self.core.map_shapes,
+            self._neighbours[1],
+            result.region_times,
+            o.p,
+        )
+        self._pubs["debug"].put(encode(msg))
+        self._debug_t = float(o.stamp)
+        self.debug_sent += 1
 
     def _next_lead(self, lead_s: float, measured_s: float) -> float:
         """The lead for the next plan: a new sim-time latency folded into the average."""
@@ -568,7 +633,6 @@ class AgentRuntime:
             states_crc=np.asarray(crcs, np.uint32),
             lead_s=lead_s,
             **mode_fields(result),
-            **region_fields(result),
         )
 
 

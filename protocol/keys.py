@@ -81,6 +81,28 @@ class Keys:
     def diag(self, name: str) -> str:
         return self.robot(name, "diag")
 
+    def regions(self, name: str) -> str:
+        """The agent's safe regions of each cycle (``Regions``), right after its diag."""
+        return self.robot(name, "regions")
+
+    def debug(self, name: str) -> str:
+        """What the agent plans around (``Debug``), only while its debug token is declared."""
+        return self.robot(name, "debug")
+
+    def debug_token(self, name: str, viewer: str | None = None) -> str:
+        """Liveliness token a viewer declares while it watches robot ``name``: its agent then
+        publishes ``Debug`` on ``debug(name)``. ``viewer`` (one chunk, e.g. the session's id)
+        keeps two viewers' tokens apart, so one leaving does not end the other's."""
+        check_chunk(name, "robot name")
+        if viewer is None:
+            return f"{self.prefix}/debug/{name}"
+        check_chunk(viewer, "viewer")
+        return f"{self.prefix}/debug/{name}/{viewer}"
+
+    def debug_tokens(self, name: str) -> str:
+        """Every viewer's debug token for robot ``name`` (what its agent watches)."""
+        return self.debug_token(name) + "/**"
+
     def prep(self, name: str) -> str:
         """The agent's preparation builds (``PrepTrace``), for replay."""
         return self.robot(name, "prep")
@@ -129,6 +151,8 @@ _ROBOT_TYPES = {
     "goal": "Goal",
     "goal_ack": "GoalAck",
     "diag": "Diag",
+    "regions": "Regions",
+    "debug": "Debug",
     "prep": "PrepTrace",
     "impair": "ImpairReport",
 }

@@ -11,6 +11,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from protocol.errors import ProtocolError
 from protocol.fields import (
     Array,
     Bool,
@@ -233,12 +234,8 @@ class GoalAck:
 
 @dataclass(eq=False)
 class Diag:
-    """One plan cycle of one agent: timings, QP outcome, counts, and the cycle's regions.
-
-    Regions: ``region_t`` sample times; ``region_counts[k]`` rows of region k in ``region_ab``
-    (rows ``a_x, a_y, b`` meaning ``a . x <= b`` in world frame, before the robot-radius
-    shrink); ``region_src`` per row: 0 map obstacle, 1 neighbour robot, 2 sensing-range bound.
-    """
+    """One plan cycle of one agent: timings, QP outcome, counts and mode (its safe regions
+    are a ``Regions`` message on their own key, published right after it)."""
 
     stamp: float
     feedback_ms: float
@@ -251,10 +248,6 @@ class Diag:
     tracks: int
     obstacles: int
     dropped: int
-    region_t: np.ndarray = field(default_factory=lambda: np.zeros(0))
-    region_counts: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int32))
-    region_ab: np.ndarray = field(default_factory=lambda: np.zeros((0, 3), dtype=np.float32))
-    region_src: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.uint8))
     cycle: int = 0
     prep_seq: int = -1
     states_crc: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.uint32))
@@ -279,10 +272,6 @@ class Diag:
         "tracks": Int(min=0, doc="neighbour tracks"),
         "obstacles": Int(min=0, doc="obstacles in the local map"),
         "dropped": Int(min=0, doc="malformed messages dropped so far"),
-        "region_t": Array("<f8", (None,), max_rows=1000, doc="region sample times, s"),
-        "region_counts": Array("<i4", (None,), max_rows=1000, doc="halfspaces per region"),
-        "region_ab": Array("<f4", (None, 3), max_rows=100_000, doc="halfspace rows a_x a_y b"),
-        "region_src": Array("<u1", (None,), max_rows=100_000, doc="row source"),
         "cycle": Int(min=0, doc="feedback cycles the agent ran before this one"),
         "prep_seq": Int(min=-1, doc="the PrepTrace whose regions this cycle used (-1: none)"),
         "states_crc": Array(
@@ -307,6 +296,31 @@ class Diag:
         "no_progress_s": Float(
             min=0.0, max=MAX_SIM_S, doc="sim s since the robot last got closer to its target"
         ),
+    }
+
+
+@dataclass(eq=False)
+class Regions:
+    """One plan cycle's safe regions, published by the agent right after that cycle's ``Diag``.
+
+    ``region_t`` sample times; ``region_counts[k]`` rows of region k in ``region_ab`` (rows
+    ``a_x, a_y, b`` meaning ``a . x <= b`` in world frame, before the robot-radius shrink);
+    ``region_src`` per row: 0 map obstacle, 1 neighbour robot, 2 sensing-range bound.
+    """
+
+    stamp: float
+    cycle: int = 0
+    region_t: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    region_counts: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int32))
+    region_ab: np.ndarray = field(default_factory=lambda: np.zeros((0, 3), dtype=np.float32))
+    region_src: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.uint8))
+    FIELDS = {
+        "stamp": Float(min=0.0, max=MAX_SIM_S, doc="the cycle's time (its Diag's stamp), s"),
+        "cycle": Int(min=0, doc="the cycle (its Diag's cycle)"),
+        "region_t": Array("<f8", (None,), max_rows=1000, doc="region sample times, s"),
+        "region_counts": Array("<i4", (None,), max_rows=1000, doc="halfspaces per region"),
+        "region_ab": Array("<f4", (None, 3), max_rows=100_000, doc="halfspace rows a_x a_y b"),
+        "region_src": Array("<u1", (None,), max_rows=100_000, doc="row source"),
     }
 
 
@@ -417,6 +431,54 @@ class Map:
     }
 
 
+MAX_DEBUG_SHAPES = 4096  # local-map shapes in one Debug
+MAX_POLYGON_PTS = 64  # vertices of a polygon Obstacle
+
+
+@dataclass(eq=False)
+class Debug:
+    """What one agent plans around, for a viewer watching that robot: its local map's shapes
+    and its predictions of the neighbours. Sent only while the robot's debug token is declared
+    (``Keys.debug_token``), at most 5 Hz.
+
+    ``pred_p`` holds N x K rows for N neighbours at the K times ``pred_t``: neighbour i's
+    predicted centre at ``pred_t[k]`` is row ``i*K + k``; ``pred_r`` is each one's radius.
+    """
+
+    stamp: float
+    cycle: int = 0
+    obstacles: tuple = ()
+    pred_t: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    pred_p: np.ndarray = field(default_factory=lambda: np.zeros((0, 2)))
+    pred_r: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    FIELDS = {
+        "stamp": STAMP,
+        "cycle": Int(min=0, doc="the feedback cycle it was taken in (its Diag's cycle)"),
+        "obstacles": ListOf(Record(Obstacle), max_len=MAX_DEBUG_SHAPES, doc="local map shapes"),
+        "pred_t": Array("<f8", (None,), max_rows=1000, doc="prediction sample times, s"),
+        "pred_p": Array(
+            "<f8",
+            (None, 2),
+            max_rows=MAX_ROBOTS * 100,
+            bounds=(-MAX_POS_M, MAX_POS_M),
+            doc="predicted neighbour centres, N x K rows, m",
+        ),
+        "pred_r": Array(
+            "<f8", (None,), max_rows=MAX_ROBOTS, bounds=(0.0, MAX_SIZE_M), doc="radii, m"
+        ),
+    }
+
+    def predictions(self) -> np.ndarray:
+        """``pred_p`` as N x K x 2; ProtocolError if its rows are not N x K."""
+        n, k = len(self.pred_r), len(self.pred_t)
+        rows = len(self.pred_p)
+        if rows != n * k or (rows and not k):
+            raise ProtocolError(
+                f"pred_p: expected {n} x {k} rows (pred_r x pred_t), got {rows}", "pred_p"
+            )
+        return np.asarray(self.pred_p, float).reshape(n, k, 2)
+
+
 EVENT_KINDS = ("collision_begin", "collision_end", "goal_reached", "robot_stopped")
 
 
@@ -467,6 +529,8 @@ MESSAGE_TYPES: dict[str, type] = {
         Goal,
         GoalAck,
         Diag,
+        Regions,
+        Debug,
         PrepTrace,
         Truth,
         Map,

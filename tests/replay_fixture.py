@@ -6,8 +6,8 @@
 The fixture pins behaviour: a change meant to keep the planner's plans (an optimisation, a
 refactor) must replay it exactly. A change meant to alter them regenerates it, and says so in
 its commit. Each file holds one robot's inputs (odometry, scans, goals, goal acks, prep traces,
-diags without their regions), its published plans, every ``fleet/state`` and the world's map,
-zstd-compressed.
+diags; not its ``regions``, which are outputs), its published plans, every ``fleet/state`` and
+the world's map, zstd-compressed.
 
 ``--upgrade`` keeps the recorded plans and fills, in every message, the fields the protocol has
 gained since with their defaults: for a field that does not change what the planner does (a new
@@ -33,7 +33,6 @@ def fixture_path(robot: str) -> Path:
 
 def strip(run_path: Path, robot: str, out: Path) -> int:
     """Copy what a replay of ``robot`` reads from ``run_path`` to ``out``; returns messages."""
-    from protocol import Diag, decode, encode
     from protocol.runfile import RunFile
 
     base = f"robot/{robot}/"
@@ -47,10 +46,6 @@ def strip(run_path: Path, robot: str, out: Path) -> int:
             if seen_map:
                 continue
             seen_map = True
-        elif m.key == base + "diag":
-            d = decode(Diag, data)
-            kept = {k: getattr(d, k) for k in Diag.FIELDS if not k.startswith("region_")}
-            data = encode(Diag(**kept))
         rows.append((m.topic, m.log_time_ns, m.publish_time_ns, data))
     _write(out, rows)
     return len(rows)

@@ -74,8 +74,8 @@ def register(sub) -> None:
         "--record",
         default=None,
         metavar="OUT.mcap",
-        help="write the replayed plans and diags (with their regions) to this MCAP file, under "
-        "the namespace <recorded namespace>-replay",
+        help="write the replayed plans, diags and regions to this MCAP file, under the "
+        "namespace <recorded namespace>-replay",
     )
     p.set_defaults(func=run)
 
@@ -207,7 +207,8 @@ def _print_text(out: dict, same: bool) -> None:
 
 
 class _ReplayWriter:
-    """Writes each replayed plan and diag to an MCAP file in drho's recording format."""
+    """Writes each replayed plan, diag and regions to an MCAP file in drho's recording format
+    (the regions on their own key, after the diag, as the agent publishes them)."""
 
     def __init__(self, path: str, namespace: str, robot: str) -> None:
         from mcap.writer import Writer
@@ -220,7 +221,7 @@ class _ReplayWriter:
         keys = Keys(namespace)
         self._channels = {}
         schema = self._w.register_schema(name="drho", encoding="", data=b"")
-        for leaf in ("traj", "diag"):
+        for leaf in ("traj", "diag", "regions"):
             topic = keys.robot(robot, leaf)
             self._channels[leaf] = self._w.register_channel(
                 topic=topic, message_encoding="msgpack", schema_id=schema
@@ -228,7 +229,7 @@ class _ReplayWriter:
 
     def write(self, diff, result) -> None:
         from drho_agent.core import region_fields
-        from protocol import Diag, encode
+        from protocol import Diag, Regions, encode
 
         t_ns = int(round(diff.stamp * 1e9))
         self._put("traj", encode(result.traj), t_ns)
@@ -245,9 +246,10 @@ class _ReplayWriter:
             obstacles=0,
             dropped=0,
             cycle=diff.cycle,
-            **region_fields(result),
         )
         self._put("diag", encode(diag), t_ns)
+        regions = Regions(stamp=diff.stamp, cycle=diff.cycle, **region_fields(result))
+        self._put("regions", encode(regions), t_ns)
 
     def _put(self, leaf: str, data: bytes, t_ns: int) -> None:
         self._w.add_message(
