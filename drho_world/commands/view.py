@@ -19,7 +19,8 @@ def register(sub) -> None:
         description=(
             "Subscribe to a fleet's map, truth, events, plans, scans, goals and diagnostics over "
             "Zenoh and serve them through the Foxglove SDK's WebSocket server: the scene in the "
-            "world frame (obstacles, footprints, plans, goals, one robot's safe regions), LiDAR "
+            "world frame (obstacles, footprints, plans, goals; for one robot its safe regions, "
+            "local map and predictions of the neighbours), LiDAR "
             "scans with their transforms, per-robot time series and collisions and goals "
             "reached as log entries, with sim time as the server's time. In Foxglove: Open "
             "connection, Foxglove WebSocket, ws://HOST:PORT (docs/foxglove-layout.json lays it "
@@ -48,7 +49,8 @@ def register(sub) -> None:
         "--robot",
         default=None,
         metavar="NAME",
-        help="robot whose safe regions are drawn; the server parameter 'robot' changes it "
+        help="robot whose safe regions, local map and predictions are drawn; the server "
+        "parameter 'robot' changes it "
         "while the view runs (default: the map's first robot)",
     )
     p.add_argument(

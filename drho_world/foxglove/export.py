@@ -15,7 +15,7 @@ from drho_world.recording.mcap_io import NotMcapError, RecordingError, RunFile
 from protocol.errors import ProtocolError
 
 # Keys the scene reads; the rest of a recording (odom, fleet/state, clock) is skipped unread.
-_LEAVES = frozenset({"traj", "scan", "diag", "goal_ack", "goal"})
+_LEAVES = frozenset({"traj", "scan", "diag", "regions", "debug", "goal_ack", "goal"})
 _WORLD = frozenset({"world/map", "world/truth", "world/events"})
 
 
@@ -39,7 +39,8 @@ class ExportResult:
 
 
 def export(src: str | Path, dst: str | Path, robot: str | None = None) -> ExportResult:
-    """Write ``src``'s scene to ``dst`` (overwritten). ``robot``: whose safe regions to draw.
+    """Write ``src``'s scene to ``dst`` (overwritten). ``robot``: whose safe regions (and local
+    map and predictions, if a viewer asked for them during the run) to draw.
 
     Raises ``NotMcapError`` when ``src`` is not a readable recording, ``RecordingError`` when
     ``dst`` cannot be written.

@@ -8,8 +8,12 @@ bounded backlog per client and drops its oldest message. Scans, the bulk of the 
 neither decoded nor converted while no client subscribes to that robot's scan topic, and only
 the latest plan of each robot is decoded when the scene is next drawn.
 
-Safe regions are drawn for one robot: ``--robot`` at start, then the server parameter ``robot``
-(Foxglove's Parameters panel) switches it while the view runs.
+Safe regions, local map and predictions are drawn for one robot, the picked one: ``--robot`` at
+start (else the map's first), then the server parameter ``robot`` (Foxglove's Parameters panel)
+switches it while the view runs. Only that robot's ``regions`` key is subscribed to (every
+robot's regions were ~5 KB a cycle each). While a client subscribes to its local map or
+predictions topic, the view declares the robot's debug token (``Keys.debug_token``), and only
+then does its agent build and send ``Debug`` (at most 5 Hz): nobody watching costs nothing.
 """
 
 from __future__ import annotations
@@ -26,8 +30,11 @@ from protocol.keys import Keys, message_type_for_relative
 
 log = logging.getLogger(__name__)
 
-# Leaves of robot/<name>/<leaf> the view subscribes to (never odom, clock or fleet/state).
+# Leaves of robot/<name>/<leaf> the view subscribes to for every robot (never odom, clock or
+# fleet/state), and for the picked robot only.
 ROBOT_LEAVES = ("traj", "scan", "diag", "goal_ack", "goal")
+PICKED_LEAVES = ("regions", "debug")
+WATCH_CHECK_S = 0.1  # wall s between checks whether a client looks at the debug topics
 QUEUE_SIZE = 4096
 POLL_S = 0.01
 ROBOT_PARAMETER = "robot"
@@ -71,6 +78,13 @@ class View:
         self._last_log = 0.0
         self._put_kind = None
         self._plans: dict[str, bytes] = {}  # relative key -> latest undecoded trajectory
+        # The picked robot's subscriptions (regions, debug) and debug token, and for whom.
+        self._picked_subs: list = []
+        self._picked_for: str | None = None
+        self._token = None
+        self._token_for: str | None = None
+        self._viewer_id: str | None = None
+        self._watch_t = 0.0
 
     # -- start and stop ------------------------------------------------------------------
     def start(self) -> int:
@@ -92,6 +106,8 @@ class View:
             server_listener=_Listener(self),
             context=ctx,
         )
+        self._advertise_debug()
+        self._viewer_id = str(self.session.info.zid())
         self._thread = threading.Thread(target=self._run, name="view-worker", daemon=True)
         self._thread.start()
         import zenoh
@@ -104,18 +120,70 @@ class View:
             self._subs.append(self.session.declare_subscriber(key, self._on_sample))
         return self._server.port
 
-    def close(self) -> None:
-        """Unsubscribe, stop the worker and the server (idempotent)."""
-        for s in self._subs:
+    def _advertise_debug(self) -> None:
+        """Advertise the local map and predictions topics before any Debug exists: a client
+        subscribing to them is what makes the view ask for Debug."""
+        from foxglove.messages import SceneUpdate
+
+        from drho_world.foxglove.scene import DEBUG_TOPICS, Out
+
+        for topic in DEBUG_TOPICS:
+            self._sink.channel(Out(topic, SceneUpdate(), 0))
+
+    def _follow_picked(self) -> None:
+        """Subscribe to the picked robot's regions and debug keys (once per pick), and hold its
+        debug token while a client subscribes to a debug topic (worker thread)."""
+        if self.session is None or self._builder is None:
+            return
+        name = self._builder.region_robot
+        changed = name != self._picked_for
+        if changed:
+            self._undeclare(self._picked_subs)
+            self._picked_for = name
+            if name is not None:
+                for leaf in PICKED_LEAVES:
+                    key = self.keys.robot(name, leaf)
+                    self._picked_subs.append(self.session.declare_subscriber(key, self._on_sample))
+        now = time.monotonic()
+        if not changed and now - self._watch_t < WATCH_CHECK_S:
+            return
+        self._watch_t = now
+        want = name if name is not None and self.watching_debug() else None
+        if want != self._token_for:
+            if self._token is not None:
+                self._undeclare([self._token])
+                self._token = None
+            if want is not None:
+                key = self.keys.debug_token(want, self._viewer_id)
+                self._token = self.session.liveliness().declare_token(key)
+            self._token_for = want
+
+    def watching_debug(self) -> bool:
+        """Whether a client subscribes to the local map or predictions topic."""
+        from drho_world.foxglove.scene import DEBUG_TOPICS
+
+        return any(self._sink.subscribed(t) for t in DEBUG_TOPICS)
+
+    @staticmethod
+    def _undeclare(items: list) -> None:
+        for s in items:
             try:
                 s.undeclare()
             except Exception as exc:  # the session may be closed already
                 log.debug("view: undeclare: %s", exc)
-        self._subs.clear()
+        items.clear()
+
+    def close(self) -> None:
+        """Unsubscribe, stop the worker and the server (idempotent)."""
+        self._undeclare(self._subs)
         self._stop.set()
         if self._thread is not None:
             self._thread.join(5.0)
             self._thread = None
+        self._undeclare(self._picked_subs)
+        if self._token is not None:
+            self._undeclare([self._token])
+            self._token = None
         if self._server is not None:
             self._server.stop()
             self._server = None
@@ -146,6 +214,7 @@ class View:
                 batch = list(self._q)
                 self._q.clear()
             self._apply_robot_choice()
+            self._follow_picked()
             for key, data in batch:
                 try:
                     self._handle(key, data)
@@ -212,9 +281,9 @@ class View:
             self._last_log = now
             log.warning(text)
 
-    # -- the robot whose regions are drawn -----------------------------------------------
+    # -- the picked robot: its regions, local map and predictions are drawn ---------------
     def request_robot(self, name: str | None) -> None:
-        """Switch the safe regions to ``name`` (thread-safe; applied by the worker)."""
+        """Switch the picked robot to ``name`` (thread-safe; applied by the worker)."""
         with self._q_lock:
             self._pending_robot.append(name)
 
@@ -241,8 +310,8 @@ class View:
 
 
 class _Listener(ServerListener):
-    """The server's callbacks: the ``robot`` parameter (which robot's regions are drawn); the
-    rest keep ``ServerListener``'s defaults."""
+    """The server's callbacks: the ``robot`` parameter (the picked robot, whose regions, local
+    map and predictions are drawn); the rest keep ``ServerListener``'s defaults."""
 
     def __init__(self, view: View) -> None:
         self.view = view

@@ -209,6 +209,17 @@ def footprint_primitives(
     return prims
 
 
+def disc(c, r_m: float, rgba: tuple, z_m: float = 0.03, height_m: float = 0.01):
+    """A flat disc of radius ``r_m`` around ``c`` (m) at height ``z_m``."""
+    return CylinderPrimitive(
+        pose=pose(float(c[0]), float(c[1]), z_m),
+        size=Vector3(x=2.0 * r_m, y=2.0 * r_m, z=height_m),
+        bottom_scale=1.0,
+        top_scale=1.0,
+        color=colour(rgba[:3], rgba[3] if len(rgba) > 3 else 1.0),
+    )
+
+
 def label(text: str, x_m: float, y_m: float, z_m: float) -> TextPrimitive:
     return TextPrimitive(
         pose=pose(x_m, y_m, z_m),

@@ -11,17 +11,22 @@ time. Topics (every scene entity in the ``world`` frame):
 | ``/fleet/robots`` | foxglove.SceneUpdate | world/truth | footprints by model, names |
 | ``/fleet/plans`` | foxglove.SceneUpdate | robot/*/traj | each planned trajectory as a line |
 | ``/fleet/goals`` | foxglove.SceneUpdate | robot/*/goal_ack, goal, truth | waypoints, goals |
-| ``/fleet/regions`` | foxglove.SceneUpdate | robot/<picked>/diag | safe regions along the plan |
+| ``/fleet/regions`` | foxglove.SceneUpdate | robot/<picked>/regions | safe regions along the plan |
+| ``/fleet/local_map`` | foxglove.SceneUpdate | robot/<picked>/debug | its local map's shapes |
+| ``/fleet/predictions`` | foxglove.SceneUpdate | robot/<picked>/debug | neighbours it predicts |
 | ``/tf`` | foxglove.FrameTransforms | world/truth | ``world`` -> ``robot/<name>`` |
 | ``/robot/<name>/scan`` | foxglove.LaserScan | robot/<name>/scan | in frame ``robot/<name>`` |
 | ``/robot/<name>/motion`` | drho.RobotMotion (JSON) | world/truth | speed, clearances |
 | ``/robot/<name>/planner`` | drho.PlannerCycle (JSON) | robot/<name>/diag | latency, solve |
 | ``/events`` | foxglove.Log | world/events | collisions, goals reached |
 
-Robots, plans, goals, regions, transforms and motion go out at most once per ``scene_period_s``
-of sim time, on truth (0: on every truth). Obstacles go out with every map and goals at least
-once a sim second, so a client that joins late sees them. Input that decodes but cannot be used
-(arrays of different lengths, an empty region set) is dropped and counted in ``rejected``.
+Robots, plans, goals, regions, the local map, predictions, transforms and motion go out at most
+once per ``scene_period_s`` of sim time, on truth (0: on every truth). Obstacles go out with
+every map and goals at least once a sim second, so a client that joins late sees them. Regions,
+local map and predictions are the picked robot's only (``region_robot``); the agent sends its
+``Debug`` (map, predictions) only while a viewer's debug token for it is declared. Input that
+decodes but cannot be used (arrays of different lengths, an empty region set) is dropped and
+counted in ``rejected``.
 """
 
 from __future__ import annotations
@@ -47,7 +52,9 @@ from foxglove.messages import (
 
 from drho_world.foxglove import primitives as prim
 from drho_world.foxglove import series
+from drho_world.recording.metrics import obstacle_outline
 from drho_world.recording.plot import clip_halfplanes, region_rows
+from protocol.errors import ProtocolError
 from protocol.models import MODELS
 from protocol.trajectory import evaluate
 
@@ -57,6 +64,11 @@ TOPIC_ROBOTS = "/fleet/robots"
 TOPIC_PLANS = "/fleet/plans"
 TOPIC_GOALS = "/fleet/goals"
 TOPIC_REGIONS = "/fleet/regions"
+TOPIC_LOCAL_MAP = "/fleet/local_map"
+TOPIC_PREDICTIONS = "/fleet/predictions"
+DEBUG_TOPICS = (TOPIC_LOCAL_MAP, TOPIC_PREDICTIONS)
+LOCAL_MAP_RGBA = (1.0, 0.55, 0.0, 1.0)  # the picked robot's map shapes
+PREDICTION_RGBA = (0.8, 0.1, 0.7, 0.9)  # its predictions of the neighbours
 TOPIC_TF = "/tf"
 TOPIC_EVENTS = "/events"
 GOALS_REPEAT_S = 1.0
@@ -113,7 +125,8 @@ class _Robot:
 class SceneBuilder:
     """Turns one run's decoded messages into Foxglove messages (see the module docstring).
 
-    ``robot``: whose safe regions to draw (None: the first robot of the map).
+    ``robot``: whose safe regions, local map and predictions to draw (None: the first robot
+    of the map).
     """
 
     def __init__(self, robot: str | None = None, scene_period_s: float = 0.05) -> None:
@@ -127,17 +140,20 @@ class SceneBuilder:
         self._last_tick: float | None = None
         self._last_goals: float | None = None
         self._goals_dirty = True
-        self._diag = None  # latest Diag of the region robot
-        self._diag_new = False
+        self._regions = None  # latest Regions of the picked robot
+        self._regions_new = False
+        self._debug = None  # latest Debug of the picked robot
+        self._debug_new = False
         self._truth = None
 
     # -- input ---------------------------------------------------------------------------
     def set_region_robot(self, name: str | None) -> None:
-        """Draw ``name``'s safe regions from now on (None: the map's first robot)."""
+        """Draw ``name``'s safe regions, local map and predictions from now on (None: the map's
+        first robot)."""
         if name != self.region_robot:
             self.region_robot = name
-            self._diag = None
-            self._diag_new = True  # clears the drawn regions at the next tick
+            self._regions = self._debug = None
+            self._regions_new = self._debug_new = True  # clears the drawings at the next tick
 
     @property
     def robots(self) -> list[str]:
@@ -164,6 +180,14 @@ class SceneBuilder:
             return self._add_scan(name, msg)
         if leaf == "diag":
             return self._add_diag(name, msg)
+        if leaf == "regions":
+            if name == self.region_robot:
+                self._regions, self._regions_new = msg, True
+            return []
+        if leaf == "debug":
+            if name == self.region_robot:
+                self._debug, self._debug_new = msg, True
+            return []
         if leaf == "goal_ack":
             if msg.accepted:
                 self._robot(name).waypoints = _waypoint_array(msg.waypoints)
@@ -242,8 +266,6 @@ class SceneBuilder:
     def _add_diag(self, name: str, d) -> list[Out]:
         rb = self._robot(name)
         rb.fallbacks += series.is_fallback(d.fallback)
-        if name == self.region_robot:
-            self._diag, self._diag_new = d, True
         sample = series.planner_sample(name, d, rb.fallbacks)
         return [Out(planner_topic(name), sample, prim.to_ns(d.stamp), series.PLANNER_SCHEMA)]
 
@@ -282,9 +304,12 @@ class SceneBuilder:
             self._goals_dirty = False
             self._last_goals = float(t.stamp)
             out.append(Out(TOPIC_GOALS, self._goal_update(t.stamp), ns))
-        if self._diag_new:
-            self._diag_new = False
+        if self._regions_new:
+            self._regions_new = False
             out.append(Out(TOPIC_REGIONS, self._region_update(t), ns))
+        if self._debug_new:
+            self._debug_new = False
+            out.extend(Out(topic, u, ns) for topic, u in self._debug_updates(t.stamp))
         return out
 
     def due(self, stamp_s: float) -> bool:
@@ -368,12 +393,12 @@ class SceneBuilder:
         spread over its sample times, fading along the plan (rows before the robot-radius
         shrink)."""
         deletions = [_delete_all(t.stamp)]
-        d, name = self._diag, self.region_robot
+        d, name = self._regions, self.region_robot
         if d is None or name is None:
             return SceneUpdate(deletions=deletions)
         counts = np.asarray(d.region_counts, int)
         if counts.sum() != len(d.region_ab) or len(counts) != len(d.region_t):
-            self.rejected["diag: region arrays disagree"] += 1
+            self.rejected["regions: region arrays disagree"] += 1
             return SceneUpdate(deletions=deletions)
         centre = self._centre(name, t)
         if centre is None:
@@ -386,7 +411,7 @@ class SceneBuilder:
             a, b, src = region_rows(d, k)
             v, _ = clip_halfplanes(a, b, src, window)
             if len(v) < 3:
-                self.rejected["diag: empty region"] += 1
+                self.rejected["regions: empty region"] += 1
                 continue
             f = k / max(1, k_n - 1)
             rgba = (0.1 + 0.8 * f, 0.7 - 0.5 * f, 0.9 - 0.3 * f, 1.0 - 0.6 * f)
@@ -395,6 +420,47 @@ class SceneBuilder:
             f"regions/{name}", d.stamp, {"lines": lines}, kind="regions", robot=name
         )
         return SceneUpdate(deletions=deletions, entities=[entity])
+
+    def _debug_updates(self, stamp_s: float) -> list[tuple[str, SceneUpdate]]:
+        """The picked robot's local map (shape outlines, one colour) and its predictions of the
+        neighbours (a line through each one's predicted centres, a disc of its radius at the
+        first sample), from its latest ``Debug``; empty updates clear them."""
+        d, name = self._debug, self.region_robot
+        maps, preds = [], []
+        if d is not None and name is not None:
+            maps = self._local_map_entities(d, name)
+            preds = self._prediction_entities(d, name)
+        return [
+            (topic, SceneUpdate(deletions=[_delete_all(stamp_s)], entities=entities))
+            for topic, entities in ((TOPIC_LOCAL_MAP, maps), (TOPIC_PREDICTIONS, preds))
+        ]
+
+    def _local_map_entities(self, d, name: str) -> list[SceneEntity]:
+        lines = []
+        for ob in d.obstacles:
+            shape = obstacle_outline(ob)
+            if shape is None:
+                self.rejected["debug: incomplete obstacle"] += 1
+                continue
+            kind, data, r = shape
+            v = prim.circle_points(data, r, 24) if kind == "circle" else np.asarray(data, float)
+            lines.append(prim.line(v, LOCAL_MAP_RGBA, loop=True, thickness_px=2.0, z_m=0.02))
+        prims = {"lines": lines}
+        return [self._entity(f"local_map/{name}", d.stamp, prims, kind="local_map", robot=name)]
+
+    def _prediction_entities(self, d, name: str) -> list[SceneEntity]:
+        try:
+            centres = d.predictions()
+        except ProtocolError:
+            self.rejected["debug: prediction arrays disagree"] += 1
+            return []
+        prims: dict[str, list] = {"lines": [], "cylinders": []}
+        for c, r in zip(centres, np.asarray(d.pred_r, float), strict=True):
+            if len(c) > 1:
+                prims["lines"].append(prim.line(c, PREDICTION_RGBA, thickness_px=2.0, z_m=0.04))
+            if len(c):
+                prims["cylinders"].append(prim.disc(c[0], float(r), PREDICTION_RGBA[:3] + (0.35,)))
+        return [self._entity(f"predictions/{name}", d.stamp, prims, kind="predictions", robot=name)]
 
     def _centre(self, name: str, t) -> np.ndarray | None:
         if name in t.names:

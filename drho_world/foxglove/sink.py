@@ -37,6 +37,11 @@ class Sink:
         ch = self._channels.get(topic)
         return ch is None or ch.has_sinks()
 
+    def subscribed(self, topic: str) -> bool:
+        """Whether a sink (a client) takes ``topic``'s channel; False for no channel yet."""
+        ch = self._channels.get(topic)
+        return ch is not None and ch.has_sinks()
+
     def log(self, outs) -> None:
         for out in outs:
             self.channel(out).log(out.msg, log_time=out.log_time_ns)

@@ -4,7 +4,8 @@
   disc), goals as triangles, one colour per robot.
 - ``xyt``: x-y against time in 3D.
 - ``velocity``: v_x and v_y over time (truth).
-- ``regions``: one plan cycle of one robot, from its diag: the safe polygon of every sample time
+- ``regions``: one plan cycle of one robot, from its ``Regions`` (``robot/<name>/regions``, one
+  per cycle) and the plan of the same stamp: the safe polygon of every sample time
   (edges coloured by source: obstacle black, neighbour red, sensing range grey), the first
   sample's polygon without the neighbour rows dashed (so the contraction by neighbours shows), the
   planned trajectory, and the robots at that time.
@@ -68,7 +69,8 @@ class RunData:
     """What the figures need from a recording.
 
     ``t`` (T,) sim s; ``p``, ``v``, ``goal`` (T, n, 2) aligned to ``names`` (NaN where a robot is
-    absent from a sample). ``diag``/``traj``: the chosen cycle of ``robot`` (regions only).
+    absent from a sample). ``regions``/``traj``: the chosen cycle of ``robot`` (its ``Regions``
+    and the plan of that stamp; regions only).
     """
 
     scenario: str | None = None
@@ -81,9 +83,14 @@ class RunData:
     v: np.ndarray = field(default_factory=lambda: np.zeros((0, 0, 2)))
     goal: np.ndarray = field(default_factory=lambda: np.zeros((0, 0, 2)))
     robot: str | None = None
-    diag: object | None = None
+    regions: object | None = None
     traj: object | None = None
     modes: dict = field(default_factory=dict)  # robot -> (stamps (k,) s, modes list)
+
+    @property
+    def diag(self):
+        """The chosen cycle's ``Regions`` (the name from when Diag carried them)."""
+        return self.regions
 
 
 def _neighbour_rows(d) -> int:
@@ -102,13 +109,14 @@ def load_run(
     at_s: float | None = None,
     modes: bool = False,
 ) -> RunData:
-    """Read map and truth (and, with ``regions``, one diag cycle) from a recording.
+    """Read map and truth (and, with ``regions``, one cycle's regions) from a recording.
 
-    The cycle is ``robot``'s diag nearest to ``at_s``; without ``at_s``, the cycle with the most
-    neighbour rows (the most contraction) among those whose regions have obstacle rows (at the
-    start, before the first scans reach the regions, every robot is near and nothing else bounds
-    them); without ``robot``, the first robot that has diag. ``modes``: every robot's planner
-    mode per cycle too.
+    The cycle is ``robot``'s ``Regions`` nearest to ``at_s``; without ``at_s``, the cycle with the
+    most neighbour rows (the most contraction) among those whose regions have obstacle rows (at
+    the start, before the first scans reach the regions, every robot is near and nothing else
+    bounds them); without ``robot``, the first robot that has regions. Its plan is the
+    trajectory of the same stamp (the nearest, if that one is missing). ``modes``: every
+    robot's planner mode per cycle too.
     """
     run = RunFile(path)
 
@@ -123,13 +131,13 @@ def load_run(
         return (
             len(parts) == 3
             and parts[0] == "robot"
-            and parts[2] in ("diag", "traj")
+            and parts[2] in ("regions", "traj")
             and (robot is None or parts[1] == robot)
         )
 
     data = RunData(robot=robot)
     samples = []
-    best: dict[str, tuple[tuple, object]] = {}  # robot -> (score, diag); lower score is better
+    best: dict[str, tuple[tuple, object]] = {}  # robot -> (score, regions); lower is better
     trajs: dict[str, list] = {}
     map_seen = False
     for m in run.messages(wanted):
@@ -158,10 +166,11 @@ def load_run(
             if leaf == "traj":
                 trajs.setdefault(name, []).append(msg)
                 continue
-            if modes:
+            if leaf == "diag":
                 stamps, seq = data.modes.setdefault(name, ([], []))
                 stamps.append(msg.stamp)
                 seq.append(msg.mode)
+                continue
             if not regions or (robot is not None and name != robot):
                 continue
             if len(msg.region_counts):
@@ -179,11 +188,11 @@ def load_run(
         for name in order:
             if name in best:
                 data.robot = name
-                data.diag = best[name][1]
+                data.regions = best[name][1]
                 break
-        if data.diag is not None and trajs.get(data.robot):
+        if data.regions is not None and trajs.get(data.robot):
             cand = trajs[data.robot]
-            data.traj = min(cand, key=lambda tr: abs(tr.stamp - data.diag.stamp))
+            data.traj = min(cand, key=lambda tr: abs(tr.stamp - data.regions.stamp))
     return data
 
 
@@ -249,13 +258,13 @@ def clip_halfplanes(
     return np.array(poly), np.array(lab, int)
 
 
-def region_rows(diag, k: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Rows (a (r, 2), b (r,), src (r,)) of region ``k`` of a Diag."""
-    counts = np.asarray(diag.region_counts, int)
+def region_rows(regions, k: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Rows (a (r, 2), b (r,), src (r,)) of region ``k`` of a ``Regions`` message."""
+    counts = np.asarray(regions.region_counts, int)
     start = int(counts[:k].sum())
     stop = start + int(counts[k])
-    ab = np.asarray(diag.region_ab, float)[start:stop]
-    src = np.asarray(diag.region_src, int)[start:stop]
+    ab = np.asarray(regions.region_ab, float)[start:stop]
+    src = np.asarray(regions.region_src, int)[start:stop]
     if src.size != ab.shape[0]:
         src = np.full(ab.shape[0], SRC_OBSTACLE)
     return ab[:, :2], ab[:, 2], src
@@ -373,7 +382,7 @@ def draw_velocity(data: RunData, out: Path) -> None:
 
 
 def draw_regions(data: RunData, out: Path) -> None:
-    """One diag cycle's safe regions (see the module docstring)."""
+    """One cycle's safe regions (see the module docstring)."""
     from matplotlib import colormaps
     from matplotlib.collections import LineCollection
     from matplotlib.lines import Line2D
@@ -382,10 +391,10 @@ def draw_regions(data: RunData, out: Path) -> None:
     from protocol.trajectory import evaluate
 
     Figure = require_matplotlib()
-    d = data.diag
+    d = data.regions
     if d is None:
         who = f"robot {data.robot!r}" if data.robot else "any robot"
-        raise PlotError(f"regions: no diag with regions recorded for {who}")
+        raise PlotError(f"regions: no regions recorded for {who}")
     k_n = len(d.region_counts)
     t_k = np.asarray(d.region_t, float)
     centres = None

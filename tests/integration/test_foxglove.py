@@ -17,7 +17,8 @@ import pytest
 from mcap.reader import make_reader
 
 from drho_world.recording.mcap_io import RunFile
-from tests.helpers import Procs, free_port
+from protocol import Clock, Debug, Keys, decode
+from tests.helpers import Procs, free_port, wait_for
 from tests.unit.test_foxglove_scene import decode_with_schema
 
 pytestmark = pytest.mark.integration
@@ -25,12 +26,15 @@ pytestmark = pytest.mark.integration
 SUBPROTOCOL = "foxglove.sdk.v1"  # what foxglove-sdk 0.30's server speaks
 OP_MESSAGE, OP_TIME = 0x01, 0x02
 SCENARIO = "empty-swap-2"
+DEBUG_TOPICS = ("/fleet/local_map", "/fleet/predictions")
 SCENE_TOPICS = {
     "/world/obstacles": "foxglove.SceneUpdate",
     "/fleet/robots": "foxglove.SceneUpdate",
     "/fleet/plans": "foxglove.SceneUpdate",
     "/fleet/goals": "foxglove.SceneUpdate",
     "/fleet/regions": "foxglove.SceneUpdate",
+    "/fleet/local_map": "foxglove.SceneUpdate",
+    "/fleet/predictions": "foxglove.SceneUpdate",
     "/tf": "foxglove.FrameTransforms",
     "/robot/a/scan": "foxglove.LaserScan",
     "/robot/b/scan": "foxglove.LaserScan",
@@ -190,6 +194,78 @@ def test_live_robots_are_where_the_world_truth_has_them(fleet):
     assert scan["frame_id"] == "robot/a" and len(scan["ranges"]) == 360
 
 
+def _entities(live: dict, topic: str, eid: str) -> list[dict]:
+    out = []
+    for _, data in live["got"].get(topic, []):
+        out += [
+            e for e in _decode(live["channels"][topic], data).get("entities", []) if e["id"] == eid
+        ]
+    return out
+
+
+def test_live_scene_has_the_picked_robots_local_map_and_predictions(fleet):
+    """The client subscribes to every channel, the local map and predictions ones too: the view
+    declares robot a's debug token (a is the map's first robot, picked by default), a's agent
+    sends Debug, and the scene draws a's predictions of b (a line and a disc of b's radius)."""
+    live = fleet["live"]
+    maps = _entities(live, "/fleet/local_map", "local_map/a")
+    preds = [e for e in _entities(live, "/fleet/predictions", "predictions/a") if e.get("lines")]
+    assert maps and preds, sorted(live["got"])
+    assert not _entities(live, "/fleet/predictions", "predictions/b")
+    last = preds[-1]
+    assert len(last["lines"]) == len(last["cylinders"]) == 1  # one neighbour: b
+    assert last["cylinders"][0]["size"]["x"] == pytest.approx(2 * 0.2, abs=0.1)
+    # Debug went out for a alone, and at most 5 Hz of sim time.
+    stamps = [m.decode().stamp for m in RunFile(fleet["record"]).messages(keys={"robot/a/debug"})]
+    assert stamps and not list(RunFile(fleet["record"]).messages(keys={"robot/b/debug"}))
+    assert min(np.diff(stamps), default=1.0) >= 0.2 - 1e-6
+
+
+def test_an_agent_sends_debug_only_while_its_token_is_declared(procs, tmp_path, ns, port):
+    """A lockstep empty-swap-2 at half real time and a session of the test's own: no Debug
+    while nobody declares robot a's debug token; Debug at most 5 Hz of sim time while it is
+    declared, with b's predicted centres over the horizon; none once it is undeclared."""
+    from tests.helpers import zenoh_test_session
+
+    keys = Keys(ns)
+    proc = procs.start(
+        "launch", SCENARIO, "--lockstep", "--rtf", "0.5", "--quiet", "--namespace", ns,
+        "--record", str(tmp_path / "run.mcap"), "--port", str(port), name="launch",
+    )  # fmt: skip
+    s = zenoh_test_session(connect_port=port)
+    try:
+        clock = {"t": 0.0}
+        got: list = []
+        s.declare_subscriber(
+            keys.clock(), lambda m: clock.update(t=decode(Clock, m.payload.to_bytes()).stamp)
+        )
+        s.declare_subscriber(
+            f"{keys.prefix}/robot/*/debug",
+            lambda m: got.append((str(m.key_expr), decode(Debug, m.payload.to_bytes()))),
+        )
+        wait_for(lambda: proc.poll() is None and clock["t"] > 0.5, 120, what="the run to start")
+        time.sleep(1.0)
+        assert got == []  # nobody watching: no Debug
+        token = s.liveliness().declare_token(keys.debug_token("a", "test"))
+        wait_for(lambda: len(got) >= 4, 30, what="Debug while the token is declared")
+        token.undeclare()
+        time.sleep(0.5)  # what was on its way
+        n = len(got)
+        t_off = clock["t"]
+        time.sleep(1.5)
+        assert len(got) == n and clock["t"] > t_off + 0.3  # the run went on without Debug
+    finally:
+        s.close()
+        procs.stop(proc)
+    assert {k for k, _ in got} == {keys.debug("a")}
+    stamps = np.array([d.stamp for _, d in got])
+    assert np.all(np.diff(stamps) >= 0.2 - 1e-6)
+    for _, d in got:
+        pred = d.predictions()
+        assert pred.shape[0] == 1 and pred.shape[1] >= 2  # b over the horizon
+        assert d.pred_t[0] >= d.stamp - 1e-9 and d.pred_r[0] == pytest.approx(0.2, abs=0.1)
+
+
 def test_live_server_time_is_sim_time(fleet):
     times = fleet["live"]["times"]
     assert len(times) >= 10
@@ -225,12 +301,14 @@ def test_export_decodes_with_its_schemas_and_matches_inspect(fleet):
     clearance = math.inf
     goals_logged = set()
     positions_checked = 0
+    regions_drawn = 0
     with out.open("rb") as f:
         reader = make_reader(f)
         summary = reader.get_summary()
         topics = {c.topic: summary.schemas[c.schema_id].name for c in summary.channels.values()}
         for topic, schema in SCENE_TOPICS.items():
-            assert topics[topic] == schema
+            if topic not in DEBUG_TOPICS:  # a's Debug is in the file, but b is drawn
+                assert topics[topic] == schema
         assert topics["/events"] == "foxglove.Log"
         for schema, ch, m in reader.iter_messages():
             msg = decode_with_schema(schema.name, schema.encoding, schema.data, m.data)
@@ -250,10 +328,12 @@ def test_export_decodes_with_its_schemas_and_matches_inspect(fleet):
             elif ch.topic == "/fleet/regions":
                 for e in msg.get("entities", []):
                     assert e["id"] == "regions/b"
+                    regions_drawn += bool(e.get("lines"))
     assert len(robots_seen) == report["robots"] == 2
     assert positions_checked == len(truth)  # every truth sample, no throttling
     assert clearance == pytest.approx(report["min_clearance_m"], abs=1e-6)
     assert len(goals_logged) == report["reached"]
+    assert regions_drawn > 0  # from robot/b/regions
 
 
 def test_a_truncated_or_foreign_recording_is_refused_in_one_line(fleet):

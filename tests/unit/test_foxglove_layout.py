@@ -19,6 +19,8 @@ def _topics_for(names) -> set[str]:
         scene.TOPIC_PLANS,
         scene.TOPIC_GOALS,
         scene.TOPIC_REGIONS,
+        scene.TOPIC_LOCAL_MAP,
+        scene.TOPIC_PREDICTIONS,
         scene.TOPIC_TF,
         scene.TOPIC_EVENTS,
     }
@@ -35,9 +37,12 @@ def test_layout_topics_and_plot_fields_exist_for_the_default_scenario():
     scene_panel = panels["3D!scene"]
     assert scene_panel["followTf"] == scene.WORLD_FRAME
     assert set(scene_panel["topics"]) <= known
-    assert {scene.TOPIC_OBSTACLES, scene.TOPIC_ROBOTS, scene.TOPIC_PLANS} <= set(
-        scene_panel["topics"]
-    )
+    assert {
+        scene.TOPIC_OBSTACLES,
+        scene.TOPIC_ROBOTS,
+        scene.TOPIC_PLANS,
+        *scene.DEBUG_TOPICS,
+    } <= set(scene_panel["topics"])
     fields = {
         "motion": set(series.MOTION_SCHEMA["properties"]),
         "planner": set(series.PLANNER_SCHEMA["properties"]),

@@ -118,3 +118,67 @@ def test_unusable_input_is_counted_and_logged(caplog):
         v._handle(Keys("unit").truth(), encode(t))
     assert v._builder.rejected["truth: arrays of different lengths"] == 1
     assert "arrays of different lengths" in caplog.text
+
+
+class _Declared:
+    def __init__(self, log: list, key: str) -> None:
+        self.log, self.key = log, key
+        log.append(("declare", key))
+
+    def undeclare(self) -> None:
+        self.log.append(("undeclare", self.key))
+
+
+class _Session:
+    """What the view asks of a Zenoh session for the picked robot, recorded in ``log``."""
+
+    def __init__(self) -> None:
+        self.log: list = []
+
+    def declare_subscriber(self, key, _cb):
+        return _Declared(self.log, key)
+
+    def liveliness(self):
+        return self
+
+    def declare_token(self, key):
+        return _Declared(self.log, "token " + key)
+
+
+def test_the_picked_robot_alone_is_subscribed_and_its_token_held_while_watched():
+    v = _view()
+    v.session = _Session()
+    v._viewer_id = "v1"
+    v._advertise_debug()  # the debug topics exist before any Debug does
+    assert {"/fleet/local_map", "/fleet/predictions"} <= set(v._sink.topics)
+    v._follow_picked()
+    assert v.session.log == []  # no map yet: nobody picked
+    v._handle(Keys("unit").world_map(), encode(a_map()))
+    v._follow_picked()
+    assert v.session.log == [
+        ("declare", "drho/unit/robot/b1/regions"),
+        ("declare", "drho/unit/robot/b1/debug"),
+    ]
+    assert not v.watching_debug()  # no client: no token, so the agent sends no Debug
+    v.session.log.clear()
+    v.watching_debug = lambda: True
+    v._watch_t = -1.0
+    v._follow_picked()
+    assert v.session.log == [("declare", "token drho/unit/debug/b1/v1")]
+    v.session.log.clear()
+    v.request_robot("f1")
+    v._apply_robot_choice()
+    v._follow_picked()
+    assert v.session.log == [
+        ("undeclare", "drho/unit/robot/b1/regions"),
+        ("undeclare", "drho/unit/robot/b1/debug"),
+        ("declare", "drho/unit/robot/f1/regions"),
+        ("declare", "drho/unit/robot/f1/debug"),
+        ("undeclare", "token drho/unit/debug/b1/v1"),
+        ("declare", "token drho/unit/debug/f1/v1"),
+    ]
+    v.session.log.clear()
+    v.watching_debug = lambda: False  # the client went away
+    v._watch_t = -1.0
+    v._follow_picked()
+    assert v.session.log == [("undeclare", "token drho/unit/debug/f1/v1")]

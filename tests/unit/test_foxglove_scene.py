@@ -14,8 +14,10 @@ from drho_world.foxglove import series
 from drho_world.foxglove.scene import (
     TOPIC_EVENTS,
     TOPIC_GOALS,
+    TOPIC_LOCAL_MAP,
     TOPIC_OBSTACLES,
     TOPIC_PLANS,
+    TOPIC_PREDICTIONS,
     TOPIC_REGIONS,
     TOPIC_ROBOTS,
     TOPIC_TF,
@@ -25,11 +27,13 @@ from drho_world.foxglove.scene import (
     scan_topic,
 )
 from protocol.messages import (
+    Debug,
     Diag,
     Event,
     GoalAck,
     Map,
     Obstacle,
+    Regions,
     RobotInfo,
     Scan,
     Trajectory,
@@ -119,10 +123,7 @@ def a_truth(t: float, p=None) -> Truth:
     )
 
 
-def a_diag(t: float, fallback: str = "none", k: int = 3) -> Diag:
-    rows = []
-    for _ in range(k):  # the unit square around (0, 0) scaled by 1 m
-        rows += [[1, 0, 1.0], [-1, 0, 1.0], [0, 1, 1.0], [0, -1, 1.0]]
+def a_diag(t: float, fallback: str = "none") -> Diag:
     return Diag(
         stamp=t,
         feedback_ms=1.5,
@@ -135,10 +136,37 @@ def a_diag(t: float, fallback: str = "none", k: int = 3) -> Diag:
         tracks=1,
         obstacles=1,
         dropped=0,
+    )
+
+
+def some_regions(t: float, k: int = 3) -> Regions:
+    rows = []
+    for _ in range(k):  # the unit square around (0, 0) scaled by 1 m
+        rows += [[1, 0, 1.0], [-1, 0, 1.0], [0, 1, 1.0], [0, -1, 1.0]]
+    return Regions(
+        stamp=t,
         region_t=t + 0.1 * np.arange(k),
         region_counts=np.full(k, 4, np.int32),
         region_ab=np.asarray(rows, np.float32),
         region_src=np.full(4 * k, 2, np.uint8),
+    )
+
+
+def a_debug(t: float, k: int = 5) -> Debug:
+    """Two map shapes and two neighbours predicted at ``k`` times, moving along +x."""
+    times = t + 0.1 * np.arange(k)
+    starts = np.array([[1.5, 0.0], [0.0, -1.5]])
+    pred = starts[:, None, :] + np.stack([times - t, np.zeros(k)], axis=1)[None, :, :]
+    return Debug(
+        stamp=t,
+        cycle=7,
+        obstacles=(
+            Obstacle(kind="circle", c=np.array([2.0, 2.0]), r=0.4),
+            Obstacle(kind="box", c=np.array([-2.0, 1.0]), half=np.array([0.5, 0.2]), yaw=0.3),
+        ),
+        pred_t=times,
+        pred_p=pred.reshape(-1, 2),
+        pred_r=np.array([0.2, 0.3]),
     )
 
 
@@ -286,9 +314,10 @@ def test_diag_gives_planner_series_and_counts_fallbacks(builder):
 
 
 def test_regions_only_for_the_picked_robot_and_switchable(builder):
-    builder.add("robot/f1/diag", a_diag(0.0))
+    builder.add("robot/f1/regions", some_regions(0.0))
+    builder.add("robot/b1/diag", a_diag(0.0))  # the diag carries no regions
     assert TOPIC_REGIONS not in by_topic(builder.add("world/truth", a_truth(0.0)))
-    builder.add("robot/b1/diag", a_diag(0.04))
+    builder.add("robot/b1/regions", some_regions(0.04))
     (regions,) = by_topic(builder.add("world/truth", a_truth(0.06)))[TOPIC_REGIONS]
     lines = _entity(regions, "regions/b1")["lines"]
     assert len(lines) == 3
@@ -297,18 +326,70 @@ def test_regions_only_for_the_picked_robot_and_switchable(builder):
     builder.set_region_robot("f1")
     (cleared,) = by_topic(builder.add("world/truth", a_truth(0.12)))[TOPIC_REGIONS]
     assert cleared["deletions"][0]["type"] == "ALL" and not cleared.get("entities")
-    builder.add("robot/f1/diag", a_diag(0.16))
+    builder.add("robot/f1/regions", some_regions(0.16))
     (regions,) = by_topic(builder.add("world/truth", a_truth(0.18)))[TOPIC_REGIONS]
     assert _entity(regions, "regions/f1")
 
 
 def test_region_arrays_that_disagree_are_rejected(builder):
-    d = a_diag(0.0)
+    d = some_regions(0.0)
     d.region_counts = np.array([4, 4], np.int32)  # 8 rows claimed, 12 given
-    builder.add("robot/b1/diag", d)
+    builder.add("robot/b1/regions", d)
     (regions,) = by_topic(builder.add("world/truth", a_truth(0.0)))[TOPIC_REGIONS]
     assert not regions.get("entities")
-    assert builder.rejected["diag: region arrays disagree"] == 1
+    assert builder.rejected["regions: region arrays disagree"] == 1
+
+
+def _xy(points) -> np.ndarray:
+    return np.array([[q.get("x", 0.0), q.get("y", 0.0)] for q in points])
+
+
+def test_local_map_and_predictions_of_the_picked_robot(builder):
+    builder.add("robot/f1/debug", a_debug(0.0))  # not the picked robot (b1): ignored
+    outs = by_topic(builder.add("world/truth", a_truth(0.0)))
+    assert TOPIC_LOCAL_MAP not in outs and TOPIC_PREDICTIONS not in outs
+    builder.add("robot/b1/debug", a_debug(0.04))
+    outs = by_topic(builder.add("world/truth", a_truth(0.06)))
+    (maps,) = outs[TOPIC_LOCAL_MAP]
+    shapes = _entity(maps, "local_map/b1")["lines"]
+    assert len(shapes) == 2 and all(ln["type"] == "LINE_LOOP" for ln in shapes)
+    assert np.mean(_xy(shapes[0]["points"]), axis=0) == pytest.approx([2.0, 2.0])
+    assert np.abs(_xy(shapes[0]["points"]) - [2.0, 2.0]).max() == pytest.approx(0.4)
+    corners = _xy(shapes[1]["points"])
+    assert len(corners) == 4 and np.mean(corners, axis=0) == pytest.approx([-2.0, 1.0])
+    (preds,) = outs[TOPIC_PREDICTIONS]
+    e = _entity(preds, "predictions/b1")
+    meta = {kv["key"]: kv["value"] for kv in e["metadata"]}
+    assert meta == {"kind": "predictions", "robot": "b1"}
+    assert len(e["lines"]) == 2 and len(e["cylinders"]) == 2
+    line = _xy(e["lines"][0]["points"])
+    assert line[0] == pytest.approx([1.5, 0.0]) and line[-1] == pytest.approx([1.9, 0.0])
+    disc = e["cylinders"][1]
+    pos = disc["pose"]["position"]
+    assert (pos.get("x", 0.0), pos.get("y", 0.0)) == pytest.approx((0.0, -1.5))
+    assert disc["size"]["x"] == pytest.approx(0.6)  # the neighbour's diameter
+    # Nothing new: nothing sent; another robot picked: both cleared.
+    outs = by_topic(builder.add("world/truth", a_truth(0.12)))
+    assert TOPIC_LOCAL_MAP not in outs
+    builder.set_region_robot("f1")
+    outs = by_topic(builder.add("world/truth", a_truth(0.18)))
+    for topic in (TOPIC_LOCAL_MAP, TOPIC_PREDICTIONS):
+        (cleared,) = outs[topic]
+        assert cleared["deletions"][0]["type"] == "ALL" and not cleared.get("entities")
+
+
+def test_predictions_that_do_not_fill_n_by_k_are_rejected(builder):
+    d = a_debug(0.0)
+    d.pred_p = d.pred_p[:-1]  # 9 rows for 2 neighbours x 5 times
+    d.obstacles = (*d.obstacles, Obstacle(kind="circle", c=np.zeros(2)))  # no radius
+    builder.add("robot/b1/debug", d)
+    outs = by_topic(builder.add("world/truth", a_truth(0.0)))
+    (maps,) = outs[TOPIC_LOCAL_MAP]
+    assert len(_entity(maps, "local_map/b1")["lines"]) == 2  # the incomplete one left out
+    (preds,) = outs[TOPIC_PREDICTIONS]
+    assert not preds.get("entities")
+    assert builder.rejected["debug: prediction arrays disagree"] == 1
+    assert builder.rejected["debug: incomplete obstacle"] == 1
 
 
 def test_goals_from_the_accepted_waypoints_else_truth(builder):

@@ -19,6 +19,7 @@ from protocol.messages import (
     Map,
     Obstacle,
     Odom,
+    Regions,
     RobotInfo,
     Trajectory,
     Truth,
@@ -30,7 +31,7 @@ T0_NS = 1_700_000_000_000_000_000
 
 def synthetic_run(keys: Keys, duration_s: float = 4.0, dt_s: float = 0.02):
     """(full key, payload bytes, log_time_ns) of a two-robot run: map, truth, odom, clock, traj,
-    diag with regions, events, one garbage traj and one key outside the contract."""
+    diag and regions, events, one garbage traj and one key outside the contract."""
     names = ("a", "b")
     starts = np.array([[0.0, 0.0], [4.0, 0.0]])
     goals = np.array([[4.0, 0.5], [0.0, -0.5]])
@@ -86,27 +87,15 @@ def synthetic_run(keys: Keys, duration_s: float = 4.0, dt_s: float = 0.02):
                 )
                 ctrl = p[i] + np.outer(np.arange(6) * 0.25, v[i] + 1e-3)
                 put(keys.traj(n), Trajectory(stamp=t, t0=t, dt_knot=1.0, degree=3, ctrl=ctrl), t)
-                put(keys.diag(n), _diag(t, p[i], p[1 - i]), t)
+                put(keys.diag(n), _diag(t), t)
+                put(keys.regions(n), _regions(t, p[i], p[1 - i]), t)
     put(keys.traj("a"), GARBAGE, 1.0)
     put(keys.prefix + "/custom/thing", b"\x01\x02\x03", 1.0)
     put(keys.events(), Event(stamp=2.0, kind="goal_reached", a="a"), 2.0)
     return out
 
 
-def _diag(t, me, other, k_regions=4):
-    """Regions: a 3 m range box, one obstacle row and one neighbour row facing ``other``."""
-    rows, src = [], []
-    for _ in range(k_regions):
-        for ax, sgn in ((0, 1), (0, -1), (1, 1), (1, -1)):
-            a = np.zeros(2)
-            a[ax] = sgn
-            rows.append([*a, sgn * me[ax] + 3.0])
-            src.append(2)
-        rows.append([0.0, 1.0, me[1] + 1.0])
-        src.append(0)
-        u = (other - me) / max(np.linalg.norm(other - me), 1e-9)
-        rows.append([*u, float(u @ (me + other) / 2)])
-        src.append(1)
+def _diag(t):
     return Diag(
         stamp=t,
         feedback_ms=1.5,
@@ -119,6 +108,25 @@ def _diag(t, me, other, k_regions=4):
         tracks=1,
         obstacles=1,
         dropped=0,
+    )
+
+
+def _regions(t, me, other, k_regions=4):
+    """A 3 m range box, one obstacle row and one neighbour row facing ``other``."""
+    rows, src = [], []
+    for _ in range(k_regions):
+        for ax, sgn in ((0, 1), (0, -1), (1, 1), (1, -1)):
+            a = np.zeros(2)
+            a[ax] = sgn
+            rows.append([*a, sgn * me[ax] + 3.0])
+            src.append(2)
+        rows.append([0.0, 1.0, me[1] + 1.0])
+        src.append(0)
+        u = (other - me) / max(np.linalg.norm(other - me), 1e-9)
+        rows.append([*u, float(u @ (me + other) / 2)])
+        src.append(1)
+    return Regions(
+        stamp=t,
         region_t=t + 0.1 * np.arange(k_regions),
         region_counts=np.full(k_regions, 6, np.int32),
         region_ab=np.asarray(rows, np.float32),

@@ -13,7 +13,7 @@ from drho_world.cli import main  # noqa: E402
 from drho_world.recording import plot  # noqa: E402
 from protocol import Diag, Keys, decode, encode  # noqa: E402
 from tests.helpers import assert_png_drawn  # noqa: E402
-from tests.unit.test_mcap_io import _diag, synthetic_run, write_run  # noqa: E402
+from tests.unit.test_mcap_io import _regions, synthetic_run, write_run  # noqa: E402
 
 
 @pytest.fixture(scope="module")
@@ -42,8 +42,8 @@ def test_single_kind_writes_exactly_out(recording, tmp_path):
 def test_regions_picks_the_cycle_nearest_the_time(recording):
     data = plot.load_run(recording, regions=True, robot="b", at_s=1.01)
     assert data.robot == "b"
-    assert data.diag.stamp == pytest.approx(1.0)  # diag every 0.04 s
-    assert data.traj is not None and data.traj.stamp == pytest.approx(data.diag.stamp)
+    assert data.regions.stamp == pytest.approx(1.0)  # regions every 0.04 s
+    assert data.traj is not None and data.traj.stamp == pytest.approx(data.regions.stamp)
     assert data.names == ["a", "b"] and data.p.shape == (data.t.size, 2, 2)
 
 
@@ -52,19 +52,20 @@ def test_regions_default_prefers_cycles_with_a_map(tmp_path):
     # the regions) loses to the cycles whose regions have obstacle rows.
     keys = Keys("plot")
     items = synthetic_run(keys, duration_s=3.0)
-    early = _diag(0.5, np.zeros(2), np.ones(2), k_regions=10)
+    early = _regions(0.5, np.zeros(2), np.ones(2), k_regions=10)
     src = np.asarray(early.region_src)
     early = dataclasses.replace(
-        early, obstacles=0, region_src=np.where(src == 0, 2, src).astype(np.uint8)
+        early, cycle=999, region_src=np.where(src == 0, 2, src).astype(np.uint8)
     )
-    items.append((keys.diag("a"), encode(early), items[-1][2] + 1))
+    items.append((keys.regions("a"), encode(early), items[-1][2] + 1))
     path = tmp_path / "run.mcap"
     write_run(path, keys, items)
     data = plot.load_run(path, regions=True, robot="a")
-    assert data.diag.stamp != pytest.approx(0.5)
-    assert np.any(np.asarray(data.diag.region_src) == 0)
+    assert data.regions.stamp != pytest.approx(0.5)
+    assert np.any(np.asarray(data.regions.region_src) == 0)
+    assert data.diag is data.regions  # the older name
     # Asked for that time, it is still drawn.
-    assert plot.load_run(path, regions=True, robot="a", at_s=0.5).diag.obstacles == 0
+    assert plot.load_run(path, regions=True, robot="a", at_s=0.5).regions.cycle == 999
 
 
 def test_regions_cli(recording, tmp_path):
@@ -97,11 +98,15 @@ def test_unknown_robot_and_missing_data_are_clear_errors(recording, tmp_path):
     write_run(
         bare,
         keys,
-        [it for it in synthetic_run(keys, duration_s=0.5) if not it[0].endswith("/diag")],
+        [
+            it
+            for it in synthetic_run(keys, duration_s=0.5)
+            if not it[0].endswith(("/diag", "/regions"))
+        ],
     )
     written, skipped = plot.plot_file(bare, tmp_path / "b.png", "all")
     assert len(written) == 3 and "regions" in skipped
-    with pytest.raises(plot.PlotError, match="no diag"):
+    with pytest.raises(plot.PlotError, match="no regions"):
         plot.plot_file(bare, tmp_path / "r.png", "regions")
     assert main(["plot", str(bare), "-o", str(tmp_path / "r.png"), "--kind", "regions"]) == 2
     not_mcap = tmp_path / "text.mcap"
