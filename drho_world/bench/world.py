@@ -108,10 +108,7 @@ def bench_one(
     """Run ``circle-N`` for ``sim_seconds`` and time it."""
     sc = circle_scenario(n_robots)
     world = SimWorld(sc, lidar=lidar, physics_dt_s=physics_dt_s)
-    lines = {
-        r.name: straight_trajectory(r.start_xy, r.final_goal, speed_mps, 0.0, 0.0)
-        for r in sc.robots
-    }
+    goals = {r.name: np.asarray(r.final_goal, float) for r in sc.robots}
     steps = int(round(sim_seconds / physics_dt_s))
     plan_every = max(1, int(round(PLAN_PERIOD_S / physics_dt_s)))
     pub_every = max(1, int(round(PUBLISH_PERIOD_S / physics_dt_s)))
@@ -121,12 +118,11 @@ def bench_one(
     for k in range(steps):
         if k % plan_every == 0:
             t0 = time.perf_counter()
-            # Agents re-plan from "now": the same line, re-stamped (as a fresh plan would be).
+            # Agents re-plan from "now" and from where the robot is (the world refuses a plan
+            # that starts over a metre away, as the old line does once robots push each other).
             fresh = {
-                name: Trajectory(
-                    stamp=world.t, t0=tr.t0, dt_knot=tr.dt_knot, degree=tr.degree, ctrl=tr.ctrl
-                )
-                for name, tr in lines.items()
+                name: straight_trajectory(world.pose(name)[0], goal, speed_mps, world.t, world.t)
+                for name, goal in goals.items()
             }
             wall_script += time.perf_counter() - t0  # the agents' part: not the world's cost
             for name, tr in fresh.items():
