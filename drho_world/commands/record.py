@@ -46,7 +46,7 @@ def run(args: argparse.Namespace) -> int:
     from drho_world.recording.recorder import Recorder
     from protocol.errors import ProtocolError
     from protocol.keys import Keys
-    from protocol.transport import TransportError, open_session, options_from_args
+    from protocol.transport import TransportError, options_from_args
 
     if args.chunk_size < 1024:
         print("record: --chunk-size: expected >= 1024 bytes", file=sys.stderr)
@@ -69,7 +69,7 @@ def run(args: argparse.Namespace) -> int:
     signal.signal(signal.SIGTERM, on_signal)
 
     try:
-        session = open_session(options_from_args(args))
+        session = open_recorder_session(options_from_args(args))
     except TransportError as exc:
         print(f"record: {exc}", file=sys.stderr)
         return 2
@@ -97,6 +97,26 @@ def run(args: argparse.Namespace) -> int:
     if not args.quiet:
         print(format_counts(rec.counts, rec.malformed, rec.overflow, args.out), flush=True)
     return 1 if rec.error else 0
+
+
+def open_recorder_session(opts):
+    """The recorder's Zenoh session: the transport's usual one, without shared memory.
+
+    Zenoh puts payloads over 3 KiB (every agent's ``diag``) into a 16 MiB shared-memory pool per
+    publisher; a subscriber maps each pool it hears from, and the touched pages count in its RSS:
+    16 agents' pools made 280 of the recorder's 390 MB. The recorder copies every payload out at
+    once, so shared memory saves it nothing; without it its peers send those over TCP.
+    """
+    import zenoh
+
+    from protocol.transport import TransportError, make_config
+
+    cfg = make_config(opts)
+    try:
+        cfg.insert_json5("transport/shared_memory/enabled", "false")
+        return zenoh.open(cfg)
+    except Exception as exc:
+        raise TransportError(f"cannot open Zenoh session ({opts}): {exc}") from None
 
 
 def format_counts(
