@@ -14,7 +14,8 @@ def register(sub) -> None:
         description=(
             "Read a run recording (raw msgpack channels) and write OUT.mcap with the scene "
             "(obstacles, robot footprints, plans, goals and waypoints, one robot's safe "
-            "regions), LiDAR scans with their transforms, per-robot time series (speed, "
+            "regions, and its local map and predictions if a live view asked for them during "
+            "the run), LiDAR scans with their transforms, per-robot time series (speed, "
             "clearances, latency, solve time, fallbacks) and collisions and goals reached as log "
             "entries, all in Foxglove schemas, log time = sim time: Foxglove opens the file with "
             "no extension (docs/foxglove-layout.json lays it out). Exit status: 0 written; 1 "
@@ -28,7 +29,8 @@ def register(sub) -> None:
         "--robot",
         default=None,
         metavar="NAME",
-        help="robot whose safe regions are drawn (default: the map's first robot)",
+        help="robot whose safe regions (local map, predictions) are drawn (default: the map's "
+        "first robot)",
     )
     p.set_defaults(func=run)
 
