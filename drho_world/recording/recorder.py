@@ -13,15 +13,16 @@ overflow counted), a writer thread, and a ``ready/recorder`` liveliness token.
 
 from __future__ import annotations
 
+import collections
 import json
 import logging
-import queue
 import threading
 import time
 from datetime import UTC, datetime
 from pathlib import Path
 
 from drho_world.recording.mcap_io import DRHO_METADATA, STATS_METADATA, RecordingError
+from drho_world.recording.mcap_writer import ChunkedWriter
 from protocol import codec, schemas
 from protocol.errors import ProtocolError
 from protocol.keys import Keys, message_type_for_relative
@@ -31,7 +32,6 @@ log = logging.getLogger(__name__)
 
 MESSAGE_ENCODING = "msgpack"
 SCHEMA_ENCODING = "jsonschema"
-_MESSAGE_OVERHEAD = 31  # bytes of an MCAP message record besides its payload
 _MAX_TIME_NS = 2**63 - 1
 
 
@@ -56,8 +56,6 @@ class RunWriter:
         flush_interval_s: float = 1.0,
         start_wall_ns: int | None = None,
     ) -> None:
-        from mcap.writer import CompressionType, IndexType, Writer
-
         if chunk_size < 1:
             raise RecordingError(f"chunk_size: expected >= 1 byte, got {chunk_size}")
         self.path = Path(path)
@@ -68,15 +66,9 @@ class RunWriter:
             self._stream = self.path.open("wb")
         except OSError as exc:
             raise RecordingError(f"{self.path}: cannot write: {exc.strerror or exc}") from None
-        # The library's own chunk cut is a backstop only: ours (below) also flushes the stream.
-        # No per-chunk message indexes: the writer keeps them all in memory until finish (per
-        # chunk x channel), which grows without bound over a long run; chunk indexes suffice.
-        self._w = Writer(
-            self._stream,
-            chunk_size=2 * self.chunk_size + 1024,
-            compression=CompressionType.ZSTD,
-            index_types=IndexType.ALL & ~IndexType.MESSAGE,
-        )
+        # No message indexes (sequential readers need none): the writer holds one chunk's bytes
+        # and a few integers per chunk, whatever the run's length.
+        self._w = ChunkedWriter(self._stream, chunk_size=self.chunk_size)
         self._w.start(profile="", library=f"drho-recorder/{drho_version()}")
         start_ns = time.time_ns() if start_wall_ns is None else int(start_wall_ns)
         self._w.add_metadata(
@@ -95,7 +87,6 @@ class RunWriter:
         self._seq: dict[int, int] = {}
         self.counts: dict[str, int] = {}
         self.malformed: dict[str, int] = {}
-        self._pending = 0
         self._last_flush = time.monotonic()
         self._closed = False
 
@@ -140,19 +131,18 @@ class RunWriter:
             cid, log_time=log_time_ns, data=data, publish_time=publish_ns, sequence=seq
         )
         self.counts[rel] = self.counts.get(rel, 0) + 1
-        self._pending += len(data) + _MESSAGE_OVERHEAD + len(key)
-        if self._pending >= self.chunk_size:
-            self.flush()
+        if not self._w.buffered_messages:  # the writer cut a full chunk (and flushed it)
+            self._last_flush = time.monotonic()
 
     def tick(self) -> None:
         """Flush a partly filled chunk that has waited ``flush_interval_s``."""
-        if self._pending and time.monotonic() - self._last_flush >= self.flush_interval_s:
+        waited = time.monotonic() - self._last_flush
+        if self._w.buffered_messages and waited >= self.flush_interval_s:
             self.flush()
 
     def flush(self) -> None:
         """End the current chunk and hand it to the OS."""
         self._w.flush()
-        self._pending = 0
         self._last_flush = time.monotonic()
 
     def close(self, overflow: int = 0) -> None:
@@ -177,8 +167,19 @@ class RunWriter:
 _STOP = object()
 
 
+_BATCH = 64  # messages written between two pulls from Zenoh
+_CHANNEL_SIZE = 4096  # samples Zenoh's channel holds before its receive blocks
+
+
 class Recorder:
-    """Records every key of ``keys``' namespace heard on ``session`` to ``path``."""
+    """Records every key of ``keys``' namespace heard on ``session`` to ``path``.
+
+    The subscriber hands samples to a Zenoh FIFO channel (in Rust) that the writer thread polls:
+    no Python callback and no thread switch per message. It copies them into a bounded backlog
+    and writes from that. A full backlog leaves samples in Zenoh's channel, and a full channel
+    blocks Zenoh's receive rather than drop (publishers of recorded keys then block), so
+    ``overflow`` stays 0; after a write error the thread keeps draining so Zenoh never blocks.
+    """
 
     def __init__(
         self,
@@ -195,14 +196,17 @@ class Recorder:
         self.path = str(path)
         self.chunk_size = chunk_size
         self.flush_interval_s = flush_interval_s
-        self._q: queue.Queue = queue.Queue(maxsize=queue_size)
+        self.queue_size = int(queue_size)
         self._writer: RunWriter | None = None
         self._thread: threading.Thread | None = None
         self._sub = None
+        self._handler = None
         self._token = None
         self._lock = threading.Lock()
         self._closed = False
-        self.overflow = 0  # messages dropped because the writer fell behind
+        self._stopping = threading.Event()
+        self._backlog: collections.deque = collections.deque()
+        self.overflow = 0  # messages dropped because the writer fell behind (none: it blocks)
         self.error: str | None = None  # first write error (the recorder then only counts)
 
     @property
@@ -221,43 +225,81 @@ class Recorder:
         self._writer = RunWriter(
             self.path, self.keys, chunk_size=self.chunk_size, flush_interval_s=self.flush_interval_s
         )
+        self._put_kind = zenoh.SampleKind.PUT
+        self._sub = self.session.declare_subscriber(
+            self.keys.all(), zenoh.handlers.FifoChannel(_CHANNEL_SIZE)
+        )
+        # Kept apart from the subscriber: it still yields what was queued once that is undeclared.
+        self._handler = self._sub.handler
         self._thread = threading.Thread(target=self._run, name="recorder-writer", daemon=True)
         self._thread.start()
-        self._sub = self.session.declare_subscriber(self.keys.all(), self._on_sample)
         self._token = self.session.liveliness().declare_token(self.keys.ready("recorder"))
-        self._put_kind = zenoh.SampleKind.PUT
 
-    def _on_sample(self, sample) -> None:
-        # Runs on a Zenoh thread: copy out and enqueue, never block.
-        if sample.kind != self._put_kind:
-            return
-        item = (str(sample.key_expr), sample.payload.to_bytes(), time.time_ns())
-        try:
-            self._q.put_nowait(item)
-        except queue.Full:
-            self.overflow += 1
+    def _pull(self) -> bool:
+        """Copy what Zenoh has queued into the backlog (up to ``queue_size`` items); False once the
+        channel is undeclared and empty.
+
+        Samples leave Zenoh's channel at once, copied: a queued sample pins the receive buffer its
+        payload lies in (up to 64 KiB for a 100-byte message), a copy only its own bytes.
+        """
+        import zenoh
+
+        backlog = self._backlog
+        room = self.queue_size - len(backlog)
+        recv = self._handler.try_recv
+        put = self._put_kind
+        now = time.time_ns
+        while room > 0:
+            try:
+                sample = recv()
+            except zenoh.ZError:  # undeclared and empty
+                return False
+            if sample is None:
+                return True
+            if sample.kind == put and self.error is None:  # after an error: drain, drop
+                backlog.append((str(sample.key_expr), sample.payload.to_bytes(), now()))
+                room -= 1
+        return True  # backlog full: Zenoh's channel fills next, then blocks its receive
+
+    def _write_some(self, n: int) -> None:
+        backlog, w = self._backlog, self._writer
+        for _ in range(min(n, len(backlog))):
+            item = backlog.popleft()
+            if self.error is None:
+                try:
+                    w.write(*item)
+                except Exception as exc:  # disk full, closed file...: keep the process alive
+                    self._fail(exc)
+
+    def _fail(self, exc: Exception) -> None:
+        self.error = f"{type(exc).__name__}: {exc}"
+        log.error("recorder: writing %s failed: %s", self.path, self.error)
 
     def _run(self) -> None:
-        w = self._writer
-        # Polled, not woken per message: a writer blocked in get() was woken by every one of the
-        # ~1100 messages a second of a 7-robot fleet, a thread switch and a GIL hand-over each.
+        # Polled, not woken per message: a thread woken by each of the ~2700 messages a second of
+        # a 16-robot fleet pays a thread switch and a GIL hand-over each. Log times are taken
+        # when a sample is pulled, so they lag its receipt by at most the poll interval (or the
+        # writing of one batch).
         poll_s = max(0.005, min(0.02, self.flush_interval_s / 4))
+        w = self._writer
+        listening = True
         while True:
-            try:
-                item = self._q.get_nowait()
-            except queue.Empty:
-                item = None
-            if item is _STOP:
-                return
-            if self.error is None:  # after an error: keep draining so Zenoh never blocks
+            stop = self._stopping.is_set()  # set after the undeclare
+            if listening:
+                listening = self._pull()
+                if stop and len(self._backlog) < self.queue_size:
+                    listening = False  # emptied since the undeclare: nothing more can come
+            if self._backlog:
+                self._write_some(_BATCH)  # then pull again: Zenoh's channel stays near empty
+                continue
+            if self.error is None:
                 try:
-                    if item is not None:
-                        w.write(*item)
                     w.tick()
-                except Exception as exc:  # disk full, closed file...: keep the process alive
-                    self.error = f"{type(exc).__name__}: {exc}"
-                    log.error("recorder: writing %s failed: %s", self.path, self.error)
-            if item is None:
+                except Exception as exc:
+                    self._fail(exc)
+            if not listening:
+                return
+            if not stop:
                 time.sleep(poll_s)
 
     def close(self) -> None:
@@ -272,13 +314,8 @@ class Recorder:
                     handle.undeclare()
                 except Exception as exc:  # session already closed
                     log.debug("recorder: undeclare: %s", exc)
+        self._stopping.set()
         if self._thread is not None:
-            while self._thread.is_alive():
-                try:
-                    self._q.put(_STOP, timeout=0.5)
-                    break
-                except queue.Full:
-                    continue
             self._thread.join()
         if self._writer is not None:
             try:
