@@ -36,6 +36,16 @@ def register(sub) -> None:
         metavar="S",
         help="flush a partial chunk after this many wall seconds (default: 1)",
     )
+    p.add_argument(
+        "--check",
+        choices=("full", "envelope"),
+        default="full",
+        help=(
+            "what counts a payload as malformed: full, it does not decode as its type (every "
+            "field validated; about half the recorder's CPU); envelope, it is not a msgpack map "
+            "of this protocol version with a finite stamp (default: full)"
+        ),
+    )
     p.add_argument("--quiet", action="store_true", help="print only errors")
     add_transport_args(p)
     p.set_defaults(func=run)
@@ -74,7 +84,12 @@ def run(args: argparse.Namespace) -> int:
         print(f"record: {exc}", file=sys.stderr)
         return 2
     rec = Recorder(
-        session, keys, args.out, chunk_size=args.chunk_size, flush_interval_s=args.flush_interval
+        session,
+        keys,
+        args.out,
+        chunk_size=args.chunk_size,
+        flush_interval_s=args.flush_interval,
+        check=args.check,
     )
     try:
         try:

@@ -16,10 +16,13 @@ from __future__ import annotations
 import collections
 import json
 import logging
+import math
 import threading
 import time
 from datetime import UTC, datetime
 from pathlib import Path
+
+import msgpack
 
 from drho_world.recording.mcap_io import DRHO_METADATA, STATS_METADATA, RecordingError
 from drho_world.recording.mcap_writer import ChunkedWriter
@@ -33,6 +36,10 @@ log = logging.getLogger(__name__)
 MESSAGE_ENCODING = "msgpack"
 SCHEMA_ENCODING = "jsonschema"
 _MAX_TIME_NS = 2**63 - 1
+# What makes a payload malformed to the recorder: "full", it does not decode as its type (every
+# field validated, as a receiver would: about half the recorder's CPU at 16 robots); "envelope",
+# it is not a msgpack map of this protocol version with a finite stamp.
+CHECKS = ("full", "envelope")
 
 
 def drho_version() -> str:
@@ -55,13 +62,18 @@ class RunWriter:
         chunk_size: int = 256 * 1024,
         flush_interval_s: float = 1.0,
         start_wall_ns: int | None = None,
+        check: str = "full",
     ) -> None:
+        if check not in CHECKS:
+            raise RecordingError(f"check: expected one of {', '.join(CHECKS)}, got {check!r}")
         if chunk_size < 1:
             raise RecordingError(f"chunk_size: expected >= 1 byte, got {chunk_size}")
         self.path = Path(path)
         self.keys = keys
         self.chunk_size = int(chunk_size)
         self.flush_interval_s = float(flush_interval_s)
+        self.check = check
+        self._stamp = self._decoded_stamp if check == "full" else self._envelope_stamp
         try:
             self._stream = self.path.open("wb")
         except OSError as exc:
@@ -83,17 +95,23 @@ class RunWriter:
         )
         self._stream.flush()
         self._schemas: dict[str, int] = {}
-        self._channels: dict[str, tuple[int, str, str | None]] = {}  # key -> id, rel, type
-        self._seq: dict[int, int] = {}
-        self.counts: dict[str, int] = {}
+        # key -> [channel id, relative key, type name, next sequence, messages]: one lookup a
+        # message
+        self._channels: dict[str, list] = {}
         self.malformed: dict[str, int] = {}
         self._last_flush = time.monotonic()
         self._closed = False
 
-    def _channel(self, key: str) -> tuple[int, str, str | None]:
-        ch = self._channels.get(key)
-        if ch is not None:
-            return ch
+    @property
+    def counts(self) -> dict[str, int]:
+        """Relative key -> messages written."""
+        out: dict[str, int] = {}
+        for ch in list(self._channels.values()):
+            if ch[4]:
+                out[ch[1]] = out.get(ch[1], 0) + ch[4]
+        return out
+
+    def _channel(self, key: str) -> list:
         try:
             rel = self.keys.relative(key)
         except ProtocolError:
@@ -108,31 +126,55 @@ class RunWriter:
                 )
                 self._schemas[type_name] = schema_id
         cid = self._w.register_channel(key, MESSAGE_ENCODING, schema_id)
-        self._channels[key] = ch = (cid, rel, type_name)
+        self._channels[key] = ch = [cid, rel, type_name, 0, 0]
         return ch
 
     def write(self, key: str, data: bytes, log_time_ns: int) -> None:
         """Record one payload received on full key ``key`` at wall time ``log_time_ns``."""
         if self._closed:
             raise RecordingError("write after close")
-        cid, rel, type_name = self._channel(key)
+        ch = self._channels.get(key) or self._channel(key)
         publish_ns = log_time_ns
+        type_name = ch[2]
         if type_name is not None:
-            try:
-                stamp = codec.decode_named(type_name, data).stamp
+            stamp = self._stamp(type_name, data)
+            if stamp is None:
+                rel = ch[1]
+                self.malformed[rel] = self.malformed.get(rel, 0) + 1
+            else:
                 ns = round(stamp * 1e9)
                 if 0 <= ns <= _MAX_TIME_NS:
                     publish_ns = ns
-            except ProtocolError:
-                self.malformed[rel] = self.malformed.get(rel, 0) + 1
-        seq = self._seq.get(cid, 0)
-        self._seq[cid] = (seq + 1) & 0xFFFFFFFF
-        self._w.add_message(
-            cid, log_time=log_time_ns, data=data, publish_time=publish_ns, sequence=seq
-        )
-        self.counts[rel] = self.counts.get(rel, 0) + 1
-        if not self._w.buffered_messages:  # the writer cut a full chunk (and flushed it)
+        seq = ch[3]
+        ch[3] = (seq + 1) & 0xFFFFFFFF
+        ch[4] += 1
+        w = self._w
+        w.add_message(ch[0], log_time_ns, data, publish_ns, seq)
+        if not w.buffered_messages:  # the writer cut a full chunk (and flushed it)
             self._last_flush = time.monotonic()
+
+    @staticmethod
+    def _decoded_stamp(type_name: str, data: bytes) -> float | None:
+        """The stamp of a payload that decodes as its type, fields validated; None if malformed."""
+        try:
+            return codec.decode_named(type_name, data).stamp
+        except ProtocolError:
+            return None
+
+    @staticmethod
+    def _envelope_stamp(type_name: str, data: bytes) -> float | None:
+        """The stamp of a payload that is a msgpack map of the protocol's version with a finite
+        ``stamp``; None otherwise. The fields are left to the receivers to validate."""
+        try:
+            raw = msgpack.unpackb(data, raw=False, strict_map_key=True)
+        except Exception:  # msgpack raises several unrelated types on garbage
+            return None
+        if not isinstance(raw, dict) or raw.get(codec.VERSION_FIELD) != PROTOCOL_VERSION:
+            return None
+        stamp = raw.get("stamp")
+        if isinstance(stamp, bool) or not isinstance(stamp, (int, float)):
+            return None
+        return float(stamp) if math.isfinite(stamp) else None
 
     def tick(self) -> None:
         """Flush a partly filled chunk that has waited ``flush_interval_s``."""
@@ -190,12 +232,14 @@ class Recorder:
         chunk_size: int = 256 * 1024,
         queue_size: int = 65536,
         flush_interval_s: float = 1.0,
+        check: str = "full",
     ) -> None:
         self.session = session
         self.keys = keys
         self.path = str(path)
         self.chunk_size = chunk_size
         self.flush_interval_s = flush_interval_s
+        self.check = check
         self.queue_size = int(queue_size)
         self._writer: RunWriter | None = None
         self._thread: threading.Thread | None = None
@@ -223,7 +267,11 @@ class Recorder:
         import zenoh
 
         self._writer = RunWriter(
-            self.path, self.keys, chunk_size=self.chunk_size, flush_interval_s=self.flush_interval_s
+            self.path,
+            self.keys,
+            chunk_size=self.chunk_size,
+            flush_interval_s=self.flush_interval_s,
+            check=self.check,
         )
         self._put_kind = zenoh.SampleKind.PUT
         self._sub = self.session.declare_subscriber(

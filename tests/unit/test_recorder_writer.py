@@ -190,3 +190,36 @@ def test_recorder_writes_every_message_of_a_flood_queued_before_close(tmp_path, 
     run = RunFile(tmp_path / "fake.mcap")
     assert [(m.topic, m.data) for m in run.messages()] == [(k, d) for k, d, _ in items]
     assert run.recorder_stats()["counts"] == want
+
+
+def test_checks_agree_on_stamps_and_differ_only_on_field_defects(tmp_path, keys):
+    import msgpack
+    import numpy as np
+
+    from protocol import encode
+    from protocol.messages import Odom
+
+    items = _flood(keys, n_rounds=2)
+    odom = Odom(stamp=1.5, p=np.zeros(2), v=np.zeros(2), a=np.zeros(2), yaw=0.0, yaw_rate=0.0)
+    raw = msgpack.unpackb(encode(odom))
+    raw["p"] = np.array([np.nan, 0.0]).tobytes()  # a defect only a field check sees
+    nan_odom = msgpack.packb(raw, use_bin_type=True)
+    no_ver = msgpack.packb({"stamp": 2.0}, use_bin_type=True)
+    extra = [
+        (keys.odom("a"), nan_odom, items[-1][2] + 1),
+        (keys.odom("a"), no_ver, items[-1][2] + 2),
+    ]
+    runs = {}
+    for check in ("full", "envelope"):
+        w = RunWriter(tmp_path / f"{check}.mcap", keys, check=check)
+        for item in items + extra:
+            w.write(*item)
+        w.close()
+        runs[check] = (w.malformed, [m.publish_time_ns for m in RunFile(w.path).messages()])
+    n_garbage = sum(1 for _, d, _ in items if d.startswith(b"\x93"))
+    assert runs["full"][0] == {"robot/a/traj": n_garbage, "robot/a/odom": 2}
+    assert runs["envelope"][0] == {"robot/a/traj": n_garbage, "robot/a/odom": 1}
+    full_t, env_t = runs["full"][1], runs["envelope"][1]
+    assert full_t[:-2] == env_t[:-2] and env_t[-2] == 1_500_000_000
+    with pytest.raises(Exception, match="check"):
+        RunWriter(tmp_path / "x.mcap", keys, check="none")
