@@ -134,8 +134,14 @@ class PlanReference:
         self._segs[j] = seg
         return seg
 
-    def at_xy(self, t_s: float) -> tuple[float, float, float, float, float, float, float, float]:
-        """The reference at ``t_s`` as plain floats ``(px, py, vx, vy, ax, ay, jx, jy)``."""
+    def at_xy(
+        self, t_s: float, n_deriv: int = 4
+    ) -> tuple[float, float, float, float, float, float, float, float]:
+        """The reference at ``t_s`` as plain floats ``(px, py, vx, vy, ax, ay, jx, jy)``.
+
+        ``n_deriv``: how many of position, velocity, acceleration and jerk to evaluate (the
+        rest are 0.0): the disc and diff-drive laws never read the jerk, and this runs at 200 Hz
+        per robot. The ones evaluated are the same numbers whatever ``n_deriv`` is."""
         n_seg = self.n_seg
         s = (t_s - self.t0) / self.dt
         outside = s < 0.0 or s > n_seg
@@ -147,7 +153,7 @@ class PlanReference:
             seg = self._segment(j)
         pw = [u**i for i in self._powers]
         out = [0.0] * 8
-        for r, (cx, cy) in enumerate(seg if not outside else seg[:1]):
+        for r, (cx, cy) in enumerate(seg[: n_deriv if not outside else 1]):
             out[2 * r] = sum(map(mul, pw, cx))
             out[2 * r + 1] = sum(map(mul, pw, cy))
         return tuple(out)

@@ -215,10 +215,12 @@ class SimWorld:
             (r.plan, r.traj), r.pending = r.pending, None
         if r.plan is not None and t_s - max(r.traj.stamp, r.traj.t0) > STALE_AFTER_S:
             r.plan = None  # stale: brake and hold (reported once stopped)
-        ref = r.plan.at_xy(t_s) if r.plan is not None else None
+        kind = r.kind
+        # p, v, a for the disc and diff-drive laws; the multirotor's feeds the jerk forward too
+        ref = r.plan.at_xy(t_s, 4 if kind == "aerial" else 3) if r.plan is not None else None
         x, y, yaw, vx, vy = state
         model = r.spec.model
-        if r.kind == "diff":
+        if kind == "diff":
             v, w, r.ctrl_ref_yaw = diff_step(
                 model, r.ctrl_v, r.ctrl_w, r.ctrl_ref_yaw, x, y, yaw, ref, dt_s
             )
@@ -227,7 +229,7 @@ class SimWorld:
             # turns at the commanded rate: aim along the heading at the middle of that step.
             aim = yaw + 1.5 * w * dt_s
             r.rb.command(v * math.cos(aim), v * math.sin(aim), w, dt_s, vx, vy)
-        elif r.kind == "aerial":
+        elif kind == "aerial":
             r.ctrl_ax, r.ctrl_ay, cvx, cvy = aerial_step(
                 model, r.ctrl_ax, r.ctrl_ay, x, y, vx, vy, ref, dt_s
             )

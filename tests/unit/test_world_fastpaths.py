@@ -132,6 +132,9 @@ def test_plan_reference_floats_match_the_coefficient_tables(degree):
             else:
                 np.testing.assert_allclose(vec, pw[: degree + 1 - r] @ c[j], rtol=1e-12, atol=1e-12)
         assert plan.at_xy(float(ts)) == tuple(np.concatenate([got.p, got.v, got.a, got.j]))
+        for n in (1, 2, 3):  # fewer derivatives: the same leading numbers, zeros after
+            part = plan.at_xy(float(ts), n)
+            assert part[: 2 * n] == plan.at_xy(float(ts))[: 2 * n] and not any(part[2 * n :])
 
 
 def test_hypot2_is_numpys_hypot_bit_for_bit():
