@@ -645,10 +645,11 @@ def _hull_region_rows(pb, dt_k, k_of, ra, rs, v_reach):
         in_seg = seg_row == j
         if pb.hull_samples > 0:
             ks = np.flatnonzero(seg_k == j)
-            if len(ks) > pb.hull_samples == 1:
-                pick = ks[len(ks) // 2 : len(ks) // 2 + 1]  # the middle: robust to a shifted t0
-            elif len(ks) > pb.hull_samples:
-                pick = ks[np.round(np.linspace(0, len(ks) - 1, pb.hull_samples)).astype(int)]
+            if len(ks) > pb.hull_samples:
+                if pb.hull_samples == 1:  # the middle: robust to a shifted t0
+                    pick = ks[len(ks) // 2 : len(ks) // 2 + 1]
+                else:
+                    pick = ks[np.round(np.linspace(0, len(ks) - 1, pb.hull_samples)).astype(int)]
                 in_seg &= np.isin(k_of, pick)
         sel = valid & in_seg & (rs <= rho_q.max())  # rows no Bezier point can reach go
         a_j, b_j = _irredundant(ra[sel], rs[sel]) if sel.sum() > 6 else (ra[sel], rs[sel])
