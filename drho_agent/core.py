@@ -24,9 +24,9 @@ from drho_agent.perception.scan import PerceptionParams, update_map
 from drho_agent.planning.planner import prepare_regions, sample_times
 from drho_agent.planning.step import PlanStep, goal_refusal
 from drho_agent.tracking.association import Tracker, ensure_fitted
-from protocol import Debug, Goal, Obstacle, Scan, Trajectory, evaluate
-from protocol.geometry import Box, Circle
-from protocol.messages import MAX_DEBUG_SHAPES, MAX_POLYGON_PTS
+from protocol import Debug, Goal, Scan, Trajectory, evaluate
+from protocol.geometry import to_message
+from protocol.messages import MAX_DEBUG_SHAPES
 
 # Goal ids whose answers are kept, to answer a re-sent goal the same way.
 MAX_ANSWERS = 64
@@ -191,25 +191,6 @@ def mode_fields(result) -> dict:
     }
 
 
-def obstacle_record(shape) -> Obstacle:
-    """A local-map shape (``protocol.geometry``) as a ``protocol.Obstacle`` record: a circle or
-    a box as itself, a triangle or polygon as a polygon (at most ``MAX_POLYGON_PTS`` vertices:
-    a larger one keeps evenly spaced vertices, a convex polygon inside it)."""
-    if isinstance(shape, Circle):
-        return Obstacle(kind="circle", c=np.array(shape.centre, float), r=float(shape.radius))
-    if isinstance(shape, Box):
-        return Obstacle(
-            kind="box",
-            c=np.array(shape.box_centre, float),
-            half=np.array(shape.half, float),
-            yaw=float(shape.yaw),
-        )
-    v = np.asarray(shape.vertices, float).reshape(-1, 2)
-    if len(v) > MAX_POLYGON_PTS:
-        v = v[np.linspace(0, len(v), MAX_POLYGON_PTS, endpoint=False).astype(int)]
-    return Obstacle(kind="polygon", pts=v)
-
-
 def debug_message(stamp_s: float, cycle: int, shapes, neighbours, times_s, robot_xy) -> Debug:
     """A ``Debug`` of what the robot at ``robot_xy`` plans around at ``stamp_s``: the local
     map's ``shapes`` (the ``MAX_DEBUG_SHAPES`` nearest if there are more) and the predicted
@@ -231,7 +212,7 @@ def debug_message(stamp_s: float, cycle: int, shapes, neighbours, times_s, robot
     return Debug(
         stamp=float(stamp_s),
         cycle=int(cycle),
-        obstacles=tuple(obstacle_record(s) for s in shapes),
+        obstacles=tuple(to_message(s) for s in shapes),
         pred_t=t,
         pred_p=centres,
         pred_r=radii,

@@ -228,6 +228,28 @@ def from_message(o) -> Obstacle:
     raise ValueError(f"obstacle kind: expected circle, box or polygon, got {o.kind!r}")
 
 
+def to_message(shape: Obstacle):
+    """A shape as a wire record (``protocol.Obstacle``): a circle or a box as itself, a
+    triangle or polygon as a polygon of at most ``MAX_POLYGON_PTS`` vertices (a larger one
+    keeps evenly spaced vertices: a convex polygon inside it). ``from_message`` reverses it."""
+    from protocol.messages import MAX_POLYGON_PTS
+    from protocol.messages import Obstacle as Record
+
+    if isinstance(shape, Circle):
+        return Record(kind="circle", c=np.array(shape.centre, float), r=float(shape.radius))
+    if isinstance(shape, Box):
+        return Record(
+            kind="box",
+            c=np.array(shape.box_centre, float),
+            half=np.array(shape.half, float),
+            yaw=float(shape.yaw),
+        )
+    v = np.asarray(shape.vertices, float).reshape(-1, 2)
+    if len(v) > MAX_POLYGON_PTS:
+        v = v[np.linspace(0, len(v), MAX_POLYGON_PTS, endpoint=False).astype(int)]
+    return Record(kind="polygon", pts=v)
+
+
 def box_corners(centre, half, yaw: float = 0.0) -> np.ndarray:
     """Corners (4 x 2, counter-clockwise) of a box: ``centre`` (m), ``half`` extents (m) along
     its axes, turned by ``yaw`` (rad)."""

@@ -30,7 +30,7 @@ def register(sub) -> None:
         "--robot",
         default=None,
         metavar="NAME",
-        help="robot for --kind regions (default: the first with diag) and modes (default: all)",
+        help="robot for --kind regions (default: the first with regions) and modes (default: all)",
     )
     p.add_argument(
         "--at",

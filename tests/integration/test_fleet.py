@@ -101,7 +101,7 @@ def assert_figures_drawn(procs, mcap, report):
     data = plot.load_run(mcap, regions=True)
     assert sorted(data.names) == sorted(report["per_robot"])
     assert data.t[-1] - data.t[0] > 0.9 * report["makespan_s"]
-    assert np.any(np.asarray(data.diag.region_src) == 1)  # neighbour rows: the fleet's own
+    assert np.any(np.asarray(data.regions.region_src) == 1)  # neighbour rows: the fleet's own
 
 
 def test_firefly_through_the_field_along_three_waypoints(procs, tmp_path, ns):

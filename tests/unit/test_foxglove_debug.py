@@ -6,10 +6,18 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from drho_agent.core import debug_message, obstacle_record
+from drho_agent.core import debug_message
 from drho_agent.tracking.association import Tracker
 from protocol import Debug, Diag, Keys, ProtocolError, Regions, State, decode, encode
-from protocol.geometry import Box, Circle, ConvexPolygon, Triangle, from_message, signed_distance
+from protocol.geometry import (
+    Box,
+    Circle,
+    ConvexPolygon,
+    Triangle,
+    from_message,
+    signed_distance,
+    to_message,
+)
 from protocol.messages import MAX_POLYGON_PTS
 
 
@@ -50,7 +58,7 @@ def test_regions_round_trip():
     ],
 )
 def test_map_shapes_become_obstacle_records_and_back(shape):
-    rec = obstacle_record(shape)
+    rec = to_message(shape)
     msg = Debug(stamp=0.5, obstacles=(rec,))
     (back,) = decode(Debug, encode(msg)).obstacles
     model = from_message(back)
@@ -62,7 +70,7 @@ def test_map_shapes_become_obstacle_records_and_back(shape):
 def test_a_polygon_beyond_the_record_limit_keeps_a_convex_subset():
     a = np.linspace(0.0, 2.0 * np.pi, 100, endpoint=False)
     big = ConvexPolygon(np.column_stack([np.cos(a), np.sin(a)]))
-    rec = obstacle_record(big)
+    rec = to_message(big)
     assert rec.kind == "polygon" and len(rec.pts) == MAX_POLYGON_PTS
     decode(Debug, encode(Debug(stamp=0.0, obstacles=(rec,))))  # within the wire's bounds
 

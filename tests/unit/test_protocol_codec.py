@@ -43,6 +43,10 @@ def samples():
             tracks=2,
             obstacles=5,
             dropped=0,
+        ),
+        P.Regions(
+            stamp=1.0,
+            cycle=3,
             region_t=np.array([1.0, 1.1]),
             region_counts=np.array([1, 2], np.int32),
             region_ab=np.ones((3, 3), np.float32),
