@@ -46,7 +46,7 @@ def test_runtime_cycle_and_bench_crowd_plan_the_same_trajectories(scenario):
         planner_config_for(robot),
         RuntimeOptions(regions_wait_s=0.0),
     )
-    rt._pubs = {k: _Capture() for k in ("traj", "state", "diag", "goal_ack")}
+    rt._pubs = {k: _Capture() for k in ("traj", "state", "diag", "regions", "goal_ack")}
     prev = None
     for k, (t, heard, want) in enumerate(seen):
         if prev is None:
