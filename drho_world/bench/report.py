@@ -410,7 +410,7 @@ STRESS_COLUMNS = (
 
 
 def _stress(doc: dict) -> str:
-    from drho_world.bench.stress import row_cells, stuck_line, summary_line
+    from drho_world.bench.stress import crash_line, row_cells, stuck_line, summary_line
 
     rows = doc["rows"]
     cap = f", capped at {doc['duration_s']:g} sim s" if doc.get("duration_s") else ""
@@ -426,6 +426,9 @@ def _stress(doc: dict) -> str:
     out += ["", "Not arrived:" + ("" if stuck else " none.")]
     if stuck:
         out += ["", *(f"- {line}" for line in stuck)]
+    crashed = [crash_line(r) for r in rows if not r["ran_as_intended"]]
+    if crashed:
+        out += ["", "Crashed:", "", *(f"- {line}" for line in crashed)]
     out += ["", summary_line(doc["summary"]) + "."]
     return "\n".join(out)
 

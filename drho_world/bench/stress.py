@@ -144,6 +144,9 @@ def stress_row(row: dict, facts: dict) -> dict:
         )
     robots = len(facts["robots"])
     reached = row.get("reached")
+    ran = bool(row.get("ran_as_intended"))
+    if not ran:  # a crash (agents that never came up, say) says nothing of the planner
+        not_arrived = []
     return {
         "seed": row.get("seed"),
         "name": row.get("name"),
@@ -151,9 +154,9 @@ def stress_row(row: dict, facts: dict) -> dict:
         "models": facts["models"],
         "obstacles": facts["obstacles"],
         "status": row.get("status"),
-        "ran_as_intended": bool(row.get("ran_as_intended")),
+        "ran_as_intended": ran,
         "success": bool(row.get("success")),
-        "reached": reached if reached is not None else robots - len(not_arrived),
+        "reached": reached if reached is not None else (robots - len(not_arrived) if ran else 0),
         "contacts": _contacts(row),
         "collisions": row.get("collisions"),
         "min_clearance_m": row.get("min_clearance_m"),
@@ -172,17 +175,20 @@ def stress_row(row: dict, facts: dict) -> dict:
 
 
 def stress_summary(rows: list[dict]) -> dict:
-    """Over the seeds: runs, successes, crashes, robots and how many arrived (and the %), total
-    contacts, the worst clearance, the mean and worst makespan ratio."""
-    robots = sum(r["robots"] for r in rows)
-    arrived = sum(r["reached"] or 0 for r in rows)
-    contacts = [r["contacts"] for r in rows if r["contacts"] is not None]
-    clear = [r["min_clearance_m"] for r in rows if r["min_clearance_m"] is not None]
-    ratio = [r["makespan_ratio"] for r in rows if r["makespan_ratio"] is not None]
+    """Over the seeds: runs, successes, crashes (``crashed_seeds``), and over the seeds that ran
+    (no crash): robots and how many arrived (and the %), total contacts, the worst clearance,
+    the mean and worst makespan ratio."""
+    ran = [r for r in rows if r["ran_as_intended"]]
+    robots = sum(r["robots"] for r in ran)
+    arrived = sum(r["reached"] or 0 for r in ran)
+    contacts = [r["contacts"] for r in ran if r["contacts"] is not None]
+    clear = [r["min_clearance_m"] for r in ran if r["min_clearance_m"] is not None]
+    ratio = [r["makespan_ratio"] for r in ran if r["makespan_ratio"] is not None]
     return {
         "seeds": len(rows),
         "success": sum(r["success"] for r in rows),
-        "crashed": sum(not r["ran_as_intended"] for r in rows),
+        "crashed": len(rows) - len(ran),
+        "crashed_seeds": [r["seed"] for r in rows if not r["ran_as_intended"]],
         "robots": robots,
         "arrived": arrived,
         "arrived_pct": round(100.0 * arrived / robots, 2) if robots else None,
@@ -269,12 +275,25 @@ def stuck_line(r: dict, s: dict) -> str:
     )
 
 
+def crash_line(r: dict) -> str:
+    """``seed 0: random-mixed-0 crashed (launcher status 3), its logs beside <record>``."""
+    why = r.get("error") or f"launcher status {r.get('status')}"
+    where = f"; its logs beside {r['record']}" if r.get("record") else ""
+    return f"seed {r['seed']}: {r['name']} did not run as intended ({why}){where}"
+
+
 def summary_line(s: dict) -> str:
     pct = "-" if s["arrived_pct"] is None else f"{s['arrived_pct']:.1f}%"
+    crashed = s["crashed"]
+    ran = f" in the {s['seeds'] - crashed} that ran" if crashed else ""
     return (
         f"{s['seeds']} seeds: {s['success']} succeeded"
-        + (f", {s['crashed']} crashed" if s["crashed"] else "")
-        + f"; {s['arrived']}/{s['robots']} robots arrived ({pct}); contacts "
+        + (
+            f", {crashed} crashed (seeds {', '.join(map(str, s['crashed_seeds']))})"
+            if crashed
+            else ""
+        )
+        + f"; {s['arrived']}/{s['robots']} robots arrived{ran} ({pct}); contacts "
         f"{number_cell(s['contacts'])}; worst clearance {number_cell(s['min_clearance_m'], 3)} m"
         f"; makespan ratio mean {number_cell(s['makespan_ratio_mean'], 2)}, worst "
         f"{number_cell(s['makespan_ratio_max'], 2)}"
@@ -289,6 +308,9 @@ def format_table(doc: dict) -> str:
     stuck = [stuck_line(r, s) for r in doc["rows"] for s in r["not_arrived"]]
     if stuck:
         text += ["", "not arrived:", *(f"  {line}" for line in stuck)]
+    crashed = [crash_line(r) for r in doc["rows"] if not r["ran_as_intended"]]
+    if crashed:
+        text += ["", "crashed:", *(f"  {line}" for line in crashed)]
     text += ["", summary_line(doc["summary"])]
     return "\n".join(text)
 

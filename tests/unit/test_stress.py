@@ -131,10 +131,15 @@ def test_crashed_runs_and_missing_data_still_make_rows(plan):
     specs, facts, sc = plan
     row = stress_row(make_row(specs[0], 3, None, error="RuntimeError: boom"), facts[NAME])
     assert not row["ran_as_intended"] and not row["success"] and row["reached"] == 0
-    assert len(row["not_arrived"]) == 8 and row["not_arrived"][0]["mode"] is None
-    s = stress_summary([row])
-    assert s["crashed"] == 1 and s["contacts"] is None and s["arrived_pct"] == 0.0
-    assert "crashed" in format_table({"rows": [row], "summary": s})
+    assert row["not_arrived"] == []  # a crash says nothing of the planner: no robot listed
+    ok = stress_row(make_row(specs[1], 0, _report(sc, {r.name for r in sc.robots})), facts[NAME])
+    s = stress_summary([row, ok])
+    # The planner's figures are over the seeds that ran; the crash is counted apart.
+    assert s["crashed"] == 1 and s["crashed_seeds"] == [1] and s["success"] == 1
+    assert s["robots"] == 8 and s["arrived"] == 8 and s["arrived_pct"] == 100.0
+    text = format_table({"rows": [row, ok], "summary": s})
+    assert "crashed:" in text and "did not run as intended (RuntimeError: boom)" in text
+    assert "1 crashed (seeds 1)" in text and "8/8 robots arrived in the 1 that ran" in text
 
 
 def test_json_names_the_bench_machine_and_commit_and_renders_as_markdown(plan, tmp_path):
