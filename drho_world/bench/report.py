@@ -426,7 +426,7 @@ def _stress(doc: dict) -> str:
     out += ["", "Not arrived:" + ("" if stuck else " none.")]
     if stuck:
         out += ["", *(f"- {line}" for line in stuck)]
-    crashed = [crash_line(r) for r in rows if not r["ran_as_intended"]]
+    crashed = [crash_line(r, logs=False) for r in rows if not r["ran_as_intended"]]
     if crashed:
         out += ["", "Crashed:", "", *(f"- {line}" for line in crashed)]
     out += ["", summary_line(doc["summary"]) + "."]

@@ -275,10 +275,11 @@ def stuck_line(r: dict, s: dict) -> str:
     )
 
 
-def crash_line(r: dict) -> str:
-    """``seed 0: random-mixed-0 crashed (launcher status 3), its logs beside <record>``."""
+def crash_line(r: dict, logs: bool = True) -> str:
+    """``seed 0: random-mixed-0 did not run as intended (launcher status 3); its logs beside
+    <record>`` (``logs`` False: without the path)."""
     why = r.get("error") or f"launcher status {r.get('status')}"
-    where = f"; its logs beside {r['record']}" if r.get("record") else ""
+    where = f"; its logs beside {r['record']}" if logs and r.get("record") else ""
     return f"seed {r['seed']}: {r['name']} did not run as intended ({why}){where}"
 
 
