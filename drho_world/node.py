@@ -455,10 +455,13 @@ class WorldNode:
                 kw["priority"] = priority
             self._pubs[key] = self.session.declare_publisher(key, **kw)
 
-        # Clock and odom are latency-critical (express); the rest must not be lost by the
-        # recorder (block on a full queue rather than drop). Clock drops are harmless: the next
-        # one supersedes it.
-        pub(k.clock(), drop, express=True, priority=zenoh.Priority.REAL_TIME)
+        # Clock and odom are latency-critical (high priorities); the rest must not be lost by
+        # the recorder (block on a full queue rather than drop). Clock drops are harmless: the
+        # next one supersedes it. None is express: an express put is flushed on its own, one
+        # write per message per link, which made the 16 odometries and the clock of each 20 ms a
+        # third of the world's CPU; batched, they share the recorder's writes, at no latency
+        # measured (loopback round trip p50 0.6 ms either way on this loaded box).
+        pub(k.clock(), drop, priority=zenoh.Priority.REAL_TIME)
         pub(k.truth(), block)
         pub(k.world_map(), block)
         pub(k.events(), block)
@@ -468,7 +471,7 @@ class WorldNode:
             pub(k.impair(), block)
             self._line = DelayLine(lambda item: self._inbound(*item), name="impair-world")
         for n in self.robots:
-            pub(k.odom(n), block, express=True, priority=zenoh.Priority.INTERACTIVE_HIGH)
+            pub(k.odom(n), block, priority=zenoh.Priority.INTERACTIVE_HIGH)
             pub(k.scan(n), block)
         self._set_map(protocol.encode(self.sim.map_message()))
 
