@@ -597,7 +597,7 @@ class Launcher:
             f"namespace {o.namespace!r}, logs in {self.log_dir}/"
             + (", lockstep" if o.lockstep else f", rtf {o.rtf:g}")
         )
-        from drho_world.reachability import sealed_goals
+        from protocol.reachability import sealed_goals
 
         for sealed in sealed_goals(scenario):  # the run then measures who arrives first
             self._say(f"launch: warning: {sealed.describe()} (drho-world scenarios --check)")

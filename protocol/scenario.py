@@ -30,7 +30,7 @@ import numpy as np
 
 from protocol import Obstacle, Waypoint
 from protocol.errors import ProtocolError
-from protocol.geometry import obstacle_distance, obstacle_distances, obstacle_vertices
+from protocol.geometry import obstacle_distance
 from protocol.keys import check_chunk
 from protocol.models import MODELS, ModelError, ModelSpec, get_model, with_overrides
 
@@ -647,10 +647,6 @@ MIXED_GOAL_OBSTACLE_M = 0.3  # a goal's
 MIXED_TRIP_M = (2.0, 3.0)  # shortest trip of a ground robot, of a fast one (aerial, disc)
 MIXED_TRIP_MAX_S = 20.0  # longest trip, in s at the model's v_max (caps the turtlebots' trips)
 MIXED_ATTEMPTS = 64
-# The reachability grid: the margins of drho_world.reachability (the planner's own spacing).
-MIXED_CELL_M = 0.05
-MIXED_ROBOT_MARGIN_M = 0.1
-MIXED_OBSTACLE_MARGIN_M = 0.05
 
 
 def mixed_side_m(n_robots: int, n_obstacles: int) -> float:
@@ -753,55 +749,13 @@ def _mixed_layout(
 
 def mixed_sealed(robots, obstacles) -> list[str]:
     """The robots (names) whose goal no free path joins to their start once every other robot
-    stands at its goal: ``drho_world.reachability.sealed_goals`` (the arena is the scene's
-    bounding box, its edge a wall; clearances the planner's margins) without the blockers. Here
-    because the generator must run it, and ``protocol`` imports neither side."""
-    from scipy import ndimage
+    stands at its goal (``protocol.reachability.sealed_goals``, the planner's margins)."""
+    from types import SimpleNamespace
 
-    cell = MIXED_CELL_M
-    pts = [np.asarray(r.start_xy, float) for r in robots]
-    pts += [np.asarray(w.p, float) for r in robots for w in r.waypoints]
-    for o in obstacles:
-        if o.kind == "circle":
-            pts += [np.asarray(o.c, float) - o.r, np.asarray(o.c, float) + o.r]
-        else:
-            pts += list(obstacle_vertices(o))
-    pts = np.asarray(pts)
-    pad = max(r.model.radius_m for r in robots) + MIXED_OBSTACLE_MARGIN_M + cell
-    lo, hi = pts.min(axis=0) - pad, pts.max(axis=0) + pad
-    nx, ny = np.ceil((hi - lo) / cell).astype(int) + 1
-    gx, gy = np.meshgrid(lo[0] + cell * np.arange(nx), lo[1] + cell * np.arange(ny))
-    centres = np.column_stack([gx.ravel(), gy.ravel()])
-    shape = (int(ny), int(nx))
-    top = centres.max(axis=0)
-    wall_m = np.minimum(centres - lo, top - centres).min(axis=1)
-    for o in obstacles:
-        wall_m = np.minimum(wall_m, obstacle_distances(o, centres))
-    wall_m = wall_m.reshape(shape)
-    goals = np.array([r.final_goal for r in robots])
-    radii = np.array([r.model.radius_m for r in robots])
-    grid = centres.reshape(shape + (2,))
-    to_goal = [np.hypot(*(grid - g).transpose(2, 0, 1)) for g in goals]
+    from protocol.reachability import sealed_goals
 
-    def near(labels, p, reach_m: float) -> set:
-        ix, iy = np.rint((np.asarray(p, float) - lo) / cell).astype(int)
-        k = int(np.ceil(reach_m / cell))
-        win = labels[max(iy - k, 0) : iy + k + 1, max(ix - k, 0) : ix + k + 1]
-        return set(np.unique(win[win > 0]).tolist())
-
-    sealed = []
-    for i, robot in enumerate(robots):
-        cells = wall_m >= radii[i] + MIXED_OBSTACLE_MARGIN_M
-        start = np.asarray(robot.start_xy, float)
-        for j in range(len(robots)):
-            gap = radii[i] + radii[j] + MIXED_ROBOT_MARGIN_M
-            if j != i and np.hypot(*(start - goals[j])) >= gap:
-                cells &= to_goal[j] >= gap
-        labels, _ = ndimage.label(cells)
-        a, b = (near(labels, p, robot.goal_tol_m) for p in (start, goals[i]))
-        if not a & b:
-            sealed.append(robot.name)
-    return sealed
+    layout = SimpleNamespace(robots=list(robots), obstacles=list(obstacles))
+    return [s.robot for s in sealed_goals(layout)]
 
 
 def random_mixed_scenario(seed: int = 0, n: int | None = None, name: str | None = None) -> Scenario:

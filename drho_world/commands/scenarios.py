@@ -40,7 +40,7 @@ def run(args: argparse.Namespace) -> int:
 
 def _check(names: list[str]) -> int:
     from drho_world.bench.suites import SUITES
-    from drho_world.reachability import sealed_goals
+    from protocol.reachability import sealed_goals
     from protocol.scenario import (
         ScenarioError,
         is_random_scenario,

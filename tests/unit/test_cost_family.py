@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from drho_world.reachability import sealed_goals
+from protocol.reachability import sealed_goals
 from protocol.scenario import (
     START_CLEARANCE_M,
     TOUR_AREA_PER_ROBOT_M2,

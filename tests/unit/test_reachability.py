@@ -5,7 +5,7 @@ from __future__ import annotations
 import pytest
 
 from drho_world.bench.suites import SUITES
-from drho_world.reachability import sealed_goals
+from protocol.reachability import sealed_goals
 from protocol.scenario import is_random_scenario, list_scenarios, load_scenario, parse_scenario
 from tests.helpers import gate_toml
 

@@ -450,13 +450,13 @@ def test_random_mixed_has_every_model_counts_in_bounds_and_clear_layouts(seed):
 
 @pytest.mark.parametrize("seed", MIXED_SEEDS)
 def test_random_mixed_passes_the_reachability_check(seed):
-    from drho_world.reachability import sealed_goals
+    from protocol.reachability import sealed_goals
 
     assert sealed_goals(load_scenario(f"random-mixed-{seed}")) == []
 
 
 def test_random_mixed_rejects_a_sealed_layout_and_agrees_with_the_check():
-    from drho_world.reachability import sealed_goals
+    from protocol.reachability import sealed_goals
     from protocol.scenario import mixed_sealed
 
     sc = parse_scenario(

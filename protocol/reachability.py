@@ -14,7 +14,9 @@ as a wall: open corridor ends do not lead round the outside of the walls. Other 
 that already cover a robot's start are left out for it (those cannot park before it has left).
 
 Pure: no I/O. Units: m. Connectivity by ``scipy.ndimage.label``, clearances by the metrics'
-signed distances.
+signed distances. A "scenario" here is anything with ``robots`` (``RobotSpec``s) and
+``obstacles`` (``protocol.Obstacle``s): ``protocol.scenario.Scenario``, or a layout the random
+generators are still drawing.
 """
 
 from __future__ import annotations
@@ -25,7 +27,6 @@ import numpy as np
 from scipy import ndimage
 
 from protocol.geometry import obstacle_distances, obstacle_vertices
-from protocol.scenario import Scenario
 
 # The planner's own spacing: each neighbour's footprint grows by its 0.1 m margin, and map
 # obstacles keep 0.05 m (the planner's neighbours.margin_m and safety.map_margin_m).
@@ -51,7 +52,7 @@ class SealedGoal:
         return f"{self.robot}'s goal is sealed off once the others stand at theirs{by}"
 
 
-def _arena(scenario: Scenario, cell_m: float) -> tuple[np.ndarray, np.ndarray, tuple[int, int]]:
+def _arena(scenario, cell_m: float) -> tuple[np.ndarray, np.ndarray, tuple[int, int]]:
     """Grid origin (m), cell centres (n x 2, m) and shape (rows along y, columns along x)."""
     pts = [np.asarray(r.start_xy, float) for r in scenario.robots]
     pts += [np.asarray(w.p, float) for r in scenario.robots for w in r.waypoints]
@@ -92,7 +93,7 @@ def _joined(
 
 
 def sealed_goals(
-    scenario: Scenario,
+    scenario,
     cell_m: float = 0.05,
     robot_margin_m: float = ROBOT_MARGIN_M,
     obstacle_margin_m: float = OBSTACLE_MARGIN_M,
