@@ -23,7 +23,7 @@ from pathlib import Path
 
 from drho_world.bench.fleet import number_cell
 
-KINDS = ("fleet", "world", "planner", "perception", "crowd", "cost")
+KINDS = ("fleet", "world", "planner", "perception", "crowd", "cost", "stress")
 COMMANDS = {
     "fleet": "drho-world bench",
     "world": "drho-world bench-world",

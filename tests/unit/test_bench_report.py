@@ -192,6 +192,9 @@ old crowd
 <!-- bench-table:cost -->
 old cost
 <!-- end bench-table:cost -->
+<!-- bench-table:stress -->
+old stress
+<!-- end bench-table:stress -->
 tail
 """
 
