@@ -54,14 +54,19 @@ class LaunchError(RuntimeError):
     """The fleet could not be started or a process crashed."""
 
 
-FAULT_KINDS = ("kill", "freeze")
+FAULT_KINDS = ("kill", "freeze", "goals")
+# Wall seconds a storm's `drho-world goal` waits for the agent's answer.
+STORM_GOAL_WAIT_S = 30.0
 
 
 @dataclass(frozen=True)
 class Fault:
     """A fault the launcher injects: at sim ``at_sim_s``, SIGKILL robot ``robot``'s agent
-    (``kill``), or SIGSTOP it and SIGCONT it ``freeze_s`` wall seconds later (``freeze``).
-    Checked on construction (``ValueError``)."""
+    (``kill``), SIGSTOP it and SIGCONT it ``freeze_s`` wall seconds later (``freeze``), or
+    replace its goal twice (``goals``; ``robot`` ``*``: every robot's): first with its start,
+    then with its scenario goal again, each through a ``drho-world goal`` process of its own
+    that waits for the agent's answer, the second as soon as the first is answered. Checked on
+    construction (``ValueError``)."""
 
     kind: str
     robot: str
@@ -79,6 +84,8 @@ class Fault:
             or any(c.isspace() for c in self.robot)
         ):
             raise ValueError(f"fault: robot: expected a robot name; got {self.robot!r}")
+        if self.robot == "*" and self.kind != "goals":
+            raise ValueError(f"fault: robot: '*' (every robot) is for goals only; got {self.kind}")
         for name in ("at_sim_s", "freeze_s"):
             v = getattr(self, name)
             if (
@@ -91,8 +98,8 @@ class Fault:
             object.__setattr__(self, name, float(v))
         if self.kind == "freeze" and not self.freeze_s > 0:
             raise ValueError(f"fault: freeze_s: expected > 0 for a freeze; got {self.freeze_s!r}")
-        if self.kind == "kill" and self.freeze_s:
-            raise ValueError(f"fault: freeze_s: a kill takes none; got {self.freeze_s!r}")
+        if self.kind in ("kill", "goals") and self.freeze_s:
+            raise ValueError(f"fault: freeze_s: a {self.kind} takes none; got {self.freeze_s!r}")
 
     @classmethod
     def of(cls, value) -> Fault:
@@ -329,6 +336,10 @@ class Launcher:
         self._stop = threading.Event()
         self._faults = [Fault.of(f) for f in opts.faults]  # not yet injected
         self._frozen: list[tuple[float, Child, Fault]] = []  # (wall time to SIGCONT, ...)
+        # Goal storms under way: [robot, goals (x, y) still to send, its goal process or None].
+        self._storm: list[list] = []
+        self._robots: dict = {}  # name -> RobotSpec, once the scenario is loaded
+        self.storm_answers: list[tuple[str, int]] = []  # (robot, exit status of its goal tool)
         self.port = opts.port or free_port()
         record = Path(opts.record)
         self.log_dir = Path(opts.log_dir) if opts.log_dir else record.with_suffix(".logs")
@@ -518,6 +529,13 @@ class Launcher:
         now = time.monotonic()
         for f in [f for f in self._faults if monitor.sim_t >= f.at_sim_s]:
             self._faults.remove(f)
+            if f.kind == "goals":
+                for name in self._robots if f.robot == "*" else [f.robot]:
+                    spec = self._robots[name]
+                    goals = deque([tuple(spec.start_xy), tuple(spec.final_goal)])
+                    self._storm.append([name, goals, None])
+                self._say(f"launch: fault: goal storm on {f.robot} at sim {monitor.sim_t:.1f} s")
+                continue
             c = next((c for c in self.children if c.role == "agent" and c.name == f.robot), None)
             if c is None or c.proc.poll() is not None:
                 self._say(f"launch: fault {f.describe()}: agent {f.robot} is not running; skipped")
@@ -535,6 +553,37 @@ class Launcher:
         for item in [x for x in self._frozen if now >= x[0]]:
             self._frozen.remove(item)
             self._thaw(item[1], f"at sim {monitor.sim_t:.1f} s")
+        self._storm_step()
+
+    def _storm_step(self) -> None:
+        """Send each stormed robot's next goal once its last one was answered."""
+        for entry in list(self._storm):
+            name, goals, proc = entry
+            if proc is not None:
+                rc = proc.poll()
+                if rc is None:
+                    continue
+                self.storm_answers.append((name, rc))
+                if rc != 0:
+                    self._say(f"launch: goal storm: {name}'s goal was not accepted (exit {rc})")
+            if not goals:
+                self._storm.remove(entry)
+                continue
+            x, y = goals.popleft()
+            self.log_dir.mkdir(parents=True, exist_ok=True)
+            with (self.log_dir / f"goal-{name}.out").open("a") as log:
+                entry[2] = subprocess.Popen(
+                    [
+                        sys.executable,
+                        *("-m", "drho_world", "goal", name, repr(float(x)), repr(float(y))),
+                        *("--namespace", self.opts.namespace),
+                        *("--wait", str(STORM_GOAL_WAIT_S), *self._net()),
+                    ],
+                    stdout=log,
+                    stderr=subprocess.STDOUT,
+                    stdin=subprocess.DEVNULL,
+                    preexec_fn=die_with_parent,
+                )
 
     def _thaw(self, c: Child, when: str) -> None:
         if c.proc.poll() is None:
@@ -548,6 +597,11 @@ class Launcher:
     def stop_all(self) -> None:
         """The world (if still running), then the agents, then the recorder last, so it still
         records everyone's final messages."""
+        for _, _, proc in self._storm:  # goal tools still waiting for an answer
+            if proc is not None and proc.poll() is None:
+                proc.kill()
+                proc.wait(5)
+        self._storm.clear()
         for role, grace in (("world", 10.0), ("agent", 10.0), ("view", 10.0), ("recorder", 30.0)):
             group = [c for c in self.children if c.role == role and c.proc.poll() is None]
             for c in group:
@@ -588,7 +642,8 @@ class Launcher:
         if o.foxglove_port and accepts_tcp(o.foxglove_port):
             self._say(f"drho-world launch: --foxglove: port {o.foxglove_port} is already in use")
             return EXIT_USAGE
-        unknown = sorted({f.robot for f in self._faults} - set(names))
+        self._robots = {r.name: r for r in scenario.robots}
+        unknown = sorted({f.robot for f in self._faults} - set(names) - {"*"})
         if unknown:
             self._say(f"drho-world launch: fault: no robot {unknown[0]!r} in {scenario.name!r}")
             return EXIT_USAGE
@@ -633,7 +688,7 @@ class Launcher:
             last_progress = 0.0
             stop_deadline = None  # wall time by which the world must have obeyed our SIGTERM
             while world.proc.poll() is None and not self._stop.is_set():
-                if self._faults or self._frozen:
+                if self._faults or self._frozen or self._storm:
                     self._inject_faults(monitor)
                 self._note_deaths(monitor, wall0)
                 for c in self.children:

@@ -138,7 +138,7 @@ def _check_variant(v: Variant, robots: list[str]) -> None:
         raise BenchError(f"{v.label}: {exc}") from None
     if len(set(keys)) != len(keys):
         raise BenchError(f"{v.label}: impair: each key once; got {list(v.impair)}")
-    if v.fault is not None and v.fault.robot not in robots:
+    if v.fault is not None and v.fault.robot not in robots and v.fault.robot != "*":
         raise BenchError(f"{v.label}: fault: no robot {v.fault.robot!r} in {v.scenario!r}")
     if v.cpus is not None and (not v.cpus or any(c < 0 for c in v.cpus)):
         raise BenchError(f"{v.label}: cpus: expected CPU numbers >= 0; got {v.cpus!r}")

@@ -10,8 +10,9 @@ Pure: scenario names and ``Scenario`` objects in, names and seconds out.
 - ``all``: both; ``smoke``: two tiny ones, to check the machinery in a minute.
 - ``robustness``: rows, not only scenarios (``Variant``: a scenario launched a particular way):
   circle-16, default, random-swap-10 and cross-8 under delay and loss on ``fleet/state`` and one
-  jitter-and-reorder mix; an agent of ``default`` killed, one frozen; ``default`` and circle-16
-  in real time (``--no-lockstep``) on 2 cores and on 1.
+  jitter-and-reorder mix; an agent of ``default`` killed, one frozen; every goal of ``default``
+  replaced twice at 2 s (the goal storm); ``default`` and circle-16 in real time
+  (``--no-lockstep``) on 2 cores and on 1.
 - ``stress``: ``random-mixed-<seed>`` for a range of seeds (``stress_names``; run by
   ``drho_world.bench.stress``).
 """
@@ -126,6 +127,7 @@ ROBUSTNESS: tuple[Variant, ...] = (
     *(impaired(sc, spec) for sc in ROBUSTNESS_SCENARIOS for spec in ROBUSTNESS_IMPAIR),
     faulted("default", ("kill", "disc1", 5.0)),
     faulted("default", ("freeze", "disc1", 5.0, 3.0)),
+    faulted("default", ("goals", "*", 2.0)),
     *(real_time(sc, cpus) for cpus in ((0, 1), (0,)) for sc in ("default", "circle-16")),
 )
 # The stress bench (``drho-world bench stress``): random-mixed-<seed> over a range of seeds,

@@ -32,14 +32,15 @@ LABELS = [v.label for v in ROBUSTNESS]
 
 
 def test_the_robustness_suite_has_every_row_of_the_issue():
-    assert len(LABELS) == len(set(LABELS)) == 4 * 7 + 2 + 4
+    assert len(LABELS) == len(set(LABELS)) == 4 * 7 + 3 + 4
     for sc in ("circle-16", "default", "random-swap-10", "cross-8"):
         for cond in ("delay=0", "delay=0.1", "delay=0.3", "delay=0.5", "loss=0.2", "loss=0.5"):
             assert f"{sc} fleet/state {cond}" in LABELS
         assert f"{sc} fleet/state delay=0.1,jitter=0.1,reorder=0.2" in LABELS
-    assert LABELS[-6:] == [
+    assert LABELS[-7:] == [
         "default kill disc1@5s",
         "default freeze disc1@5s+3s",
+        "default goals *@2s",
         "default real-time 2 cores",
         "circle-16 real-time 2 cores",
         "default real-time 1 core",
@@ -138,6 +139,11 @@ def test_the_summary_has_plan_rate_and_latency_statistics():
 # -- faults ----------------------------------------------------------------------------------
 
 
+def rows_die(fault) -> bool:
+    """Whether a row with ``fault`` expects an agent to die."""
+    return bool(Variant("default", "x", fault=fault).expected_deaths)
+
+
 def test_faults_from_tuples_and_text():
     assert Fault.of(("kill", "disc1", 5)) == Fault("kill", "disc1", 5.0)
     assert Fault.of(("kill", "disc1", 5, None)) == Fault("kill", "disc1", 5.0)
@@ -146,6 +152,9 @@ def test_faults_from_tuples_and_text():
     assert f.describe() == "freeze b@2.5s+3s" and Fault.of(f.describe()) == f
     assert Fault.of("kill disc1@5s") == Fault("kill", "disc1", 5.0)
     assert Fault.of(f) is f
+    storm = Fault.of("goals *@2s")
+    assert (storm.kind, storm.robot, storm.at_sim_s) == ("goals", "*", 2.0)
+    assert storm.describe() == "goals *@2s" and not rows_die(storm)
 
 
 @pytest.mark.parametrize(
@@ -157,6 +166,8 @@ def test_faults_from_tuples_and_text():
         ("kill", "b", float("nan")),
         ("kill", "b", True),
         ("kill", "b", 1.0, 2.0),  # a kill has no duration
+        ("goals", "b", 1.0, 2.0),  # nor a goal storm
+        ("kill", "*", 1.0),  # every robot: only for goals
         ("freeze", "b", 1.0),  # a freeze needs one
         ("freeze", "b", 1.0, 0.0),
         ("kill", "b"),
