@@ -129,9 +129,23 @@ def test_with_a_plan_period_of_latency_agents_measure_it_and_plan_that_far_ahead
     assert report["reached"] == report["robots"] == 4
     assert report["collisions"]["robot_robot"] == 0
     run = RunFile(mcap)
-    leads = [m.decode().lead_s for m in run.messages(lambda k: k.endswith("/diag"))]
-    trajs = [m.decode() for m in run.messages(lambda k: k.endswith("/traj"))]
-    late = np.array(leads[len(leads) // 2 :])  # the average has settled
-    assert np.median(late) > 0.035 and late.max() <= 0.04 + 1e-9
-    assert np.mean(late > 0.025) > 0.9
-    assert sum(abs(t.t0 - t.stamp - 0.04) < 0.005 for t in trajs) > 0.5 * len(trajs)
+    diags = [m.decode() for m in run.messages(lambda k: k.endswith("/diag"))]
+    trajs = {
+        (m.key.split("/")[1], m.decode().stamp): m.decode()
+        for m in run.messages(lambda k: k.endswith("/traj"))
+    }
+    late = np.array([d.lead_s for d in diags[len(diags) // 2 :]])  # the average has settled
+    # One period, measured from the odometry: never more, and most of it (at --rtf 0 some plans
+    # reach the world before the period ends).
+    assert late.max() <= 0.04 + 1e-9 and np.median(late) > 0.02, np.percentile(late, [5, 50])
+    assert np.mean(late > 0.015) > 0.9
+    # Each plan starts its cycle's lead after its odometry.
+    names = {m.key.split("/")[1] for m in run.messages(lambda k: k.endswith("/diag"))}
+    checked = 0
+    for name in names:
+        for d in (m.decode() for m in run.messages({f"robot/{name}/diag"})):
+            tr = trajs.get((name, d.stamp))
+            if tr is not None and d.fallback in ("none", "yield"):
+                assert tr.t0 - tr.stamp == pytest.approx(d.lead_s, abs=1e-9)
+                checked += 1
+    assert checked > 100
