@@ -3,9 +3,10 @@
 from __future__ import annotations
 
 import argparse
-import math
 import sys
 from pathlib import Path
+
+from drho_world.commands.bench_files import sim_seconds
 
 
 def _seeds(text: str) -> int:
@@ -39,16 +40,6 @@ def _robots(text: str) -> int:
     if not lo <= n <= hi:
         raise argparse.ArgumentTypeError(f"expected an integer from {lo} to {hi}, got {text!r}")
     return n
-
-
-def _sim_seconds(text: str) -> float:
-    try:
-        s = float(text)
-    except ValueError:
-        s = math.nan
-    if not (math.isfinite(s) and s > 0):
-        raise argparse.ArgumentTypeError(f"expected a number of sim s > 0, got {text!r}")
-    return s
 
 
 def register(sub) -> None:
@@ -109,7 +100,7 @@ def register(sub) -> None:
     )
     p.add_argument(
         "--duration",
-        type=_sim_seconds,
+        type=sim_seconds,
         default=None,
         metavar="S",
         help="stress only: cap each run at S sim s (default: the scene's own duration, 3x "

@@ -4,9 +4,10 @@ real-time factor, and the agents' cost against fleet size, over fleets run as ``
 from __future__ import annotations
 
 import argparse
-import math
 import sys
 from pathlib import Path
+
+from drho_world.commands.bench_files import sim_seconds
 
 
 def _size(text: str) -> int:
@@ -17,16 +18,6 @@ def _size(text: str) -> int:
     if n < 2:
         raise argparse.ArgumentTypeError(f"expected an integer >= 2, got {text!r}")
     return n
-
-
-def _seconds(text: str) -> float:
-    try:
-        s = float(text)
-    except ValueError:
-        s = math.nan
-    if not (math.isfinite(s) and s > 0):
-        raise argparse.ArgumentTypeError(f"expected a number of sim s > 0, got {text!r}")
-    return s
 
 
 def register(sub) -> None:
@@ -70,7 +61,7 @@ def register(sub) -> None:
     )
     p.add_argument(
         "--duration",
-        type=_seconds,
+        type=sim_seconds,
         default=DEFAULT_DURATION_S,
         metavar="S",
         help="sim s each run is capped at (its scenario's own duration if that is shorter; "

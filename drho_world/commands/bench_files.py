@@ -1,8 +1,11 @@
-"""What the fleet benches (``bench``, ``bench-cost``) do with files: the run directory, the JSON."""
+"""What the fleet benches (``bench``, ``bench-cost``) share: the run directory, the JSON, and
+their flags' argument types."""
 
 from __future__ import annotations
 
+import argparse
 import json
+import math
 import shutil
 import tempfile
 from pathlib import Path
@@ -35,3 +38,14 @@ def _jsonable(x):
     if hasattr(x, "tolist"):
         return x.tolist()
     return str(x)
+
+
+def sim_seconds(text: str) -> float:
+    """argparse type: a number of sim seconds > 0."""
+    try:
+        s = float(text)
+    except ValueError:
+        s = math.nan
+    if not (math.isfinite(s) and s > 0):
+        raise argparse.ArgumentTypeError(f"expected a number of sim s > 0, got {text!r}")
+    return s
