@@ -157,7 +157,7 @@ def run(args: argparse.Namespace, runner=None) -> int:
         run_until_signal,
     )
     from drho_world.bench.suites import STRESS
-    from drho_world.commands.bench_files import keep_or_remove, run_dir, write_json
+    from drho_world.commands.bench_files import finish, run_dir
 
     stress_only = [
         flag
@@ -209,24 +209,24 @@ def run(args: argparse.Namespace, runner=None) -> int:
     progress = None if args.quiet else Progress(len(specs))
     rows, interrupted = run_until_signal(specs, runner, progress)
 
-    print(format_table(aggregate(rows)) if rows else "no run finished", flush=True)
-    status = 130 if interrupted else exit_status(rows)
-    if interrupted:
-        _err(f"interrupted after {len(rows)} of {len(specs)} runs")
-    if args.json:
-        try:
-            write_json(args.json, bench_json(rows))
-        except OSError as exc:
-            _err(f"--json: {exc}")
-            status = status or EXIT_USAGE
     all_ok = (
         rows
         and len(rows) == len(specs)
         and all(r["ran_as_intended"] and r.get("success") for r in rows)
     )
-    if keep_or_remove(out_dir, temp, bool(all_ok)):
-        _err(f"recordings and logs in {out_dir}/")
-    return status
+    return finish(
+        format_table(aggregate(rows)) if rows else "no run finished",
+        bench_json(rows),
+        exit_status(rows),
+        done=len(rows),
+        planned=len(specs),
+        interrupted=interrupted,
+        json_path=args.json,
+        out_dir=out_dir,
+        temp=temp,
+        all_ok=bool(all_ok),
+        err=_err,
+    )
 
 
 def _check_common(args: argparse.Namespace) -> str | None:
@@ -255,7 +255,7 @@ def _run_stress(args: argparse.Namespace, runner=None) -> int:
         plan_stress_runs,
         stress_json,
     )
-    from drho_world.commands.bench_files import keep_or_remove, run_dir, write_json
+    from drho_world.commands.bench_files import finish, run_dir
 
     first = args.first_seed or 0
     try:
@@ -287,17 +287,17 @@ def _run_stress(args: argparse.Namespace, runner=None) -> int:
     progress = None if args.quiet else Progress(len(specs))
     rows, interrupted = run_until_signal(specs, runner, progress)
     doc = stress_json(rows, facts, first, args.seeds, args.robots, args.duration)
-    print(format_table(doc) if rows else "no run finished", flush=True)
-    status = 130 if interrupted else exit_status(rows)
-    if interrupted:
-        _err(f"interrupted after {len(rows)} of {len(specs)} runs")
-    if args.json:
-        try:
-            write_json(args.json, doc)
-        except OSError as exc:
-            _err(f"--json: {exc}")
-            status = status or EXIT_USAGE
     all_ok = rows and len(rows) == len(specs) and all(r["success"] for r in doc["rows"])
-    if keep_or_remove(out_dir, temp, bool(all_ok)):
-        _err(f"recordings and logs in {out_dir}/")
-    return status
+    return finish(
+        format_table(doc) if rows else "no run finished",
+        doc,
+        exit_status(rows),
+        done=len(rows),
+        planned=len(specs),
+        interrupted=interrupted,
+        json_path=args.json,
+        out_dir=out_dir,
+        temp=temp,
+        all_ok=bool(all_ok),
+        err=_err,
+    )

@@ -101,7 +101,7 @@ def run(args: argparse.Namespace, runner=None) -> int:
         plan_cost_runs,
     )
     from drho_world.bench.fleet import EXIT_USAGE, BenchError, run_until_signal
-    from drho_world.commands.bench_files import keep_or_remove, run_dir, write_json
+    from drho_world.commands.bench_files import finish, run_dir
 
     try:
         specs = plan_cost_runs(args.robots, args.scenarios, args.duration)
@@ -125,16 +125,17 @@ def run(args: argparse.Namespace, runner=None) -> int:
 
     rows = cost_rows(runs, specs, family_runs)
     doc = bench_json(rows, args.duration)
-    print(format_table(doc) if rows else "no run finished", flush=True)
-    status = 130 if interrupted else exit_status(rows)
-    if interrupted:
-        _err(f"interrupted after {len(rows)} of {len(specs)} runs")
-    if args.json:
-        try:
-            write_json(args.json, doc)
-        except OSError as exc:
-            _err(f"--json: {exc}")
-            status = status or EXIT_USAGE
-    if keep_or_remove(out_dir, temp, status == 0):
-        _err(f"recordings and logs in {out_dir}/")
-    return status
+    status = exit_status(rows)
+    return finish(
+        format_table(doc) if rows else "no run finished",
+        doc,
+        status,
+        done=len(rows),
+        planned=len(specs),
+        interrupted=interrupted,
+        json_path=args.json,
+        out_dir=out_dir,
+        temp=temp,
+        all_ok=status == 0 and not interrupted,
+        err=_err,
+    )

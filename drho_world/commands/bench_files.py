@@ -10,6 +10,8 @@ import shutil
 import tempfile
 from pathlib import Path
 
+EXIT_USAGE = 2  # a flag or path that cannot be used
+
 
 def run_dir(out_dir: str | None, prefix: str) -> tuple[Path, bool]:
     """``(directory for the runs' recordings and logs, whether it is a temporary one)``; raises
@@ -49,3 +51,35 @@ def sim_seconds(text: str) -> float:
     if not (math.isfinite(s) and s > 0):
         raise argparse.ArgumentTypeError(f"expected a number of sim s > 0, got {text!r}")
     return s
+
+
+def finish(
+    table: str,
+    doc: dict,
+    status: int,
+    *,
+    done: int,
+    planned: int,
+    interrupted: bool,
+    json_path: str | None,
+    out_dir: Path,
+    temp: bool,
+    all_ok: bool,
+    err,
+) -> int:
+    """How every fleet bench ends: print ``table``, say an interruption (status 130), write
+    ``doc`` to ``json_path``, keep or remove the run directory; returns the exit status.
+    ``err(msg)`` reports to stderr under the command's name."""
+    print(table, flush=True)
+    if interrupted:
+        status = 130
+        err(f"interrupted after {done} of {planned} runs")
+    if json_path:
+        try:
+            write_json(json_path, doc)
+        except OSError as exc:
+            err(f"--json: {exc}")
+            status = status or EXIT_USAGE
+    if keep_or_remove(out_dir, temp, all_ok):
+        err(f"recordings and logs in {out_dir}/")
+    return status
